@@ -1,0 +1,15 @@
+//! Data of manirep: the episode store, observations, the sequence sampler, min-max normalisers
+//! and the prefetching batch loader.
+//!
+//! Owns: everything between files on disk and a batch of plain `f32` buffers.
+//! Must not know: models, tensors, schedulers or environments. The sampler knows nothing of
+//! models; the loader hands out host buffers that the policy turns into tensors.
+
+pub mod loader;
+pub mod normalizer;
+pub mod observation;
+pub mod sampler;
+pub mod store;
+
+pub use normalizer::MinMax;
+pub use observation::{Image, Observation};

@@ -1,0 +1,237 @@
+//! In-memory training data and the prefetching batch loader.
+//!
+//! The loader runs on its own thread and stays `prefetch` batches ahead of the trainer; each
+//! batch is a pure function of `(seed, step)`, so a resumed run sees exactly the batches an
+//! uninterrupted one would. Images are cropped here (random in training, centred otherwise) and
+//! converted to planar f32 in [0, 1], so the trainer receives ready buffers.
+
+use crate::normalizer::MinMax;
+use crate::sampler::{BatchOrder, SequenceSampler};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// All frames of one camera, HWC u8.
+#[derive(Clone, Debug)]
+pub struct CameraFrames {
+    /// Rows per frame.
+    pub height: usize,
+    /// Columns per frame.
+    pub width: usize,
+    /// `frames * height * width * 3` bytes.
+    pub data: Vec<u8>,
+}
+
+impl CameraFrames {
+    fn frame(&self, i: usize) -> &[u8] {
+        let n = self.height * self.width * 3;
+        &self.data[i * n..(i + 1) * n]
+    }
+}
+
+/// Training data held in memory, low-dim and actions already normalised.
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    /// Cumulative exclusive episode ends.
+    pub episode_ends: Vec<usize>,
+    /// One entry per camera.
+    pub cameras: Vec<CameraFrames>,
+    /// (frames, low_dim_dim), normalised.
+    pub low_dim: Vec<f32>,
+    /// Width of the low-dim observation.
+    pub low_dim_dim: usize,
+    /// (frames, action_dim), normalised.
+    pub actions: Vec<f32>,
+    /// Width of an action.
+    pub action_dim: usize,
+}
+
+impl Dataset {
+    /// Normalise low-dim and actions with the given normalisers (fitted on training episodes).
+    pub fn normalize(&mut self, low_dim: &MinMax, action: &MinMax) {
+        if self.low_dim_dim > 0 {
+            low_dim.normalize(&mut self.low_dim);
+        }
+        action.normalize(&mut self.actions);
+    }
+
+    /// Rows of `values` (width `dim`) that belong to `episodes`.
+    pub fn rows_of(&self, values: &[f32], dim: usize, episodes: &[usize]) -> Vec<f32> {
+        let mut out = Vec::new();
+        for &e in episodes {
+            let start = if e == 0 { 0 } else { self.episode_ends[e - 1] };
+            out.extend_from_slice(&values[start * dim..self.episode_ends[e] * dim]);
+        }
+        out
+    }
+}
+
+/// How batches are cut.
+#[derive(Clone, Debug)]
+pub struct BatchSpec {
+    /// Windows per batch.
+    pub batch_size: usize,
+    /// Observation frames per window (To).
+    pub n_obs_steps: usize,
+    /// Crop (height, width) applied to every camera; `None` keeps full frames.
+    pub crop: Option<(usize, usize)>,
+    /// Random crops (training) or centred crops.
+    pub random_crop: bool,
+}
+
+/// Planar images of one camera for a batch: (n, 3, h, w) in [0, 1].
+#[derive(Clone, Debug)]
+pub struct ImageBatch {
+    /// Images (batch * To).
+    pub n: usize,
+    /// Rows.
+    pub height: usize,
+    /// Columns.
+    pub width: usize,
+    /// `n * 3 * height * width` values.
+    pub data: Vec<f32>,
+}
+
+/// One training batch.
+#[derive(Clone, Debug)]
+pub struct Batch {
+    /// Training step this batch belongs to.
+    pub step: usize,
+    /// Windows in the batch.
+    pub size: usize,
+    /// Per camera, (B * To, 3, h, w).
+    pub images: Vec<ImageBatch>,
+    /// (B * To, low_dim_dim).
+    pub low_dim: Vec<f32>,
+    /// (B, horizon, action_dim).
+    pub actions: Vec<f32>,
+}
+
+/// Copy an HWC u8 crop into planar f32 in [0, 1].
+pub fn crop_to_planar(src: &[u8], w: usize, top: usize, left: usize, ch: usize, cw: usize, out: &mut Vec<f32>) {
+    for c in 0..3 {
+        for y in 0..ch {
+            let row = (top + y) * w;
+            for x in 0..cw {
+                out.push(src[(row + left + x) * 3 + c] as f32 / 255.0);
+            }
+        }
+    }
+}
+
+/// Build the batch of training step `step`.
+pub fn make_batch(
+    data: &Dataset,
+    sampler: &SequenceSampler,
+    order: &mut BatchOrder,
+    spec: &BatchSpec,
+    seed: u64,
+    step: usize,
+) -> Batch {
+    let idx = order.indices(step);
+    let to = spec.n_obs_steps;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0xC0FFEE) ^ (step as u64).rotate_left(17));
+    let mut images = Vec::with_capacity(data.cameras.len());
+    for cam in &data.cameras {
+        let (ch, cw) = spec.crop.unwrap_or((cam.height, cam.width));
+        let mut buf = Vec::with_capacity(idx.len() * to * 3 * ch * cw);
+        for &i in &idx {
+            let w = sampler.window(i);
+            for t in 0..to {
+                let (top, left) = if spec.random_crop {
+                    (rng.random_range(0..=cam.height - ch), rng.random_range(0..=cam.width - cw))
+                } else {
+                    ((cam.height - ch) / 2, (cam.width - cw) / 2)
+                };
+                crop_to_planar(cam.frame(w.frame(t)), cam.width, top, left, ch, cw, &mut buf);
+            }
+        }
+        images.push(ImageBatch {
+            n: idx.len() * to,
+            height: ch,
+            width: cw,
+            data: buf,
+        });
+    }
+    let (s, a) = (data.low_dim_dim, data.action_dim);
+    let mut low_dim = Vec::with_capacity(idx.len() * to * s);
+    let mut actions = Vec::with_capacity(idx.len() * sampler.horizon * a);
+    for &i in &idx {
+        let w = sampler.window(i);
+        for t in 0..to {
+            let f = w.frame(t);
+            low_dim.extend_from_slice(&data.low_dim[f * s..(f + 1) * s]);
+        }
+        for t in 0..sampler.horizon {
+            let f = w.frame(t);
+            actions.extend_from_slice(&data.actions[f * a..(f + 1) * a]);
+        }
+    }
+    Batch {
+        step,
+        size: idx.len(),
+        images,
+        low_dim,
+        actions,
+    }
+}
+
+/// A background thread producing the batches of consecutive steps.
+pub struct Loader {
+    rx: Option<Receiver<Batch>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Loader {
+    /// Start producing batches for steps `start_step..`, keeping `prefetch` ready.
+    pub fn spawn(
+        data: Arc<Dataset>,
+        sampler: Arc<SequenceSampler>,
+        spec: BatchSpec,
+        seed: u64,
+        start_step: usize,
+        prefetch: usize,
+    ) -> Self {
+        let (tx, rx): (SyncSender<Batch>, Receiver<Batch>) = sync_channel(prefetch.max(1));
+        let handle = std::thread::Builder::new()
+            .name("manirep-loader".into())
+            .spawn(move || {
+                let mut order = BatchOrder::new(seed, sampler.len(), spec.batch_size);
+                for step in start_step.. {
+                    let b = make_batch(&data, &sampler, &mut order, &spec, seed, step);
+                    if tx.send(b).is_err() {
+                        break; // the trainer hung up
+                    }
+                }
+            })
+            .expect("spawn loader thread");
+        Self {
+            rx: Some(rx),
+            handle: Some(handle),
+        }
+    }
+
+    /// The next batch, and how long the caller waited for it (zero when the loader is ahead).
+    pub fn next(&mut self) -> (Batch, Duration) {
+        let t = Instant::now();
+        let b = self
+            .rx
+            .as_ref()
+            .expect("loader running")
+            .recv()
+            .expect("loader thread died");
+        (b, t.elapsed())
+    }
+}
+
+impl Drop for Loader {
+    fn drop(&mut self) {
+        drop(self.rx.take());
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}

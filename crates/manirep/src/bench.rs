@@ -1,0 +1,210 @@
+//! `manirep bench`: median wall time of a training step and of an action chunk, with peak
+//! memory, on random inputs shaped like the preset's task. The same shapes are measured for
+//! PyTorch by `tools/bench_torch.py`, so the two can run side by side on one machine.
+
+use anyhow::Result;
+use clap::Subcommand;
+use manirep_data::loader::{Batch, ImageBatch};
+use manirep_nn::backend::{self, DeviceKind};
+use manirep_nn::burn::module::Module;
+use manirep_nn::{params, Device, Tensor, TensorData};
+use manirep_policy::model::{DiffusionModel, Dims, diffusion_loss, image_tensor, randn, sample_actions, step_rng};
+use manirep_policy::optim::{AdamState, adamw_step, ema_update};
+use manirep_policy::scheduler::{NoiseSchedule, Sampler};
+use manirep_policy::RunConfig;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Benchmarks.
+#[derive(Subcommand)]
+pub enum BenchCmd {
+    /// Median ms per training step (forward, backward, AdamW, EMA) and a breakdown by component.
+    Train {
+        /// Preset: paper or cpu-small.
+        #[arg(long, default_value = "cpu-small")]
+        preset: String,
+        /// Timed repetitions (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Batch size.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Write the results as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Median ms per action chunk at batch 1, DDPM-100 and DDIM-16.
+    Infer {
+        /// Preset: paper or cpu-small.
+        #[arg(long, default_value = "cpu-small")]
+        preset: String,
+        /// Timed repetitions (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Write the results as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+/// Task shapes of a preset: (image side, dims). The paper preset uses robomimic's shapes
+/// (76 x 76 crops, 9-D proprioception, 10-D actions) as REFERENCE.md §6 measured them.
+fn shapes(preset: &str) -> (usize, Dims) {
+    match preset {
+        "paper" => (76, Dims { cameras: 2, low_dim: 9, action: 10 }),
+        "reach" => (22, Dims { cameras: 2, low_dim: 2, action: 2 }),
+        _ => (56, Dims { cameras: 2, low_dim: 2, action: 2 }),
+    }
+}
+
+fn random_batch(b: usize, to: usize, side: usize, dims: Dims, horizon: usize, rng: &mut ChaCha8Rng) -> Batch {
+    let images = (0..dims.cameras)
+        .map(|_| ImageBatch {
+            n: b * to,
+            height: side,
+            width: side,
+            data: randn(rng, b * to * 3 * side * side).iter().map(|v| v.abs().min(1.0)).collect(),
+        })
+        .collect();
+    Batch {
+        step: 0,
+        size: b,
+        images,
+        low_dim: randn(rng, b * to * dims.low_dim),
+        actions: randn(rng, b * horizon * dims.action).iter().map(|v| v.clamp(-1.0, 1.0)).collect(),
+    }
+}
+
+/// Peak resident memory of this process (MB), from /proc.
+pub fn peak_rss_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn time<F: FnMut()>(repeats: usize, mut f: F) -> Vec<f64> {
+    f(); // warm-up: first-touch allocations and kernel selection
+    (0..repeats)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect()
+}
+
+fn stats(v: &[f64]) -> serde_json::Value {
+    json!({ "median": median(v.to_vec()), "all": v })
+}
+
+fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json::Value> {
+    let cfg = RunConfig::load(preset, &[]).map_err(anyhow::Error::msg)?;
+    let p = &cfg.policy;
+    let (side, dims) = shapes(preset);
+    let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+    dev.seed(0);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let b = random_batch(batch, p.n_obs_steps, side, dims, p.horizon, &mut rng);
+    let schedule = NoiseSchedule::new(p.noise.clone());
+    let mut model = Some(DiffusionModel::new(p, dims, &dev));
+    let mut ema = Some(model.as_ref().expect("set").valid());
+    let mut adam = AdamState::default();
+    let oc = &cfg.train.optim;
+    let mut step = 0usize;
+    let whole = time(repeats, || {
+        let m = model.take().expect("model");
+        let loss = diffusion_loss(&m, &schedule, &b, dims, p.horizon, &mut step_rng(0, step), &dev);
+        let grads = loss.backward();
+        let g = params::collect_grads(&m, &grads);
+        let (m, _) = adamw_step(m, g, &mut adam, oc, 1e-4);
+        ema = Some(ema_update(ema.take().expect("ema"), &m, oc, step));
+        model = Some(m);
+        step += 1;
+    });
+    // Components, each timed on its own with the same inputs.
+    let m = model.take().expect("model");
+    let imgs = |b: &Batch| b.images.iter().map(|i| image_tensor(i, &dev)).collect::<Vec<Tensor<4>>>();
+    let low = Tensor::<2>::from_data(TensorData::new(b.low_dim.clone(), [batch * p.n_obs_steps, dims.low_dim]), &dev);
+    let encoders = time(repeats, || {
+        let f = m.obs_encoder.forward(imgs(&b), low.clone());
+        let _ = f.mean().backward();
+    });
+    let cond_dim = m.obs_encoder.out_dim() * p.n_obs_steps;
+    let cond = Tensor::<2>::from_data(TensorData::new(randn(&mut rng, batch * cond_dim), [batch, cond_dim]), &dev);
+    let x = Tensor::<3>::from_data(TensorData::new(randn(&mut rng, batch * p.horizon * dims.action), [batch, p.horizon, dims.action]), &dev);
+    let t = Tensor::<1>::from_floats(vec![10.0; batch].as_slice(), &dev);
+    let unet = time(repeats, || {
+        let _ = m.unet.forward(x.clone(), t.clone(), cond.clone().require_grad()).mean().backward();
+    });
+    let loss = diffusion_loss(&m, &schedule, &b, dims, p.horizon, &mut step_rng(0, 0), &dev);
+    let grads = params::collect_grads(&m, &loss.backward());
+    let mut m_opt = Some(m);
+    let optimiser = time(repeats, || {
+        let (m2, _) = adamw_step(m_opt.take().expect("model"), grads.clone(), &mut adam, oc, 1e-4);
+        m_opt = Some(m2);
+    });
+    let m = m_opt.expect("model");
+    let mut e = ema.take();
+    let ema_ms = time(repeats, || e = Some(ema_update(e.take().expect("ema"), &m, oc, 10)));
+    Ok(json!({
+        "preset": preset, "batch": batch, "image": side, "dims": dims,
+        "params": params::count(&m), "params_unet": m.unet.num_params(), "params_encoders": m.obs_encoder.num_params(),
+        "train_step_ms": stats(&whole),
+        "breakdown_ms": {
+            "encoders_fwd_bwd": median(encoders), "unet_fwd_bwd": median(unet),
+            "adamw": median(optimiser), "ema": median(ema_ms),
+        },
+        "peak_rss_mb": peak_rss_mb(),
+    }))
+}
+
+fn infer_bench(preset: &str, repeats: usize) -> Result<serde_json::Value> {
+    let cfg = RunConfig::load(preset, &[]).map_err(anyhow::Error::msg)?;
+    let p = &cfg.policy;
+    let (side, dims) = shapes(preset);
+    let dev: Device = backend::device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+    dev.seed(0);
+    let model = DiffusionModel::new(p, dims, &dev);
+    let schedule = NoiseSchedule::new(p.noise.clone());
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let b = random_batch(1, p.n_obs_steps, side, dims, p.horizon, &mut rng);
+    let low = Tensor::<2>::from_data(TensorData::new(b.low_dim.clone(), [p.n_obs_steps, dims.low_dim]), &dev);
+    let mut chunk = |sampler: Sampler| {
+        let images = b.images.iter().map(|i| image_tensor(i, &dev)).collect();
+        let cond = model.condition(images, low.clone(), 1);
+        let x = sample_actions(&model, &schedule, cond, sampler, p.horizon, dims.action, &mut rng);
+        let _ = params::to_vec(&x.reshape([p.horizon * dims.action]));
+    };
+    let ddpm = time(repeats, || chunk(Sampler::Ddpm { steps: 100 }));
+    let ddim = time(repeats, || chunk(Sampler::Ddim { steps: 16 }));
+    Ok(json!({
+        "preset": preset, "image": side, "dims": dims, "params": params::count(&model),
+        "ddpm100_ms": stats(&ddpm), "ddim16_ms": stats(&ddim), "peak_rss_mb": peak_rss_mb(),
+    }))
+}
+
+/// Run a benchmark and print (and optionally write) its JSON.
+pub fn run(cmd: BenchCmd) -> Result<()> {
+    let (value, out) = match cmd {
+        BenchCmd::Train { preset, repeats, batch, out } => (train_bench(&preset, repeats.max(1), batch)?, out),
+        BenchCmd::Infer { preset, repeats, out } => (infer_bench(&preset, repeats.max(1))?, out),
+    };
+    let text = serde_json::to_string_pretty(&value)?;
+    println!("{text}");
+    if let Some(path) = out {
+        if let Some(d) = path.parent() {
+            std::fs::create_dir_all(d)?;
+        }
+        std::fs::write(&path, text)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,119 @@
+//! The commands behind the CLI, each a short composition of library calls.
+
+use anyhow::{Context, Result, bail};
+use manirep_data::store::StoreWriter;
+use manirep_eval::{EpisodeResult, collect_demos, evaluate, summarize, write_results};
+use manirep_nn::backend;
+use manirep_policy::checkpoint;
+use manirep_policy::runner::Runner;
+use manirep_policy::train::{TrainOptions, TrainSummary};
+use manirep_policy::{DiffusionPolicy, Policy, RunConfig};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// `manirep demos`.
+pub fn demos(task: &str, episodes: usize, seed: u64, out: &Path) -> Result<()> {
+    let mut env = manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+    let mut attrs = serde_json::Map::new();
+    attrs.insert("task".into(), task.into());
+    attrs.insert("seed".into(), seed.into());
+    attrs.insert("spec".into(), serde_json::to_value(env.spec())?);
+    attrs.insert("writer".into(), format!("manirep {}", env!("CARGO_PKG_VERSION")).into());
+    let mut writer = StoreWriter::create(out, attrs)?;
+    let (kept, tried) = collect_demos(env.as_mut(), &mut writer, episodes, seed, episodes * 10)?;
+    println!("{}: kept {kept} successful demonstrations of {tried} tried", out.display());
+    if kept < episodes {
+        bail!("the expert succeeded only {kept} times in {tried} tries");
+    }
+    Ok(())
+}
+
+/// `manirep train`.
+pub fn train(config: &str, store: Option<PathBuf>, out: &Path, set: &[String], resume: bool, progress: bool) -> Result<TrainSummary> {
+    let mut cfg = RunConfig::load(config, set).map_err(anyhow::Error::msg)?;
+    if let Some(s) = store {
+        cfg.data.store = s;
+    }
+    let opts = TrainOptions { out_dir: out.to_path_buf(), resume, progress, stop_after: None };
+    let s = manirep_policy::train::train(&cfg, &opts)?;
+    println!(
+        "{}: {} steps, final loss {:.5}, median step {:.1} ms, data wait {:.1}% of step time, {} parameters",
+        out.display(),
+        s.steps,
+        s.final_loss,
+        s.median_step_ms,
+        100.0 * s.data_wait_fraction,
+        s.num_params
+    );
+    Ok(s)
+}
+
+/// `manirep eval`.
+pub fn eval(ckpt: &Path, task: &str, episodes: usize, seed: u64, threads: usize, sampler: Option<&str>, out: &Path) -> Result<Vec<EpisodeResult>> {
+    manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+    let device = backend::device(manirep_nn::backend::DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+    let mut policy = DiffusionPolicy::load(ckpt, true, &device)?;
+    if let Some(s) = sampler {
+        policy.sampler = s.parse().map_err(anyhow::Error::msg)?;
+    }
+    let policy = Arc::new(policy);
+    let seeds: Vec<u64> = (seed..seed + episodes as u64).collect();
+    let make_env = || manirep_sim::make(task).expect("checked above");
+    let make_policy = || Box::new(Runner::new(policy.clone())) as Box<dyn Policy>;
+    let results = evaluate(make_env, make_policy, &seeds, threads);
+    write_results(&out.join("results.jsonl"), &results)?;
+    let (success, reward) = summarize(&results);
+    println!("{}: {episodes} episodes, success {:.3}, mean max reward {:.3}", out.display(), success, reward);
+    Ok(results)
+}
+
+/// `manirep policy info`.
+pub fn policy_info(ckpt: &Path) -> Result<()> {
+    let side_path = checkpoint::resolve(ckpt)?;
+    let side = checkpoint::read_sidecar(&side_path)?;
+    let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
+    let p = &side.config.policy;
+    println!("checkpoint   {}", side_path.display());
+    println!("written by   manirep {} (format {})", side.manirep_version, side.format);
+    println!("step         {} of {}", side.step, side.config.train.steps);
+    println!("parameters   {}", side.num_params);
+    println!("cameras      {:?} -> encoder {:?}/{:?} -> {}", side.config.data.cameras, p.encoder.trunk, p.encoder.pool, p.encoder.out_dim);
+    println!("low-dim      {:?} ({} values)", side.config.data.low_dim, side.dims.low_dim);
+    println!("actions      {} values, horizon {}, obs steps {}, action steps {}", side.dims.action, p.horizon, p.n_obs_steps, p.n_action_steps);
+    println!("u-net        down_dims {:?}, kernel {}", p.unet.down_dims, p.unet.kernel_size);
+    println!("sampler      {} (trained with {} steps)", p.inference, p.noise.num_train_timesteps);
+    println!("normalisers  action min {:?} max {:?}", side.normalizers.action.min, side.normalizers.action.max);
+    let groups: std::collections::BTreeMap<&str, usize> = tensors.keys().fold(Default::default(), |mut m, k| {
+        *m.entry(k.split('/').next().unwrap_or("")).or_default() += 1;
+        m
+    });
+    println!("tensors      {groups:?}");
+    Ok(())
+}
+
+/// `manirep quickstart`: the synthetic reach task end to end.
+pub fn quickstart(out: &Path, steps: usize) -> Result<()> {
+    let store = out.join("reach.zarr");
+    if !store.exists() {
+        demos("reach", 60, 0, &store)?;
+    }
+    let run = out.join("run");
+    let resume = checkpoint::latest(&run.join("checkpoints"))?.is_some();
+    let set = vec![format!("train.steps={steps}")];
+    train("reach", Some(store.clone()), &run, &set, resume, true).context("training")?;
+    let trained = eval(&run, "reach", 50, 100_000, 2, None, &out.join("eval"))?;
+    let (s, r) = summarize(&trained);
+    let report = format!(
+        "# manirep quickstart\n\nTask: synthetic reach (a point must move onto a dot that only the images show).\n\n\
+         - demonstrations: `{}`\n- run: `{}` ({} steps, preset `reach`)\n- evaluation: 50 scenarios (seeds 100000..100049)\n\n\
+         | metric | value |\n|---|---|\n| success rate | {:.3} |\n| mean max reward | {:.3} |\n",
+        store.display(),
+        run.display(),
+        steps,
+        s,
+        r
+    );
+    std::fs::write(out.join("report.md"), &report)?;
+    println!("report: {}", out.join("report.md").display());
+    Ok(())
+}

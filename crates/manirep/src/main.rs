@@ -1,0 +1,160 @@
+//! The manirep command-line program: parses arguments and calls the library crates.
+//! Errors travel up as one readable line and a non-zero exit status.
+
+mod bench;
+mod commands;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+/// Train visuomotor Diffusion Policies and measure the representations behind them.
+#[derive(Parser)]
+#[command(name = "manirep", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// The main job on the embedded default task: demos, training, evaluation, a report.
+    Quickstart {
+        /// Output directory.
+        #[arg(long, default_value = "runs/quickstart")]
+        out: PathBuf,
+        /// Training steps.
+        #[arg(long, default_value_t = 600)]
+        steps: usize,
+    },
+    /// Collect scripted-expert demonstrations into a new episode store.
+    Demos {
+        /// Task name (native tasks: reach).
+        #[arg(long)]
+        task: String,
+        /// Successful episodes to keep.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// First scenario seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Store path (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Train a policy.
+    Train {
+        /// Config file or preset name (paper, cpu-small, reach).
+        #[arg(long)]
+        config: String,
+        /// Episode store (overrides data.store).
+        #[arg(long)]
+        store: Option<PathBuf>,
+        /// Run directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Dotted overrides, e.g. --set train.batch_size=32.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Continue from the run directory's latest checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Evaluate a checkpoint on seeded scenarios in parallel; writes results.jsonl.
+    Eval {
+        /// Checkpoint sidecar, tensor file, or run directory.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Task name.
+        #[arg(long)]
+        task: String,
+        /// Episodes (scenario seeds seed, seed+1, ...).
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// First scenario seed (the reference uses 100000 for test scenarios).
+        #[arg(long, default_value_t = 100_000)]
+        seed: u64,
+        /// Parallel episodes.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Sampler override, e.g. ddim-16 or ddpm-100.
+        #[arg(long)]
+        sampler: Option<String>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Inspect checkpoints.
+    Policy {
+        #[command(subcommand)]
+        what: PolicyCmd,
+    },
+    /// Inspect and validate episode stores.
+    Data {
+        #[command(subcommand)]
+        what: DataCmd,
+    },
+    /// Benchmarks (median times, peak memory).
+    Bench {
+        #[command(subcommand)]
+        what: bench::BenchCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum PolicyCmd {
+    /// Print what a checkpoint holds.
+    Info {
+        /// Checkpoint sidecar, tensor file, or run directory.
+        checkpoint: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum DataCmd {
+    /// Summarise a store.
+    Info {
+        /// Store path.
+        store: PathBuf,
+    },
+    /// Validate shapes, dtypes, episode bounds and NaNs; names the first problem.
+    Check {
+        /// Store path.
+        store: PathBuf,
+    },
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Quickstart { out, steps } => commands::quickstart(&out, steps),
+        Command::Demos { task, episodes, seed, out } => commands::demos(&task, episodes, seed, &out),
+        Command::Train { config, store, out, set, resume, quiet } => {
+            commands::train(&config, store, &out, &set, resume, !quiet).map(|_| ())
+        }
+        Command::Eval { checkpoint, task, episodes, seed, threads, sampler, out } => {
+            commands::eval(&checkpoint, &task, episodes, seed, threads, sampler.as_deref(), &out).map(|_| ())
+        }
+        Command::Policy { what: PolicyCmd::Info { checkpoint } } => commands::policy_info(&checkpoint),
+        Command::Data { what: DataCmd::Info { store } } => {
+            println!("{}", manirep_data::store::info(&store)?);
+            Ok(())
+        }
+        Command::Data { what: DataCmd::Check { store } } => {
+            let r = manirep_data::store::check(&store)?;
+            println!("ok: {} episodes, {} frames, {} keys", r.episodes, r.frames, r.keys.len());
+            Ok(())
+        }
+        Command::Bench { what } => bench::run(what),
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        let msg = format!("{e:#}");
+        eprintln!("error: {}", msg.split_whitespace().collect::<Vec<_>>().join(" "));
+        std::process::exit(1);
+    }
+}

@@ -1,0 +1,20 @@
+//! Neural-network modules of manirep and the thin layer over burn.
+//!
+//! Owns: vision encoders (ResNet-18 with GroupNorm, a small CPU CNN, spatial-softmax and
+//! average-pool heads), the multi-camera observation encoder, and the ConditionalUnet1D
+//! noise-prediction network of Diffusion Policy. Also owns [`backend`] and [`params`], the only
+//! places that know how burn selects devices and walks parameters, so that a burn upgrade touches
+//! this crate alone.
+//!
+//! Must not know: files, datasets, noise schedulers or training loops. Modules are pure functions
+//! of their inputs and parameters.
+
+pub mod backend;
+pub mod obs;
+pub mod params;
+pub mod unet;
+pub mod vision;
+
+/// Re-exported so that downstream crates use the exact pinned burn through this layer.
+pub use burn;
+pub use burn::tensor::{Device, Int, Tensor, TensorData};

@@ -1,0 +1,249 @@
+//! ConditionalUnet1D, the noise-prediction network of Diffusion Policy (CNN variant).
+//!
+//! Layout follows REFERENCE.md §1: FiLM-conditioned residual blocks over the action sequence,
+//! a sinusoidal diffusion-step embedding, GroupNorm and Mish, a down path with skip connections,
+//! two mid blocks and an up path. Tensors are (B, T, Da) outside and (B, Da, T) inside.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
+use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
+use burn::tensor::activation::mish;
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// Shape of a ConditionalUnet1D.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct UnetConfig {
+    /// Channels of each resolution level (the paper: [512, 1024, 2048]).
+    pub down_dims: Vec<usize>,
+    /// Temporal convolution kernel size.
+    #[serde(default = "default_kernel")]
+    pub kernel_size: usize,
+    /// Groups of every GroupNorm.
+    #[serde(default = "default_groups")]
+    pub n_groups: usize,
+    /// Width of the diffusion-step embedding.
+    #[serde(default = "default_step_dim")]
+    pub step_embed_dim: usize,
+}
+
+fn default_kernel() -> usize {
+    5
+}
+fn default_groups() -> usize {
+    8
+}
+fn default_step_dim() -> usize {
+    128
+}
+
+impl UnetConfig {
+    /// Diffusion Policy's paper configuration.
+    pub fn paper() -> Self {
+        Self {
+            down_dims: vec![512, 1024, 2048],
+            kernel_size: 5,
+            n_groups: 8,
+            step_embed_dim: 128,
+        }
+    }
+
+    /// The narrow U-Net of the `cpu-small` preset.
+    pub fn cpu_small() -> Self {
+        Self {
+            down_dims: vec![64, 128, 256],
+            ..Self::paper()
+        }
+    }
+
+    /// Build the network for `action_dim` actions and a global condition of `cond_dim` values.
+    pub fn init(&self, action_dim: usize, cond_dim: usize, device: &Device) -> ConditionalUnet1d {
+        let d = self.step_embed_dim;
+        let cond = d + cond_dim;
+        let k = self.kernel_size;
+        let g = self.n_groups;
+        let mut dims = vec![action_dim];
+        dims.extend(&self.down_dims);
+        let pairs: Vec<(usize, usize)> = dims.windows(2).map(|w| (w[0], w[1])).collect();
+        let n = pairs.len();
+        let down = pairs
+            .iter()
+            .enumerate()
+            .map(|(i, &(cin, cout))| DownLevel {
+                res1: ResBlock::new(cin, cout, cond, k, g, device),
+                res2: ResBlock::new(cout, cout, cond, k, g, device),
+                downsample: (i + 1 < n).then(|| {
+                    Conv1dConfig::new(cout, cout, 3)
+                        .with_stride(2)
+                        .with_padding(PaddingConfig1d::Explicit(1, 1))
+                        .init(device)
+                }),
+            })
+            .collect();
+        let last = *self.down_dims.last().expect("down_dims is empty");
+        let mid = vec![
+            ResBlock::new(last, last, cond, k, g, device),
+            ResBlock::new(last, last, cond, k, g, device),
+        ];
+        let up_pairs: Vec<_> = pairs[1..].iter().rev().collect();
+        let up = up_pairs
+            .iter()
+            .enumerate()
+            .map(|(i, &&(cin, cout))| UpLevel {
+                res1: ResBlock::new(cout * 2, cin, cond, k, g, device),
+                res2: ResBlock::new(cin, cin, cond, k, g, device),
+                upsample: (i + 1 < up_pairs.len()).then(|| {
+                    ConvTranspose1dConfig::new([cin, cin], 4)
+                        .with_stride(2)
+                        .with_padding(1)
+                        .init(device)
+                }),
+            })
+            .collect();
+        let start = self.down_dims[0];
+        ConditionalUnet1d {
+            step_fc1: LinearConfig::new(d, 4 * d).init(device),
+            step_fc2: LinearConfig::new(4 * d, d).init(device),
+            down,
+            mid,
+            up,
+            final_block: ConvBlock::new(start, start, k, g, device),
+            final_conv: Conv1dConfig::new(start, action_dim, 1).init(device),
+            step_embed_dim: d,
+        }
+    }
+}
+
+/// Conv1d -> GroupNorm -> Mish.
+#[derive(Module, Debug)]
+pub struct ConvBlock {
+    conv: Conv1d,
+    norm: GroupNorm,
+}
+
+impl ConvBlock {
+    fn new(cin: usize, cout: usize, k: usize, groups: usize, device: &Device) -> Self {
+        Self {
+            conv: Conv1dConfig::new(cin, cout, k)
+                .with_padding(PaddingConfig1d::Explicit(k / 2, k / 2))
+                .init(device),
+            norm: GroupNormConfig::new(groups, cout).init(device),
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        mish(self.norm.forward(self.conv.forward(x)))
+    }
+}
+
+/// ConditionalResidualBlock1D: two conv blocks with FiLM (scale and bias) between them.
+#[derive(Module, Debug)]
+pub struct ResBlock {
+    block1: ConvBlock,
+    block2: ConvBlock,
+    film: Linear,
+    residual: Option<Conv1d>,
+    out_channels: usize,
+}
+
+impl ResBlock {
+    fn new(cin: usize, cout: usize, cond: usize, k: usize, g: usize, device: &Device) -> Self {
+        Self {
+            block1: ConvBlock::new(cin, cout, k, g, device),
+            block2: ConvBlock::new(cout, cout, k, g, device),
+            film: LinearConfig::new(cond, 2 * cout).init(device),
+            residual: (cin != cout).then(|| Conv1dConfig::new(cin, cout, 1).init(device)),
+            out_channels: cout,
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
+        let c = self.out_channels;
+        let h = self.block1.forward(x.clone());
+        let film = self.film.forward(mish(cond)); // (B, 2C): scale first, then bias
+        let scale = film.clone().narrow(1, 0, c).unsqueeze_dim::<3>(2);
+        let bias = film.narrow(1, c, c).unsqueeze_dim::<3>(2);
+        let h = self.block2.forward(h * scale + bias);
+        let skip = match &self.residual {
+            Some(conv) => conv.forward(x),
+            None => x,
+        };
+        h + skip
+    }
+}
+
+/// One level of the down path.
+#[derive(Module, Debug)]
+pub struct DownLevel {
+    res1: ResBlock,
+    res2: ResBlock,
+    downsample: Option<Conv1d>,
+}
+
+/// One level of the up path.
+#[derive(Module, Debug)]
+pub struct UpLevel {
+    res1: ResBlock,
+    res2: ResBlock,
+    upsample: Option<ConvTranspose1d>,
+}
+
+/// The noise-prediction network.
+#[derive(Module, Debug)]
+pub struct ConditionalUnet1d {
+    step_fc1: Linear,
+    step_fc2: Linear,
+    down: Vec<DownLevel>,
+    mid: Vec<ResBlock>,
+    up: Vec<UpLevel>,
+    final_block: ConvBlock,
+    final_conv: Conv1d,
+    step_embed_dim: usize,
+}
+
+/// Sinusoidal embedding of diffusion steps `t` (B,) -> (B, dim): concat(sin, cos).
+pub fn sinusoidal_embedding(t: Tensor<1>, dim: usize) -> Tensor<2> {
+    let half = dim / 2;
+    let scale = (10000f64).ln() / (half as f64 - 1.0);
+    let freqs: Vec<f32> = (0..half).map(|i| (-(i as f64) * scale).exp() as f32).collect();
+    let freqs = Tensor::<1>::from_floats(freqs.as_slice(), &t.device()).unsqueeze_dim::<2>(0);
+    let args = t.unsqueeze_dim::<2>(1) * freqs;
+    Tensor::cat(vec![args.clone().sin(), args.cos()], 1)
+}
+
+impl ConditionalUnet1d {
+    /// Predict the noise in `sample` (B, T, Da) at diffusion steps `timesteps` (B,), given the
+    /// global condition (B, cond_dim). T must be divisible by 2^(levels-1).
+    pub fn forward(&self, sample: Tensor<3>, timesteps: Tensor<1>, global_cond: Tensor<2>) -> Tensor<3> {
+        let x = sample.swap_dims(1, 2);
+        let emb = sinusoidal_embedding(timesteps, self.step_embed_dim);
+        let emb = self.step_fc2.forward(mish(self.step_fc1.forward(emb)));
+        let cond = Tensor::cat(vec![emb, global_cond], 1);
+
+        let mut x = x;
+        let mut skips = Vec::with_capacity(self.down.len());
+        for level in &self.down {
+            x = level.res1.forward(x, cond.clone());
+            x = level.res2.forward(x, cond.clone());
+            skips.push(x.clone());
+            if let Some(down) = &level.downsample {
+                x = down.forward(x);
+            }
+        }
+        for block in &self.mid {
+            x = block.forward(x, cond.clone());
+        }
+        for level in &self.up {
+            let skip = skips.pop().expect("one skip per level");
+            x = Tensor::cat(vec![x, skip], 1);
+            x = level.res1.forward(x, cond.clone());
+            x = level.res2.forward(x, cond.clone());
+            if let Some(up) = &level.upsample {
+                x = up.forward(x);
+            }
+        }
+        let x = self.final_conv.forward(self.final_block.forward(x));
+        x.swap_dims(1, 2)
+    }
+}

@@ -1,0 +1,330 @@
+//! Image encoders: a ResNet-18 trunk with GroupNorm(C/16) in place of BatchNorm (trained from
+//! scratch, as Diffusion Policy does), a small CNN for CPU studies, and two pooling heads:
+//! spatial softmax (robomimic's keypoint head, 32 keypoints -> 64 features) and global average
+//! pooling (seed 000's 256-d latent that its decoders read).
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
+use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::activation::{relu, softmax};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// Which convolutional trunk an encoder uses.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrunkKind {
+    /// torchvision's ResNet-18 layout with GroupNorm; 32x downsampling, 512 channels.
+    Resnet18,
+    /// Four conv-GN-ReLU blocks (16, 32, 64, 64 channels; 8x downsampling) for CPU studies.
+    SmallCnn,
+}
+
+/// How the trunk's feature map becomes a vector.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoolKind {
+    /// Spatial softmax over `keypoints` maps -> expected (x, y) -> Linear -> `out`.
+    SpatialSoftmax,
+    /// Global average pool -> Linear -> `out`.
+    AvgPool,
+}
+
+/// One camera's encoder.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderConfig {
+    /// Trunk architecture.
+    pub trunk: TrunkKind,
+    /// Pooling head.
+    pub pool: PoolKind,
+    /// Output features per camera (64 for spatial softmax in the reference, 256 for seed 000).
+    pub out_dim: usize,
+    /// Keypoints of the spatial-softmax head.
+    #[serde(default = "default_keypoints")]
+    pub keypoints: usize,
+}
+
+fn default_keypoints() -> usize {
+    32
+}
+
+impl EncoderConfig {
+    /// Diffusion Policy's encoder: ResNet-18-GN with spatial softmax -> 64.
+    pub fn reference() -> Self {
+        Self {
+            trunk: TrunkKind::Resnet18,
+            pool: PoolKind::SpatialSoftmax,
+            out_dim: 64,
+            keypoints: 32,
+        }
+    }
+
+    /// Seed 000's encoder: ResNet-18-GN with average pooling -> 256-d latent.
+    pub fn seed000() -> Self {
+        Self {
+            trunk: TrunkKind::Resnet18,
+            pool: PoolKind::AvgPool,
+            out_dim: 256,
+            keypoints: 32,
+        }
+    }
+
+    /// The `cpu-small` encoder.
+    pub fn cpu_small() -> Self {
+        Self {
+            trunk: TrunkKind::SmallCnn,
+            pool: PoolKind::SpatialSoftmax,
+            out_dim: 64,
+            keypoints: 32,
+        }
+    }
+
+    /// Channels of the trunk's feature map.
+    pub fn feature_channels(&self) -> usize {
+        match self.trunk {
+            TrunkKind::Resnet18 => 512,
+            TrunkKind::SmallCnn => 64,
+        }
+    }
+
+    /// Build an encoder.
+    pub fn init(&self, device: &Device) -> VisionEncoder {
+        let trunk = match self.trunk {
+            TrunkKind::Resnet18 => Trunk::Resnet18(Resnet18::new(device)),
+            TrunkKind::SmallCnn => Trunk::Small(SmallCnn::new(device)),
+        };
+        let c = self.feature_channels();
+        let head = match self.pool {
+            PoolKind::SpatialSoftmax => Head::SpatialSoftmax(SpatialSoftmax {
+                keypoint_conv: Conv2dConfig::new([c, self.keypoints], [1, 1]).init(device),
+                linear: LinearConfig::new(2 * self.keypoints, self.out_dim).init(device),
+            }),
+            PoolKind::AvgPool => Head::AvgPool(AvgPoolHead {
+                linear: LinearConfig::new(c, self.out_dim).init(device),
+            }),
+        };
+        VisionEncoder { trunk, head }
+    }
+}
+
+fn gn(channels: usize, device: &Device) -> GroupNorm {
+    GroupNormConfig::new((channels / 16).max(1), channels).init(device)
+}
+
+fn conv(cin: usize, cout: usize, k: usize, stride: usize, bias: bool, device: &Device) -> Conv2d {
+    Conv2dConfig::new([cin, cout], [k, k])
+        .with_stride([stride, stride])
+        .with_padding(PaddingConfig2d::Explicit(k / 2, k / 2, k / 2, k / 2))
+        .with_bias(bias)
+        .init(device)
+}
+
+/// ResNet BasicBlock with GroupNorm.
+#[derive(Module, Debug)]
+pub struct BasicBlock {
+    conv1: Conv2d,
+    norm1: GroupNorm,
+    conv2: Conv2d,
+    norm2: GroupNorm,
+    downsample: Option<Downsample>,
+}
+
+/// 1x1 strided projection of a BasicBlock's shortcut.
+#[derive(Module, Debug)]
+pub struct Downsample {
+    conv: Conv2d,
+    norm: GroupNorm,
+}
+
+impl BasicBlock {
+    fn new(cin: usize, cout: usize, stride: usize, device: &Device) -> Self {
+        Self {
+            conv1: conv(cin, cout, 3, stride, false, device),
+            norm1: gn(cout, device),
+            conv2: conv(cout, cout, 3, 1, false, device),
+            norm2: gn(cout, device),
+            downsample: (stride != 1 || cin != cout).then(|| Downsample {
+                conv: conv(cin, cout, 1, stride, false, device),
+                norm: gn(cout, device),
+            }),
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let h = relu(self.norm1.forward(self.conv1.forward(x.clone())));
+        let h = self.norm2.forward(self.conv2.forward(h));
+        let skip = match &self.downsample {
+            Some(d) => d.norm.forward(d.conv.forward(x)),
+            None => x,
+        };
+        relu(h + skip)
+    }
+}
+
+/// ResNet-18 trunk (no pooling, no classifier).
+#[derive(Module, Debug)]
+pub struct Resnet18 {
+    stem: Conv2d,
+    stem_norm: GroupNorm,
+    pool: MaxPool2d,
+    blocks: Vec<BasicBlock>,
+}
+
+impl Resnet18 {
+    fn new(device: &Device) -> Self {
+        let mut blocks = Vec::new();
+        let mut cin = 64;
+        for (i, &c) in [64, 128, 256, 512].iter().enumerate() {
+            let stride = if i == 0 { 1 } else { 2 };
+            blocks.push(BasicBlock::new(cin, c, stride, device));
+            blocks.push(BasicBlock::new(c, c, 1, device));
+            cin = c;
+        }
+        Self {
+            stem: conv(3, 64, 7, 2, false, device),
+            stem_norm: gn(64, device),
+            pool: MaxPool2dConfig::new([3, 3])
+                .with_strides([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(),
+            blocks,
+        }
+    }
+
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let x = relu(self.stem_norm.forward(self.stem.forward(x)));
+        let mut x = self.pool.forward(x);
+        for b in &self.blocks {
+            x = b.forward(x);
+        }
+        x
+    }
+}
+
+/// conv-GN-ReLU stack for CPU studies.
+#[derive(Module, Debug)]
+pub struct SmallCnn {
+    convs: Vec<Conv2d>,
+    norms: Vec<GroupNorm>,
+}
+
+impl SmallCnn {
+    fn new(device: &Device) -> Self {
+        let spec = [(3, 16, 2), (16, 32, 2), (32, 64, 2), (64, 64, 1)];
+        Self {
+            convs: spec.iter().map(|&(i, o, s)| conv(i, o, 3, s, true, device)).collect(),
+            norms: spec.iter().map(|&(_, o, _)| gn(o, device)).collect(),
+        }
+    }
+
+    fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
+        for (c, n) in self.convs.iter().zip(&self.norms) {
+            x = relu(n.forward(c.forward(x)));
+        }
+        x
+    }
+}
+
+/// Convolutional trunk.
+#[derive(Module, Debug)]
+pub enum Trunk {
+    /// ResNet-18-GN.
+    Resnet18(Resnet18),
+    /// Small CNN.
+    Small(SmallCnn),
+}
+
+/// Spatial softmax keypoint head.
+#[derive(Module, Debug)]
+pub struct SpatialSoftmax {
+    keypoint_conv: Conv2d,
+    linear: Linear,
+}
+
+impl SpatialSoftmax {
+    /// Expected image coordinates (B, 2K), x then y per keypoint, in [-1, 1].
+    pub fn keypoints(&self, features: Tensor<4>) -> Tensor<2> {
+        let maps = self.keypoint_conv.forward(features);
+        let [b, k, h, w] = maps.dims();
+        let att = softmax(maps.reshape([b, k, h * w]), 2);
+        let device = att.device();
+        let lin = |n: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| if n == 1 { 0.0 } else { -1.0 + 2.0 * i as f32 / (n - 1) as f32 })
+                .collect()
+        };
+        let (xs, ys) = (lin(w), lin(h));
+        let pos_x: Vec<f32> = (0..h * w).map(|i| xs[i % w]).collect();
+        let pos_y: Vec<f32> = (0..h * w).map(|i| ys[i / w]).collect();
+        let px = Tensor::<1>::from_floats(pos_x.as_slice(), &device).reshape([1, 1, h * w]);
+        let py = Tensor::<1>::from_floats(pos_y.as_slice(), &device).reshape([1, 1, h * w]);
+        let ex = (att.clone() * px).sum_dim(2); // (B, K, 1)
+        let ey = (att * py).sum_dim(2);
+        Tensor::cat(vec![ex, ey], 2).reshape([b, 2 * k])
+    }
+
+    fn forward(&self, features: Tensor<4>) -> Tensor<2> {
+        self.linear.forward(self.keypoints(features))
+    }
+}
+
+/// Global-average-pool head.
+#[derive(Module, Debug)]
+pub struct AvgPoolHead {
+    linear: Linear,
+}
+
+impl AvgPoolHead {
+    fn forward(&self, features: Tensor<4>) -> Tensor<2> {
+        let [b, c, h, w] = features.dims();
+        let pooled = features.reshape([b, c, h * w]).mean_dim(2).reshape([b, c]);
+        self.linear.forward(pooled)
+    }
+}
+
+/// Pooling head.
+#[derive(Module, Debug)]
+pub enum Head {
+    /// Spatial softmax.
+    SpatialSoftmax(SpatialSoftmax),
+    /// Average pool.
+    AvgPool(AvgPoolHead),
+}
+
+/// Trunk + head for one camera.
+#[derive(Module, Debug)]
+pub struct VisionEncoder {
+    trunk: Trunk,
+    head: Head,
+}
+
+impl VisionEncoder {
+    /// The trunk's feature map (B, C, h, w), for decoders and probes.
+    pub fn feature_map(&self, images: Tensor<4>) -> Tensor<4> {
+        match &self.trunk {
+            Trunk::Resnet18(t) => t.forward(images),
+            Trunk::Small(t) => t.forward(images),
+        }
+    }
+
+    /// Pool a feature map into the latent vector (B, out_dim).
+    pub fn pool(&self, features: Tensor<4>) -> Tensor<2> {
+        match &self.head {
+            Head::SpatialSoftmax(h) => h.forward(features),
+            Head::AvgPool(h) => h.forward(features),
+        }
+    }
+
+    /// Images (B, 3, H, W) in [0, 1] -> (latent (B, out_dim), feature map).
+    pub fn forward_with_features(&self, images: Tensor<4>) -> (Tensor<2>, Tensor<4>) {
+        let f = self.feature_map(images);
+        (self.pool(f.clone()), f)
+    }
+
+    /// Images (B, 3, H, W) in [0, 1] -> latent (B, out_dim).
+    pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
+        self.pool(self.feature_map(images))
+    }
+}

@@ -1,0 +1,18 @@
+//! Diffusion Policy: noise schedulers, the policy network and its loss, AdamW, EMA,
+//! checkpoints, the trainer and the [`Policy`] trait that evaluators call.
+//!
+//! Owns: everything from a batch of host buffers to a trained, checkpointed policy, and from
+//! an observation history to an action chunk.
+//! Must not know: file formats of episode stores (it asks `manirep-data`), environments or
+//! studies.
+
+pub mod checkpoint;
+pub mod config;
+pub mod model;
+pub mod optim;
+pub mod runner;
+pub mod scheduler;
+pub mod train;
+
+pub use config::RunConfig;
+pub use runner::{DiffusionPolicy, Policy};

@@ -1,0 +1,128 @@
+//! The Diffusion Policy network (observation encoder + ConditionalUnet1D), its training loss
+//! and its denoising loop.
+
+use crate::config::PolicyConfig;
+use crate::scheduler::{NoiseSchedule, Sampler};
+use manirep_data::loader::{Batch, ImageBatch};
+use manirep_nn::burn;
+use manirep_nn::burn::module::Module;
+use manirep_nn::obs::ObsEncoder;
+use manirep_nn::unet::ConditionalUnet1d;
+use manirep_nn::{Device, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+/// Widths the network is built for (taken from the data).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dims {
+    /// Cameras.
+    pub cameras: usize,
+    /// Low-dim observation width.
+    pub low_dim: usize,
+    /// Action width.
+    pub action: usize,
+}
+
+/// Observation encoder and noise-prediction network, trained together.
+#[derive(Module, Debug)]
+pub struct DiffusionModel {
+    /// Per-camera encoders plus low-dim state.
+    pub obs_encoder: ObsEncoder,
+    /// Noise-prediction network.
+    pub unet: ConditionalUnet1d,
+}
+
+impl DiffusionModel {
+    /// Build with the policy configuration.
+    pub fn new(cfg: &PolicyConfig, dims: Dims, device: &Device) -> Self {
+        let obs_encoder = ObsEncoder::new(&cfg.encoder, dims.cameras, dims.low_dim, device);
+        let cond = obs_encoder.out_dim() * cfg.n_obs_steps;
+        let unet = cfg.unet.init(dims.action, cond, device);
+        Self { obs_encoder, unet }
+    }
+
+    /// Global condition (B, To * F) from per-camera images (B * To, 3, h, w) and low-dim
+    /// state (B * To, S), frames of a window adjacent.
+    pub fn condition(&self, images: Vec<Tensor<4>>, low_dim: Tensor<2>, batch: usize) -> Tensor<2> {
+        let feats = self.obs_encoder.forward(images, low_dim);
+        let [n, f] = feats.dims();
+        feats.reshape([batch, n / batch * f])
+    }
+}
+
+/// Host image batch -> tensor (n, 3, h, w).
+pub fn image_tensor(b: &ImageBatch, device: &Device) -> Tensor<4> {
+    Tensor::from_data(TensorData::new(b.data.clone(), [b.n, 3, b.height, b.width]), device)
+}
+
+/// Standard normal values from `rng`.
+pub fn randn(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+}
+
+/// The RNG of training step `step` (noise and diffusion steps), a pure function of the seed.
+pub fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ (step as u64).wrapping_add(1).rotate_left(29))
+}
+
+/// The epsilon-prediction MSE of one batch.
+pub fn diffusion_loss(
+    model: &DiffusionModel,
+    schedule: &NoiseSchedule,
+    batch: &Batch,
+    dims: Dims,
+    horizon: usize,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> Tensor<1> {
+    let b = batch.size;
+    let images = batch.images.iter().map(|i| image_tensor(i, device)).collect();
+    let n_frames = batch.images.first().map(|i| i.n).unwrap_or(b);
+    let low_dim = Tensor::from_data(TensorData::new(batch.low_dim.clone(), [n_frames, dims.low_dim]), device);
+    let cond = model.condition(images, low_dim, b);
+
+    let actions = Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), [b, horizon, dims.action]), device);
+    let noise_v = randn(rng, b * horizon * dims.action);
+    let noise = Tensor::<3>::from_data(TensorData::new(noise_v, [b, horizon, dims.action]), device);
+    let t: Vec<usize> = (0..b).map(|_| rng.random_range(0..schedule.config.num_train_timesteps)).collect();
+    let (ca, cn): (Vec<f32>, Vec<f32>) = t.iter().map(|&t| schedule.noise_coefficients(t)).unzip();
+    let ca = Tensor::<1>::from_floats(ca.as_slice(), device).reshape([b, 1, 1]);
+    let cn = Tensor::<1>::from_floats(cn.as_slice(), device).reshape([b, 1, 1]);
+    let noisy = actions * ca + noise.clone() * cn;
+    let tf: Vec<f32> = t.iter().map(|&t| t as f32).collect();
+    let pred = model.unet.forward(noisy, Tensor::from_floats(tf.as_slice(), device), cond);
+    (pred - noise).powi_scalar(2).mean()
+}
+
+/// Denoise from Gaussian noise to a normalised action sequence (B, horizon, action) given the
+/// global condition (B, C).
+pub fn sample_actions(
+    model: &DiffusionModel,
+    schedule: &NoiseSchedule,
+    cond: Tensor<2>,
+    sampler: Sampler,
+    horizon: usize,
+    action_dim: usize,
+    rng: &mut ChaCha8Rng,
+) -> Tensor<3> {
+    let device = cond.device();
+    let b = cond.dims()[0];
+    let shape = [b, horizon, action_dim];
+    let n = b * horizon * action_dim;
+    let mut x = Tensor::<3>::from_data(TensorData::new(randn(rng, n), shape), &device);
+    let steps = sampler.steps();
+    for t in schedule.timesteps(steps) {
+        let tt = Tensor::<1>::from_floats(vec![t as f32; b].as_slice(), &device);
+        let eps = model.unet.forward(x.clone(), tt, cond.clone());
+        x = match sampler {
+            Sampler::Ddpm { .. } => {
+                let z = Tensor::<3>::from_data(TensorData::new(randn(rng, n), shape), &device);
+                schedule.ddpm_step(eps, t, x, z, steps).prev_sample
+            }
+            Sampler::Ddim { .. } => schedule.ddim_step(eps, t, x, steps).prev_sample,
+        };
+    }
+    x
+}

@@ -1,0 +1,373 @@
+//! The trainer: loads an episode store, fits normalisers, trains the policy with AdamW + EMA,
+//! logs `metrics.jsonl`, checkpoints atomically and resumes exactly.
+//!
+//! Every random draw of step `s` (batch windows, crops, noise, diffusion steps) is a function of
+//! `(seed, s)`, and the checkpoint holds the model, EMA and Adam state bit for bit, so a run
+//! resumed from a checkpoint logs the same losses as one that was never interrupted.
+
+use crate::checkpoint::{self, Normalizers, Sidecar, TensorMap};
+use crate::config::{DataConfig, RunConfig};
+use crate::model::{DiffusionModel, Dims, diffusion_loss, step_rng};
+use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update};
+use crate::scheduler::NoiseSchedule;
+use anyhow::{Context, Result, bail};
+use manirep_data::loader::{BatchSpec, CameraFrames, Dataset, Loader};
+use manirep_data::sampler::{SequenceSampler, split_episodes};
+use manirep_data::store::{EpisodeStore, Values};
+use manirep_data::MinMax;
+use manirep_nn::backend;
+use manirep_nn::burn::module::Module;
+use manirep_nn::params;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// How a training run is driven (not part of the model configuration).
+#[derive(Clone, Debug, Default)]
+pub struct TrainOptions {
+    /// Run directory (config.toml, metrics.jsonl, checkpoints/).
+    pub out_dir: PathBuf,
+    /// Continue from the latest checkpoint in `out_dir`.
+    pub resume: bool,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+    /// Stop after this global step without a final checkpoint, as if killed (tests, budgets).
+    pub stop_after: Option<usize>,
+}
+
+/// One row of `metrics.jsonl`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MetricsRow {
+    /// Completed steps.
+    pub step: usize,
+    /// Loss of the last step.
+    pub loss: f64,
+    /// Mean loss since the previous row.
+    pub loss_mean: f64,
+    /// Learning rate used by the last step.
+    pub lr: f64,
+    /// Global gradient norm of the last step (before clipping).
+    pub grad_norm: f64,
+    /// Mean wall time of a step since the previous row (ms).
+    pub step_ms: f64,
+    /// Mean time a step waited for the data loader (ms).
+    pub data_wait_ms: f64,
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    /// Steps completed in total.
+    pub steps: usize,
+    /// Loss of the last step.
+    pub final_loss: f64,
+    /// Latest checkpoint sidecar, if one was written.
+    pub checkpoint: Option<PathBuf>,
+    /// Median step time in this process (ms).
+    pub median_step_ms: f64,
+    /// Fraction of step time spent waiting for data.
+    pub data_wait_fraction: f64,
+    /// Parameters of the model.
+    pub num_params: usize,
+}
+
+/// Training data loaded from a store, with the normalisers fitted on its training episodes.
+pub struct LoadedData {
+    /// Normalised frames.
+    pub dataset: Dataset,
+    /// Network widths.
+    pub dims: Dims,
+    /// Normalisers.
+    pub normalizers: Normalizers,
+    /// Training episodes.
+    pub train_episodes: Vec<usize>,
+    /// Validation episodes.
+    pub val_episodes: Vec<usize>,
+}
+
+fn first_non_finite(store: &Path, key: &str, values: &[f32], width: usize) -> Result<()> {
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        bail!("store {}: key '{key}' frame {} holds {} (non-finite)", store.display(), i / width.max(1), values[i]);
+    }
+    Ok(())
+}
+
+/// Load the arrays a policy needs and fit normalisers on the training split.
+pub fn load_data(cfg: &DataConfig, seed: u64) -> Result<LoadedData> {
+    if cfg.store.as_os_str().is_empty() {
+        bail!("no episode store given (set data.store or pass --store)");
+    }
+    let store = EpisodeStore::open(&cfg.store)?;
+    let n = store.num_frames();
+    if store.num_episodes() == 0 {
+        bail!("store {}: holds no episodes", cfg.store.display());
+    }
+    let mut cameras = Vec::new();
+    for cam in &cfg.cameras {
+        let arr = store.read(cam, 0..n)?;
+        let s = arr.shape.clone();
+        if s.len() != 4 || s[3] != 3 {
+            bail!("store {}: key '{cam}' has shape {s:?}, expected (N, H, W, 3) images", cfg.store.display());
+        }
+        let data = match arr.values {
+            Values::U8(v) => v,
+            other => other.to_f32().iter().map(|x| x.round().clamp(0.0, 255.0) as u8).collect(),
+        };
+        cameras.push(CameraFrames { height: s[1], width: s[2], data });
+    }
+    let mut low_dim = Vec::new();
+    let mut width = 0;
+    let mut columns: Vec<(Vec<f32>, usize)> = Vec::new();
+    for key in &cfg.low_dim {
+        let (shape, v) = store.read_f32(key, 0..n)?;
+        let w: usize = shape[1..].iter().product();
+        first_non_finite(&cfg.store, key, &v, w)?;
+        columns.push((v, w));
+        width += w;
+    }
+    let keep = cfg.low_dim_width.unwrap_or(width).min(width);
+    for f in 0..n {
+        let mut row = Vec::with_capacity(width);
+        for (v, w) in &columns {
+            row.extend_from_slice(&v[f * w..(f + 1) * w]);
+        }
+        low_dim.extend_from_slice(&row[..keep]);
+    }
+    let (ashape, actions) = store.read_f32(&cfg.action, 0..n)?;
+    let action_dim: usize = ashape[1..].iter().product();
+    first_non_finite(&cfg.store, &cfg.action, &actions, action_dim)?;
+
+    let mut dataset = Dataset {
+        episode_ends: store.episode_ends().to_vec(),
+        cameras,
+        low_dim,
+        low_dim_dim: keep,
+        actions,
+        action_dim,
+    };
+    let (train_episodes, val_episodes) = split_episodes(store.num_episodes(), cfg.val_ratio, seed, cfg.max_train_episodes);
+    if train_episodes.is_empty() {
+        bail!("store {}: no training episodes left after the validation split", cfg.store.display());
+    }
+    let action = MinMax::fit(&dataset.rows_of(&dataset.actions, action_dim, &train_episodes), action_dim);
+    let low = (keep > 0).then(|| MinMax::fit(&dataset.rows_of(&dataset.low_dim, keep, &train_episodes), keep));
+    if let Some(l) = &low {
+        dataset.normalize(l, &action);
+    } else {
+        action.normalize(&mut dataset.actions);
+    }
+    let dims = Dims { cameras: cfg.cameras.len(), low_dim: keep, action: action_dim };
+    Ok(LoadedData { dataset, dims, normalizers: Normalizers { low_dim: low, action }, train_episodes, val_episodes })
+}
+
+fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(path)?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{} line {}: not a metrics row", path.display(), i + 1)))
+        .collect()
+}
+
+/// Read a run's `metrics.jsonl`.
+pub fn metrics(run_dir: &Path) -> Result<Vec<MetricsRow>> {
+    read_metrics(&run_dir.join("metrics.jsonl"))
+}
+
+/// The model, EMA and optimiser state at some step.
+struct State {
+    model: DiffusionModel,
+    ema: DiffusionModel,
+    adam: AdamState,
+    step: usize,
+}
+
+fn resume_state(side_path: &Path, cfg: &RunConfig, data: &LoadedData, train_dev: &manirep_nn::Device) -> Result<State> {
+    let side = checkpoint::read_sidecar(side_path)?;
+    if side.config.policy != cfg.policy || side.config.data != cfg.data || side.config.train.seed != cfg.train.seed {
+        bail!("checkpoint {}: its configuration differs from this run's; resume with the same config", side_path.display());
+    }
+    if side.normalizers != data.normalizers || side.dims != data.dims {
+        bail!("checkpoint {}: the store's data differ from the data it was trained on", side_path.display());
+    }
+    let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
+    let inner = train_dev.clone().inner();
+    let model = DiffusionModel::new(&cfg.policy, data.dims, train_dev);
+    let model = checkpoint::load_module(model, &tensors, "model", train_dev, side_path)?;
+    let ema = checkpoint::load_module(model.valid(), &tensors, "ema", &inner, side_path)?;
+    let adam = checkpoint::load_adam(&tensors, side.adam_t, &inner);
+    Ok(State { model, ema, adam, step: side.step })
+}
+
+fn save_state(dir: &Path, cfg: &RunConfig, data: &LoadedData, st: &State) -> Result<PathBuf> {
+    let mut tensors = TensorMap::new();
+    checkpoint::add_module(&mut tensors, "model", &st.model);
+    checkpoint::add_module(&mut tensors, "ema", &st.ema);
+    checkpoint::add_adam(&mut tensors, &st.adam);
+    let mut side = Sidecar {
+        format: checkpoint::FORMAT,
+        manirep_version: env!("CARGO_PKG_VERSION").into(),
+        step: st.step,
+        config: cfg.clone(),
+        dims: data.dims,
+        normalizers: data.normalizers.clone(),
+        adam_t: st.adam.t,
+        tensors: String::new(),
+        num_params: params::count(&st.model),
+    };
+    checkpoint::save(dir, &mut side, &tensors)
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Train (or resume) a policy.
+pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
+    let tc = &cfg.train;
+    let data = load_data(&cfg.data, tc.seed)?;
+    let out = &opts.out_dir;
+    let ckpt_dir = out.join("checkpoints");
+    let existing = checkpoint::latest(&ckpt_dir)?;
+    if existing.is_some() && !opts.resume {
+        bail!("run directory {} already holds checkpoints; pass --resume to continue it or choose another --out", out.display());
+    }
+    let train_dev = backend::train_device(cfg.device).map_err(anyhow::Error::msg)?;
+    let inner = train_dev.clone().inner();
+    let mut st = match existing.filter(|_| opts.resume) {
+        Some(side) => resume_state(&side, cfg, &data, &train_dev)?,
+        None => {
+            train_dev.seed(tc.seed);
+            let model = DiffusionModel::new(&cfg.policy, data.dims, &train_dev);
+            let ema = model.valid();
+            State { model, ema, adam: AdamState::default(), step: 0 }
+        }
+    };
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    checkpoint::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
+    let metrics_path = out.join("metrics.jsonl");
+    // Rows past the checkpoint came from the interrupted part of the run: drop them.
+    let kept: Vec<MetricsRow> = read_metrics(&metrics_path)?.into_iter().filter(|r| r.step <= st.step).collect();
+    let mut text = String::new();
+    for r in &kept {
+        text.push_str(&serde_json::to_string(r)?);
+        text.push('\n');
+    }
+    checkpoint::write_atomic(&metrics_path, text.as_bytes())?;
+    let mut metrics_file = std::fs::OpenOptions::new().append(true).open(&metrics_path)?;
+
+    let p = &cfg.policy;
+    let sampler = SequenceSampler::new(&data.dataset.episode_ends, &data.train_episodes, p.horizon, p.n_obs_steps - 1, p.n_action_steps - 1);
+    if sampler.is_empty() {
+        bail!("store {}: no training window fits horizon {}", cfg.data.store.display(), p.horizon);
+    }
+    let spec = BatchSpec {
+        batch_size: tc.batch_size,
+        n_obs_steps: p.n_obs_steps,
+        crop: p.crop.map(|[h, w]| (h, w)),
+        random_crop: true,
+    };
+    for (cam, frames) in cfg.data.cameras.iter().zip(&data.dataset.cameras) {
+        if let Some((h, w)) = spec.crop {
+            if h > frames.height || w > frames.width {
+                bail!("policy.crop {h}x{w} is larger than camera '{cam}' ({}x{})", frames.height, frames.width);
+            }
+        }
+    }
+    let schedule = NoiseSchedule::new(p.noise.clone());
+    let total = tc.steps;
+    let end = opts.stop_after.map_or(total, |s| s.min(total));
+    let mut loader = Loader::spawn(Arc::new(data.dataset.clone()), Arc::new(sampler), spec, tc.seed, st.step, tc.prefetch);
+
+    let bar = progress_bar(opts.progress, total, st.step);
+    let (mut step_times, mut window_loss, mut window_ms, mut window_wait) = (Vec::new(), Vec::new(), 0.0, 0.0);
+    let (mut total_wait, mut total_time) = (0.0, 0.0);
+    let mut last = (0.0, 0.0, 0.0);
+    let mut checkpoint_path = None;
+    while st.step < end {
+        let (batch, wait) = loader.next();
+        let t0 = Instant::now();
+        let mut rng = step_rng(tc.seed, st.step);
+        let loss = diffusion_loss(&st.model, &schedule, &batch, data.dims, p.horizon, &mut rng, &train_dev);
+        let loss_v: f32 = loss.clone().into_scalar();
+        if !loss_v.is_finite() {
+            bail!("step {}: loss is {loss_v}; lower train.optim.lr or set train.optim.grad_clip", st.step);
+        }
+        let grads = loss.backward();
+        let g = params::collect_grads(&st.model, &grads);
+        let lr = cosine_lr(&tc.optim, st.step, total);
+        let (model, norm) = adamw_step(st.model, g, &mut st.adam, &tc.optim, lr);
+        st.model = model;
+        st.ema = ema_update(st.ema, &st.model, &tc.optim, st.step);
+        st.step += 1;
+
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let wait_ms = wait.as_secs_f64() * 1e3;
+        step_times.push(ms);
+        total_time += ms + wait_ms;
+        total_wait += wait_ms;
+        window_loss.push(loss_v as f64);
+        window_ms += ms + wait_ms;
+        window_wait += wait_ms;
+        last = (loss_v as f64, lr, norm);
+        if st.step % tc.log_every == 0 || st.step == total {
+            let k = window_loss.len() as f64;
+            let row = MetricsRow {
+                step: st.step,
+                loss: last.0,
+                loss_mean: window_loss.iter().sum::<f64>() / k,
+                lr,
+                grad_norm: norm,
+                step_ms: window_ms / k,
+                data_wait_ms: window_wait / k,
+            };
+            writeln!(metrics_file, "{}", serde_json::to_string(&row)?)?;
+            metrics_file.flush()?;
+            (window_loss, window_ms, window_wait) = (Vec::new(), 0.0, 0.0);
+        }
+        if st.step % tc.checkpoint_every == 0 || st.step == total {
+            // Keep the checkpoint consistent with the metrics it follows.
+            metrics_file.sync_data()?;
+            checkpoint_path = Some(save_state(&ckpt_dir, cfg, &data, &st)?);
+        }
+        if let Some(b) = &bar {
+            b.set_position(st.step as u64);
+            b.set_message(format!("loss {:.4}", loss_v));
+        }
+        let _ = &inner;
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    Ok(TrainSummary {
+        steps: st.step,
+        final_loss: last.0,
+        checkpoint: checkpoint_path.or(checkpoint::latest(&ckpt_dir)?),
+        median_step_ms: median(&mut step_times),
+        data_wait_fraction: if total_time > 0.0 { total_wait / total_time } else { 0.0 },
+        num_params: params::count(&st.model),
+    })
+}
+
+fn progress_bar(show: bool, total: usize, start: usize) -> Option<indicatif::ProgressBar> {
+    if !show {
+        return None;
+    }
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {per_sec}  eta {eta}  {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_position(start as u64);
+    Some(bar)
+}

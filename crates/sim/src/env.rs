@@ -1,0 +1,52 @@
+//! The environment contract shared by native tasks and (later) Python-worker environments.
+
+use manirep_data::Observation;
+use serde::{Deserialize, Serialize};
+
+/// What an environment offers: cameras, observation and action widths, limits.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EnvSpec {
+    /// Task name, e.g. `reach`.
+    pub task: String,
+    /// Camera names in observation order.
+    pub cameras: Vec<String>,
+    /// (height, width) of every camera image.
+    pub image_size: (usize, usize),
+    /// Width of the low-dim observation.
+    pub low_dim: usize,
+    /// Width of an action.
+    pub action_dim: usize,
+    /// Lower action bound per dimension.
+    pub action_low: Vec<f32>,
+    /// Upper action bound per dimension.
+    pub action_high: Vec<f32>,
+    /// Episode length limit.
+    pub max_steps: usize,
+}
+
+/// The outcome of one step.
+#[derive(Clone, Debug)]
+pub struct Step {
+    /// Observation after the step.
+    pub obs: Observation,
+    /// Reward of the step.
+    pub reward: f32,
+    /// Task solved.
+    pub success: bool,
+    /// Episode over (success, failure or limit).
+    pub done: bool,
+}
+
+/// A seeded, steppable task.
+pub trait Env: Send {
+    /// Static description.
+    fn spec(&self) -> &EnvSpec;
+    /// Start the scenario of `seed` (the same seed gives the same scenario everywhere).
+    fn reset(&mut self, seed: u64) -> Observation;
+    /// Apply one action.
+    fn step(&mut self, action: &[f32]) -> Step;
+    /// Privileged simulator state (for experts, ground truth and failure analysis).
+    fn state(&self) -> Vec<f32>;
+    /// The scripted expert's action for the current state.
+    fn expert_action(&mut self) -> Vec<f32>;
+}
