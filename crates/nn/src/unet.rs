@@ -87,18 +87,17 @@ impl UnetConfig {
             ResBlock::new(last, last, cond, k, g, device),
         ];
         let up_pairs: Vec<_> = pairs[1..].iter().rev().collect();
+        // Every up level upsamples: the down path has one downsample fewer than levels, and
+        // the up path has exactly that many levels.
         let up = up_pairs
             .iter()
-            .enumerate()
-            .map(|(i, &&(cin, cout))| UpLevel {
+            .map(|&&(cin, cout)| UpLevel {
                 res1: ResBlock::new(cout * 2, cin, cond, k, g, device),
                 res2: ResBlock::new(cin, cin, cond, k, g, device),
-                upsample: (i + 1 < up_pairs.len()).then(|| {
-                    ConvTranspose1dConfig::new([cin, cin], 4)
-                        .with_stride(2)
-                        .with_padding(1)
-                        .init(device)
-                }),
+                upsample: ConvTranspose1dConfig::new([cin, cin], 4)
+                    .with_stride(2)
+                    .with_padding(1)
+                    .init(device),
             })
             .collect();
         let start = self.down_dims[0];
@@ -186,7 +185,7 @@ pub struct DownLevel {
 pub struct UpLevel {
     res1: ResBlock,
     res2: ResBlock,
-    upsample: Option<ConvTranspose1d>,
+    upsample: ConvTranspose1d,
 }
 
 /// The noise-prediction network.
@@ -239,9 +238,7 @@ impl ConditionalUnet1d {
             x = Tensor::cat(vec![x, skip], 1);
             x = level.res1.forward(x, cond.clone());
             x = level.res2.forward(x, cond.clone());
-            if let Some(up) = &level.upsample {
-                x = up.forward(x);
-            }
+            x = level.upsample.forward(x);
         }
         let x = self.final_conv.forward(self.final_block.forward(x));
         x.swap_dims(1, 2)

@@ -26,9 +26,9 @@ impl Default for ReachConfig {
     fn default() -> Self {
         Self {
             resolution: 24,
-            max_speed: 0.1,
+            max_speed: 0.06,
             success_radius: 0.06,
-            max_steps: 24,
+            max_steps: 30,
         }
     }
 }
