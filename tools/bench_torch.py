@@ -325,12 +325,21 @@ def make_obs(cfg, batch, gen):
 
 def timed(fn, repeats):
     fn()  # warm-up, not timed
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         fn()
         times.append((time.perf_counter() - t0) * 1000.0)
-    return {"median": statistics.median(times), "min": min(times), "all": times}
+        cpu.append((time.process_time() - c0) * 1000.0)
+    # cpu_median: process CPU time (all threads) per iteration; a hint of
+    # how much other load on the machine inflated the wall times.
+    return {
+        "median": statistics.median(times),
+        "min": min(times),
+        "all": times,
+        "cpu_median": statistics.median(cpu),
+    }
 
 
 def bench_train(model, cfg, repeats, gen):

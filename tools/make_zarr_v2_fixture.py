@@ -31,6 +31,9 @@ if not zarr.__version__.startswith("2."):
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "crates" / "data" / "tests" / "fixtures" / "pusht_v2_small.zarr"
 EXPECTED = OUT.with_name("pusht_v2_small.expected.json")
+# A second, smaller store in the same layout with the other dtypes Diffusion Policy stores hold
+# (uint8 images, float64 and int32 low-dim arrays), Blosc zstd and '/' chunk keys.
+MIXED = OUT.with_name("dp_v2_mixed.zarr")
 
 EPISODE_ENDS = np.array([5, 12, 20], dtype=np.int64)  # episode lengths 5, 7, 8
 N = int(EPISODE_ENDS[-1])
@@ -104,8 +107,32 @@ def main():
         },
     }
     EXPECTED.write_text(json.dumps(expected, indent=1) + "\n")
+    write_mixed()
     size = sum(p.stat().st_size for p in OUT.rglob("*") if p.is_file())
     print(f"wrote {OUT} ({size} bytes) and {EXPECTED.name}")
+
+
+def write_mixed():
+    """dp_v2_mixed.zarr: episode_ends [2, 5]; values are formulas of the frame index i:
+    img[i, y, x, c] = (i + y + x + c) as uint8 (4x4x3), action[i, j] = i + j / 8 as float64,
+    step[i] = i - 2 as int32 (shape (N,))."""
+    if MIXED.exists():
+        shutil.rmtree(MIXED)
+    ends = np.array([2, 5], dtype=np.int64)
+    n = int(ends[-1])
+    i = np.arange(n)
+    img = (i[:, None, None, None] + np.arange(4)[None, :, None, None] + np.arange(4)[None, None, :, None]
+           + np.arange(3)[None, None, None, :]).astype(np.uint8)
+    action = (i[:, None] + np.arange(2)[None, :] / 8.0).astype(np.float64)
+    step = (i - 2).astype(np.int32)
+    store = zarr.DirectoryStore(str(MIXED), dimension_separator="/")
+    root = zarr.group(store=store)
+    zstd = numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.BITSHUFFLE)
+    data = root.require_group("data")
+    for key, arr, c in [("img", img, 2), ("action", action, 4), ("step", step, 3)]:
+        z = data.create_dataset(key, shape=arr.shape, chunks=(c,) + arr.shape[1:], dtype=arr.dtype, compressor=zstd)
+        z[:] = arr
+    root.require_group("meta").create_dataset("episode_ends", data=ends, compressor=zstd)
 
 
 if __name__ == "__main__":

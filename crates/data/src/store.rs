@@ -28,14 +28,14 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 use zarrs::array::chunk_cache::{ChunkCache, ChunkCacheDecodedLruSizeLimit};
 use zarrs::array::codec::ZstdCodec;
 use zarrs::array::data_type::{
-    self as zdt, Float32DataType, Int32DataType, Int64DataType, UInt8DataType,
+    self as zdt, Float32DataType, Float64DataType, Int32DataType, Int64DataType, UInt8DataType,
 };
 use zarrs::array::{Array, ArrayBuilder, ArraySubset, CodecOptions, DataType};
 use zarrs::filesystem::FilesystemStore;
@@ -285,19 +285,36 @@ pub enum StoreError {
     #[error("store {}: already exists and is not empty", path.display())]
     AlreadyExists { path: PathBuf },
     #[error("store {}: {what}: {error}", path.display())]
-    Io { path: PathBuf, what: String, error: std::io::Error },
+    Io {
+        path: PathBuf,
+        what: String,
+        error: std::io::Error,
+    },
     /// The store as a whole is not what it should be (not a Zarr store, not ours, bad metadata).
     #[error("store {}: {msg}", path.display())]
     Invalid { path: PathBuf, msg: String },
     /// A problem with one key: missing, unknown, wrong dtype or shape, unreadable.
     #[error("store {}: key '{key}': {msg}", path.display())]
-    Key { path: PathBuf, key: String, msg: String },
+    Key {
+        path: PathBuf,
+        key: String,
+        msg: String,
+    },
     /// A float value that is NaN or infinite.
     #[error("store {}: key '{key}' frame {frame} is {what}", path.display())]
-    NonFinite { path: PathBuf, key: String, frame: usize, what: &'static str },
+    NonFinite {
+        path: PathBuf,
+        key: String,
+        frame: usize,
+        what: &'static str,
+    },
     /// A bad entry of `meta/episode_ends`.
     #[error("store {}: meta/episode_ends[{index}] {msg}", path.display())]
-    EpisodeEnds { path: PathBuf, index: usize, msg: String },
+    EpisodeEnds {
+        path: PathBuf,
+        index: usize,
+        msg: String,
+    },
     /// A test crash point was reached (see `StoreWriter::crash_at`); the writer is unusable.
     #[doc(hidden)]
     #[error("store {}: append interrupted at test crash point {point:?}", path.display())]
@@ -315,15 +332,26 @@ fn data_key(name: &str) -> String {
 }
 
 fn key_err(path: &Path, key: &str, msg: impl Into<String>) -> StoreError {
-    StoreError::Key { path: path.to_path_buf(), key: key.to_string(), msg: msg.into() }
+    StoreError::Key {
+        path: path.to_path_buf(),
+        key: key.to_string(),
+        msg: msg.into(),
+    }
 }
 
 fn invalid(path: &Path, msg: impl Into<String>) -> StoreError {
-    StoreError::Invalid { path: path.to_path_buf(), msg: msg.into() }
+    StoreError::Invalid {
+        path: path.to_path_buf(),
+        msg: msg.into(),
+    }
 }
 
 fn io_err(path: &Path, what: impl Into<String>, error: std::io::Error) -> StoreError {
-    StoreError::Io { path: path.to_path_buf(), what: what.into(), error }
+    StoreError::Io {
+        path: path.to_path_buf(),
+        what: what.into(),
+        error,
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -336,12 +364,19 @@ fn io_err(path: &Path, what: impl Into<String>, error: std::io::Error) -> StoreE
 struct AtomicFsStore {
     inner: FilesystemStore,
     counter: AtomicU64,
+    /// fsync each file before renaming it into place (and the directory after a metadata
+    /// rename): durability against power loss, not only against a killed process.
+    sync: AtomicBool,
 }
 
 impl AtomicFsStore {
     fn new(path: &Path) -> Result<Self, StoreError> {
         let inner = FilesystemStore::new(path).map_err(|e| invalid(path, one_line(e)))?;
-        Ok(AtomicFsStore { inner, counter: AtomicU64::new(0) })
+        Ok(AtomicFsStore {
+            inner,
+            counter: AtomicU64::new(0),
+            sync: AtomicBool::new(true),
+        })
     }
 
     fn fs_path(&self, key: &StoreKey) -> PathBuf {
@@ -351,13 +386,19 @@ impl AtomicFsStore {
     fn write_atomic(&self, target: &Path, bytes: &[u8]) -> std::io::Result<()> {
         let dir = target.parent().unwrap_or(Path::new("."));
         std::fs::create_dir_all(dir)?;
-        let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = target
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let n = self.counter.fetch_add(1, Ordering::Relaxed);
         let tmp = dir.join(format!(".{name}.tmp-{}-{n}", std::process::id()));
+        let sync = self.sync.load(Ordering::Relaxed);
         let result = (|| {
             let mut f = std::fs::File::create(&tmp)?;
             f.write_all(bytes)?;
-            f.sync_all()?;
+            if sync {
+                f.sync_all()?;
+            }
             drop(f);
             std::fs::rename(&tmp, target)
         })();
@@ -366,7 +407,8 @@ impl AtomicFsStore {
         }
         result?;
         // Metadata renames are the commit points: make them durable.
-        if name == "zarr.json"
+        if sync
+            && name == "zarr.json"
             && let Ok(d) = std::fs::File::open(dir)
         {
             let _ = d.sync_all();
@@ -447,7 +489,9 @@ fn validate_key_name(path: &Path, name: &str) -> Result<(), StoreError> {
     let ok = !name.is_empty()
         && !name.starts_with('.')
         && !name.starts_with("__")
-        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'));
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'));
     if ok {
         Ok(())
     } else {
@@ -472,7 +516,9 @@ fn subset(frames: Range<usize>, frame_shape: &[usize]) -> ArraySubset {
 }
 
 fn shape_u64(n: usize, frame_shape: &[usize]) -> Vec<u64> {
-    std::iter::once(n as u64).chain(frame_shape.iter().map(|&d| d as u64)).collect()
+    std::iter::once(n as u64)
+        .chain(frame_shape.iter().map(|&d| d as u64))
+        .collect()
 }
 
 fn read_values<S: ?Sized + ReadableStorageTraits + 'static>(
@@ -480,6 +526,10 @@ fn read_values<S: ?Sized + ReadableStorageTraits + 'static>(
     dtype: DType,
     sub: &ArraySubset,
 ) -> Result<Values, zarrs::array::ArrayError> {
+    if dtype == DType::F32 && array.data_type().is::<Float64DataType>() {
+        let v = array.retrieve_array_subset::<Vec<f64>>(sub)?;
+        return Ok(Values::F32(v.into_iter().map(|x| x as f32).collect()));
+    }
     Ok(match dtype {
         DType::U8 => Values::U8(array.retrieve_array_subset::<Vec<u8>>(sub)?),
         DType::F32 => Values::F32(array.retrieve_array_subset::<Vec<f32>>(sub)?),
@@ -492,7 +542,11 @@ fn read_values<S: ?Sized + ReadableStorageTraits + 'static>(
 fn read_ends_raw(path: &Path, array: &ReadArray) -> Result<Vec<i64>, StoreError> {
     let shape = array.shape();
     if shape.len() != 1 {
-        return Err(key_err(path, ENDS_KEY, format!("must be 1-d, has shape {shape:?}")));
+        return Err(key_err(
+            path,
+            ENDS_KEY,
+            format!("must be 1-d, has shape {shape:?}"),
+        ));
     }
     let n = shape[0] as usize;
     if n == 0 {
@@ -521,9 +575,16 @@ fn validate_ends(path: &Path, raw: &[i64]) -> Result<Vec<usize>, StoreError> {
             let msg = if i == 0 {
                 format!("= {e} must be positive (episodes are not empty)")
             } else {
-                format!("= {e} is not greater than meta/episode_ends[{}] = {prev}", i - 1)
+                format!(
+                    "= {e} is not greater than meta/episode_ends[{}] = {prev}",
+                    i - 1
+                )
             };
-            return Err(StoreError::EpisodeEnds { path: path.to_path_buf(), index: i, msg });
+            return Err(StoreError::EpisodeEnds {
+                path: path.to_path_buf(),
+                index: i,
+                msg,
+            });
         }
         prev = e;
         ends.push(e as usize);
@@ -538,12 +599,21 @@ struct KeySchema {
     shape: Vec<usize>,
 }
 
-fn parse_schema(path: &Path, attrs: &Map<String, Value>) -> Result<Option<BTreeMap<String, KeySchema>>, StoreError> {
+fn parse_schema(
+    path: &Path,
+    attrs: &Map<String, Value>,
+) -> Result<Option<BTreeMap<String, KeySchema>>, StoreError> {
     match attrs.get(KEYS_ATTR) {
         None => Ok(None),
-        Some(v) => serde_json::from_value(v.clone())
-            .map(Some)
-            .map_err(|e| invalid(path, format!("data/zarr.json attribute '{KEYS_ATTR}' is malformed: {}", one_line(e)))),
+        Some(v) => serde_json::from_value(v.clone()).map(Some).map_err(|e| {
+            invalid(
+                path,
+                format!(
+                    "data/zarr.json attribute '{KEYS_ATTR}' is malformed: {}",
+                    one_line(e)
+                ),
+            )
+        }),
     }
 }
 
@@ -590,6 +660,8 @@ struct KeyArray {
     frame_shape: Vec<usize>,
     /// Frames in the array's metadata (may exceed the last episode end after a crash).
     stored_frames: usize,
+    /// Stored as float64 (imported stores only): read as float32.
+    from_f64: bool,
     cache: ChunkCacheDecodedLruSizeLimit,
 }
 
@@ -624,7 +696,9 @@ impl fmt::Debug for EpisodeStore {
 fn open_root(path: &Path) -> Result<(Arc<AtomicFsStore>, GroupMetadata), StoreError> {
     match std::fs::metadata(path) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(StoreError::NotFound { path: path.to_path_buf() });
+            return Err(StoreError::NotFound {
+                path: path.to_path_buf(),
+            });
         }
         Err(e) => return Err(io_err(path, "cannot stat", e)),
         Ok(m) if !m.is_dir() => return Err(invalid(path, "not a directory")),
@@ -632,7 +706,13 @@ fn open_root(path: &Path) -> Result<(Arc<AtomicFsStore>, GroupMetadata), StoreEr
     }
     let store = Arc::new(AtomicFsStore::new(path)?);
     let group = Group::open(store.clone(), "/").map_err(|e| {
-        invalid(path, format!("not a Zarr store (no readable zarr.json or .zgroup at its root): {}", one_line(e)))
+        invalid(
+            path,
+            format!(
+                "not a Zarr store (no readable zarr.json or .zgroup at its root): {}",
+                one_line(e)
+            ),
+        )
     })?;
     Ok((store, group.metadata().clone()))
 }
@@ -651,7 +731,7 @@ impl EpisodeStore {
         let (store, root) = open_root(path)?;
         let attrs = group_attrs(&root).clone();
         let zarr_version = zarr_version_of_group(&root);
-        let ours = attrs.contains_key(STORE_FORMAT_ATTR);
+        let ours = zarr_version == 3 && attrs.contains_key(STORE_FORMAT_ATTR);
         let readable: Arc<dyn ReadableStorageTraits> = store.clone();
 
         // Episode ends.
@@ -660,8 +740,13 @@ impl EpisodeStore {
         {
             return Err(key_err(path, ENDS_KEY, "is missing"));
         }
-        let ends_array = Array::open(readable.clone(), "/meta/episode_ends")
-            .map_err(|e| key_err(path, ENDS_KEY, format!("unreadable metadata: {}", one_line(e))))?;
+        let ends_array = Array::open(readable.clone(), "/meta/episode_ends").map_err(|e| {
+            key_err(
+                path,
+                ENDS_KEY,
+                format!("unreadable metadata: {}", one_line(e)),
+            )
+        })?;
         let ends = validate_ends(path, &read_ends_raw(path, &ends_array)?)?;
         let num_frames = ends.last().copied().unwrap_or(0);
 
@@ -680,12 +765,19 @@ impl EpisodeStore {
             let key = data_key(&name);
             let dir = path.join("data").join(&name);
             if !dir.join("zarr.json").is_file() && !dir.join(".zarray").is_file() {
-                return Err(key_err(path, &key, format!("is missing (no array metadata in {})", dir.display())));
+                return Err(key_err(
+                    path,
+                    &key,
+                    format!("is missing (no array metadata in {})", dir.display()),
+                ));
             }
-            let array = Array::open(readable.clone(), &format!("/{key}"))
-                .map_err(|e| key_err(path, &key, format!("unreadable metadata: {}", one_line(e))))?;
-            let dtype = DType::from_zarr(array.data_type()).ok_or_else(|| {
-                key_err(path, &key, format!("unsupported dtype {} (supported: uint8, float32, int32, int64)", array.data_type()))
+            let array = Array::open(readable.clone(), &format!("/{key}")).map_err(|e| {
+                key_err(path, &key, format!("unreadable metadata: {}", one_line(e)))
+            })?;
+            // float64 (found in some imported stores) is read as float32.
+            let from_f64 = !ours && array.data_type().is::<Float64DataType>();
+            let dtype = DType::from_zarr(array.data_type()).or(from_f64.then_some(DType::F32)).ok_or_else(|| {
+                key_err(path, &key, format!("unsupported dtype {} (supported: uint8, float32, int32, int64; float64 in imported stores)", array.data_type()))
             })?;
             let shape: Vec<usize> = array.shape().iter().map(|&d| d as usize).collect();
             if shape.is_empty() {
@@ -708,14 +800,34 @@ impl EpisodeStore {
                 return Err(key_err(
                     path,
                     &key,
-                    format!("has {} frames but meta/episode_ends ends at {num_frames}", shape[0]),
+                    format!(
+                        "has {} frames but meta/episode_ends ends at {num_frames}",
+                        shape[0]
+                    ),
                 ));
             }
             let cache = ChunkCacheDecodedLruSizeLimit::new(Arc::new(array), CACHE_BYTES_PER_KEY);
-            keys.insert(name, KeyArray { dtype, frame_shape, stored_frames: shape[0], cache });
+            keys.insert(
+                name,
+                KeyArray {
+                    dtype,
+                    frame_shape,
+                    stored_frames: shape[0],
+                    from_f64,
+                    cache,
+                },
+            );
         }
 
-        Ok(EpisodeStore { path: path.to_path_buf(), store, attrs, ends, keys, zarr_version, ours })
+        Ok(EpisodeStore {
+            path: path.to_path_buf(),
+            store,
+            attrs,
+            ends,
+            keys,
+            zarr_version,
+            ours,
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -771,7 +883,9 @@ impl EpisodeStore {
             .map(|(name, k)| KeyInfo {
                 name: name.clone(),
                 dtype: k.dtype,
-                shape: std::iter::once(n).chain(k.frame_shape.iter().copied()).collect(),
+                shape: std::iter::once(n)
+                    .chain(k.frame_shape.iter().copied())
+                    .collect(),
             })
             .collect()
     }
@@ -782,7 +896,9 @@ impl EpisodeStore {
         self.keys.get(name).map(|k| KeyInfo {
             name: name.to_string(),
             dtype: k.dtype,
-            shape: std::iter::once(self.num_frames()).chain(k.frame_shape.iter().copied()).collect(),
+            shape: std::iter::once(self.num_frames())
+                .chain(k.frame_shape.iter().copied())
+                .collect(),
         })
     }
 
@@ -801,7 +917,8 @@ impl EpisodeStore {
         }
     }
 
-    /// Reads frames `frames` of `key` (`"action"` or `"data/action"`) in its stored dtype.
+    /// Reads frames `frames` of `key` (`"action"` or `"data/action"`) in its stored dtype
+    /// (float64 arrays of imported stores come as float32).
     pub fn read(&self, key: &str, frames: Range<usize>) -> Result<ArrayData, StoreError> {
         let (name, k) = self.key_array(key)?;
         let n = self.num_frames();
@@ -809,11 +926,15 @@ impl EpisodeStore {
             return Err(key_err(
                 &self.path,
                 &data_key(name),
-                format!("frames {}..{} out of range 0..{n}", frames.start, frames.end),
+                format!(
+                    "frames {}..{} out of range 0..{n}",
+                    frames.start, frames.end
+                ),
             ));
         }
-        let shape: Vec<usize> =
-            std::iter::once(frames.len()).chain(k.frame_shape.iter().copied()).collect();
+        let shape: Vec<usize> = std::iter::once(frames.len())
+            .chain(k.frame_shape.iter().copied())
+            .collect();
         let count: usize = shape.iter().product();
         if count == 0 {
             let values = match k.dtype {
@@ -830,20 +951,53 @@ impl EpisodeStore {
             key_err(
                 &self.path,
                 &data_key(name),
-                format!("cannot read frames {}..{}: {}", frames.start, frames.end, one_line(e)),
+                format!(
+                    "cannot read frames {}..{}: {}",
+                    frames.start,
+                    frames.end,
+                    one_line(e)
+                ),
             )
         };
         let values = match k.dtype {
-            DType::U8 => Values::U8(k.cache.retrieve_array_subset::<Vec<u8>>(&sub, &opts).map_err(err)?),
-            DType::F32 => Values::F32(k.cache.retrieve_array_subset::<Vec<f32>>(&sub, &opts).map_err(err)?),
-            DType::I32 => Values::I32(k.cache.retrieve_array_subset::<Vec<i32>>(&sub, &opts).map_err(err)?),
-            DType::I64 => Values::I64(k.cache.retrieve_array_subset::<Vec<i64>>(&sub, &opts).map_err(err)?),
+            DType::F32 if k.from_f64 => Values::F32(
+                k.cache
+                    .retrieve_array_subset::<Vec<f64>>(&sub, &opts)
+                    .map_err(err)?
+                    .into_iter()
+                    .map(|x| x as f32)
+                    .collect(),
+            ),
+            DType::U8 => Values::U8(
+                k.cache
+                    .retrieve_array_subset::<Vec<u8>>(&sub, &opts)
+                    .map_err(err)?,
+            ),
+            DType::F32 => Values::F32(
+                k.cache
+                    .retrieve_array_subset::<Vec<f32>>(&sub, &opts)
+                    .map_err(err)?,
+            ),
+            DType::I32 => Values::I32(
+                k.cache
+                    .retrieve_array_subset::<Vec<i32>>(&sub, &opts)
+                    .map_err(err)?,
+            ),
+            DType::I64 => Values::I64(
+                k.cache
+                    .retrieve_array_subset::<Vec<i64>>(&sub, &opts)
+                    .map_err(err)?,
+            ),
         };
         Ok(ArrayData { shape, values })
     }
 
     /// Like [`read`](Self::read), converting any dtype to `f32`; returns (shape, values).
-    pub fn read_f32(&self, key: &str, frames: Range<usize>) -> Result<(Vec<usize>, Vec<f32>), StoreError> {
+    pub fn read_f32(
+        &self,
+        key: &str,
+        frames: Range<usize>,
+    ) -> Result<(Vec<usize>, Vec<f32>), StoreError> {
         let a = self.read(key, frames)?;
         Ok((a.shape, a.values.into_f32()))
     }
@@ -853,7 +1007,10 @@ impl EpisodeStore {
         if i >= self.num_episodes() {
             return Err(invalid(
                 &self.path,
-                format!("episode {i} out of range: the store has {} episodes", self.num_episodes()),
+                format!(
+                    "episode {i} out of range: the store has {} episodes",
+                    self.num_episodes()
+                ),
             ));
         }
         let r = self.episode_range(i);
@@ -909,9 +1066,10 @@ fn lock_store(path: &Path) -> Result<std::fs::File, StoreError> {
     let dir = std::fs::File::open(path).map_err(|e| io_err(path, "cannot open directory", e))?;
     match dir.try_lock() {
         Ok(()) => Ok(dir),
-        Err(std::fs::TryLockError::WouldBlock) => {
-            Err(invalid(path, "another StoreWriter has the store open (one writer at a time)"))
-        }
+        Err(std::fs::TryLockError::WouldBlock) => Err(invalid(
+            path,
+            "another StoreWriter has the store open (one writer at a time)",
+        )),
         Err(std::fs::TryLockError::Error(e)) => Err(io_err(path, "cannot lock", e)),
     }
 }
@@ -926,8 +1084,15 @@ impl fmt::Debug for StoreWriter {
     }
 }
 
-fn build_group(store: &Arc<AtomicFsStore>, node: &str, attrs: Map<String, Value>) -> Group<AtomicFsStore> {
-    GroupBuilder::new().attributes(attrs).build(store.clone(), node).expect("valid group path")
+fn build_group(
+    store: &Arc<AtomicFsStore>,
+    node: &str,
+    attrs: Map<String, Value>,
+) -> Group<AtomicFsStore> {
+    GroupBuilder::new()
+        .attributes(attrs)
+        .build(store.clone(), node)
+        .expect("valid group path")
 }
 
 impl StoreWriter {
@@ -937,32 +1102,50 @@ impl StoreWriter {
         match std::fs::read_dir(path) {
             Ok(mut rd) => {
                 if rd.next().is_some() {
-                    return Err(StoreError::AlreadyExists { path: path.to_path_buf() });
+                    return Err(StoreError::AlreadyExists {
+                        path: path.to_path_buf(),
+                    });
                 }
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                std::fs::create_dir_all(path).map_err(|e| io_err(path, "cannot create directory", e))?;
+                std::fs::create_dir_all(path)
+                    .map_err(|e| io_err(path, "cannot create directory", e))?;
             }
             Err(_) if path.exists() && !path.is_dir() => {
-                return Err(StoreError::AlreadyExists { path: path.to_path_buf() });
+                return Err(StoreError::AlreadyExists {
+                    path: path.to_path_buf(),
+                });
             }
             Err(e) => return Err(io_err(path, "cannot read directory", e)),
         }
         let lock = lock_store(path)?;
-        attrs.insert(STORE_FORMAT_ATTR.to_string(), Value::from(STORE_FORMAT_VERSION));
+        attrs.insert(
+            STORE_FORMAT_ATTR.to_string(),
+            Value::from(STORE_FORMAT_VERSION),
+        );
         let store = Arc::new(AtomicFsStore::new(path)?);
-        let zerr = |what: &str, e: &dyn fmt::Display| invalid(path, format!("cannot write {what}: {}", one_line(e)));
+        let zerr = |what: &str, e: &dyn fmt::Display| {
+            invalid(path, format!("cannot write {what}: {}", one_line(e)))
+        };
 
-        build_group(&store, "/meta", Map::new()).store_metadata().map_err(|e| zerr("meta/zarr.json", &e))?;
+        build_group(&store, "/meta", Map::new())
+            .store_metadata()
+            .map_err(|e| zerr("meta/zarr.json", &e))?;
         let mut ends_array = ArrayBuilder::new(vec![0u64], vec![ENDS_CHUNK], zdt::int64(), 0i64)
             .bytes_to_bytes_codecs(vec![Arc::new(ZstdCodec::new(ZSTD_LEVEL, false))])
             .build(store.clone(), "/meta/episode_ends")
             .map_err(|e| zerr(ENDS_KEY, &e))?;
         ends_array.set_codec_options(write_codec_options());
-        ends_array.store_metadata().map_err(|e| zerr(ENDS_KEY, &e))?;
-        build_group(&store, "/data", Map::new()).store_metadata().map_err(|e| zerr("data/zarr.json", &e))?;
+        ends_array
+            .store_metadata()
+            .map_err(|e| zerr(ENDS_KEY, &e))?;
+        build_group(&store, "/data", Map::new())
+            .store_metadata()
+            .map_err(|e| zerr("data/zarr.json", &e))?;
         // The root metadata last: a store with a root is complete.
-        build_group(&store, "/", attrs.clone()).store_metadata().map_err(|e| zerr("zarr.json", &e))?;
+        build_group(&store, "/", attrs.clone())
+            .store_metadata()
+            .map_err(|e| zerr("zarr.json", &e))?;
 
         Ok(StoreWriter {
             path: path.to_path_buf(),
@@ -985,7 +1168,9 @@ impl StoreWriter {
         if zarr_version_of_group(&root) != 3 || !attrs.contains_key(STORE_FORMAT_ATTR) {
             return Err(invalid(
                 path,
-                format!("not a manirep store (no '{STORE_FORMAT_ATTR}' root attribute); only stores written by manirep can be appended to"),
+                format!(
+                    "not a manirep store (no '{STORE_FORMAT_ATTR}' root attribute); only stores written by manirep can be appended to"
+                ),
             ));
         }
         match attrs.get(STORE_FORMAT_ATTR).and_then(Value::as_u64) {
@@ -993,17 +1178,30 @@ impl StoreWriter {
             other => {
                 return Err(invalid(
                     path,
-                    format!("unsupported '{STORE_FORMAT_ATTR}' version {other:?} (this build writes {STORE_FORMAT_VERSION})"),
+                    format!(
+                        "unsupported '{STORE_FORMAT_ATTR}' version {other:?} (this build writes {STORE_FORMAT_VERSION})"
+                    ),
                 ));
             }
         }
         let lock = lock_store(path)?;
-        let mut ends_array: WriteArray = Array::open(store.clone(), "/meta/episode_ends")
-            .map_err(|e| key_err(path, ENDS_KEY, format!("unreadable metadata: {}", one_line(e))))?;
+        let mut ends_array: WriteArray =
+            Array::open(store.clone(), "/meta/episode_ends").map_err(|e| {
+                key_err(
+                    path,
+                    ENDS_KEY,
+                    format!("unreadable metadata: {}", one_line(e)),
+                )
+            })?;
         ends_array.set_codec_options(write_codec_options());
         let readable: Arc<dyn ReadableStorageTraits> = store.clone();
-        let ends_read = Array::open(readable, "/meta/episode_ends")
-            .map_err(|e| key_err(path, ENDS_KEY, format!("unreadable metadata: {}", one_line(e))))?;
+        let ends_read = Array::open(readable, "/meta/episode_ends").map_err(|e| {
+            key_err(
+                path,
+                ENDS_KEY,
+                format!("unreadable metadata: {}", one_line(e)),
+            )
+        })?;
         let ends = validate_ends(path, &read_ends_raw(path, &ends_read)?)?;
         let num_frames = ends.last().copied().unwrap_or(0);
 
@@ -1031,41 +1229,77 @@ impl StoreWriter {
             if !schema.is_empty() {
                 build_group(&store, "/data", Map::new())
                     .store_metadata()
-                    .map_err(|e| invalid(path, format!("cannot write data/zarr.json: {}", one_line(e))))?;
+                    .map_err(|e| {
+                        invalid(
+                            path,
+                            format!("cannot write data/zarr.json: {}", one_line(e)),
+                        )
+                    })?;
             }
             for name in list_array_dirs(path, &path.join("data"))? {
                 store
-                    .erase_prefix(&StorePrefix::new(format!("data/{name}/")).map_err(|e| invalid(path, one_line(e)))?)
-                    .map_err(|e| key_err(path, &data_key(&name), format!("cannot erase: {}", one_line(e))))?;
+                    .erase_prefix(
+                        &StorePrefix::new(format!("data/{name}/"))
+                            .map_err(|e| invalid(path, one_line(e)))?,
+                    )
+                    .map_err(|e| {
+                        key_err(
+                            path,
+                            &data_key(&name),
+                            format!("cannot erase: {}", one_line(e)),
+                        )
+                    })?;
             }
             return Ok(w);
         }
         if schema.is_empty() {
-            return Err(invalid(path, format!("data/zarr.json records no keys ('{KEYS_ATTR}') but the store has episodes")));
+            return Err(invalid(
+                path,
+                format!(
+                    "data/zarr.json records no keys ('{KEYS_ATTR}') but the store has episodes"
+                ),
+            ));
         }
 
         for (name, s) in schema {
             let key = data_key(&name);
-            let mut array: WriteArray = Array::open(store.clone(), &format!("/{key}"))
-                .map_err(|e| key_err(path, &key, format!("missing or unreadable: {}", one_line(e))))?;
+            let mut array: WriteArray =
+                Array::open(store.clone(), &format!("/{key}")).map_err(|e| {
+                    key_err(
+                        path,
+                        &key,
+                        format!("missing or unreadable: {}", one_line(e)),
+                    )
+                })?;
             array.set_codec_options(write_codec_options());
             let shape = array.shape().to_vec();
             let stored = shape.first().copied().unwrap_or(0) as usize;
             if DType::from_zarr(array.data_type()) != Some(s.dtype)
-                || shape.get(1..).map(|f| f.iter().map(|&d| d as usize).collect::<Vec<_>>()) != Some(s.shape.clone())
+                || shape
+                    .get(1..)
+                    .map(|f| f.iter().map(|&d| d as usize).collect::<Vec<_>>())
+                    != Some(s.shape.clone())
             {
-                return Err(key_err(path, &key, "array does not match the dtype and shape recorded in data/zarr.json"));
+                return Err(key_err(
+                    path,
+                    &key,
+                    "array does not match the dtype and shape recorded in data/zarr.json",
+                ));
             }
             if stored < num_frames {
-                return Err(key_err(path, &key, format!("has {stored} frames but meta/episode_ends ends at {num_frames}")));
+                return Err(key_err(
+                    path,
+                    &key,
+                    format!("has {stored} frames but meta/episode_ends ends at {num_frames}"),
+                ));
             }
             if stored > num_frames {
                 array
                     .set_shape(shape_u64(num_frames, &s.shape))
                     .map_err(|e| key_err(path, &key, one_line(e)))?;
-                array
-                    .store_metadata()
-                    .map_err(|e| key_err(path, &key, format!("cannot truncate: {}", one_line(e))))?;
+                array.store_metadata().map_err(|e| {
+                    key_err(path, &key, format!("cannot truncate: {}", one_line(e)))
+                })?;
             }
             w.keys.insert(name, WriteKey { schema: s, array });
         }
@@ -1093,15 +1327,31 @@ impl StoreWriter {
     pub fn set_attr(&mut self, key: &str, value: Value) -> Result<(), StoreError> {
         self.check_usable()?;
         if key == STORE_FORMAT_ATTR {
-            return Err(invalid(&self.path, format!("root attribute '{STORE_FORMAT_ATTR}' is reserved")));
+            return Err(invalid(
+                &self.path,
+                format!("root attribute '{STORE_FORMAT_ATTR}' is reserved"),
+            ));
         }
         let mut attrs = self.attrs.clone();
         attrs.insert(key.to_string(), value);
         build_group(&self.store, "/", attrs.clone())
             .store_metadata()
-            .map_err(|e| invalid(&self.path, format!("cannot write zarr.json: {}", one_line(e))))?;
+            .map_err(|e| {
+                invalid(
+                    &self.path,
+                    format!("cannot write zarr.json: {}", one_line(e)),
+                )
+            })?;
         self.attrs = attrs;
         Ok(())
+    }
+
+    /// Whether every file is fsynced before it is renamed into place (default `true`).
+    /// With `false` appends are faster (about twice, for bulk imports) and still safe
+    /// against a killed process, since renames stay atomic, but not against power loss or
+    /// an operating-system crash.
+    pub fn set_sync(&mut self, sync: bool) {
+        self.store.sync.store(sync, Ordering::Relaxed);
     }
 
     /// Test hook: make the next `append_episode` stop at `point` as if killed there.
@@ -1112,7 +1362,10 @@ impl StoreWriter {
 
     fn check_usable(&self) -> Result<(), StoreError> {
         if self.poisoned {
-            return Err(invalid(&self.path, "writer was interrupted; reopen the store with StoreWriter::open_append"));
+            return Err(invalid(
+                &self.path,
+                "writer was interrupted; reopen the store with StoreWriter::open_append",
+            ));
         }
         Ok(())
     }
@@ -1120,7 +1373,10 @@ impl StoreWriter {
     fn crash_point(&mut self, here: CrashPoint) -> Result<(), StoreError> {
         if self.crash_at == Some(here) {
             self.poisoned = true;
-            return Err(StoreError::Interrupted { path: self.path.clone(), point: here });
+            return Err(StoreError::Interrupted {
+                path: self.path.clone(),
+                point: here,
+            });
         }
         Ok(())
     }
@@ -1136,14 +1392,22 @@ impl StoreWriter {
             validate_key_name(path, name)?;
             let key = data_key(name);
             if a.shape.is_empty() {
-                return Err(key_err(path, &key, "has shape [] (needs a frame dimension first)"));
+                return Err(key_err(
+                    path,
+                    &key,
+                    "has shape [] (needs a frame dimension first)",
+                ));
             }
             let count: usize = a.shape.iter().product();
             if a.values.len() != count {
                 return Err(key_err(
                     path,
                     &key,
-                    format!("has {} values but shape {:?} needs {count}", a.values.len(), a.shape),
+                    format!(
+                        "has {} values but shape {:?} needs {count}",
+                        a.values.len(),
+                        a.shape
+                    ),
                 ));
             }
             match frames {
@@ -1152,7 +1416,10 @@ impl StoreWriter {
                     return Err(key_err(
                         path,
                         &key,
-                        format!("has {} frames but key 'data/{first}' has {t} (every key of an episode has the same frames)", a.shape[0]),
+                        format!(
+                            "has {} frames but key 'data/{first}' has {t} (every key of an episode has the same frames)",
+                            a.shape[0]
+                        ),
                     ));
                 }
                 Some(_) => {}
@@ -1166,16 +1433,32 @@ impl StoreWriter {
             for (name, k) in &self.keys {
                 let key = data_key(name);
                 let Some(a) = ep.arrays.get(name) else {
-                    return Err(key_err(path, &key, "is missing from the episode (the store's keys are fixed by its first episode)"));
+                    return Err(key_err(
+                        path,
+                        &key,
+                        "is missing from the episode (the store's keys are fixed by its first episode)",
+                    ));
                 };
                 if a.dtype() != k.schema.dtype {
-                    return Err(key_err(path, &key, format!("episode has dtype {} but the store holds {}", a.dtype(), k.schema.dtype)));
+                    return Err(key_err(
+                        path,
+                        &key,
+                        format!(
+                            "episode has dtype {} but the store holds {}",
+                            a.dtype(),
+                            k.schema.dtype
+                        ),
+                    ));
                 }
                 if a.frame_shape() != k.schema.shape.as_slice() {
                     return Err(key_err(
                         path,
                         &key,
-                        format!("episode has per-frame shape {:?} but the store holds {:?}", a.frame_shape(), k.schema.shape),
+                        format!(
+                            "episode has per-frame shape {:?} but the store holds {:?}",
+                            a.frame_shape(),
+                            k.schema.shape
+                        ),
                     ));
                 }
             }
@@ -1201,19 +1484,43 @@ impl StoreWriter {
         let t = self.validate(ep)?;
         let first = self.keys.is_empty();
         if first {
+            let mut keys = BTreeMap::new();
             for (name, a) in &ep.arrays {
                 let key = data_key(name);
-                let schema = KeySchema { dtype: a.dtype(), shape: a.frame_shape().to_vec() };
-                let chunk: Vec<u64> = std::iter::once(frames_per_chunk(&schema.shape, schema.dtype))
-                    .chain(schema.shape.iter().map(|&d| d.max(1) as u64))
-                    .collect();
-                let mut array = ArrayBuilder::new(shape_u64(0, &schema.shape), chunk, schema.dtype.to_zarr(), 0u8)
-                    .bytes_to_bytes_codecs(vec![Arc::new(ZstdCodec::new(ZSTD_LEVEL, false))])
-                    .build(self.store.clone(), &format!("/{key}"))
-                    .map_err(|e| key_err(&self.path, &key, format!("cannot create array: {}", one_line(e))))?;
+                // No episode is finished yet, so anything already there is debris of an
+                // earlier failed attempt; clear it so that no old chunk is read back.
+                let prefix = StorePrefix::new(format!("{key}/"))
+                    .map_err(|e| key_err(&self.path, &key, one_line(e)))?;
+                self.store.erase_prefix(&prefix).map_err(|e| {
+                    key_err(&self.path, &key, format!("cannot erase: {}", one_line(e)))
+                })?;
+                let schema = KeySchema {
+                    dtype: a.dtype(),
+                    shape: a.frame_shape().to_vec(),
+                };
+                let chunk: Vec<u64> =
+                    std::iter::once(frames_per_chunk(&schema.shape, schema.dtype))
+                        .chain(schema.shape.iter().map(|&d| d.max(1) as u64))
+                        .collect();
+                let mut array = ArrayBuilder::new(
+                    shape_u64(0, &schema.shape),
+                    chunk,
+                    schema.dtype.to_zarr(),
+                    0u8,
+                )
+                .bytes_to_bytes_codecs(vec![Arc::new(ZstdCodec::new(ZSTD_LEVEL, false))])
+                .build(self.store.clone(), &format!("/{key}"))
+                .map_err(|e| {
+                    key_err(
+                        &self.path,
+                        &key,
+                        format!("cannot create array: {}", one_line(e)),
+                    )
+                })?;
                 array.set_codec_options(write_codec_options());
-                self.keys.insert(name.clone(), WriteKey { schema, array });
+                keys.insert(name.clone(), WriteKey { schema, array });
             }
+            self.keys = keys;
         }
         let result = self.append_validated(ep, t, first);
         if result.is_err() && !self.poisoned {
@@ -1250,31 +1557,53 @@ impl StoreWriter {
                 Values::I32(v) => k.array.store_array_subset(&sub, v.as_slice()),
                 Values::I64(v) => k.array.store_array_subset(&sub, v.as_slice()),
             };
-            r.map_err(|e| key_err(&path, &key, format!("cannot write frames {n}..{}: {}", n + t, one_line(e))))?;
+            r.map_err(|e| {
+                key_err(
+                    &path,
+                    &key,
+                    format!("cannot write frames {n}..{}: {}", n + t, one_line(e)),
+                )
+            })?;
         }
         self.crash_point(CrashPoint::AfterData)?;
 
         // 2. The extended shapes.
         let mut wrote_first = false;
         for (name, k) in &self.keys {
-            k.array
-                .store_metadata()
-                .map_err(|e| key_err(&path, &data_key(name), format!("cannot write metadata: {}", one_line(e))))?;
+            k.array.store_metadata().map_err(|e| {
+                key_err(
+                    &path,
+                    &data_key(name),
+                    format!("cannot write metadata: {}", one_line(e)),
+                )
+            })?;
             if !wrote_first {
                 wrote_first = true;
                 if self.crash_at == Some(CrashPoint::AfterFirstShape) {
                     self.poisoned = true;
-                    return Err(StoreError::Interrupted { path, point: CrashPoint::AfterFirstShape });
+                    return Err(StoreError::Interrupted {
+                        path,
+                        point: CrashPoint::AfterFirstShape,
+                    });
                 }
             }
         }
         if first {
-            let schema: BTreeMap<&String, &KeySchema> = self.keys.iter().map(|(n, k)| (n, &k.schema)).collect();
+            let schema: BTreeMap<&String, &KeySchema> =
+                self.keys.iter().map(|(n, k)| (n, &k.schema)).collect();
             let mut attrs = Map::new();
-            attrs.insert(KEYS_ATTR.to_string(), serde_json::to_value(schema).expect("schema serialises"));
+            attrs.insert(
+                KEYS_ATTR.to_string(),
+                serde_json::to_value(schema).expect("schema serialises"),
+            );
             build_group(&self.store, "/data", attrs)
                 .store_metadata()
-                .map_err(|e| invalid(&path, format!("cannot write data/zarr.json: {}", one_line(e))))?;
+                .map_err(|e| {
+                    invalid(
+                        &path,
+                        format!("cannot write data/zarr.json: {}", one_line(e)),
+                    )
+                })?;
         }
         self.crash_point(CrashPoint::AfterShapes)?;
 
@@ -1288,9 +1617,13 @@ impl StoreWriter {
             .store_array_subset(&subset(e..e + 1, &[]), &[end])
             .map_err(|err| key_err(&path, ENDS_KEY, format!("cannot write: {}", one_line(err))))?;
         self.crash_point(CrashPoint::AfterEndsData)?;
-        self.ends_array
-            .store_metadata()
-            .map_err(|err| key_err(&path, ENDS_KEY, format!("cannot write metadata: {}", one_line(err))))?;
+        self.ends_array.store_metadata().map_err(|err| {
+            key_err(
+                &path,
+                ENDS_KEY,
+                format!("cannot write metadata: {}", one_line(err)),
+            )
+        })?;
         self.ends.push(n + t);
         Ok(())
     }
@@ -1315,6 +1648,9 @@ pub fn check(path: &Path) -> Result<CheckReport, StoreError> {
     let store = EpisodeStore::open(path)?;
     let n = store.num_frames();
     for (name, k) in &store.keys {
+        if n == 0 {
+            continue;
+        }
         let key = data_key(name);
         let array = k.array();
         let cpf = array
@@ -1331,31 +1667,59 @@ pub fn check(path: &Path) -> Result<CheckReport, StoreError> {
                     return Err(key_err(
                         path,
                         &key,
-                        format!("chunk {} (frames {}..{}) is missing", ck, c * cpf, ((c + 1) * cpf).min(n)),
+                        format!(
+                            "chunk {} (frames {}..{}) is missing",
+                            ck,
+                            c * cpf,
+                            ((c + 1) * cpf).min(n)
+                        ),
                     ));
                 }
             }
         }
         let frame_elems: usize = k.frame_shape.iter().product();
-        let block = (CHECK_BLOCK_BYTES / (frame_elems.max(1) * k.dtype.size())).max(1).div_ceil(cpf) * cpf;
+        let block = (CHECK_BLOCK_BYTES / (frame_elems.max(1) * k.dtype.size()))
+            .max(1)
+            .div_ceil(cpf)
+            * cpf;
         let mut start = 0;
         while start < n {
             let end = (start + block).min(n);
             let sub = subset(start..end, &k.frame_shape);
-            let values = read_values(&*array, k.dtype, &sub)
-                .map_err(|e| key_err(path, &key, format!("cannot read frames {start}..{end}: {}", one_line(e))))?;
+            let values = read_values(&*array, k.dtype, &sub).map_err(|e| {
+                key_err(
+                    path,
+                    &key,
+                    format!("cannot read frames {start}..{end}: {}", one_line(e)),
+                )
+            })?;
             if let Values::F32(v) = &values
                 && let Some(i) = v.iter().position(|x| !x.is_finite())
             {
                 let x = v[i];
-                let what = if x.is_nan() { "NaN" } else if x > 0.0 { "inf" } else { "-inf" };
+                let what = if x.is_nan() {
+                    "NaN"
+                } else if x > 0.0 {
+                    "inf"
+                } else {
+                    "-inf"
+                };
                 let frame = start + i.checked_div(frame_elems).unwrap_or(0);
-                return Err(StoreError::NonFinite { path: path.to_path_buf(), key, frame, what });
+                return Err(StoreError::NonFinite {
+                    path: path.to_path_buf(),
+                    key,
+                    frame,
+                    what,
+                });
             }
             start = end;
         }
     }
-    Ok(CheckReport { episodes: store.num_episodes(), frames: n, keys: store.keys() })
+    Ok(CheckReport {
+        episodes: store.num_episodes(),
+        frames: n,
+        keys: store.keys(),
+    })
 }
 
 /// A human summary of a store: path, attributes, episodes, frames, episode lengths, keys.
@@ -1364,13 +1728,24 @@ pub fn info(path: &Path) -> Result<String, StoreError> {
     let store = EpisodeStore::open(path)?;
     let mut s = String::new();
     let kind = if store.ours {
-        format!("manirep store v{}, zarr v{}", store.attrs.get(STORE_FORMAT_ATTR).map_or(Value::Null, Clone::clone), store.zarr_version)
+        format!(
+            "manirep store v{}, zarr v{}",
+            store
+                .attrs
+                .get(STORE_FORMAT_ATTR)
+                .map_or(Value::Null, Clone::clone),
+            store.zarr_version
+        )
     } else {
         format!("zarr v{}", store.zarr_version)
     };
     let _ = writeln!(s, "store: {} ({kind})", path.display());
-    let user: Map<String, Value> =
-        store.attrs.iter().filter(|(k, _)| k.as_str() != STORE_FORMAT_ATTR).map(|(k, v)| (k.clone(), v.clone())).collect();
+    let user: Map<String, Value> = store
+        .attrs
+        .iter()
+        .filter(|(k, _)| k.as_str() != STORE_FORMAT_ATTR)
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     if user.is_empty() {
         let _ = writeln!(s, "attrs: (none)");
     } else {
@@ -1378,27 +1753,47 @@ pub fn info(path: &Path) -> Result<String, StoreError> {
         for (k, v) in &user {
             let mut text = v.to_string();
             if text.len() > 120 {
-                let cut = (0..=117).rev().find(|&i| text.is_char_boundary(i)).unwrap_or(0);
+                let cut = (0..=117)
+                    .rev()
+                    .find(|&i| text.is_char_boundary(i))
+                    .unwrap_or(0);
                 text.truncate(cut);
                 text.push_str("...");
             }
             let _ = writeln!(s, "  {k}: {text}");
         }
     }
-    let mut lens: Vec<usize> = (0..store.num_episodes()).map(|i| store.episode_range(i).len()).collect();
+    let mut lens: Vec<usize> = (0..store.num_episodes())
+        .map(|i| store.episode_range(i).len())
+        .collect();
     lens.sort_unstable();
     let _ = writeln!(s, "episodes: {}", store.num_episodes());
     let _ = writeln!(s, "frames: {}", store.num_frames());
     if !lens.is_empty() {
         let m = lens.len();
-        let median = if m % 2 == 1 { lens[m / 2] as f64 } else { (lens[m / 2 - 1] + lens[m / 2]) as f64 / 2.0 };
-        let _ = writeln!(s, "episode length: min {}, median {median}, max {}", lens[0], lens[m - 1]);
+        let median = if m % 2 == 1 {
+            lens[m / 2] as f64
+        } else {
+            (lens[m / 2 - 1] + lens[m / 2]) as f64 / 2.0
+        };
+        let _ = writeln!(
+            s,
+            "episode length: min {}, median {median}, max {}",
+            lens[0],
+            lens[m - 1]
+        );
     }
     let keys = store.keys();
     let _ = writeln!(s, "keys: {}", keys.len());
     let width = keys.iter().map(|k| k.name.len()).max().unwrap_or(0);
     for k in &keys {
-        let _ = writeln!(s, "  {:width$}  {:7}  {:?}", k.name, k.dtype.name(), k.shape);
+        let _ = writeln!(
+            s,
+            "  {:width$}  {:7}  {:?}",
+            k.name,
+            k.dtype.name(),
+            k.shape
+        );
     }
     let unfinished: Vec<String> = store
         .keys
@@ -1433,13 +1828,19 @@ mod tests {
         let p = Path::new("/s.zarr");
         assert_eq!(validate_ends(p, &[3, 5, 9]).unwrap(), vec![3, 5, 9]);
         let e = validate_ends(p, &[3, 3]).unwrap_err().to_string();
-        assert_eq!(e, "store /s.zarr: meta/episode_ends[1] = 3 is not greater than meta/episode_ends[0] = 3");
+        assert_eq!(
+            e,
+            "store /s.zarr: meta/episode_ends[1] = 3 is not greater than meta/episode_ends[0] = 3"
+        );
         assert!(validate_ends(p, &[0]).is_err());
     }
 
     #[test]
     fn chunking() {
-        assert_eq!(frames_per_chunk(&[96, 96, 3], DType::U8), (2 << 20) / (96 * 96 * 3));
+        assert_eq!(
+            frames_per_chunk(&[96, 96, 3], DType::U8),
+            (2 << 20) / (96 * 96 * 3)
+        );
         assert_eq!(frames_per_chunk(&[4096, 4096], DType::F32), 1);
     }
 }

@@ -11,30 +11,49 @@ use manirep_data::store::{
 use serde_json::{Map, Value, json};
 
 fn attrs(pairs: &[(&str, Value)]) -> Map<String, Value> {
-    pairs.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
+    pairs
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect()
 }
 
 /// A frame-indexed value generator: deterministic, different for every (frame, element).
 fn h(seed: u64, frame: usize, elem: usize) -> u64 {
-    let mut x = seed ^ (frame as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (elem as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    let mut x = seed
+        ^ (frame as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (elem as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
     x ^= x >> 33;
     x = x.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
     x ^= x >> 33;
     x
 }
 
-const SPECIAL_F32: [f32; 6] = [-0.0, f32::MIN_POSITIVE / 2.0, f32::MAX, f32::MIN, 1.0e-30, 2.718_281_7e10];
+const SPECIAL_F32: [f32; 6] = [
+    -0.0,
+    f32::MIN_POSITIVE / 2.0,
+    f32::MAX,
+    f32::MIN,
+    1.0e-30,
+    2.718_281_7e10,
+];
 
 /// An episode covering every dtype; `first` is the global index of its first frame.
 fn episode(first: usize, t: usize) -> Episode {
     let frames = first..first + t;
-    let img: Vec<u8> = frames.clone().flat_map(|f| (0..4 * 5 * 3).map(move |e| h(1, f, e) as u8)).collect();
+    let img: Vec<u8> = frames
+        .clone()
+        .flat_map(|f| (0..4 * 5 * 3).map(move |e| h(1, f, e) as u8))
+        .collect();
     let pos: Vec<f32> = frames
         .clone()
         .flat_map(|f| {
             (0..2).map(move |e| {
                 let k = h(2, f, e);
-                if k.is_multiple_of(5) { SPECIAL_F32[(k / 5 % 6) as usize] } else { (k % 100_000) as f32 / 7.0 - 5000.0 }
+                if k.is_multiple_of(5) {
+                    SPECIAL_F32[(k / 5 % 6) as usize]
+                } else {
+                    (k % 100_000) as f32 / 7.0 - 5000.0
+                }
             })
         })
         .collect();
@@ -46,9 +65,20 @@ fn episode(first: usize, t: usize) -> Episode {
             _ => h(3, f, 0) as i32,
         })
         .collect();
-    let stamp: Vec<i64> = frames.clone().flat_map(|f| [h(4, f, 0) as i64, if f % 2 == 0 { i64::MIN } else { i64::MAX }]).collect();
+    let stamp: Vec<i64> = frames
+        .clone()
+        .flat_map(|f| {
+            [
+                h(4, f, 0) as i64,
+                if f % 2 == 0 { i64::MIN } else { i64::MAX },
+            ]
+        })
+        .collect();
     // 1 MiB per frame: 2 frames a chunk, so the odd episode lengths straddle chunk boundaries.
-    let big: Vec<f32> = frames.clone().flat_map(|f| (0..256 * 1024).map(move |e| (f * 1000 + e % 977) as f32 + 0.5)).collect();
+    let big: Vec<f32> = frames
+        .clone()
+        .flat_map(|f| (0..256 * 1024).map(move |e| (f * 1000 + e % 977) as f32 + 0.5))
+        .collect();
     Episode::new()
         .with("img", ArrayData::new(vec![t, 4, 5, 3], Values::U8(img)))
         .with("pos", ArrayData::new(vec![t, 2], Values::F32(pos)))
@@ -67,7 +97,12 @@ fn assert_bits_eq(got: &ArrayData, want: &ArrayData, what: &str) {
                 assert_eq!(x.to_bits(), y.to_bits(), "{what}: element {i}: {x} vs {y}");
             }
         }
-        (a, b) => assert!(a == b, "{what}: values differ ({:?} vs {:?})", a.dtype(), b.dtype()),
+        (a, b) => assert!(
+            a == b,
+            "{what}: values differ ({:?} vs {:?})",
+            a.dtype(),
+            b.dtype()
+        ),
     }
 }
 
@@ -82,7 +117,8 @@ fn assert_episode_eq(store: &EpisodeStore, i: usize, want: &Episode) {
 const LENGTHS: [usize; 3] = [3, 7, 5];
 
 fn write_three(path: &Path) -> Vec<Episode> {
-    let mut w = StoreWriter::create(path, attrs(&[("env", json!("test")), ("fps", json!(10))])).unwrap();
+    let mut w =
+        StoreWriter::create(path, attrs(&[("env", json!("test")), ("fps", json!(10))])).unwrap();
     let mut eps = Vec::new();
     let mut first = 0;
     for &t in &LENGTHS {
@@ -119,7 +155,10 @@ fn round_trip_every_dtype_bit_exact() {
     assert_eq!(s.attrs()["fps"], json!(10));
     assert_eq!(s.attrs()["manirep_store"], json!(1));
     let keys = s.keys();
-    let got: Vec<(&str, DType, &[usize])> = keys.iter().map(|k| (k.name.as_str(), k.dtype, k.shape.as_slice())).collect();
+    let got: Vec<(&str, DType, &[usize])> = keys
+        .iter()
+        .map(|k| (k.name.as_str(), k.dtype, k.shape.as_slice()))
+        .collect();
     assert_eq!(
         got,
         vec![
@@ -136,8 +175,14 @@ fn round_trip_every_dtype_bit_exact() {
     }
     // A range across episodes and chunk boundaries, and the "data/" spelling of a key.
     let all = s.read("data/big", 2..13).unwrap();
-    let want: Vec<f32> = (2..13).flat_map(|f| (0..256 * 1024).map(move |e| (f * 1000 + e % 977) as f32 + 0.5)).collect();
-    assert_bits_eq(&all, &ArrayData::new(vec![11, 256, 1024], Values::F32(want)), "big 2..13");
+    let want: Vec<f32> = (2..13)
+        .flat_map(|f| (0..256 * 1024).map(move |e| (f * 1000 + e % 977) as f32 + 0.5))
+        .collect();
+    assert_bits_eq(
+        &all,
+        &ArrayData::new(vec![11, 256, 1024], Values::F32(want)),
+        "big 2..13",
+    );
     // read_f32 converts.
     let (shape, v) = s.read_f32("count", 0..4).unwrap();
     assert_eq!(shape, vec![4]);
@@ -160,8 +205,15 @@ fn round_trip_every_dtype_bit_exact() {
     assert_eq!(ends["data_type"], "int64");
     assert_eq!(ends["shape"], json!([3]));
     let big = read_json(&path.join("data/big/zarr.json"));
-    assert_eq!(big["chunk_grid"]["configuration"]["chunk_shape"], json!([2, 256, 1024]));
-    assert!(big["codecs"].to_string().contains("zstd"), "{}", big["codecs"]);
+    assert_eq!(
+        big["chunk_grid"]["configuration"]["chunk_shape"],
+        json!([2, 256, 1024])
+    );
+    assert!(
+        big["codecs"].to_string().contains("zstd"),
+        "{}",
+        big["codecs"]
+    );
     store::check(&path).unwrap();
 }
 
@@ -177,6 +229,7 @@ fn reopen_and_append() {
     let mut w = StoreWriter::open_append(&path).unwrap();
     assert_eq!(w.num_episodes(), 2);
     let e2 = episode(8, 9);
+    w.set_sync(false);
     w.append_episode(&e2).unwrap();
     w.set_attr("note", json!({"a": [1, 2]})).unwrap();
     assert!(w.set_attr("manirep_store", json!(2)).is_err());
@@ -190,7 +243,10 @@ fn reopen_and_append() {
         assert_episode_eq(&s, i, ep);
     }
     let report = store::check(&path).unwrap();
-    assert_eq!((report.episodes, report.frames, report.keys.len()), (3, 17, 5));
+    assert_eq!(
+        (report.episodes, report.frames, report.keys.len()),
+        (3, 17, 5)
+    );
 }
 
 #[test]
@@ -226,7 +282,12 @@ fn create_refuses_a_non_empty_path() {
 /// only the finished episodes, and `open_append` must truncate the unfinished one.
 #[test]
 fn simulated_crash_at_every_point_leaves_finished_episodes() {
-    for point in [CrashPoint::AfterData, CrashPoint::AfterFirstShape, CrashPoint::AfterShapes, CrashPoint::AfterEndsData] {
+    for point in [
+        CrashPoint::AfterData,
+        CrashPoint::AfterFirstShape,
+        CrashPoint::AfterShapes,
+        CrashPoint::AfterEndsData,
+    ] {
         let (_d, path) = tmp_store();
         let mut w = StoreWriter::create(&path, Map::new()).unwrap();
         let e0 = episode(0, 3);
@@ -235,20 +296,34 @@ fn simulated_crash_at_every_point_leaves_finished_episodes() {
         w.append_episode(&e1).unwrap();
         w.crash_at(Some(point));
         let e = w.append_episode(&episode(7, 5)).unwrap_err();
-        assert!(matches!(e, StoreError::Interrupted { .. }), "{point:?}: {e}");
-        assert!(w.append_episode(&episode(7, 5)).is_err(), "an interrupted writer refuses more work");
+        assert!(
+            matches!(e, StoreError::Interrupted { .. }),
+            "{point:?}: {e}"
+        );
+        assert!(
+            w.append_episode(&episode(7, 5)).is_err(),
+            "an interrupted writer refuses more work"
+        );
         drop(w);
 
         let s = EpisodeStore::open(&path).unwrap();
         assert_eq!(s.episode_ends(), &[3, 7], "{point:?}");
-        assert!(s.keys().iter().all(|k| k.shape[0] == 7), "{point:?}: {:?}", s.keys());
+        assert!(
+            s.keys().iter().all(|k| k.shape[0] == 7),
+            "{point:?}: {:?}",
+            s.keys()
+        );
         assert_episode_eq(&s, 0, &e0);
         assert_episode_eq(&s, 1, &e1);
         assert!(s.read("pos", 7..8).is_err());
         store::check(&path).unwrap();
         if point != CrashPoint::AfterData {
             // The unfinished episode's frames are in the metadata: hidden, and reported by info.
-            assert_eq!(read_json(&path.join("data/big/zarr.json"))["shape"][0], json!(12), "{point:?}");
+            assert_eq!(
+                read_json(&path.join("data/big/zarr.json"))["shape"][0],
+                json!(12),
+                "{point:?}"
+            );
             let text = store::info(&path).unwrap();
             assert!(text.contains("past the last episode end"), "{text}");
         }
@@ -257,7 +332,11 @@ fn simulated_crash_at_every_point_leaves_finished_episodes() {
         let mut w = StoreWriter::open_append(&path).unwrap();
         assert_eq!(w.num_episodes(), 2);
         for key in ["big", "count", "img", "pos", "stamp"] {
-            assert_eq!(read_json(&path.join(format!("data/{key}/zarr.json")))["shape"][0], json!(7), "{point:?} {key}");
+            assert_eq!(
+                read_json(&path.join(format!("data/{key}/zarr.json")))["shape"][0],
+                json!(7),
+                "{point:?} {key}"
+            );
         }
         // A different third episode: no stale frame of the cut-off one may show through.
         let e2 = episode(100, 4);
@@ -289,7 +368,10 @@ fn simulated_crash_in_the_first_episode() {
     w.append_episode(&ep).unwrap();
     drop(w);
     let s = EpisodeStore::open(&path).unwrap();
-    assert_eq!(s.keys().iter().map(|k| k.name.as_str()).collect::<Vec<_>>(), vec!["only"]);
+    assert_eq!(
+        s.keys().iter().map(|k| k.name.as_str()).collect::<Vec<_>>(),
+        vec!["only"]
+    );
     assert_episode_eq(&s, 0, &ep);
 }
 
@@ -297,7 +379,10 @@ fn simulated_crash_in_the_first_episode() {
 fn kill_episode(i: usize) -> Episode {
     let t = 3 + i % 5;
     let mut ep = episode(i * 10, t);
-    ep.arrays.insert("index".into(), ArrayData::new(vec![t], Values::I64(vec![i as i64; t])));
+    ep.arrays.insert(
+        "index".into(),
+        ArrayData::new(vec![t], Values::I64(vec![i as i64; t])),
+    );
     ep
 }
 
@@ -305,9 +390,15 @@ fn kill_episode(i: usize) -> Episode {
 #[test]
 #[ignore]
 fn child_writer_loop() {
-    let Ok(path) = std::env::var("MANIREP_STORE_CHILD") else { return };
+    let Ok(path) = std::env::var("MANIREP_STORE_CHILD") else {
+        return;
+    };
     let path = PathBuf::from(path);
-    let mut w = if path.exists() { StoreWriter::open_append(&path).unwrap() } else { StoreWriter::create(&path, Map::new()).unwrap() };
+    let mut w = if path.exists() {
+        StoreWriter::open_append(&path).unwrap()
+    } else {
+        StoreWriter::create(&path, Map::new()).unwrap()
+    };
     for i in w.num_episodes()..10_000 {
         w.append_episode(&kill_episode(i)).unwrap();
     }
@@ -322,7 +413,12 @@ fn killed_writer_leaves_finished_episodes() {
     let mut seen = 0;
     for round in 0..5 {
         let mut child = Command::new(&exe)
-            .args(["--exact", "child_writer_loop", "--ignored", "--test-threads=1"])
+            .args([
+                "--exact",
+                "child_writer_loop",
+                "--ignored",
+                "--test-threads=1",
+            ])
             .env("MANIREP_STORE_CHILD", &path)
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
@@ -339,8 +435,14 @@ fn killed_writer_leaves_finished_episodes() {
             if n >= seen + 2 {
                 break;
             }
-            assert!(child.try_wait().unwrap().is_none(), "child writer exited early");
-            assert!(start.elapsed() < Duration::from_secs(120), "child writer too slow");
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "child writer exited early"
+            );
+            assert!(
+                start.elapsed() < Duration::from_secs(120),
+                "child writer too slow"
+            );
             std::thread::sleep(Duration::from_millis(5));
         }
         std::thread::sleep(Duration::from_millis(3 + 11 * round as u64));
@@ -348,7 +450,11 @@ fn killed_writer_leaves_finished_episodes() {
         child.wait().unwrap();
 
         let s = EpisodeStore::open(&path).unwrap();
-        assert!(s.num_episodes() >= seen + 2, "round {round}: {} episodes", s.num_episodes());
+        assert!(
+            s.num_episodes() >= seen + 2,
+            "round {round}: {} episodes",
+            s.num_episodes()
+        );
         seen = s.num_episodes();
         for i in 0..seen {
             assert_episode_eq(&s, i, &kill_episode(i));
@@ -366,7 +472,11 @@ fn killed_writer_leaves_finished_episodes() {
 
 #[test]
 fn check_names_nan_key_and_frame() {
-    for (bad, what) in [(f32::NAN, "NaN"), (f32::INFINITY, "inf"), (f32::NEG_INFINITY, "-inf")] {
+    for (bad, what) in [
+        (f32::NAN, "NaN"),
+        (f32::INFINITY, "inf"),
+        (f32::NEG_INFINITY, "-inf"),
+    ] {
         let (_d, path) = tmp_store();
         let mut w = StoreWriter::create(&path, Map::new()).unwrap();
         let mut first = 0;
@@ -377,16 +487,37 @@ fn check_names_nan_key_and_frame() {
             }
             let ep = Episode::new()
                 .with("action", ArrayData::new(vec![t, 2], Values::F32(action)))
-                .with("img", ArrayData::new(vec![t, 2, 2], Values::U8(vec![7; t * 4])));
+                .with(
+                    "img",
+                    ArrayData::new(vec![t, 2, 2], Values::U8(vec![7; t * 4])),
+                );
             w.append_episode(&ep).unwrap();
             first += t;
         }
         drop(w);
         let e = store::check(&path).unwrap_err();
-        assert!(matches!(&e, StoreError::NonFinite { key, frame: 17, .. } if key == "data/action"), "{e:?}");
-        assert_eq!(e.to_string(), format!("store {}: key 'data/action' frame 17 is {what}", path.display()));
+        assert!(
+            matches!(&e, StoreError::NonFinite { key, frame: 17, .. } if key == "data/action"),
+            "{e:?}"
+        );
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "store {}: key 'data/action' frame 17 is {what}",
+                path.display()
+            )
+        );
         // Opening and reading still work: check is the validator.
-        assert!(EpisodeStore::open(&path).unwrap().read("action", 17..18).unwrap().values.to_f32()[1].to_bits() == bad.to_bits());
+        assert!(
+            EpisodeStore::open(&path)
+                .unwrap()
+                .read("action", 17..18)
+                .unwrap()
+                .values
+                .to_f32()[1]
+                .to_bits()
+                == bad.to_bits()
+        );
     }
 }
 
@@ -397,17 +528,26 @@ fn check_catches_a_missing_array_and_a_missing_chunk() {
     // A lost chunk file of a multi-chunk array.
     std::fs::remove_file(path.join("data/big/c/3/0/0")).unwrap();
     let e = store::check(&path).unwrap_err().to_string();
-    assert!(e.contains("data/big") && e.contains("missing") && e.contains("6..8"), "{e}");
+    assert!(
+        e.contains("data/big") && e.contains("missing") && e.contains("6..8"),
+        "{e}"
+    );
     // A whole array.
     std::fs::remove_dir_all(path.join("data/pos")).unwrap();
     let e = store::check(&path).unwrap_err();
-    assert!(matches!(&e, StoreError::Key { key, .. } if key == "data/pos"), "{e:?}");
+    assert!(
+        matches!(&e, StoreError::Key { key, .. } if key == "data/pos"),
+        "{e:?}"
+    );
     assert!(e.to_string().contains("missing"), "{e}");
     assert!(EpisodeStore::open(&path).is_err());
     // The episode ends.
     std::fs::remove_dir_all(path.join("meta/episode_ends")).unwrap();
     let e = store::check(&path).unwrap_err().to_string();
-    assert!(e.contains("meta/episode_ends") && e.contains("missing"), "{e}");
+    assert!(
+        e.contains("meta/episode_ends") && e.contains("missing"),
+        "{e}"
+    );
 }
 
 /// Rewrites `meta/episode_ends` behind the store's back, through zarrs directly.
@@ -416,7 +556,11 @@ fn overwrite_ends(path: &Path, ends: &[i64]) {
     let fs = Arc::new(zarrs::filesystem::FilesystemStore::new(path).unwrap());
     let mut a = Array::open(fs, "/meta/episode_ends").unwrap();
     a.set_shape(vec![ends.len() as u64]).unwrap();
-    a.store_array_subset(&ArraySubset::new_with_start_shape(vec![0], vec![ends.len() as u64]).unwrap(), ends).unwrap();
+    a.store_array_subset(
+        &ArraySubset::new_with_start_shape(vec![0], vec![ends.len() as u64]).unwrap(),
+        ends,
+    )
+    .unwrap();
     a.store_metadata().unwrap();
 }
 
@@ -426,19 +570,34 @@ fn check_catches_bad_episode_ends() {
     write_three(&path);
     overwrite_ends(&path, &[3, 10, 9]);
     let e = store::check(&path).unwrap_err();
-    assert!(matches!(e, StoreError::EpisodeEnds { index: 2, .. }), "{e:?}");
+    assert!(
+        matches!(e, StoreError::EpisodeEnds { index: 2, .. }),
+        "{e:?}"
+    );
     assert_eq!(
         e.to_string(),
-        format!("store {}: meta/episode_ends[2] = 9 is not greater than meta/episode_ends[1] = 10", path.display())
+        format!(
+            "store {}: meta/episode_ends[2] = 9 is not greater than meta/episode_ends[1] = 10",
+            path.display()
+        )
     );
     overwrite_ends(&path, &[3, 3, 15]);
-    assert!(matches!(store::check(&path).unwrap_err(), StoreError::EpisodeEnds { index: 1, .. }));
+    assert!(matches!(
+        store::check(&path).unwrap_err(),
+        StoreError::EpisodeEnds { index: 1, .. }
+    ));
     overwrite_ends(&path, &[0, 15]);
-    assert!(matches!(store::check(&path).unwrap_err(), StoreError::EpisodeEnds { index: 0, .. }));
+    assert!(matches!(
+        store::check(&path).unwrap_err(),
+        StoreError::EpisodeEnds { index: 0, .. }
+    ));
     // Past the arrays' length.
     overwrite_ends(&path, &[3, 10, 16]);
     let e = store::check(&path).unwrap_err().to_string();
-    assert!(e.contains("key 'data/") && e.contains("has 15 frames but meta/episode_ends ends at 16"), "{e}");
+    assert!(
+        e.contains("key 'data/") && e.contains("has 15 frames but meta/episode_ends ends at 16"),
+        "{e}"
+    );
     overwrite_ends(&path, &[3, 10, 15]);
     store::check(&path).unwrap();
 }
@@ -448,14 +607,27 @@ fn open_missing_path_is_a_one_line_error_naming_it() {
     let (_d, path) = tmp_store();
     let e = EpisodeStore::open(&path).unwrap_err();
     assert!(matches!(e, StoreError::NotFound { .. }));
-    assert_eq!(e.to_string(), format!("store {}: not found", path.display()));
-    for e in [store::check(&path).unwrap_err(), store::info(&path).unwrap_err(), StoreWriter::open_append(&path).unwrap_err()] {
-        assert_eq!(e.to_string(), format!("store {}: not found", path.display()));
+    assert_eq!(
+        e.to_string(),
+        format!("store {}: not found", path.display())
+    );
+    for e in [
+        store::check(&path).unwrap_err(),
+        store::info(&path).unwrap_err(),
+        StoreWriter::open_append(&path).unwrap_err(),
+    ] {
+        assert_eq!(
+            e.to_string(),
+            format!("store {}: not found", path.display())
+        );
     }
     // An existing directory that is not a store.
     std::fs::create_dir_all(&path).unwrap();
     let e = EpisodeStore::open(&path).unwrap_err().to_string();
-    assert!(e.starts_with(&format!("store {}: ", path.display())) && !e.contains('\n'), "{e}");
+    assert!(
+        e.starts_with(&format!("store {}: ", path.display())) && !e.contains('\n'),
+        "{e}"
+    );
 }
 
 #[test]
@@ -466,36 +638,63 @@ fn mismatched_second_episode_names_the_key() {
     w.append_episode(&e0).unwrap();
 
     let mut bad = episode(3, 4);
-    bad.insert("img", ArrayData::new(vec![4, 5, 4, 3], Values::U8(vec![0; 4 * 60])));
+    bad.insert(
+        "img",
+        ArrayData::new(vec![4, 5, 4, 3], Values::U8(vec![0; 4 * 60])),
+    );
     let e = w.append_episode(&bad).unwrap_err();
-    assert!(matches!(&e, StoreError::Key { key, .. } if key == "data/img"), "{e:?}");
+    assert!(
+        matches!(&e, StoreError::Key { key, .. } if key == "data/img"),
+        "{e:?}"
+    );
     let msg = e.to_string();
-    assert!(msg.contains("[5, 4, 3]") && msg.contains("[4, 5, 3]") && !msg.contains('\n'), "{msg}");
+    assert!(
+        msg.contains("[5, 4, 3]") && msg.contains("[4, 5, 3]") && !msg.contains('\n'),
+        "{msg}"
+    );
 
     let mut bad = episode(3, 4);
     bad.insert("count", ArrayData::new(vec![4], Values::I64(vec![0; 4])));
     let msg = w.append_episode(&bad).unwrap_err().to_string();
-    assert!(msg.contains("'data/count'") && msg.contains("int64") && msg.contains("int32"), "{msg}");
+    assert!(
+        msg.contains("'data/count'") && msg.contains("int64") && msg.contains("int32"),
+        "{msg}"
+    );
 
     let mut bad = episode(3, 4);
     bad.arrays.remove("pos");
     let msg = w.append_episode(&bad).unwrap_err().to_string();
-    assert!(msg.contains("'data/pos'") && msg.contains("missing"), "{msg}");
+    assert!(
+        msg.contains("'data/pos'") && msg.contains("missing"),
+        "{msg}"
+    );
 
     let mut bad = episode(3, 4);
     bad.insert("extra", ArrayData::new(vec![4], Values::U8(vec![0; 4])));
     let msg = w.append_episode(&bad).unwrap_err().to_string();
-    assert!(msg.contains("'data/extra'") && msg.contains("not in the store"), "{msg}");
+    assert!(
+        msg.contains("'data/extra'") && msg.contains("not in the store"),
+        "{msg}"
+    );
 
     let mut bad = episode(3, 4);
-    bad.insert("pos", ArrayData::new(vec![5, 2], Values::F32(vec![0.0; 10])));
+    bad.insert(
+        "pos",
+        ArrayData::new(vec![5, 2], Values::F32(vec![0.0; 10])),
+    );
     let msg = w.append_episode(&bad).unwrap_err().to_string();
-    assert!(msg.contains("'data/pos'") && msg.contains("5 frames"), "{msg}");
+    assert!(
+        msg.contains("'data/pos'") && msg.contains("5 frames"),
+        "{msg}"
+    );
 
     let mut bad = episode(3, 4);
     bad.insert("pos", ArrayData::new(vec![4, 2], Values::F32(vec![0.0; 7])));
     let msg = w.append_episode(&bad).unwrap_err().to_string();
-    assert!(msg.contains("'data/pos'") && msg.contains("7 values"), "{msg}");
+    assert!(
+        msg.contains("'data/pos'") && msg.contains("7 values"),
+        "{msg}"
+    );
 
     // Nothing was written by the refused episodes; the writer still works.
     let e1 = episode(3, 4);
@@ -538,7 +737,9 @@ fn fixture() -> PathBuf {
 fn fixture_value(key: &str, i: usize, idx: &[usize]) -> f32 {
     let i = i as i64;
     match key {
-        "img" => ((7 * i + 3 * idx[0] as i64 + 5 * idx[1] as i64 + 11 * idx[2] as i64) % 256) as f32,
+        "img" => {
+            ((7 * i + 3 * idx[0] as i64 + 5 * idx[1] as i64 + 11 * idx[2] as i64) % 256) as f32
+        }
         "state" => (10 * i + idx[0] as i64) as f32 + 0.5,
         "action" => i as f32 + 0.25 * idx[0] as f32,
         "keypoint" => (100 * i + 2 * idx[0] as i64 + idx[1] as i64) as f32,
@@ -572,28 +773,48 @@ fn reads_the_reference_v2_layout() {
     assert_eq!(keys.len(), 5);
     for k in &keys {
         let want = &expected["keys"][&k.name];
-        assert_eq!(k.dtype.to_string(), want["dtype"].as_str().unwrap(), "{}", k.name);
+        assert_eq!(
+            k.dtype.to_string(),
+            want["dtype"].as_str().unwrap(),
+            "{}",
+            k.name
+        );
         let shape: Vec<usize> = serde_json::from_value(want["shape"].clone()).unwrap();
         assert_eq!(k.shape, shape, "{}", k.name);
         // Every value, read per episode (img has 8-frame chunks: episodes straddle them).
         for ep in 0..s.num_episodes() {
             let r = s.episode_range(ep);
             let a = s.read(&k.name, r.clone()).unwrap();
-            let Values::F32(v) = &a.values else { panic!("{} is not float32", k.name) };
+            let Values::F32(v) = &a.values else {
+                panic!("{} is not float32", k.name)
+            };
             let per: usize = k.frame_shape().iter().product();
             for (e, x) in v.iter().enumerate() {
                 let f = r.start + e / per;
                 let want = fixture_value(&k.name, f, &unravel(e % per, k.frame_shape()));
-                assert_eq!(x.to_bits(), want.to_bits(), "{} frame {f} element {}", k.name, e % per);
+                assert_eq!(
+                    x.to_bits(),
+                    want.to_bits(),
+                    "{} frame {f} element {}",
+                    k.name,
+                    e % per
+                );
             }
         }
     }
     // The literal samples the script wrote.
     for (name, want) in expected["samples"].as_object().unwrap() {
         let (key, rest) = name.split_once('[').unwrap();
-        let idx: Vec<usize> = rest.trim_end_matches(']').split(',').map(|x| x.parse().unwrap()).collect();
+        let idx: Vec<usize> = rest
+            .trim_end_matches(']')
+            .split(',')
+            .map(|x| x.parse().unwrap())
+            .collect();
         let (shape, v) = s.read_f32(key, idx[0]..idx[0] + 1).unwrap();
-        let flat = idx[1..].iter().zip(&shape[1..]).fold(0, |acc, (i, d)| acc * d + i);
+        let flat = idx[1..]
+            .iter()
+            .zip(&shape[1..])
+            .fold(0, |acc, (i, d)| acc * d + i);
         assert_eq!(v[flat] as f64, want.as_f64().unwrap(), "{name}");
     }
     let report = store::check(&path).unwrap();
@@ -626,7 +847,10 @@ fn python_zarr3_reads_our_store() {
                 Values::I64(v) => v.iter().map(|&x| x as f64).collect(),
             })
             .collect();
-        want.insert(key.into(), json!({"first": all[0], "last": all[all.len() - 1], "len": all.len()}));
+        want.insert(
+            key.into(),
+            json!({"first": all[0], "last": all[all.len() - 1], "len": all.len()}),
+        );
     }
     let script = r#"
 import json, sys, zarr, numpy as np
@@ -644,7 +868,55 @@ for key, w in want.items():
     assert float(v[0]) == w["first"] and float(v[-1]) == w["last"], (key, v[0], v[-1], w)
 print("ok")
 "#;
-    let out = Command::new(python).arg("-c").arg(script).arg(&path).arg(Value::Object(want).to_string()).output().unwrap();
+    let out = Command::new(python)
+        .arg("-c")
+        .arg(script)
+        .arg(&path)
+        .arg(Value::Object(want).to_string())
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && stdout.trim() == "ok", "python: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success() && stdout.trim() == "ok",
+        "python: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The other dtypes of Diffusion Policy stores: uint8 images, float64 (read as float32) and
+/// int32 arrays; Blosc zstd with bit-shuffle; '/' chunk keys.
+#[test]
+fn reads_v2_uint8_float64_int32() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dp_v2_mixed.zarr");
+    let s = EpisodeStore::open(&path).unwrap();
+    assert_eq!(s.episode_ends(), &[2, 5]);
+    let keys: Vec<(String, DType, Vec<usize>)> = s
+        .keys()
+        .into_iter()
+        .map(|k| (k.name, k.dtype, k.shape))
+        .collect();
+    assert_eq!(
+        keys,
+        vec![
+            ("action".into(), DType::F32, vec![5, 2]),
+            ("img".into(), DType::U8, vec![5, 4, 4, 3]),
+            ("step".into(), DType::I32, vec![5]),
+        ]
+    );
+    let img = s.read("img", 1..4).unwrap();
+    let want: Vec<u8> = (1..4u8)
+        .flat_map(|i| {
+            (0..4u8)
+                .flat_map(move |y| (0..4u8).flat_map(move |x| (0..3u8).map(move |c| i + y + x + c)))
+        })
+        .collect();
+    assert_eq!(img.values, Values::U8(want));
+    let action = s.read("action", 0..5).unwrap();
+    let want: Vec<f32> = (0..5).flat_map(|i| [i as f32, i as f32 + 0.125]).collect();
+    assert_eq!(action.values, Values::F32(want));
+    assert_eq!(
+        s.read("step", 0..5).unwrap().values,
+        Values::I32(vec![-2, -1, 0, 1, 2])
+    );
+    assert_eq!(store::check(&path).unwrap().frames, 5);
 }
