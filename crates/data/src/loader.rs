@@ -9,8 +9,8 @@ use crate::normalizer::MinMax;
 use crate::sampler::{BatchOrder, SequenceSampler};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::sync::Arc;
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -111,7 +111,15 @@ pub struct Batch {
 }
 
 /// Copy an HWC u8 crop into planar f32 in [0, 1].
-pub fn crop_to_planar(src: &[u8], w: usize, top: usize, left: usize, ch: usize, cw: usize, out: &mut Vec<f32>) {
+pub fn crop_to_planar(
+    src: &[u8],
+    w: usize,
+    top: usize,
+    left: usize,
+    ch: usize,
+    cw: usize,
+    out: &mut Vec<f32>,
+) {
     for c in 0..3 {
         for y in 0..ch {
             let row = (top + y) * w;
@@ -133,7 +141,8 @@ pub fn make_batch(
 ) -> Batch {
     let idx = order.indices(step);
     let to = spec.n_obs_steps;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(0xC0FFEE) ^ (step as u64).rotate_left(17));
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(seed.wrapping_add(0xC0FFEE) ^ (step as u64).rotate_left(17));
     let mut images = Vec::with_capacity(data.cameras.len());
     for cam in &data.cameras {
         let (ch, cw) = spec.crop.unwrap_or((cam.height, cam.width));
@@ -142,11 +151,22 @@ pub fn make_batch(
             let w = sampler.window(i);
             for t in 0..to {
                 let (top, left) = if spec.random_crop {
-                    (rng.random_range(0..=cam.height - ch), rng.random_range(0..=cam.width - cw))
+                    (
+                        rng.random_range(0..=cam.height - ch),
+                        rng.random_range(0..=cam.width - cw),
+                    )
                 } else {
                     ((cam.height - ch) / 2, (cam.width - cw) / 2)
                 };
-                crop_to_planar(cam.frame(w.frame(t)), cam.width, top, left, ch, cw, &mut buf);
+                crop_to_planar(
+                    cam.frame(w.frame(t)),
+                    cam.width,
+                    top,
+                    left,
+                    ch,
+                    cw,
+                    &mut buf,
+                );
             }
         }
         images.push(ImageBatch {
@@ -215,7 +235,7 @@ impl Loader {
     }
 
     /// The next batch, and how long the caller waited for it (zero when the loader is ahead).
-    pub fn next(&mut self) -> (Batch, Duration) {
+    pub fn next_batch(&mut self) -> (Batch, Duration) {
         let t = Instant::now();
         let b = self
             .rx

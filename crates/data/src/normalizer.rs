@@ -21,7 +21,10 @@ pub struct MinMax {
 impl MinMax {
     /// Fit on `values`, a row-major (n, dim) buffer.
     pub fn fit(values: &[f32], dim: usize) -> Self {
-        assert!(dim > 0 && values.len() % dim == 0, "values are not (n, {dim})");
+        assert!(
+            dim > 0 && values.len().is_multiple_of(dim),
+            "values are not (n, {dim})"
+        );
         let mut min = vec![f32::INFINITY; dim];
         let mut max = vec![f32::NEG_INFINITY; dim];
         for row in values.chunks_exact(dim) {
@@ -42,7 +45,12 @@ impl MinMax {
                 offset[j] = -1.0 - scale[j] * min[j];
             }
         }
-        Self { min, max, scale, offset }
+        Self {
+            min,
+            max,
+            scale,
+            offset,
+        }
     }
 
     /// Number of dimensions.

@@ -5,8 +5,8 @@
 //! first or last frame. With `pad_before = To - 1` and `pad_after = Ta - 1` every real frame
 //! can be the current observation and every executed action is covered.
 
-use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
 /// One training window: frames `first .. first + horizon`, clamped into `[start, end)`.
@@ -113,12 +113,16 @@ impl BatchOrder {
         let (epoch, within) = (step / spe, step % spe);
         if self.epoch.as_ref().map(|(e, _)| *e) != Some(epoch) {
             let mut perm: Vec<usize> = (0..self.len).collect();
-            let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                self.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            );
             perm.shuffle(&mut rng);
             self.epoch = Some((epoch, perm));
         }
         let perm = &self.epoch.as_ref().expect("set above").1;
-        (0..self.batch).map(|k| perm[(within * self.batch + k) % self.len]).collect()
+        (0..self.batch)
+            .map(|k| perm[(within * self.batch + k) % self.len])
+            .collect()
     }
 }
 
@@ -158,9 +162,15 @@ mod tests {
         // idx from -1 to 5 - 4 + 1 = 2: four windows.
         assert_eq!(s.len(), 4);
         let w = s.window(0);
-        assert_eq!((0..4).map(|t| w.frame(t)).collect::<Vec<_>>(), vec![0, 0, 1, 2]);
+        assert_eq!(
+            (0..4).map(|t| w.frame(t)).collect::<Vec<_>>(),
+            vec![0, 0, 1, 2]
+        );
         let w = s.window(3);
-        assert_eq!((0..4).map(|t| w.frame(t)).collect::<Vec<_>>(), vec![2, 3, 4, 4]);
+        assert_eq!(
+            (0..4).map(|t| w.frame(t)).collect::<Vec<_>>(),
+            vec![2, 3, 4, 4]
+        );
     }
 
     #[test]

@@ -4,14 +4,14 @@
 //! Owns: the loop between environments and policies. Must not know: how either works inside.
 
 use anyhow::{Context, Result};
-use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
 use manirep_data::Observation;
+use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
 use manirep_policy::Policy;
 use manirep_sim::Env;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// The outcome of one evaluation episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -32,7 +32,13 @@ pub struct EpisodeResult {
 pub fn rollout(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> EpisodeResult {
     let mut obs = env.reset(seed);
     policy.reset(seed);
-    let mut result = EpisodeResult { seed, max_reward: 0.0, success: false, length: 0, trajectory: vec![env.state()] };
+    let mut result = EpisodeResult {
+        seed,
+        max_reward: 0.0,
+        success: false,
+        length: 0,
+        trajectory: vec![env.state()],
+    };
     for _ in 0..env.spec().max_steps {
         let action = policy.act(&obs);
         let step = env.step(&action);
@@ -49,7 +55,12 @@ pub fn rollout(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> Episode
 }
 
 /// Evaluate on every seed, `threads` episodes at a time; results come back in seed order.
-pub fn evaluate<E, P>(make_env: E, make_policy: P, seeds: &[u64], threads: usize) -> Vec<EpisodeResult>
+pub fn evaluate<E, P>(
+    make_env: E,
+    make_policy: P,
+    seeds: &[u64],
+    threads: usize,
+) -> Vec<EpisodeResult>
 where
     E: Fn() -> Box<dyn Env> + Sync,
     P: Fn() -> Box<dyn Policy> + Sync,
@@ -72,7 +83,11 @@ where
             });
         }
     });
-    out.into_inner().expect("threads joined").into_iter().map(|r| r.expect("every seed ran")).collect()
+    out.into_inner()
+        .expect("threads joined")
+        .into_iter()
+        .map(|r| r.expect("every seed ran"))
+        .collect()
 }
 
 /// Write one JSON object per episode.
@@ -98,18 +113,30 @@ pub fn summarize(results: &[EpisodeResult]) -> (f64, f64) {
 
 fn to_frames(obs: &[Observation], cam: usize) -> ArrayData {
     let img = &obs[0].images[cam];
-    let data: Vec<u8> = obs.iter().flat_map(|o| o.images[cam].data.iter().copied()).collect();
+    let data: Vec<u8> = obs
+        .iter()
+        .flat_map(|o| o.images[cam].data.iter().copied())
+        .collect();
     ArrayData::new(vec![obs.len(), img.height, img.width, 3], Values::U8(data))
 }
 
 fn rows(v: &[Vec<f32>]) -> ArrayData {
     let w = v.first().map_or(0, |r| r.len());
-    ArrayData::new(vec![v.len(), w], Values::F32(v.iter().flatten().copied().collect()))
+    ArrayData::new(
+        vec![v.len(), w],
+        Values::F32(v.iter().flatten().copied().collect()),
+    )
 }
 
 /// Collect `episodes` successful expert demonstrations into `writer`, trying seeds from
 /// `seed` upward; returns (kept, tried). Each frame holds the observation before the action.
-pub fn collect_demos(env: &mut dyn Env, writer: &mut StoreWriter, episodes: usize, seed: u64, max_tries: usize) -> Result<(usize, usize)> {
+pub fn collect_demos(
+    env: &mut dyn Env,
+    writer: &mut StoreWriter,
+    episodes: usize,
+    seed: u64,
+    max_tries: usize,
+) -> Result<(usize, usize)> {
     let (mut kept, mut tried) = (0, 0);
     let cams = env.spec().cameras.clone();
     while kept < episodes && tried < max_tries {

@@ -9,8 +9,8 @@ use manirep_policy::model::DiffusionModel;
 use manirep_policy::runner::Runner;
 use manirep_policy::train::{TrainOptions, metrics, train};
 use manirep_policy::{DiffusionPolicy, Policy, RunConfig};
-use manirep_sim::reach::{Reach, ReachConfig};
 use manirep_sim::Env;
+use manirep_sim::reach::{Reach, ReachConfig};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
@@ -31,7 +31,12 @@ fn config(store: &Path, overrides: &[&str]) -> RunConfig {
 }
 
 fn opts(dir: &Path) -> TrainOptions {
-    TrainOptions { out_dir: dir.to_path_buf(), resume: false, progress: false, stop_after: None }
+    TrainOptions {
+        out_dir: dir.to_path_buf(),
+        resume: false,
+        progress: false,
+        stop_after: None,
+    }
 }
 
 /// One trained run shared by the tests that need it (training is the slow part).
@@ -71,10 +76,19 @@ fn synthetic_task_is_learned() {
     let fresh = DiffusionModel::new(&side.config.policy, side.dims, &device);
     let untrained = Arc::new(DiffusionPolicy::from_parts(fresh, &side, device));
     let seeds: Vec<u64> = (100_000..100_024).collect();
-    let (d_trained, d_untrained) = (mean_final_distance(trained, &seeds), mean_final_distance(untrained, &seeds));
+    let (d_trained, d_untrained) = (
+        mean_final_distance(trained, &seeds),
+        mean_final_distance(untrained, &seeds),
+    );
     eprintln!("mean final distance: trained {d_trained:.3}, untrained {d_untrained:.3}");
-    assert!(d_trained < 0.5 * d_untrained, "trained {d_trained:.3} is not well below untrained {d_untrained:.3}");
-    assert!(d_trained < 0.15, "trained policy ends {d_trained:.3} from the target on average");
+    assert!(
+        d_trained < 0.5 * d_untrained,
+        "trained {d_trained:.3} is not well below untrained {d_untrained:.3}"
+    );
+    assert!(
+        d_trained < 0.15,
+        "trained policy ends {d_trained:.3} from the target on average"
+    );
 }
 
 #[test]
@@ -95,32 +109,78 @@ fn checkpoint_round_trip_is_bit_identical() {
     checkpoint::add_module(&mut again, "ema", &ema);
     checkpoint::add_adam(&mut again, &adam);
     assert_eq!(again.len(), tensors.len());
-    assert!(checkpoint::to_safetensors(&again).unwrap() == original, "re-saved checkpoint differs from the file");
+    assert!(
+        checkpoint::to_safetensors(&again).unwrap() == original,
+        "re-saved checkpoint differs from the file"
+    );
 }
 
 #[test]
 fn kill_and_resume_gives_the_same_loss_curve() {
     let dir = tempfile::tempdir().unwrap();
     let store = demo_store(dir.path(), 12);
-    let cfg = config(&store, &["train.steps=30", "train.checkpoint_every=10", "train.log_every=2", "train.batch_size=8"]);
+    let cfg = config(
+        &store,
+        &[
+            "train.steps=30",
+            "train.checkpoint_every=10",
+            "train.log_every=2",
+            "train.batch_size=8",
+        ],
+    );
     let full = dir.path().join("full");
     train(&cfg, &opts(&full)).unwrap();
 
     let broken = dir.path().join("broken");
     // Dies at step 25: the checkpoint of step 20 and metrics up to 24 exist.
-    train(&cfg, &TrainOptions { stop_after: Some(25), ..opts(&broken) }).unwrap();
-    assert!(train(&cfg, &opts(&broken)).is_err(), "restarting without --resume must refuse");
-    train(&cfg, &TrainOptions { resume: true, ..opts(&broken) }).unwrap();
+    train(
+        &cfg,
+        &TrainOptions {
+            stop_after: Some(25),
+            ..opts(&broken)
+        },
+    )
+    .unwrap();
+    assert!(
+        train(&cfg, &opts(&broken)).is_err(),
+        "restarting without --resume must refuse"
+    );
+    train(
+        &cfg,
+        &TrainOptions {
+            resume: true,
+            ..opts(&broken)
+        },
+    )
+    .unwrap();
 
     let (a, b) = (metrics(&full).unwrap(), metrics(&broken).unwrap());
     assert_eq!(a.len(), 15);
-    let steps = |m: &[manirep_policy::train::MetricsRow]| m.iter().map(|r| r.step).collect::<Vec<_>>();
-    assert_eq!(steps(&a), steps(&b), "resumed run lost or duplicated metric rows");
+    let steps =
+        |m: &[manirep_policy::train::MetricsRow]| m.iter().map(|r| r.step).collect::<Vec<_>>();
+    assert_eq!(
+        steps(&a),
+        steps(&b),
+        "resumed run lost or duplicated metric rows"
+    );
     for (x, y) in a.iter().zip(&b) {
-        assert_eq!(x.loss.to_bits(), y.loss.to_bits(), "step {}: loss {} vs {} after resume", x.step, x.loss, y.loss);
-        assert_eq!(x.grad_norm.to_bits(), y.grad_norm.to_bits(), "step {}: grad norm", x.step);
+        assert_eq!(
+            x.loss.to_bits(),
+            y.loss.to_bits(),
+            "step {}: loss {} vs {} after resume",
+            x.step,
+            x.loss,
+            y.loss
+        );
+        assert_eq!(
+            x.grad_norm.to_bits(),
+            y.grad_norm.to_bits(),
+            "step {}: grad norm",
+            x.step
+        );
     }
-    let read = |run: &Path| std::fs::read(run.join("checkpoints/step_00000030.safetensors")).unwrap();
+    let read =
+        |run: &Path| std::fs::read(run.join("checkpoints/step_00000030.safetensors")).unwrap();
     assert!(read(&full) == read(&broken), "final checkpoints differ");
 }
 
@@ -139,7 +199,10 @@ fn missing_store_is_named() {
     let err = train(&config(&missing, &[]), &opts(&dir.path().join("run"))).unwrap_err();
     let msg = format!("{err:#}");
     assert!(msg.contains("nowhere.zarr"), "{msg}");
-    assert!(!dir.path().join("run").exists(), "a failed run left a directory behind");
+    assert!(
+        !dir.path().join("run").exists(),
+        "a failed run left a directory behind"
+    );
 }
 
 #[test]
@@ -157,12 +220,18 @@ fn nan_in_actions_is_named() {
         let ep = Episode::new()
             .with("top", img())
             .with("wrist", img())
-            .with("agent_pos", ArrayData::new(vec![t, 2], Values::F32(vec![0.3; t * 2])))
+            .with(
+                "agent_pos",
+                ArrayData::new(vec![t, 2], Values::F32(vec![0.3; t * 2])),
+            )
             .with("action", ArrayData::new(vec![t, 2], Values::F32(actions)));
         w.append_episode(&ep).unwrap();
     }
     drop(w);
     let err = train(&config(&path, &[]), &opts(&dir.path().join("run"))).unwrap_err();
     let msg = format!("{err:#}");
-    assert!(msg.contains("'action'") && msg.contains("frame 13"), "{msg}");
+    assert!(
+        msg.contains("'action'") && msg.contains("frame 13"),
+        "{msg}"
+    );
 }

@@ -7,11 +7,13 @@ use clap::Subcommand;
 use manirep_data::loader::{Batch, ImageBatch};
 use manirep_nn::backend::{self, DeviceKind};
 use manirep_nn::burn::module::Module;
-use manirep_nn::{params, Device, Tensor, TensorData};
-use manirep_policy::model::{DiffusionModel, Dims, diffusion_loss, image_tensor, randn, sample_actions, step_rng};
+use manirep_nn::{Device, Tensor, TensorData, params};
+use manirep_policy::RunConfig;
+use manirep_policy::model::{
+    DiffusionModel, Dims, diffusion_loss, image_tensor, randn, sample_actions, step_rng,
+};
 use manirep_policy::optim::{AdamState, adamw_step, ema_update};
 use manirep_policy::scheduler::{NoiseSchedule, Sampler};
-use manirep_policy::RunConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -54,19 +56,50 @@ pub enum BenchCmd {
 /// (76 x 76 crops, 9-D proprioception, 10-D actions) as REFERENCE.md §6 measured them.
 fn shapes(preset: &str) -> (usize, Dims) {
     match preset {
-        "paper" => (76, Dims { cameras: 2, low_dim: 9, action: 10 }),
-        "reach" => (22, Dims { cameras: 2, low_dim: 2, action: 2 }),
-        _ => (56, Dims { cameras: 2, low_dim: 2, action: 2 }),
+        "paper" => (
+            76,
+            Dims {
+                cameras: 2,
+                low_dim: 9,
+                action: 10,
+            },
+        ),
+        "reach" => (
+            22,
+            Dims {
+                cameras: 2,
+                low_dim: 2,
+                action: 2,
+            },
+        ),
+        _ => (
+            56,
+            Dims {
+                cameras: 2,
+                low_dim: 2,
+                action: 2,
+            },
+        ),
     }
 }
 
-fn random_batch(b: usize, to: usize, side: usize, dims: Dims, horizon: usize, rng: &mut ChaCha8Rng) -> Batch {
+fn random_batch(
+    b: usize,
+    to: usize,
+    side: usize,
+    dims: Dims,
+    horizon: usize,
+    rng: &mut ChaCha8Rng,
+) -> Batch {
     let images = (0..dims.cameras)
         .map(|_| ImageBatch {
             n: b * to,
             height: side,
             width: side,
-            data: randn(rng, b * to * 3 * side * side).iter().map(|v| v.abs().min(1.0)).collect(),
+            data: randn(rng, b * to * 3 * side * side)
+                .iter()
+                .map(|v| v.abs().min(1.0))
+                .collect(),
         })
         .collect();
     Batch {
@@ -74,7 +107,10 @@ fn random_batch(b: usize, to: usize, side: usize, dims: Dims, horizon: usize, rn
         size: b,
         images,
         low_dim: randn(rng, b * to * dims.low_dim),
-        actions: randn(rng, b * horizon * dims.action).iter().map(|v| v.clamp(-1.0, 1.0)).collect(),
+        actions: randn(rng, b * horizon * dims.action)
+            .iter()
+            .map(|v| v.clamp(-1.0, 1.0))
+            .collect(),
     }
 }
 
@@ -82,7 +118,11 @@ fn random_batch(b: usize, to: usize, side: usize, dims: Dims, horizon: usize, rn
 pub fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
@@ -122,7 +162,15 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
     let mut step = 0usize;
     let whole = time(repeats, || {
         let m = model.take().expect("model");
-        let loss = diffusion_loss(&m, &schedule, &b, dims, p.horizon, &mut step_rng(0, step), &dev);
+        let loss = diffusion_loss(
+            &m,
+            &schedule,
+            &b,
+            dims,
+            p.horizon,
+            &mut step_rng(0, step),
+            &dev,
+        );
         let grads = loss.backward();
         let g = params::collect_grads(&m, &grads);
         let (m, _) = adamw_step(m, g, &mut adam, oc, 1e-4);
@@ -132,29 +180,66 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
     });
     // Components, each timed on its own with the same inputs.
     let m = model.take().expect("model");
-    let imgs = |b: &Batch| b.images.iter().map(|i| image_tensor(i, &dev)).collect::<Vec<Tensor<4>>>();
-    let low = Tensor::<2>::from_data(TensorData::new(b.low_dim.clone(), [batch * p.n_obs_steps, dims.low_dim]), &dev);
+    let imgs = |b: &Batch| {
+        b.images
+            .iter()
+            .map(|i| image_tensor(i, &dev))
+            .collect::<Vec<Tensor<4>>>()
+    };
+    let low = Tensor::<2>::from_data(
+        TensorData::new(b.low_dim.clone(), [batch * p.n_obs_steps, dims.low_dim]),
+        &dev,
+    );
     let encoders = time(repeats, || {
         let f = m.obs_encoder.forward(imgs(&b), low.clone());
         let _ = f.mean().backward();
     });
     let cond_dim = m.obs_encoder.out_dim() * p.n_obs_steps;
-    let cond = Tensor::<2>::from_data(TensorData::new(randn(&mut rng, batch * cond_dim), [batch, cond_dim]), &dev);
-    let x = Tensor::<3>::from_data(TensorData::new(randn(&mut rng, batch * p.horizon * dims.action), [batch, p.horizon, dims.action]), &dev);
+    let cond = Tensor::<2>::from_data(
+        TensorData::new(randn(&mut rng, batch * cond_dim), [batch, cond_dim]),
+        &dev,
+    );
+    let x = Tensor::<3>::from_data(
+        TensorData::new(
+            randn(&mut rng, batch * p.horizon * dims.action),
+            [batch, p.horizon, dims.action],
+        ),
+        &dev,
+    );
     let t = Tensor::<1>::from_floats(vec![10.0; batch].as_slice(), &dev);
     let unet = time(repeats, || {
-        let _ = m.unet.forward(x.clone(), t.clone(), cond.clone().require_grad()).mean().backward();
+        let _ = m
+            .unet
+            .forward(x.clone(), t.clone(), cond.clone().require_grad())
+            .mean()
+            .backward();
     });
-    let loss = diffusion_loss(&m, &schedule, &b, dims, p.horizon, &mut step_rng(0, 0), &dev);
+    let loss = diffusion_loss(
+        &m,
+        &schedule,
+        &b,
+        dims,
+        p.horizon,
+        &mut step_rng(0, 0),
+        &dev,
+    );
     let grads = params::collect_grads(&m, &loss.backward());
     let mut m_opt = Some(m);
     let optimiser = time(repeats, || {
-        let (m2, _) = adamw_step(m_opt.take().expect("model"), grads.clone(), &mut adam, oc, 1e-4);
+        let (m2, _) = adamw_step(
+            m_opt.take().expect("model"),
+            grads.clone(),
+            &mut adam,
+            oc,
+            1e-4,
+        );
         m_opt = Some(m2);
     });
     let m = m_opt.expect("model");
     let mut e = ema.take();
-    let ema_ms = time(repeats, || e = Some(ema_update(e.take().expect("ema"), &m, oc, 10)));
+    let ema_ms = time(repeats, || {
+        e = Some(ema_update(e.take().expect("ema"), &m, oc, 10))
+    });
     Ok(json!({
         "preset": preset, "batch": batch, "image": side, "dims": dims,
         "params": params::count(&m), "params_unet": m.unet.num_params(), "params_encoders": m.obs_encoder.num_params(),
@@ -177,11 +262,22 @@ fn infer_bench(preset: &str, repeats: usize) -> Result<serde_json::Value> {
     let schedule = NoiseSchedule::new(p.noise.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let b = random_batch(1, p.n_obs_steps, side, dims, p.horizon, &mut rng);
-    let low = Tensor::<2>::from_data(TensorData::new(b.low_dim.clone(), [p.n_obs_steps, dims.low_dim]), &dev);
+    let low = Tensor::<2>::from_data(
+        TensorData::new(b.low_dim.clone(), [p.n_obs_steps, dims.low_dim]),
+        &dev,
+    );
     let mut chunk = |sampler: Sampler| {
         let images = b.images.iter().map(|i| image_tensor(i, &dev)).collect();
         let cond = model.condition(images, low.clone(), 1);
-        let x = sample_actions(&model, &schedule, cond, sampler, p.horizon, dims.action, &mut rng);
+        let x = sample_actions(
+            &model,
+            &schedule,
+            cond,
+            sampler,
+            p.horizon,
+            dims.action,
+            &mut rng,
+        );
         let _ = params::to_vec(&x.reshape([p.horizon * dims.action]));
     };
     let ddpm = time(repeats, || chunk(Sampler::Ddpm { steps: 100 }));
@@ -195,8 +291,17 @@ fn infer_bench(preset: &str, repeats: usize) -> Result<serde_json::Value> {
 /// Run a benchmark and print (and optionally write) its JSON.
 pub fn run(cmd: BenchCmd) -> Result<()> {
     let (value, out) = match cmd {
-        BenchCmd::Train { preset, repeats, batch, out } => (train_bench(&preset, repeats.max(1), batch)?, out),
-        BenchCmd::Infer { preset, repeats, out } => (infer_bench(&preset, repeats.max(1))?, out),
+        BenchCmd::Train {
+            preset,
+            repeats,
+            batch,
+            out,
+        } => (train_bench(&preset, repeats.max(1), batch)?, out),
+        BenchCmd::Infer {
+            preset,
+            repeats,
+            out,
+        } => (infer_bench(&preset, repeats.max(1))?, out),
     };
     let text = serde_json::to_string_pretty(&value)?;
     println!("{text}");

@@ -18,10 +18,16 @@ pub fn demos(task: &str, episodes: usize, seed: u64, out: &Path) -> Result<()> {
     attrs.insert("task".into(), task.into());
     attrs.insert("seed".into(), seed.into());
     attrs.insert("spec".into(), serde_json::to_value(env.spec())?);
-    attrs.insert("writer".into(), format!("manirep {}", env!("CARGO_PKG_VERSION")).into());
+    attrs.insert(
+        "writer".into(),
+        format!("manirep {}", env!("CARGO_PKG_VERSION")).into(),
+    );
     let mut writer = StoreWriter::create(out, attrs)?;
     let (kept, tried) = collect_demos(env.as_mut(), &mut writer, episodes, seed, episodes * 10)?;
-    println!("{}: kept {kept} successful demonstrations of {tried} tried", out.display());
+    println!(
+        "{}: kept {kept} successful demonstrations of {tried} tried",
+        out.display()
+    );
     if kept < episodes {
         bail!("the expert succeeded only {kept} times in {tried} tries");
     }
@@ -29,12 +35,24 @@ pub fn demos(task: &str, episodes: usize, seed: u64, out: &Path) -> Result<()> {
 }
 
 /// `manirep train`.
-pub fn train(config: &str, store: Option<PathBuf>, out: &Path, set: &[String], resume: bool, progress: bool) -> Result<TrainSummary> {
+pub fn train(
+    config: &str,
+    store: Option<PathBuf>,
+    out: &Path,
+    set: &[String],
+    resume: bool,
+    progress: bool,
+) -> Result<TrainSummary> {
     let mut cfg = RunConfig::load(config, set).map_err(anyhow::Error::msg)?;
     if let Some(s) = store {
         cfg.data.store = s;
     }
-    let opts = TrainOptions { out_dir: out.to_path_buf(), resume, progress, stop_after: None };
+    let opts = TrainOptions {
+        out_dir: out.to_path_buf(),
+        resume,
+        progress,
+        stop_after: None,
+    };
     let s = manirep_policy::train::train(&cfg, &opts)?;
     println!(
         "{}: {} steps, final loss {:.5}, median step {:.1} ms, data wait {:.1}% of step time, {} parameters",
@@ -49,9 +67,18 @@ pub fn train(config: &str, store: Option<PathBuf>, out: &Path, set: &[String], r
 }
 
 /// `manirep eval`.
-pub fn eval(ckpt: &Path, task: &str, episodes: usize, seed: u64, threads: usize, sampler: Option<&str>, out: &Path) -> Result<Vec<EpisodeResult>> {
+pub fn eval(
+    ckpt: &Path,
+    task: &str,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+    sampler: Option<&str>,
+    out: &Path,
+) -> Result<Vec<EpisodeResult>> {
     manirep_sim::make(task).map_err(anyhow::Error::msg)?;
-    let device = backend::device(manirep_nn::backend::DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+    let device =
+        backend::device(manirep_nn::backend::DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
     let mut policy = DiffusionPolicy::load(ckpt, true, &device)?;
     if let Some(s) = sampler {
         policy.sampler = s.parse().map_err(anyhow::Error::msg)?;
@@ -63,7 +90,12 @@ pub fn eval(ckpt: &Path, task: &str, episodes: usize, seed: u64, threads: usize,
     let results = evaluate(make_env, make_policy, &seeds, threads);
     write_results(&out.join("results.jsonl"), &results)?;
     let (success, reward) = summarize(&results);
-    println!("{}: {episodes} episodes, success {:.3}, mean max reward {:.3}", out.display(), success, reward);
+    println!(
+        "{}: {episodes} episodes, success {:.3}, mean max reward {:.3}",
+        out.display(),
+        success,
+        reward
+    );
     Ok(results)
 }
 
@@ -74,19 +106,41 @@ pub fn policy_info(ckpt: &Path) -> Result<()> {
     let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
     let p = &side.config.policy;
     println!("checkpoint   {}", side_path.display());
-    println!("written by   manirep {} (format {})", side.manirep_version, side.format);
+    println!(
+        "written by   manirep {} (format {})",
+        side.manirep_version, side.format
+    );
     println!("step         {} of {}", side.step, side.config.train.steps);
     println!("parameters   {}", side.num_params);
-    println!("cameras      {:?} -> encoder {:?}/{:?} -> {}", side.config.data.cameras, p.encoder.trunk, p.encoder.pool, p.encoder.out_dim);
-    println!("low-dim      {:?} ({} values)", side.config.data.low_dim, side.dims.low_dim);
-    println!("actions      {} values, horizon {}, obs steps {}, action steps {}", side.dims.action, p.horizon, p.n_obs_steps, p.n_action_steps);
-    println!("u-net        down_dims {:?}, kernel {}", p.unet.down_dims, p.unet.kernel_size);
-    println!("sampler      {} (trained with {} steps)", p.inference, p.noise.num_train_timesteps);
-    println!("normalisers  action min {:?} max {:?}", side.normalizers.action.min, side.normalizers.action.max);
-    let groups: std::collections::BTreeMap<&str, usize> = tensors.keys().fold(Default::default(), |mut m, k| {
-        *m.entry(k.split('/').next().unwrap_or("")).or_default() += 1;
-        m
-    });
+    println!(
+        "cameras      {:?} -> encoder {:?}/{:?} -> {}",
+        side.config.data.cameras, p.encoder.trunk, p.encoder.pool, p.encoder.out_dim
+    );
+    println!(
+        "low-dim      {:?} ({} values)",
+        side.config.data.low_dim, side.dims.low_dim
+    );
+    println!(
+        "actions      {} values, horizon {}, obs steps {}, action steps {}",
+        side.dims.action, p.horizon, p.n_obs_steps, p.n_action_steps
+    );
+    println!(
+        "u-net        down_dims {:?}, kernel {}",
+        p.unet.down_dims, p.unet.kernel_size
+    );
+    println!(
+        "sampler      {} (trained with {} steps)",
+        p.inference, p.noise.num_train_timesteps
+    );
+    println!(
+        "normalisers  action min {:?} max {:?}",
+        side.normalizers.action.min, side.normalizers.action.max
+    );
+    let groups: std::collections::BTreeMap<&str, usize> =
+        tensors.keys().fold(Default::default(), |mut m, k| {
+            *m.entry(k.split('/').next().unwrap_or("")).or_default() += 1;
+            m
+        });
     println!("tensors      {groups:?}");
     Ok(())
 }

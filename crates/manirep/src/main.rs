@@ -129,21 +129,57 @@ enum DataCmd {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Quickstart { out, steps } => commands::quickstart(&out, steps),
-        Command::Demos { task, episodes, seed, out } => commands::demos(&task, episodes, seed, &out),
-        Command::Train { config, store, out, set, resume, quiet } => {
-            commands::train(&config, store, &out, &set, resume, !quiet).map(|_| ())
-        }
-        Command::Eval { checkpoint, task, episodes, seed, threads, sampler, out } => {
-            commands::eval(&checkpoint, &task, episodes, seed, threads, sampler.as_deref(), &out).map(|_| ())
-        }
-        Command::Policy { what: PolicyCmd::Info { checkpoint } } => commands::policy_info(&checkpoint),
-        Command::Data { what: DataCmd::Info { store } } => {
+        Command::Demos {
+            task,
+            episodes,
+            seed,
+            out,
+        } => commands::demos(&task, episodes, seed, &out),
+        Command::Train {
+            config,
+            store,
+            out,
+            set,
+            resume,
+            quiet,
+        } => commands::train(&config, store, &out, &set, resume, !quiet).map(|_| ()),
+        Command::Eval {
+            checkpoint,
+            task,
+            episodes,
+            seed,
+            threads,
+            sampler,
+            out,
+        } => commands::eval(
+            &checkpoint,
+            &task,
+            episodes,
+            seed,
+            threads,
+            sampler.as_deref(),
+            &out,
+        )
+        .map(|_| ()),
+        Command::Policy {
+            what: PolicyCmd::Info { checkpoint },
+        } => commands::policy_info(&checkpoint),
+        Command::Data {
+            what: DataCmd::Info { store },
+        } => {
             println!("{}", manirep_data::store::info(&store)?);
             Ok(())
         }
-        Command::Data { what: DataCmd::Check { store } } => {
+        Command::Data {
+            what: DataCmd::Check { store },
+        } => {
             let r = manirep_data::store::check(&store)?;
-            println!("ok: {} episodes, {} frames, {} keys", r.episodes, r.frames, r.keys.len());
+            println!(
+                "ok: {} episodes, {} frames, {} keys",
+                r.episodes,
+                r.frames,
+                r.keys.len()
+            );
             Ok(())
         }
         Command::Bench { what } => bench::run(what),
@@ -154,7 +190,10 @@ fn main() {
     let cli = Cli::parse();
     if let Err(e) = run(cli) {
         let msg = format!("{e:#}");
-        eprintln!("error: {}", msg.split_whitespace().collect::<Vec<_>>().join(" "));
+        eprintln!(
+            "error: {}",
+            msg.split_whitespace().collect::<Vec<_>>().join(" ")
+        );
         std::process::exit(1);
     }
 }

@@ -40,7 +40,11 @@ impl ObsEncoder {
 
     /// `images[c]` is (N, 3, H, W) for camera c, `low_dim` is (N, S): -> (N, out_dim).
     pub fn forward(&self, images: Vec<Tensor<4>>, low_dim: Tensor<2>) -> Tensor<2> {
-        assert_eq!(images.len(), self.cameras.len(), "one image batch per camera");
+        assert_eq!(
+            images.len(),
+            self.cameras.len(),
+            "one image batch per camera"
+        );
         let mut parts: Vec<Tensor<2>> = self
             .cameras
             .iter()

@@ -94,7 +94,12 @@ impl<F: FnMut(&str, Tensor<1>) -> Option<Tensor<1>>> ModuleMapper for Replace<F>
         let updated = match (self.f)(&self.path.join("."), flat) {
             None => tensor,
             Some(new) => {
-                assert_eq!(new.dims()[0], n, "replacement for {} has the wrong size", self.path.join("."));
+                assert_eq!(
+                    new.dims()[0],
+                    n,
+                    "replacement for {} has the wrong size",
+                    self.path.join(".")
+                );
                 let t: Tensor<D> = new.reshape(dims);
                 let t = if autodiff { Tensor::from_inner(t) } else { t };
                 if require_grad { t.require_grad() } else { t }

@@ -205,7 +205,9 @@ pub struct ConditionalUnet1d {
 pub fn sinusoidal_embedding(t: Tensor<1>, dim: usize) -> Tensor<2> {
     let half = dim / 2;
     let scale = (10000f64).ln() / (half as f64 - 1.0);
-    let freqs: Vec<f32> = (0..half).map(|i| (-(i as f64) * scale).exp() as f32).collect();
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(i as f64) * scale).exp() as f32)
+        .collect();
     let freqs = Tensor::<1>::from_floats(freqs.as_slice(), &t.device()).unsqueeze_dim::<2>(0);
     let args = t.unsqueeze_dim::<2>(1) * freqs;
     Tensor::cat(vec![args.clone().sin(), args.cos()], 1)
@@ -214,7 +216,12 @@ pub fn sinusoidal_embedding(t: Tensor<1>, dim: usize) -> Tensor<2> {
 impl ConditionalUnet1d {
     /// Predict the noise in `sample` (B, T, Da) at diffusion steps `timesteps` (B,), given the
     /// global condition (B, cond_dim). T must be divisible by 2^(levels-1).
-    pub fn forward(&self, sample: Tensor<3>, timesteps: Tensor<1>, global_cond: Tensor<2>) -> Tensor<3> {
+    pub fn forward(
+        &self,
+        sample: Tensor<3>,
+        timesteps: Tensor<1>,
+        global_cond: Tensor<2>,
+    ) -> Tensor<3> {
         let x = sample.swap_dims(1, 2);
         let emb = sinusoidal_embedding(timesteps, self.step_embed_dim);
         let emb = self.step_fc2.forward(mish(self.step_fc1.forward(emb)));

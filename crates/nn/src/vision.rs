@@ -214,7 +214,10 @@ impl SmallCnn {
     fn new(device: &Device) -> Self {
         let spec = [(3, 16, 2), (16, 32, 2), (32, 64, 2), (64, 64, 1)];
         Self {
-            convs: spec.iter().map(|&(i, o, s)| conv(i, o, 3, s, true, device)).collect(),
+            convs: spec
+                .iter()
+                .map(|&(i, o, s)| conv(i, o, 3, s, true, device))
+                .collect(),
             norms: spec.iter().map(|&(_, o, _)| gn(o, device)).collect(),
         }
     }
@@ -228,6 +231,8 @@ impl SmallCnn {
 }
 
 /// Convolutional trunk.
+// One per camera, built once: the size difference between variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Trunk {
     /// ResNet-18-GN.
@@ -252,7 +257,13 @@ impl SpatialSoftmax {
         let device = att.device();
         let lin = |n: usize| -> Vec<f32> {
             (0..n)
-                .map(|i| if n == 1 { 0.0 } else { -1.0 + 2.0 * i as f32 / (n - 1) as f32 })
+                .map(|i| {
+                    if n == 1 {
+                        0.0
+                    } else {
+                        -1.0 + 2.0 * i as f32 / (n - 1) as f32
+                    }
+                })
                 .collect()
         };
         let (xs, ys) = (lin(w), lin(h));
@@ -285,6 +296,7 @@ impl AvgPoolHead {
 }
 
 /// Pooling head.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum Head {
     /// Spatial softmax.

@@ -8,9 +8,9 @@ use crate::model::Dims;
 use crate::optim::AdamState;
 use anyhow::{Context, Result, bail};
 use manirep_data::MinMax;
+use manirep_nn::Device;
 use manirep_nn::burn::module::Module;
 use manirep_nn::params;
-use manirep_nn::Device;
 use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
@@ -61,18 +61,23 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tmp = path.with_extension(format!("tmp{}", std::process::id()));
     {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
+        let mut f =
+            std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?;
         f.write_all(bytes)?;
         f.sync_all()?;
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
 }
 
 /// Add a module's parameters to `out` under `prefix/`.
 pub fn add_module<M: Module>(out: &mut TensorMap, prefix: &str, module: &M) {
     for p in params::collect(module) {
-        out.insert(format!("{prefix}/{}", p.path), (p.shape, params::to_vec(&p.value)));
+        out.insert(
+            format!("{prefix}/{}", p.path),
+            (p.shape, params::to_vec(&p.value)),
+        );
     }
 }
 
@@ -80,7 +85,10 @@ pub fn add_module<M: Module>(out: &mut TensorMap, prefix: &str, module: &M) {
 pub fn add_adam(out: &mut TensorMap, adam: &AdamState) {
     for (prefix, map) in [("adam_m", &adam.m), ("adam_v", &adam.v)] {
         for (path, t) in map {
-            out.insert(format!("{prefix}/{path}"), (vec![t.dims()[0]], params::to_vec(t)));
+            out.insert(
+                format!("{prefix}/{path}"),
+                (vec![t.dims()[0]], params::to_vec(t)),
+            );
         }
     }
 }
@@ -89,7 +97,13 @@ pub fn add_adam(out: &mut TensorMap, adam: &AdamState) {
 pub fn to_safetensors(tensors: &TensorMap) -> Result<Vec<u8>> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
-        .map(|(k, (shape, v))| (k.clone(), shape.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect()))
+        .map(|(k, (shape, v))| {
+            (
+                k.clone(),
+                shape.clone(),
+                v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            )
+        })
         .collect();
     let views: Vec<(String, TensorView<'_>)> = bytes
         .iter()
@@ -101,25 +115,42 @@ pub fn to_safetensors(tensors: &TensorMap) -> Result<Vec<u8>> {
 /// Read a safetensors file of f32 tensors.
 pub fn read_safetensors(path: &Path) -> Result<TensorMap> {
     let bytes = std::fs::read(path).with_context(|| format!("checkpoint {}", path.display()))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).with_context(|| format!("checkpoint {}: not a safetensors file", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .with_context(|| format!("checkpoint {}: not a safetensors file", path.display()))?;
     let mut out = TensorMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != Dtype::F32 {
-            bail!("checkpoint {}: tensor '{name}' is {:?}, expected F32", path.display(), view.dtype());
+            bail!(
+                "checkpoint {}: tensor '{name}' is {:?}, expected F32",
+                path.display(),
+                view.dtype()
+            );
         }
-        let v = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let v = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
         out.insert(name, (view.shape().to_vec(), v));
     }
     Ok(out)
 }
 
 /// Load `prefix/…` tensors into a module; every parameter must be present with its shape.
-pub fn load_module<M: Module>(module: M, tensors: &TensorMap, prefix: &str, device: &Device, origin: &Path) -> Result<M> {
+pub fn load_module<M: Module>(
+    module: M,
+    tensors: &TensorMap,
+    prefix: &str,
+    device: &Device,
+    origin: &Path,
+) -> Result<M> {
     let mut missing = None;
     let module = params::replace(module, |path, current| {
         let key = format!("{prefix}/{path}");
         match tensors.get(&key) {
-            Some((_, v)) if v.len() == current.dims()[0] => Some(params::from_vec(v.clone(), device)),
+            Some((_, v)) if v.len() == current.dims()[0] => {
+                Some(params::from_vec(v.clone(), device))
+            }
             _ => {
                 missing.get_or_insert(key);
                 None
@@ -127,19 +158,28 @@ pub fn load_module<M: Module>(module: M, tensors: &TensorMap, prefix: &str, devi
         }
     });
     match missing {
-        Some(key) => bail!("checkpoint {}: tensor '{key}' is missing or has the wrong size", origin.display()),
+        Some(key) => bail!(
+            "checkpoint {}: tensor '{key}' is missing or has the wrong size",
+            origin.display()
+        ),
         None => Ok(module),
     }
 }
 
 /// Load Adam moments.
 pub fn load_adam(tensors: &TensorMap, t: u64, device: &Device) -> AdamState {
-    let mut adam = AdamState { t, m: HashMap::new(), v: HashMap::new() };
+    let mut adam = AdamState {
+        t,
+        m: HashMap::new(),
+        v: HashMap::new(),
+    };
     for (name, (_, v)) in tensors {
         if let Some(path) = name.strip_prefix("adam_m/") {
-            adam.m.insert(path.to_string(), params::from_vec(v.clone(), device));
+            adam.m
+                .insert(path.to_string(), params::from_vec(v.clone(), device));
         } else if let Some(path) = name.strip_prefix("adam_v/") {
-            adam.v.insert(path.to_string(), params::from_vec(v.clone(), device));
+            adam.v
+                .insert(path.to_string(), params::from_vec(v.clone(), device));
         }
     }
     adam
@@ -159,17 +199,29 @@ pub fn save(dir: &Path, sidecar: &mut Sidecar, tensors: &TensorMap) -> Result<Pa
     write_atomic(&dir.join(&sidecar.tensors), &to_safetensors(tensors)?)?;
     let side = dir.join(format!("{stem}.json"));
     write_atomic(&side, serde_json::to_string_pretty(sidecar)?.as_bytes())?;
-    let latest = Latest { step: sidecar.step, sidecar: format!("{stem}.json") };
-    write_atomic(&dir.join("latest.json"), serde_json::to_string(&latest)?.as_bytes())?;
+    let latest = Latest {
+        step: sidecar.step,
+        sidecar: format!("{stem}.json"),
+    };
+    write_atomic(
+        &dir.join("latest.json"),
+        serde_json::to_string(&latest)?.as_bytes(),
+    )?;
     Ok(side)
 }
 
 /// Read a sidecar.
 pub fn read_sidecar(path: &Path) -> Result<Sidecar> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("checkpoint {}", path.display()))?;
-    let s: Sidecar = serde_json::from_str(&text).with_context(|| format!("checkpoint {}: unreadable sidecar", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("checkpoint {}", path.display()))?;
+    let s: Sidecar = serde_json::from_str(&text)
+        .with_context(|| format!("checkpoint {}: unreadable sidecar", path.display()))?;
     if s.format != FORMAT {
-        bail!("checkpoint {}: format {} is not supported (expected {FORMAT})", path.display(), s.format);
+        bail!(
+            "checkpoint {}: format {} is not supported (expected {FORMAT})",
+            path.display(),
+            s.format
+        );
     }
     Ok(s)
 }
@@ -180,7 +232,8 @@ pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
     if !p.exists() {
         return Ok(None);
     }
-    let l: Latest = serde_json::from_str(&std::fs::read_to_string(&p)?).with_context(|| format!("checkpoint pointer {}", p.display()))?;
+    let l: Latest = serde_json::from_str(&std::fs::read_to_string(&p)?)
+        .with_context(|| format!("checkpoint pointer {}", p.display()))?;
     Ok(Some(dir.join(l.sidecar)))
 }
 
@@ -193,7 +246,10 @@ pub fn resolve(arg: &Path) -> Result<PathBuf> {
                 return Ok(p);
             }
         }
-        bail!("checkpoint {}: no latest.json here or in checkpoints/", arg.display());
+        bail!(
+            "checkpoint {}: no latest.json here or in checkpoints/",
+            arg.display()
+        );
     }
     if arg.extension().is_some_and(|e| e == "safetensors") {
         return Ok(arg.with_extension("json"));

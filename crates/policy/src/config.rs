@@ -162,12 +162,18 @@ fn parse_value(raw: &str) -> toml::Value {
 /// Apply `a.b.c=value` overrides to a TOML table.
 pub fn apply_overrides(table: &mut toml::Table, overrides: &[String]) -> Result<(), String> {
     for o in overrides {
-        let (key, raw) = o.split_once('=').ok_or_else(|| format!("override '{o}': expected key=value"))?;
+        let (key, raw) = o
+            .split_once('=')
+            .ok_or_else(|| format!("override '{o}': expected key=value"))?;
         let parts: Vec<&str> = key.trim().split('.').collect();
         let mut cur = &mut *table;
         for p in &parts[..parts.len() - 1] {
-            let entry = cur.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default()));
-            cur = entry.as_table_mut().ok_or_else(|| format!("override '{o}': '{p}' is not a table"))?;
+            let entry = cur
+                .entry(p.to_string())
+                .or_insert_with(|| toml::Value::Table(Default::default()));
+            cur = entry
+                .as_table_mut()
+                .ok_or_else(|| format!("override '{o}': '{p}' is not a table"))?;
         }
         cur.insert(parts[parts.len() - 1].to_string(), parse_value(raw.trim()));
     }
@@ -177,12 +183,17 @@ pub fn apply_overrides(table: &mut toml::Table, overrides: &[String]) -> Result<
 impl RunConfig {
     /// Parse TOML text (from `origin`, for messages) with overrides.
     pub fn from_toml(text: &str, origin: &str, overrides: &[String]) -> Result<Self, String> {
-        let mut table: toml::Table = toml::from_str(text).map_err(|e| format!("config {origin}: {}", one_line(&e.to_string())))?;
+        let mut table: toml::Table = toml::from_str(text)
+            .map_err(|e| format!("config {origin}: {}", one_line(&e.to_string())))?;
         apply_overrides(&mut table, overrides)?;
-        let cfg: RunConfig = toml::Value::Table(table)
-            .try_into()
-            .map_err(|e: toml::de::Error| format!("config {origin}: {}", one_line(&e.to_string())))?;
-        cfg.validate().map_err(|e| format!("config {origin}: {e}"))?;
+        let cfg: RunConfig =
+            toml::Value::Table(table)
+                .try_into()
+                .map_err(|e: toml::de::Error| {
+                    format!("config {origin}: {}", one_line(&e.to_string()))
+                })?;
+        cfg.validate()
+            .map_err(|e| format!("config {origin}: {e}"))?;
         Ok(cfg)
     }
 
@@ -192,7 +203,8 @@ impl RunConfig {
             return Self::from_toml(text, &format!("preset '{path_or_preset}'"), overrides);
         }
         let path = Path::new(path_or_preset);
-        let text = std::fs::read_to_string(path).map_err(|e| format!("config {}: {e}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).map_err(|e| format!("config {}: {e}", path.display()))?;
         Self::from_toml(&text, &path.display().to_string(), overrides)
     }
 
@@ -204,11 +216,17 @@ impl RunConfig {
             return Err("policy.unet.down_dims must not be empty".into());
         }
         let div = 1usize << (levels - 1);
-        if p.horizon % div != 0 {
-            return Err(format!("policy.horizon = {} must be divisible by {div} for {levels} U-Net levels", p.horizon));
+        if !p.horizon.is_multiple_of(div) {
+            return Err(format!(
+                "policy.horizon = {} must be divisible by {div} for {levels} U-Net levels",
+                p.horizon
+            ));
         }
         if p.n_obs_steps == 0 || p.n_obs_steps + p.n_action_steps - 1 > p.horizon {
-            return Err("policy: need 1 <= n_obs_steps and n_obs_steps + n_action_steps - 1 <= horizon".into());
+            return Err(
+                "policy: need 1 <= n_obs_steps and n_obs_steps + n_action_steps - 1 <= horizon"
+                    .into(),
+            );
         }
         if p.unet.down_dims.iter().any(|d| d % p.unet.n_groups != 0) {
             return Err("policy.unet: every down_dims entry must be divisible by n_groups".into());
@@ -218,7 +236,10 @@ impl RunConfig {
         }
         let s = p.inference.steps();
         if s == 0 || s > p.noise.num_train_timesteps {
-            return Err(format!("policy.inference.steps = {s} must be in 1..={}", p.noise.num_train_timesteps));
+            return Err(format!(
+                "policy.inference.steps = {s} must be in 1..={}",
+                p.noise.num_train_timesteps
+            ));
         }
         if self.train.batch_size == 0 || self.train.steps == 0 {
             return Err("train.batch_size and train.steps must be positive".into());

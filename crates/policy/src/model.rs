@@ -54,17 +54,24 @@ impl DiffusionModel {
 
 /// Host image batch -> tensor (n, 3, h, w).
 pub fn image_tensor(b: &ImageBatch, device: &Device) -> Tensor<4> {
-    Tensor::from_data(TensorData::new(b.data.clone(), [b.n, 3, b.height, b.width]), device)
+    Tensor::from_data(
+        TensorData::new(b.data.clone(), [b.n, 3, b.height, b.width]),
+        device,
+    )
 }
 
 /// Standard normal values from `rng`.
 pub fn randn(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+    (0..n)
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect()
 }
 
 /// The RNG of training step `step` (noise and diffusion steps), a pure function of the seed.
 pub fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ (step as u64).wrapping_add(1).rotate_left(29))
+    ChaCha8Rng::seed_from_u64(
+        seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ (step as u64).wrapping_add(1).rotate_left(29),
+    )
 }
 
 /// The epsilon-prediction MSE of one batch.
@@ -78,21 +85,35 @@ pub fn diffusion_loss(
     device: &Device,
 ) -> Tensor<1> {
     let b = batch.size;
-    let images = batch.images.iter().map(|i| image_tensor(i, device)).collect();
+    let images = batch
+        .images
+        .iter()
+        .map(|i| image_tensor(i, device))
+        .collect();
     let n_frames = batch.images.first().map(|i| i.n).unwrap_or(b);
-    let low_dim = Tensor::from_data(TensorData::new(batch.low_dim.clone(), [n_frames, dims.low_dim]), device);
+    let low_dim = Tensor::from_data(
+        TensorData::new(batch.low_dim.clone(), [n_frames, dims.low_dim]),
+        device,
+    );
     let cond = model.condition(images, low_dim, b);
 
-    let actions = Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), [b, horizon, dims.action]), device);
+    let actions = Tensor::<3>::from_data(
+        TensorData::new(batch.actions.clone(), [b, horizon, dims.action]),
+        device,
+    );
     let noise_v = randn(rng, b * horizon * dims.action);
     let noise = Tensor::<3>::from_data(TensorData::new(noise_v, [b, horizon, dims.action]), device);
-    let t: Vec<usize> = (0..b).map(|_| rng.random_range(0..schedule.config.num_train_timesteps)).collect();
+    let t: Vec<usize> = (0..b)
+        .map(|_| rng.random_range(0..schedule.config.num_train_timesteps))
+        .collect();
     let (ca, cn): (Vec<f32>, Vec<f32>) = t.iter().map(|&t| schedule.noise_coefficients(t)).unzip();
     let ca = Tensor::<1>::from_floats(ca.as_slice(), device).reshape([b, 1, 1]);
     let cn = Tensor::<1>::from_floats(cn.as_slice(), device).reshape([b, 1, 1]);
     let noisy = actions * ca + noise.clone() * cn;
     let tf: Vec<f32> = t.iter().map(|&t| t as f32).collect();
-    let pred = model.unet.forward(noisy, Tensor::from_floats(tf.as_slice(), device), cond);
+    let pred = model
+        .unet
+        .forward(noisy, Tensor::from_floats(tf.as_slice(), device), cond);
     (pred - noise).powi_scalar(2).mean()
 }
 

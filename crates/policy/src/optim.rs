@@ -4,9 +4,9 @@
 //! AdamW follows PyTorch's update exactly (decoupled decay first, bias-corrected moments);
 //! EMA follows Diffusion Policy's `EMAModel` (decay = 1 - (1 + step / inv_gamma)^-power).
 
+use manirep_nn::Tensor;
 use manirep_nn::burn::module::Module;
 use manirep_nn::params::{self, Named};
-use manirep_nn::Tensor;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
@@ -79,7 +79,8 @@ pub fn cosine_lr(cfg: &OptimConfig, step: usize, total: usize) -> f64 {
     if step < cfg.warmup_steps {
         return cfg.lr * step as f64 / cfg.warmup_steps.max(1) as f64;
     }
-    let progress = (step - cfg.warmup_steps) as f64 / (total.saturating_sub(cfg.warmup_steps)).max(1) as f64;
+    let progress =
+        (step - cfg.warmup_steps) as f64 / (total.saturating_sub(cfg.warmup_steps)).max(1) as f64;
     cfg.lr * (0.5 * (1.0 + (std::f64::consts::PI * progress).cos())).max(0.0)
 }
 
@@ -108,20 +109,30 @@ pub fn global_norm(grads: &[Named]) -> f64 {
     if grads.is_empty() {
         return 0.0;
     }
-    let sq: Vec<Tensor<1>> = grads.iter().map(|g| g.value.clone().powi_scalar(2).sum()).collect();
+    let sq: Vec<Tensor<1>> = grads
+        .iter()
+        .map(|g| g.value.clone().powi_scalar(2).sum())
+        .collect();
     let total: f32 = Tensor::cat(sq, 0).sum().into_scalar();
     (total as f64).sqrt()
 }
 
 /// Apply one AdamW step with learning rate `lr` to `module`, given its gradients. Returns the
 /// global gradient norm before clipping.
-pub fn adamw_step<M: Module>(module: M, grads: Vec<Named>, state: &mut AdamState, cfg: &OptimConfig, lr: f64) -> (M, f64) {
+pub fn adamw_step<M: Module>(
+    module: M,
+    grads: Vec<Named>,
+    state: &mut AdamState,
+    cfg: &OptimConfig,
+    lr: f64,
+) -> (M, f64) {
     let norm = global_norm(&grads);
     let clip = match cfg.grad_clip {
         Some(max) if norm > max => (max / (norm + 1e-6)) as f32,
         _ => 1.0,
     };
-    let mut by_path: HashMap<String, Tensor<1>> = grads.into_iter().map(|g| (g.path, g.value)).collect();
+    let mut by_path: HashMap<String, Tensor<1>> =
+        grads.into_iter().map(|g| (g.path, g.value)).collect();
     state.t += 1;
     let t = state.t as i32;
     let (b1, b2) = (cfg.betas[0], cfg.betas[1]);
@@ -156,7 +167,10 @@ pub fn adamw_step<M: Module>(module: M, grads: Vec<Named>, state: &mut AdamState
 /// Move `ema` toward `model` with the decay of `step`.
 pub fn ema_update<M: Module, E: Module>(ema: E, model: &M, cfg: &OptimConfig, step: usize) -> E {
     let decay = ema_decay(cfg, step) as f32;
-    let mut current: HashMap<String, Tensor<1>> = params::collect(model).into_iter().map(|p| (p.path, p.value)).collect();
+    let mut current: HashMap<String, Tensor<1>> = params::collect(model)
+        .into_iter()
+        .map(|p| (p.path, p.value))
+        .collect();
     params::replace(ema, |path, e| {
         let p = current.remove(path)?;
         Some(if decay == 0.0 {
@@ -173,7 +187,10 @@ mod tests {
 
     #[test]
     fn schedule_warms_up_then_decays() {
-        let cfg = OptimConfig { warmup_steps: 10, ..Default::default() };
+        let cfg = OptimConfig {
+            warmup_steps: 10,
+            ..Default::default()
+        };
         assert_eq!(cosine_lr(&cfg, 0, 100), 0.0);
         assert!((cosine_lr(&cfg, 5, 100) - 0.5e-4).abs() < 1e-12);
         assert!((cosine_lr(&cfg, 10, 100) - 1e-4).abs() < 1e-12);

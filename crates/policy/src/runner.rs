@@ -6,8 +6,8 @@ use crate::config::RunConfig;
 use crate::model::{DiffusionModel, Dims, sample_actions};
 use crate::scheduler::{NoiseSchedule, Sampler};
 use anyhow::{Result, bail};
-use manirep_data::loader::crop_to_planar;
 use manirep_data::Observation;
+use manirep_data::loader::crop_to_planar;
 use manirep_nn::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -48,7 +48,13 @@ impl DiffusionPolicy {
         let side = checkpoint::read_sidecar(&side_path)?;
         let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
         let model = DiffusionModel::new(&side.config.policy, side.dims, device);
-        let model = checkpoint::load_module(model, &tensors, if ema { "ema" } else { "model" }, device, &side_path)?;
+        let model = checkpoint::load_module(
+            model,
+            &tensors,
+            if ema { "ema" } else { "model" },
+            device,
+            &side_path,
+        )?;
         Ok(Self::from_parts(model, &side, device.clone()))
     }
 
@@ -67,7 +73,11 @@ impl DiffusionPolicy {
 
     /// Action chunks for a batch of observation histories (each exactly To frames, oldest
     /// first): returns, per history, the Ta actions to execute (unnormalised).
-    pub fn predict(&self, histories: &[Vec<Observation>], rng: &mut ChaCha8Rng) -> Result<Vec<Vec<Vec<f32>>>> {
+    pub fn predict(
+        &self,
+        histories: &[Vec<Observation>],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<Vec<f32>>>> {
         let p = &self.config.policy;
         let (b, to) = (histories.len(), p.n_obs_steps);
         let mut cams: Vec<Vec<f32>> = vec![Vec::new(); self.dims.cameras];
@@ -79,19 +89,47 @@ impl DiffusionPolicy {
             }
             for obs in h {
                 if obs.images.len() != self.dims.cameras {
-                    bail!("observation has {} images, the policy expects {}", obs.images.len(), self.dims.cameras);
+                    bail!(
+                        "observation has {} images, the policy expects {}",
+                        obs.images.len(),
+                        self.dims.cameras
+                    );
                 }
                 for (c, img) in obs.images.iter().enumerate() {
-                    let (ch, cw) = p.crop.map(|[a, b]| (a, b)).unwrap_or((img.height, img.width));
+                    let (ch, cw) = p
+                        .crop
+                        .map(|[a, b]| (a, b))
+                        .unwrap_or((img.height, img.width));
                     if ch > img.height || cw > img.width {
-                        bail!("camera {c}: image {}x{} is smaller than the crop {ch}x{cw}", img.height, img.width);
+                        bail!(
+                            "camera {c}: image {}x{} is smaller than the crop {ch}x{cw}",
+                            img.height,
+                            img.width
+                        );
                     }
                     crop_hw[c] = (ch, cw);
-                    crop_to_planar(&img.data, img.width, (img.height - ch) / 2, (img.width - cw) / 2, ch, cw, &mut cams[c]);
+                    crop_to_planar(
+                        &img.data,
+                        img.width,
+                        (img.height - ch) / 2,
+                        (img.width - cw) / 2,
+                        ch,
+                        cw,
+                        &mut cams[c],
+                    );
                 }
-                let mut ld: Vec<f32> = obs.low_dim.iter().take(self.dims.low_dim).copied().collect();
+                let mut ld: Vec<f32> = obs
+                    .low_dim
+                    .iter()
+                    .take(self.dims.low_dim)
+                    .copied()
+                    .collect();
                 if ld.len() != self.dims.low_dim {
-                    bail!("observation low-dim has {} values, the policy expects {}", obs.low_dim.len(), self.dims.low_dim);
+                    bail!(
+                        "observation low-dim has {} values, the policy expects {}",
+                        obs.low_dim.len(),
+                        self.dims.low_dim
+                    );
                 }
                 if let Some(n) = &self.normalizers.low_dim {
                     n.normalize(&mut ld);
@@ -107,7 +145,15 @@ impl DiffusionPolicy {
             .collect();
         let low = Tensor::<2>::from_data(TensorData::new(low, [b * to, self.dims.low_dim]), d);
         let cond = self.model.condition(images, low, b);
-        let x = sample_actions(&self.model, &self.schedule, cond, self.sampler, p.horizon, self.dims.action, rng);
+        let x = sample_actions(
+            &self.model,
+            &self.schedule,
+            cond,
+            self.sampler,
+            p.horizon,
+            self.dims.action,
+            rng,
+        );
         let mut values = manirep_nn::params::to_vec(&x.reshape([b * p.horizon * self.dims.action]));
         self.normalizers.action.unnormalize(&mut values);
         let a = self.dims.action;
@@ -160,8 +206,12 @@ impl Policy for Runner {
         }
         if self.queue.is_empty() {
             let h: Vec<Observation> = self.history.iter().cloned().collect();
-            let chunk = self.policy.predict(&[h], &mut self.rng).expect("observation matches the policy");
-            self.queue.extend(chunk.into_iter().next().expect("one history"));
+            let chunk = self
+                .policy
+                .predict(&[h], &mut self.rng)
+                .expect("observation matches the policy");
+            self.queue
+                .extend(chunk.into_iter().next().expect("one history"));
         }
         self.queue.pop_front().expect("chunk has Ta >= 1 actions")
     }

@@ -109,8 +109,12 @@ impl std::fmt::Display for Sampler {
 impl std::str::FromStr for Sampler {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let (kind, n) = s.split_once('-').ok_or_else(|| format!("sampler '{s}': expected ddpm-N or ddim-N"))?;
-        let steps: usize = n.parse().map_err(|_| format!("sampler '{s}': '{n}' is not a step count"))?;
+        let (kind, n) = s
+            .split_once('-')
+            .ok_or_else(|| format!("sampler '{s}': expected ddpm-N or ddim-N"))?;
+        let steps: usize = n
+            .parse()
+            .map_err(|_| format!("sampler '{s}': '{n}' is not a step count"))?;
         match kind {
             "ddpm" => Ok(Sampler::Ddpm { steps }),
             "ddim" => Ok(Sampler::Ddim { steps }),
@@ -144,7 +148,11 @@ impl NoiseSchedule {
         let n = config.num_train_timesteps;
         let betas: Vec<f32> = match config.beta_schedule {
             BetaSchedule::SquaredcosCapV2 => {
-                let alpha_bar = |t: f64| ((t + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+                let alpha_bar = |t: f64| {
+                    ((t + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2)
+                        .cos()
+                        .powi(2)
+                };
                 (0..n)
                     .map(|i| {
                         let (t1, t2) = (i as f64 / n as f64, (i + 1) as f64 / n as f64);
@@ -154,7 +162,11 @@ impl NoiseSchedule {
             }
             BetaSchedule::Linear => (0..n)
                 .map(|i| {
-                    let f = if n == 1 { 0.0 } else { i as f64 / (n - 1) as f64 };
+                    let f = if n == 1 {
+                        0.0
+                    } else {
+                        i as f64 / (n - 1) as f64
+                    };
                     (config.beta_start + f * (config.beta_end - config.beta_start)) as f32
                 })
                 .collect(),
@@ -198,11 +210,22 @@ impl NoiseSchedule {
 
     /// One DDPM step from `sample` at `t` given the predicted noise `eps`; `noise` is the
     /// standard normal draw of the variance term (ignored at t = 0).
-    pub fn ddpm_step(&self, eps: Tensor<3>, t: usize, sample: Tensor<3>, noise: Tensor<3>, steps: usize) -> StepOutput {
+    pub fn ddpm_step(
+        &self,
+        eps: Tensor<3>,
+        t: usize,
+        sample: Tensor<3>,
+        noise: Tensor<3>,
+        steps: usize,
+    ) -> StepOutput {
         let ratio = self.config.num_train_timesteps / steps.max(1);
         let prev_t = t as isize - ratio as isize;
         let a_t = self.alphas_cumprod[t];
-        let a_prev = if prev_t >= 0 { self.alphas_cumprod[prev_t as usize] } else { 1.0 };
+        let a_prev = if prev_t >= 0 {
+            self.alphas_cumprod[prev_t as usize]
+        } else {
+            1.0
+        };
         let (b_t, b_prev) = (1.0 - a_t, 1.0 - a_prev);
         let cur_alpha = a_t / a_prev;
         let cur_beta = 1.0 - cur_alpha;
@@ -221,10 +244,20 @@ impl NoiseSchedule {
     }
 
     /// One DDIM step (eta = 0) from `sample` at `t`.
-    pub fn ddim_step(&self, eps: Tensor<3>, t: usize, sample: Tensor<3>, steps: usize) -> StepOutput {
+    pub fn ddim_step(
+        &self,
+        eps: Tensor<3>,
+        t: usize,
+        sample: Tensor<3>,
+        steps: usize,
+    ) -> StepOutput {
         let ratio = self.config.num_train_timesteps / steps.max(1);
         let prev_t = t as isize - ratio as isize;
-        let a_prev = if prev_t >= 0 { self.alphas_cumprod[prev_t as usize] } else { 1.0 };
+        let a_prev = if prev_t >= 0 {
+            self.alphas_cumprod[prev_t as usize]
+        } else {
+            1.0
+        };
         let x0 = self.pred_original(eps.clone(), t, sample);
         let prev = x0.clone().mul_scalar(a_prev.sqrt()) + eps.mul_scalar((1.0 - a_prev).sqrt());
         StepOutput {

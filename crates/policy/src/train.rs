@@ -11,10 +11,10 @@ use crate::model::{DiffusionModel, Dims, diffusion_loss, step_rng};
 use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update};
 use crate::scheduler::NoiseSchedule;
 use anyhow::{Context, Result, bail};
+use manirep_data::MinMax;
 use manirep_data::loader::{BatchSpec, CameraFrames, Dataset, Loader};
 use manirep_data::sampler::{SequenceSampler, split_episodes};
 use manirep_data::store::{EpisodeStore, Values};
-use manirep_data::MinMax;
 use manirep_nn::backend;
 use manirep_nn::burn::module::Module;
 use manirep_nn::params;
@@ -89,7 +89,12 @@ pub struct LoadedData {
 
 fn first_non_finite(store: &Path, key: &str, values: &[f32], width: usize) -> Result<()> {
     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-        bail!("store {}: key '{key}' frame {} holds {} (non-finite)", store.display(), i / width.max(1), values[i]);
+        bail!(
+            "store {}: key '{key}' frame {} holds {} (non-finite)",
+            store.display(),
+            i / width.max(1),
+            values[i]
+        );
     }
     Ok(())
 }
@@ -109,13 +114,24 @@ pub fn load_data(cfg: &DataConfig, seed: u64) -> Result<LoadedData> {
         let arr = store.read(cam, 0..n)?;
         let s = arr.shape.clone();
         if s.len() != 4 || s[3] != 3 {
-            bail!("store {}: key '{cam}' has shape {s:?}, expected (N, H, W, 3) images", cfg.store.display());
+            bail!(
+                "store {}: key '{cam}' has shape {s:?}, expected (N, H, W, 3) images",
+                cfg.store.display()
+            );
         }
         let data = match arr.values {
             Values::U8(v) => v,
-            other => other.to_f32().iter().map(|x| x.round().clamp(0.0, 255.0) as u8).collect(),
+            other => other
+                .to_f32()
+                .iter()
+                .map(|x| x.round().clamp(0.0, 255.0) as u8)
+                .collect(),
         };
-        cameras.push(CameraFrames { height: s[1], width: s[2], data });
+        cameras.push(CameraFrames {
+            height: s[1],
+            width: s[2],
+            data,
+        });
     }
     let mut low_dim = Vec::new();
     let mut width = 0;
@@ -147,19 +163,48 @@ pub fn load_data(cfg: &DataConfig, seed: u64) -> Result<LoadedData> {
         actions,
         action_dim,
     };
-    let (train_episodes, val_episodes) = split_episodes(store.num_episodes(), cfg.val_ratio, seed, cfg.max_train_episodes);
+    let (train_episodes, val_episodes) = split_episodes(
+        store.num_episodes(),
+        cfg.val_ratio,
+        seed,
+        cfg.max_train_episodes,
+    );
     if train_episodes.is_empty() {
-        bail!("store {}: no training episodes left after the validation split", cfg.store.display());
+        bail!(
+            "store {}: no training episodes left after the validation split",
+            cfg.store.display()
+        );
     }
-    let action = MinMax::fit(&dataset.rows_of(&dataset.actions, action_dim, &train_episodes), action_dim);
-    let low = (keep > 0).then(|| MinMax::fit(&dataset.rows_of(&dataset.low_dim, keep, &train_episodes), keep));
+    let action = MinMax::fit(
+        &dataset.rows_of(&dataset.actions, action_dim, &train_episodes),
+        action_dim,
+    );
+    let low = (keep > 0).then(|| {
+        MinMax::fit(
+            &dataset.rows_of(&dataset.low_dim, keep, &train_episodes),
+            keep,
+        )
+    });
     if let Some(l) = &low {
         dataset.normalize(l, &action);
     } else {
         action.normalize(&mut dataset.actions);
     }
-    let dims = Dims { cameras: cfg.cameras.len(), low_dim: keep, action: action_dim };
-    Ok(LoadedData { dataset, dims, normalizers: Normalizers { low_dim: low, action }, train_episodes, val_episodes })
+    let dims = Dims {
+        cameras: cfg.cameras.len(),
+        low_dim: keep,
+        action: action_dim,
+    };
+    Ok(LoadedData {
+        dataset,
+        dims,
+        normalizers: Normalizers {
+            low_dim: low,
+            action,
+        },
+        train_episodes,
+        val_episodes,
+    })
 }
 
 fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
@@ -170,7 +215,10 @@ fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
     text.lines()
         .filter(|l| !l.trim().is_empty())
         .enumerate()
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{} line {}: not a metrics row", path.display(), i + 1)))
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("{} line {}: not a metrics row", path.display(), i + 1))
+        })
         .collect()
 }
 
@@ -187,13 +235,27 @@ struct State {
     step: usize,
 }
 
-fn resume_state(side_path: &Path, cfg: &RunConfig, data: &LoadedData, train_dev: &manirep_nn::Device) -> Result<State> {
+fn resume_state(
+    side_path: &Path,
+    cfg: &RunConfig,
+    data: &LoadedData,
+    train_dev: &manirep_nn::Device,
+) -> Result<State> {
     let side = checkpoint::read_sidecar(side_path)?;
-    if side.config.policy != cfg.policy || side.config.data != cfg.data || side.config.train.seed != cfg.train.seed {
-        bail!("checkpoint {}: its configuration differs from this run's; resume with the same config", side_path.display());
+    if side.config.policy != cfg.policy
+        || side.config.data != cfg.data
+        || side.config.train.seed != cfg.train.seed
+    {
+        bail!(
+            "checkpoint {}: its configuration differs from this run's; resume with the same config",
+            side_path.display()
+        );
     }
     if side.normalizers != data.normalizers || side.dims != data.dims {
-        bail!("checkpoint {}: the store's data differ from the data it was trained on", side_path.display());
+        bail!(
+            "checkpoint {}: the store's data differ from the data it was trained on",
+            side_path.display()
+        );
     }
     let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
     let inner = train_dev.clone().inner();
@@ -201,7 +263,12 @@ fn resume_state(side_path: &Path, cfg: &RunConfig, data: &LoadedData, train_dev:
     let model = checkpoint::load_module(model, &tensors, "model", train_dev, side_path)?;
     let ema = checkpoint::load_module(model.valid(), &tensors, "ema", &inner, side_path)?;
     let adam = checkpoint::load_adam(&tensors, side.adam_t, &inner);
-    Ok(State { model, ema, adam, step: side.step })
+    Ok(State {
+        model,
+        ema,
+        adam,
+        step: side.step,
+    })
 }
 
 fn save_state(dir: &Path, cfg: &RunConfig, data: &LoadedData, st: &State) -> Result<PathBuf> {
@@ -239,36 +306,58 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let ckpt_dir = out.join("checkpoints");
     let existing = checkpoint::latest(&ckpt_dir)?;
     if existing.is_some() && !opts.resume {
-        bail!("run directory {} already holds checkpoints; pass --resume to continue it or choose another --out", out.display());
+        bail!(
+            "run directory {} already holds checkpoints; pass --resume to continue it or choose another --out",
+            out.display()
+        );
     }
     let train_dev = backend::train_device(cfg.device).map_err(anyhow::Error::msg)?;
-    let inner = train_dev.clone().inner();
     let mut st = match existing.filter(|_| opts.resume) {
         Some(side) => resume_state(&side, cfg, &data, &train_dev)?,
         None => {
             train_dev.seed(tc.seed);
             let model = DiffusionModel::new(&cfg.policy, data.dims, &train_dev);
             let ema = model.valid();
-            State { model, ema, adam: AdamState::default(), step: 0 }
+            State {
+                model,
+                ema,
+                adam: AdamState::default(),
+                step: 0,
+            }
         }
     };
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     checkpoint::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
     let metrics_path = out.join("metrics.jsonl");
     // Rows past the checkpoint came from the interrupted part of the run: drop them.
-    let kept: Vec<MetricsRow> = read_metrics(&metrics_path)?.into_iter().filter(|r| r.step <= st.step).collect();
+    let kept: Vec<MetricsRow> = read_metrics(&metrics_path)?
+        .into_iter()
+        .filter(|r| r.step <= st.step)
+        .collect();
     let mut text = String::new();
     for r in &kept {
         text.push_str(&serde_json::to_string(r)?);
         text.push('\n');
     }
     checkpoint::write_atomic(&metrics_path, text.as_bytes())?;
-    let mut metrics_file = std::fs::OpenOptions::new().append(true).open(&metrics_path)?;
+    let mut metrics_file = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)?;
 
     let p = &cfg.policy;
-    let sampler = SequenceSampler::new(&data.dataset.episode_ends, &data.train_episodes, p.horizon, p.n_obs_steps - 1, p.n_action_steps - 1);
+    let sampler = SequenceSampler::new(
+        &data.dataset.episode_ends,
+        &data.train_episodes,
+        p.horizon,
+        p.n_obs_steps - 1,
+        p.n_action_steps - 1,
+    );
     if sampler.is_empty() {
-        bail!("store {}: no training window fits horizon {}", cfg.data.store.display(), p.horizon);
+        bail!(
+            "store {}: no training window fits horizon {}",
+            cfg.data.store.display(),
+            p.horizon
+        );
     }
     let spec = BatchSpec {
         batch_size: tc.batch_size,
@@ -277,30 +366,47 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         random_crop: true,
     };
     for (cam, frames) in cfg.data.cameras.iter().zip(&data.dataset.cameras) {
-        if let Some((h, w)) = spec.crop {
-            if h > frames.height || w > frames.width {
-                bail!("policy.crop {h}x{w} is larger than camera '{cam}' ({}x{})", frames.height, frames.width);
-            }
+        if let Some((h, w)) = spec.crop
+            && (h > frames.height || w > frames.width)
+        {
+            bail!(
+                "policy.crop {h}x{w} is larger than camera '{cam}' ({}x{})",
+                frames.height,
+                frames.width
+            );
         }
     }
     let schedule = NoiseSchedule::new(p.noise.clone());
     let total = tc.steps;
     let end = opts.stop_after.map_or(total, |s| s.min(total));
-    let mut loader = Loader::spawn(Arc::new(data.dataset.clone()), Arc::new(sampler), spec, tc.seed, st.step, tc.prefetch);
+    let mut loader = Loader::spawn(
+        Arc::new(data.dataset.clone()),
+        Arc::new(sampler),
+        spec,
+        tc.seed,
+        st.step,
+        tc.prefetch,
+    );
 
     let bar = progress_bar(opts.progress, total, st.step);
-    let (mut step_times, mut window_loss, mut window_ms, mut window_wait) = (Vec::new(), Vec::new(), 0.0, 0.0);
+    let (mut step_times, mut window_loss, mut window_ms, mut window_wait) =
+        (Vec::new(), Vec::new(), 0.0, 0.0);
     let (mut total_wait, mut total_time) = (0.0, 0.0);
     let mut last = (0.0, 0.0, 0.0);
     let mut checkpoint_path = None;
     while st.step < end {
-        let (batch, wait) = loader.next();
+        let (batch, wait) = loader.next_batch();
         let t0 = Instant::now();
         let mut rng = step_rng(tc.seed, st.step);
-        let loss = diffusion_loss(&st.model, &schedule, &batch, data.dims, p.horizon, &mut rng, &train_dev);
+        let loss = diffusion_loss(
+            &st.model, &schedule, &batch, data.dims, p.horizon, &mut rng, &train_dev,
+        );
         let loss_v: f32 = loss.clone().into_scalar();
         if !loss_v.is_finite() {
-            bail!("step {}: loss is {loss_v}; lower train.optim.lr or set train.optim.grad_clip", st.step);
+            bail!(
+                "step {}: loss is {loss_v}; lower train.optim.lr or set train.optim.grad_clip",
+                st.step
+            );
         }
         let grads = loss.backward();
         let g = params::collect_grads(&st.model, &grads);
@@ -343,7 +449,6 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             b.set_position(st.step as u64);
             b.set_message(format!("loss {:.4}", loss_v));
         }
-        let _ = &inner;
     }
     if let Some(b) = bar {
         b.finish_and_clear();
@@ -353,7 +458,11 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         final_loss: last.0,
         checkpoint: checkpoint_path.or(checkpoint::latest(&ckpt_dir)?),
         median_step_ms: median(&mut step_times),
-        data_wait_fraction: if total_time > 0.0 { total_wait / total_time } else { 0.0 },
+        data_wait_fraction: if total_time > 0.0 {
+            total_wait / total_time
+        } else {
+            0.0
+        },
         num_params: params::count(&st.model),
     })
 }
@@ -364,9 +473,11 @@ fn progress_bar(show: bool, total: usize, start: usize) -> Option<indicatif::Pro
     }
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {per_sec}  eta {eta}  {msg}")
-            .expect("valid template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
     );
     bar.set_position(start as u64);
     Some(bar)

@@ -14,16 +14,31 @@ struct Fixture {
 
 impl Fixture {
     fn load() -> Self {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/schedulers.safetensors");
-        Self { bytes: std::fs::read(path).expect("fixture present") }
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/schedulers.safetensors"
+        );
+        Self {
+            bytes: std::fs::read(path).expect("fixture present"),
+        }
     }
 
     fn get(&self, key: &str) -> (Vec<usize>, Vec<f64>) {
         let st = SafeTensors::deserialize(&self.bytes).expect("valid safetensors");
-        let v = st.tensor(key).unwrap_or_else(|_| panic!("fixture has no '{key}'"));
+        let v = st
+            .tensor(key)
+            .unwrap_or_else(|_| panic!("fixture has no '{key}'"));
         let data: Vec<f64> = match v.dtype() {
-            Dtype::F32 => v.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
-            Dtype::I64 => v.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64).collect(),
+            Dtype::F32 => v
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+            Dtype::I64 => v
+                .data()
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
             other => panic!("unexpected dtype {other:?}"),
         };
         (v.shape().to_vec(), data)
@@ -48,7 +63,10 @@ fn max_diff(a: &Tensor<3>, b: &Tensor<3>) -> f32 {
 fn assert_close_vec(name: &str, ours: &[f32], theirs: &[f64]) {
     assert_eq!(ours.len(), theirs.len(), "{name}: length");
     for (i, (a, b)) in ours.iter().zip(theirs).enumerate() {
-        assert!((*a as f64 - b).abs() <= TOL as f64, "{name}[{i}]: ours {a}, diffusers {b}");
+        assert!(
+            (*a as f64 - b).abs() <= TOL as f64,
+            "{name}[{i}]: ours {a}, diffusers {b}"
+        );
     }
 }
 
@@ -57,7 +75,11 @@ fn betas_and_alphas_cumprod_match() {
     let f = Fixture::load();
     let s = NoiseSchedule::new(NoiseConfig::default());
     assert_close_vec("betas", &s.betas, &f.get("betas").1);
-    assert_close_vec("alphas_cumprod", &s.alphas_cumprod, &f.get("alphas_cumprod").1);
+    assert_close_vec(
+        "alphas_cumprod",
+        &s.alphas_cumprod,
+        &f.get("alphas_cumprod").1,
+    );
 }
 
 #[test]
@@ -73,7 +95,11 @@ fn add_noise_matches() {
         let (ca, cn) = s.noise_coefficients(t as usize);
         for j in k * per..(k + 1) * per {
             let ours = ca * clean[j] as f32 + cn * noise[j] as f32;
-            assert!((ours as f64 - out[j]).abs() <= TOL as f64, "add_noise t={t} elem {j}: {ours} vs {}", out[j]);
+            assert!(
+                (ours as f64 - out[j]).abs() <= TOL as f64,
+                "add_noise t={t} elem {j}: {ours} vs {}",
+                out[j]
+            );
         }
     }
 }
@@ -83,7 +109,12 @@ fn ddpm_trajectory_matches() {
     let f = Fixture::load();
     let d = Device::flex();
     let s = NoiseSchedule::new(NoiseConfig::default());
-    let ts: Vec<usize> = f.get("ddpm_timesteps").1.iter().map(|&t| t as usize).collect();
+    let ts: Vec<usize> = f
+        .get("ddpm_timesteps")
+        .1
+        .iter()
+        .map(|&t| t as usize)
+        .collect();
     assert_eq!(s.timesteps(100), ts, "inference timesteps");
     let mut x = f.slice("ddpm_samples", 0, &d);
     assert_eq!(max_diff(&x, &f.slice("ddpm_x_init", 0, &d)), 0.0);
@@ -93,8 +124,14 @@ fn ddpm_trajectory_matches() {
         let out = s.ddpm_step(eps, t, x, z, 100);
         let x0_err = max_diff(&out.pred_original, &f.slice("ddpm_pred_original", i, &d));
         let err = max_diff(&out.prev_sample, &f.slice("ddpm_samples", i + 1, &d));
-        assert!(x0_err <= TOL, "DDPM step {i} (t = {t}): pred_original differs by {x0_err}");
-        assert!(err <= TOL, "DDPM step {i} (t = {t}): sample differs by {err}");
+        assert!(
+            x0_err <= TOL,
+            "DDPM step {i} (t = {t}): pred_original differs by {x0_err}"
+        );
+        assert!(
+            err <= TOL,
+            "DDPM step {i} (t = {t}): sample differs by {err}"
+        );
         x = out.prev_sample;
     }
 }
@@ -104,16 +141,33 @@ fn ddim_trajectory_matches(steps: usize) {
     let d = Device::flex();
     let s = NoiseSchedule::new(NoiseConfig::default());
     let p = format!("ddim{steps}");
-    let ts: Vec<usize> = f.get(&format!("{p}_timesteps")).1.iter().map(|&t| t as usize).collect();
+    let ts: Vec<usize> = f
+        .get(&format!("{p}_timesteps"))
+        .1
+        .iter()
+        .map(|&t| t as usize)
+        .collect();
     assert_eq!(s.timesteps(steps), ts, "DDIM-{steps} timesteps");
     let mut x = f.slice(&format!("{p}_samples"), 0, &d);
     for (i, &t) in ts.iter().enumerate() {
         let eps = f.slice(&format!("{p}_model_outputs"), i, &d);
         let out = s.ddim_step(eps, t, x, steps);
-        let x0_err = max_diff(&out.pred_original, &f.slice(&format!("{p}_pred_original"), i, &d));
-        let err = max_diff(&out.prev_sample, &f.slice(&format!("{p}_samples"), i + 1, &d));
-        assert!(x0_err <= TOL, "DDIM-{steps} step {i} (t = {t}): pred_original differs by {x0_err}");
-        assert!(err <= TOL, "DDIM-{steps} step {i} (t = {t}): sample differs by {err}");
+        let x0_err = max_diff(
+            &out.pred_original,
+            &f.slice(&format!("{p}_pred_original"), i, &d),
+        );
+        let err = max_diff(
+            &out.prev_sample,
+            &f.slice(&format!("{p}_samples"), i + 1, &d),
+        );
+        assert!(
+            x0_err <= TOL,
+            "DDIM-{steps} step {i} (t = {t}): pred_original differs by {x0_err}"
+        );
+        assert!(
+            err <= TOL,
+            "DDIM-{steps} step {i} (t = {t}): sample differs by {err}"
+        );
         x = out.prev_sample;
     }
 }

@@ -113,9 +113,15 @@ impl Env for Reach {
 
     fn reset(&mut self, seed: u64) -> Observation {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
-        self.agent = [self.rng.random_range(0.1..0.9), self.rng.random_range(0.1..0.9)];
+        self.agent = [
+            self.rng.random_range(0.1..0.9),
+            self.rng.random_range(0.1..0.9),
+        ];
         loop {
-            self.target = [self.rng.random_range(0.15..0.85), self.rng.random_range(0.15..0.85)];
+            self.target = [
+                self.rng.random_range(0.15..0.85),
+                self.rng.random_range(0.15..0.85),
+            ];
             if self.distance() > 0.35 {
                 break;
             }
@@ -128,7 +134,11 @@ impl Env for Reach {
         let goal = [action[0].clamp(0.0, 1.0), action[1].clamp(0.0, 1.0)];
         let (dx, dy) = (goal[0] - self.agent[0], goal[1] - self.agent[1]);
         let len = (dx * dx + dy * dy).sqrt();
-        let k = if len > self.cfg.max_speed { self.cfg.max_speed / len } else { 1.0 };
+        let k = if len > self.cfg.max_speed {
+            self.cfg.max_speed / len
+        } else {
+            1.0
+        };
         self.agent = [self.agent[0] + dx * k, self.agent[1] + dy * k];
         self.steps += 1;
         let dist = self.distance();
