@@ -12,6 +12,7 @@
 pub mod backend;
 pub mod obs;
 pub mod params;
+pub mod temporal;
 pub mod unet;
 pub mod vision;
 

@@ -5,8 +5,8 @@
 //! two mid blocks and an up path. Tensors are (B, T, Da) outside and (B, Da, T) inside.
 
 use burn::module::Module;
-use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
+use crate::temporal::{TemporalConv, Upsample1d};
+use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::mish;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -73,12 +73,7 @@ impl UnetConfig {
             .map(|(i, &(cin, cout))| DownLevel {
                 res1: ResBlock::new(cin, cout, cond, k, g, device),
                 res2: ResBlock::new(cout, cout, cond, k, g, device),
-                downsample: (i + 1 < n).then(|| {
-                    Conv1dConfig::new(cout, cout, 3)
-                        .with_stride(2)
-                        .with_padding(PaddingConfig1d::Explicit(1, 1))
-                        .init(device)
-                }),
+                downsample: (i + 1 < n).then(|| TemporalConv::new(cout, cout, 3, 2, 1, device)),
             })
             .collect();
         let last = *self.down_dims.last().expect("down_dims is empty");
@@ -94,10 +89,7 @@ impl UnetConfig {
             .map(|&&(cin, cout)| UpLevel {
                 res1: ResBlock::new(cout * 2, cin, cond, k, g, device),
                 res2: ResBlock::new(cin, cin, cond, k, g, device),
-                upsample: ConvTranspose1dConfig::new([cin, cin], 4)
-                    .with_stride(2)
-                    .with_padding(1)
-                    .init(device),
+                upsample: Upsample1d::new(cin, cin, device),
             })
             .collect();
         let start = self.down_dims[0];
@@ -108,7 +100,7 @@ impl UnetConfig {
             mid,
             up,
             final_block: ConvBlock::new(start, start, k, g, device),
-            final_conv: Conv1dConfig::new(start, action_dim, 1).init(device),
+            final_conv: TemporalConv::new(start, action_dim, 1, 1, 0, device),
             step_embed_dim: d,
         }
     }
@@ -117,16 +109,14 @@ impl UnetConfig {
 /// Conv1d -> GroupNorm -> Mish.
 #[derive(Module, Debug)]
 pub struct ConvBlock {
-    conv: Conv1d,
+    conv: TemporalConv,
     norm: GroupNorm,
 }
 
 impl ConvBlock {
     fn new(cin: usize, cout: usize, k: usize, groups: usize, device: &Device) -> Self {
         Self {
-            conv: Conv1dConfig::new(cin, cout, k)
-                .with_padding(PaddingConfig1d::Explicit(k / 2, k / 2))
-                .init(device),
+            conv: TemporalConv::new(cin, cout, k, 1, k / 2, device),
             norm: GroupNormConfig::new(groups, cout).init(device),
         }
     }
@@ -142,7 +132,7 @@ pub struct ResBlock {
     block1: ConvBlock,
     block2: ConvBlock,
     film: Linear,
-    residual: Option<Conv1d>,
+    residual: Option<TemporalConv>,
     out_channels: usize,
 }
 
@@ -152,7 +142,7 @@ impl ResBlock {
             block1: ConvBlock::new(cin, cout, k, g, device),
             block2: ConvBlock::new(cout, cout, k, g, device),
             film: LinearConfig::new(cond, 2 * cout).init(device),
-            residual: (cin != cout).then(|| Conv1dConfig::new(cin, cout, 1).init(device)),
+            residual: (cin != cout).then(|| TemporalConv::new(cin, cout, 1, 1, 0, device)),
             out_channels: cout,
         }
     }
@@ -177,7 +167,7 @@ impl ResBlock {
 pub struct DownLevel {
     res1: ResBlock,
     res2: ResBlock,
-    downsample: Option<Conv1d>,
+    downsample: Option<TemporalConv>,
 }
 
 /// One level of the up path.
@@ -185,7 +175,7 @@ pub struct DownLevel {
 pub struct UpLevel {
     res1: ResBlock,
     res2: ResBlock,
-    upsample: ConvTranspose1d,
+    upsample: Upsample1d,
 }
 
 /// The noise-prediction network.
@@ -197,7 +187,7 @@ pub struct ConditionalUnet1d {
     mid: Vec<ResBlock>,
     up: Vec<UpLevel>,
     final_block: ConvBlock,
-    final_conv: Conv1d,
+    final_conv: TemporalConv,
     step_embed_dim: usize,
 }
 
