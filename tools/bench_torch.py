@@ -44,9 +44,9 @@ PRESETS = {
         action_dim=10,
     ),
     "cpu-small": dict(
-        down_dims=[64, 128, 256],
+        down_dims=[48, 96, 192],
         encoder="small",
-        crop=56,
+        crop=40,
         state_dim=2,
         action_dim=2,
     ),

@@ -4,7 +4,8 @@
 
 use anyhow::Result;
 use clap::Subcommand;
-use manirep_data::loader::{Batch, ImageBatch};
+use manirep_data::loader::{Batch, BatchSpec, CameraFrames, Dataset, ImageBatch, make_batch};
+use manirep_data::sampler::{BatchOrder, SequenceSampler};
 use manirep_nn::backend::{self, DeviceKind};
 use manirep_nn::burn::module::Module;
 use manirep_nn::{Device, Tensor, TensorData, params};
@@ -146,6 +147,50 @@ fn stats(v: &[f64]) -> serde_json::Value {
     json!({ "median": median(v.to_vec()), "all": v })
 }
 
+/// Time the loader's work for one batch (windows, crops, u8 -> f32) on 20 synthetic episodes of
+/// 100 frames rendered 8 pixels larger than the crop.
+fn data_batch_ms(
+    repeats: usize,
+    batch: usize,
+    to: usize,
+    horizon: usize,
+    side: usize,
+    dims: Dims,
+) -> Vec<f64> {
+    let frames = 2000;
+    let full = side + 8;
+    let data = Dataset {
+        episode_ends: (1..=20).map(|e| e * 100).collect(),
+        cameras: (0..dims.cameras)
+            .map(|c| CameraFrames {
+                height: full,
+                width: full,
+                data: (0..frames * full * full * 3)
+                    .map(|i| (i * 31 + c) as u8)
+                    .collect(),
+            })
+            .collect(),
+        low_dim: vec![0.0; frames * dims.low_dim],
+        low_dim_dim: dims.low_dim,
+        actions: vec![0.0; frames * dims.action],
+        action_dim: dims.action,
+    };
+    let episodes: Vec<usize> = (0..20).collect();
+    let sampler = SequenceSampler::new(&data.episode_ends, &episodes, horizon, to - 1, 7);
+    let spec = BatchSpec {
+        batch_size: batch,
+        n_obs_steps: to,
+        crop: Some((side, side)),
+        random_crop: true,
+    };
+    let mut order = BatchOrder::new(0, sampler.len(), batch);
+    let mut step = 0;
+    time(repeats, || {
+        let _ = make_batch(&data, &sampler, &mut order, &spec, 0, step);
+        step += 1;
+    })
+}
+
 fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json::Value> {
     let cfg = RunConfig::load(preset, &[]).map_err(anyhow::Error::msg)?;
     let p = &cfg.policy;
@@ -240,6 +285,7 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
     let ema_ms = time(repeats, || {
         e = Some(ema_update(e.take().expect("ema"), &m, oc, 10))
     });
+    let data_ms = data_batch_ms(repeats, batch, p.n_obs_steps, p.horizon, side, dims);
     Ok(json!({
         "preset": preset, "batch": batch, "image": side, "dims": dims,
         "params": params::count(&m), "params_unet": m.unet.num_params(), "params_encoders": m.obs_encoder.num_params(),
@@ -247,6 +293,7 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
         "breakdown_ms": {
             "encoders_fwd_bwd": median(encoders), "unet_fwd_bwd": median(unet),
             "adamw": median(optimiser), "ema": median(ema_ms),
+            "data_batch_on_loader_thread": median(data_ms),
         },
         "peak_rss_mb": peak_rss_mb(),
     }))

@@ -11,7 +11,14 @@ fn cpu_seconds() -> f64 {
 
 fn main() {
     let d = Device::flex();
-    for (m, k, n) in [(16, 10240, 2048), (1024, 320, 64), (1024, 1280, 256), (1024, 1024, 1024)] {
+    for (m, k, n) in [
+        (16, 10240, 2048),
+        (2048, 10240, 16),
+        (2048, 10240, 4),
+        (4, 10240, 2048),
+        (1024, 320, 64),
+        (1024, 1024, 1024),
+    ] {
         let a = Tensor::<2>::random([m, k], Distribution::Normal(0.0, 1.0), &d);
         let b = Tensor::<2>::random([k, n], Distribution::Normal(0.0, 1.0), &d);
         let _ = a.clone().matmul(b.clone()).sum().into_scalar::<f32>();
@@ -23,6 +30,11 @@ fn main() {
         let s = t.elapsed().as_secs_f64() / reps as f64;
         let cpu = (cpu_seconds() - c) / (s * reps as f64);
         let gf = 2.0 * (m * n * k) as f64 / 1e9;
-        println!("{m}x{k} @ {k}x{n}: {:.2} ms = {:.1} GFLOP/s, {:.0}% CPU", s * 1e3, gf / s, cpu * 100.0);
+        println!(
+            "{m}x{k} @ {k}x{n}: {:.2} ms = {:.1} GFLOP/s, {:.0}% CPU",
+            s * 1e3,
+            gf / s,
+            cpu * 100.0
+        );
     }
 }

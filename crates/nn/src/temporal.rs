@@ -7,8 +7,8 @@
 //! the tensor ops. Parameters keep PyTorch's layout, so weights stay interchangeable.
 
 use burn::module::{Module, Param};
-use burn::nn::conv::{Conv1dConfig, ConvTranspose1dConfig};
 use burn::nn::PaddingConfig1d;
+use burn::nn::conv::{Conv1dConfig, ConvTranspose1dConfig};
 use burn::tensor::{Device, Tensor};
 
 /// Conv1d(cin, cout, k, stride, padding = p) with weight (cout, cin, k) and bias (cout).
@@ -22,12 +22,24 @@ pub struct TemporalConv {
 
 impl TemporalConv {
     /// Initialised like `torch.nn.Conv1d` (burn's Conv1d initialiser).
-    pub fn new(cin: usize, cout: usize, k: usize, stride: usize, padding: usize, device: &Device) -> Self {
+    pub fn new(
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+        device: &Device,
+    ) -> Self {
         let c = Conv1dConfig::new(cin, cout, k)
             .with_stride(stride)
             .with_padding(PaddingConfig1d::Explicit(padding, padding))
             .init(device);
-        Self { weight: c.weight, bias: c.bias, stride, padding }
+        Self {
+            weight: c.weight,
+            bias: c.bias,
+            stride,
+            padding,
+        }
     }
 
     /// (B, Cin, T) -> (B, Cout, T_out).
@@ -50,7 +62,9 @@ impl TemporalConv {
             x.swap_dims(0, 1).reshape([cin, b * full])
         } else {
             let shifted: Vec<Tensor<3>> = (0..k).map(|j| x.clone().narrow(2, j, full)).collect();
-            Tensor::stack::<4>(shifted, 2).permute([1, 2, 0, 3]).reshape([cin * k, b * full])
+            Tensor::stack::<4>(shifted, 2)
+                .permute([1, 2, 0, 3])
+                .reshape([cin * k, b * full])
         };
         let mut y = w.reshape([cout, cin * k]).matmul(cols);
         if let Some(bias) = &self.bias {
@@ -65,7 +79,10 @@ impl TemporalConv {
                 let z = Tensor::<3>::zeros([cout, b, out * s - full], &y.device());
                 y = Tensor::cat(vec![y, z], 2);
             }
-            y = y.reshape([cout, b, out, s]).narrow(3, 0, 1).reshape([cout, b, out]);
+            y = y
+                .reshape([cout, b, out, s])
+                .narrow(3, 0, 1)
+                .reshape([cout, b, out]);
         }
         y.swap_dims(0, 1)
     }
@@ -83,8 +100,14 @@ pub struct Upsample1d {
 impl Upsample1d {
     /// Initialised like burn's (and PyTorch's) ConvTranspose1d.
     pub fn new(cin: usize, cout: usize, device: &Device) -> Self {
-        let c = ConvTranspose1dConfig::new([cin, cout], 4).with_stride(2).with_padding(1).init(device);
-        Self { weight: c.weight, bias: c.bias }
+        let c = ConvTranspose1dConfig::new([cin, cout], 4)
+            .with_stride(2)
+            .with_padding(1)
+            .init(device);
+        Self {
+            weight: c.weight,
+            bias: c.bias,
+        }
     }
 
     /// (B, Cin, T) -> (B, Cout, 2T).
@@ -94,11 +117,27 @@ impl Upsample1d {
         let cout = w.dims()[1];
         // Every input step times every tap in one product, with the weight in its stored
         // layout (Cin, Cout * 4); the taps are then shifted into place.
-        let z = x.swap_dims(1, 2).reshape([b * t, cin]).matmul(w.reshape([cin, cout * 4])).reshape([b, t, cout, 4]);
+        let z = x
+            .swap_dims(1, 2)
+            .reshape([b * t, cin])
+            .matmul(w.reshape([cin, cout * 4]))
+            .reshape([b, t, cout, 4]);
         let tap = |k: usize| z.clone().narrow(3, k, 1).reshape([b, t, cout]);
         let zero = Tensor::<3>::zeros([b, 1, cout], &z.device());
-        let earlier = |v: Tensor<3>| if t > 1 { Tensor::cat(vec![zero.clone(), v.narrow(1, 0, t - 1)], 1) } else { zero.clone() };
-        let later = |v: Tensor<3>| if t > 1 { Tensor::cat(vec![v.narrow(1, 1, t - 1), zero.clone()], 1) } else { zero.clone() };
+        let earlier = |v: Tensor<3>| {
+            if t > 1 {
+                Tensor::cat(vec![zero.clone(), v.narrow(1, 0, t - 1)], 1)
+            } else {
+                zero.clone()
+            }
+        };
+        let later = |v: Tensor<3>| {
+            if t > 1 {
+                Tensor::cat(vec![v.narrow(1, 1, t - 1), zero.clone()], 1)
+            } else {
+                zero.clone()
+            }
+        };
         let even = tap(1) + earlier(tap(3));
         let odd = later(tap(0)) + tap(2);
         let mut y = Tensor::stack::<4>(vec![even, odd], 2).reshape([b, 2 * t, cout]);
@@ -112,9 +151,9 @@ impl Upsample1d {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::tensor::Distribution;
     use burn::tensor::module::{conv_transpose1d, conv1d};
     use burn::tensor::ops::{ConvOptions, ConvTransposeOptions};
-    use burn::tensor::Distribution;
 
     fn max_abs(a: Tensor<3>, b: Tensor<3>) -> f32 {
         (a - b).abs().max().into_scalar()
@@ -133,33 +172,62 @@ mod tests {
         let x0 = Tensor::<3>::random(x_shape, Distribution::Normal(0.0, 1.0), &d);
         let w0 = Tensor::<3>::random(w_shape, Distribution::Normal(0.0, 0.3), &d);
         let run = |f: &dyn Fn(Tensor<3>, Tensor<3>) -> Tensor<3>| {
-            let (x, w) = (x0.clone().detach().require_grad(), w0.clone().detach().require_grad());
+            let (x, w) = (
+                x0.clone().detach().require_grad(),
+                w0.clone().detach().require_grad(),
+            );
             let y = f(x.clone(), w.clone());
-            let r = Tensor::<3>::ones(y.dims(), &d).mul_scalar(0.5) + y.clone().detach().mul_scalar(0.1);
+            let r = Tensor::<3>::ones(y.dims(), &d).mul_scalar(0.5)
+                + y.clone().detach().mul_scalar(0.1);
             let g = (y.clone() * r).sum().backward();
             (y.inner(), x.grad(&g).unwrap(), w.grad(&g).unwrap())
         };
         let (y1, gx1, gw1) = run(&ours);
         let (y2, gx2, gw2) = run(&reference);
-        assert_eq!(y1.dims(), y2.dims(), "output shape for x {x_shape:?} w {w_shape:?}");
-        for (name, a, b) in [("output", y1, y2), ("input grad", gx1, gx2), ("weight grad", gw1, gw2)] {
+        assert_eq!(
+            y1.dims(),
+            y2.dims(),
+            "output shape for x {x_shape:?} w {w_shape:?}"
+        );
+        for (name, a, b) in [
+            ("output", y1, y2),
+            ("input grad", gx1, gx2),
+            ("weight grad", gw1, gw2),
+        ] {
             let e = max_abs(a, b);
-            assert!(e < 1e-4, "{name} differs by {e} for x {x_shape:?} w {w_shape:?}");
+            assert!(
+                e < 1e-4,
+                "{name} differs by {e} for x {x_shape:?} w {w_shape:?}"
+            );
         }
     }
 
     #[test]
     fn temporal_conv_matches_burn_conv1d() {
         // (batch, cin, t), (cout, k, stride, padding)
-        for (b, cin, t, cout, k, s, p) in
-            [(2, 3, 16, 8, 5, 1, 2), (1, 8, 8, 8, 3, 2, 1), (3, 4, 7, 5, 1, 1, 0), (2, 6, 9, 4, 3, 2, 1), (1, 2, 4, 3, 5, 1, 2)]
-        {
-            let layer = TemporalConv { weight: Param::from_tensor(Tensor::zeros([cout, cin, k], &Device::flex())), bias: None, stride: s, padding: p };
+        for (b, cin, t, cout, k, s, p) in [
+            (2, 3, 16, 8, 5, 1, 2),
+            (1, 8, 8, 8, 3, 2, 1),
+            (3, 4, 7, 5, 1, 1, 0),
+            (2, 6, 9, 4, 3, 2, 1),
+            (1, 2, 4, 3, 5, 1, 2),
+        ] {
+            let layer = TemporalConv {
+                weight: Param::from_tensor(Tensor::zeros([cout, cin, k], &Device::flex())),
+                bias: None,
+                stride: s,
+                padding: p,
+            };
             let ours = |x: Tensor<3>, w: Tensor<3>| {
-                let l = TemporalConv { weight: Param::from_tensor(w), bias: None, ..layer.clone() };
+                let l = TemporalConv {
+                    weight: Param::from_tensor(w),
+                    bias: None,
+                    ..layer.clone()
+                };
                 l.forward(x)
             };
-            let reference = |x: Tensor<3>, w: Tensor<3>| conv1d(x, w, None, ConvOptions::new([s], [p], [1], 1));
+            let reference =
+                |x: Tensor<3>, w: Tensor<3>| conv1d(x, w, None, ConvOptions::new([s], [p], [1], 1));
             compare(ours, reference, [b, cin, t], [cout, cin, k]);
         }
     }
@@ -167,8 +235,16 @@ mod tests {
     #[test]
     fn upsample_matches_burn_conv_transpose1d() {
         for (b, cin, cout, t) in [(2, 4, 4, 4), (1, 3, 5, 1), (3, 8, 8, 8)] {
-            let ours = |x: Tensor<3>, w: Tensor<3>| Upsample1d { weight: Param::from_tensor(w), bias: None }.forward(x);
-            let reference = |x: Tensor<3>, w: Tensor<3>| conv_transpose1d(x, w, None, ConvTransposeOptions::new([2], [1], [0], [1], 1));
+            let ours = |x: Tensor<3>, w: Tensor<3>| {
+                Upsample1d {
+                    weight: Param::from_tensor(w),
+                    bias: None,
+                }
+                .forward(x)
+            };
+            let reference = |x: Tensor<3>, w: Tensor<3>| {
+                conv_transpose1d(x, w, None, ConvTransposeOptions::new([2], [1], [0], [1], 1))
+            };
             compare(ours, reference, [b, cin, t], [cin, cout, 4]);
         }
     }

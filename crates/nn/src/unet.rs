@@ -4,8 +4,8 @@
 //! a sinusoidal diffusion-step embedding, GroupNorm and Mish, a down path with skip connections,
 //! two mid blocks and an up path. Tensors are (B, T, Da) outside and (B, Da, T) inside.
 
-use burn::module::Module;
 use crate::temporal::{TemporalConv, Upsample1d};
+use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::mish;
 use burn::tensor::{Device, Tensor};
@@ -52,7 +52,7 @@ impl UnetConfig {
     /// The narrow U-Net of the `cpu-small` preset.
     pub fn cpu_small() -> Self {
         Self {
-            down_dims: vec![64, 128, 256],
+            down_dims: vec![48, 96, 192],
             ..Self::paper()
         }
     }

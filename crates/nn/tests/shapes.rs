@@ -94,7 +94,7 @@ fn parameter_counts_match_pytorch() {
     let d = Device::flex();
     // cpu-small: obs feature per frame = 64 + 64 + 2, To = 2, action 2.
     let unet = UnetConfig::cpu_small().init(2, 2 * 130, &d);
-    assert_eq!(unet.num_params(), 5_348_034);
+    assert_eq!(unet.num_params(), 3_329_714);
     let enc = ObsEncoder::new(&EncoderConfig::cpu_small(), 2, 2, &d);
     assert_eq!(enc.num_params(), 134_208);
     // paper: two ResNet-18-GN encoders with spatial softmax.

@@ -11,10 +11,27 @@ pub mod reach;
 
 pub use env::{Env, EnvSpec, Step};
 
-/// Build a native task by name (e.g. `reach`).
+/// Build a native task by name: `reach`, or `reach:N` for N x N camera images.
 pub fn make(name: &str) -> Result<Box<dyn Env>, String> {
-    match name {
-        "reach" => Ok(Box::new(reach::Reach::new(reach::ReachConfig::default()))),
-        other => Err(format!("unknown task '{other}' (native tasks: reach)")),
+    let (task, arg) = name
+        .split_once(':')
+        .map_or((name, None), |(t, a)| (t, Some(a)));
+    match task {
+        "reach" => {
+            let mut cfg = reach::ReachConfig::default();
+            if let Some(a) = arg {
+                cfg.resolution = a
+                    .parse()
+                    .ok()
+                    .filter(|&r: &usize| (8..=512).contains(&r))
+                    .ok_or_else(|| {
+                        format!("task '{name}': '{a}' is not an image size in 8..=512")
+                    })?;
+            }
+            Ok(Box::new(reach::Reach::new(cfg)))
+        }
+        _ => Err(format!(
+            "unknown task '{name}' (native tasks: reach, reach:N)"
+        )),
     }
 }
