@@ -4,7 +4,7 @@
 Builds the same model as the Rust crates (ConditionalUnet1D noise predictor
 plus two camera encoders with spatial-softmax heads) and times, on CPU:
 
-* one training step at batch 64 (encoders on To frames per camera, U-Net noise
+* one training step at batch 64 (``--batch``; encoders on To frames per camera, U-Net noise
   prediction, MSE loss, backward, AdamW, EMA update of a parameter copy);
 * one action chunk at batch 1 with DDPM (100 U-Net evaluations + scheduler
   steps, encoders once);
@@ -342,17 +342,17 @@ def timed(fn, repeats):
     }
 
 
-def bench_train(model, cfg, repeats, gen):
+def bench_train(model, cfg, repeats, gen, batch=TRAIN_BATCH):
     sched = make_ddpm()
     params = [p for p in model.parameters()]
     opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
     ema = [p.detach().clone() for p in params]
-    images, state = make_obs(cfg, TRAIN_BATCH, gen)
-    actions = torch.randn(TRAIN_BATCH, HORIZON, cfg["action_dim"], generator=gen)
+    images, state = make_obs(cfg, batch, gen)
+    actions = torch.randn(batch, HORIZON, cfg["action_dim"], generator=gen)
 
     def step():
         noise = torch.randn(actions.shape, generator=gen)
-        t = torch.randint(0, NUM_TRAIN_TIMESTEPS, (TRAIN_BATCH,), generator=gen, dtype=torch.int64)
+        t = torch.randint(0, NUM_TRAIN_TIMESTEPS, (batch,), generator=gen, dtype=torch.int64)
         noisy = sched.add_noise(actions, noise, t)
         cond = model.encode(images, state)
         pred = model.unet(noisy, t, cond)
@@ -391,6 +391,7 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--what", default="train,infer", help="comma list of: train, infer")
+    ap.add_argument("--batch", type=int, default=TRAIN_BATCH, help="training-step batch size")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the JSON result here (also printed)")
     args = ap.parse_args()
@@ -413,7 +414,7 @@ def main():
         "params_encoders": count(model.encoders),
         "repeats": args.repeats,
         "warmup": 1,
-        "train_batch": TRAIN_BATCH,
+        "train_batch": args.batch,
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "cpu_count": os.cpu_count(),
         # other load on the machine skews the timings: 1-min load average
@@ -421,7 +422,7 @@ def main():
         "loadavg_start": os.getloadavg()[0],
     }
     if "train" in what:
-        result["train_step_ms"] = bench_train(model, cfg, args.repeats, gen)
+        result["train_step_ms"] = bench_train(model, cfg, args.repeats, gen, args.batch)
         print(f"train_step_ms median {result['train_step_ms']['median']:.1f}", file=sys.stderr)
     if "infer" in what:
         result["ddpm100_ms"] = bench_infer(model, cfg, args.repeats, gen, make_ddpm(), 100)
