@@ -825,14 +825,13 @@ fn reads_the_reference_v2_layout() {
     assert!(e.contains("not a manirep store"), "{e}");
 }
 
-/// Python's zarr 3 reads what we write. Runs only where MANIREP_ZARR3_PYTHON names a Python
-/// with zarr>=3 installed (e.g. `python3 -m venv .venv-zarr3 && .venv-zarr3/bin/pip install zarr`).
+/// Python's zarr 3 reads what we write. MANIREP_ZARR3_PYTHON names a Python with zarr>=3;
+/// `.ci/run` creates one in `.venv-ci` and the README's test command points at it.
 #[test]
 fn python_zarr3_reads_our_store() {
-    let Ok(python) = std::env::var("MANIREP_ZARR3_PYTHON") else {
-        eprintln!("skipped: set MANIREP_ZARR3_PYTHON to a python with zarr>=3");
-        return;
-    };
+    let python = std::env::var("MANIREP_ZARR3_PYTHON").expect(
+        "set MANIREP_ZARR3_PYTHON to a Python with zarr>=3 (run ./.ci/run once to create .venv-ci)",
+    );
     let (_d, path) = tmp_store();
     let eps = write_three(&path);
     // What Python must see: the sums of every key and a few exact values.
