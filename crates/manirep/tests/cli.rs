@@ -146,3 +146,112 @@ fn demos_train_info_eval() {
         "train.steps=6",
     ]));
 }
+
+/// (step, loss bits, grad-norm bits) of every metrics row.
+fn curve(run: &std::path::Path) -> Vec<(u64, u64, u64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (
+                v["step"].as_u64().unwrap(),
+                v["loss"].as_f64().unwrap().to_bits(),
+                v["grad_norm"].as_f64().unwrap().to_bits(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn sigkill_then_resume_gives_the_same_loss_curve() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |s: &str| dir.path().join(s).to_str().unwrap().to_string();
+    let store = p("reach.zarr");
+    assert!(
+        manirep(&[
+            "demos",
+            "--task",
+            "reach",
+            "--episodes",
+            "8",
+            "--out",
+            &store
+        ])
+        .status
+        .success()
+    );
+    let args = |run: &str| -> Vec<String> {
+        [
+            "train",
+            "--config",
+            "reach",
+            "--store",
+            &store,
+            "--out",
+            run,
+            "--quiet",
+            "--set",
+            "train.steps=60",
+            "--set",
+            "train.batch_size=4",
+            "--set",
+            "train.checkpoint_every=10",
+            "--set",
+            "train.log_every=2",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let full = p("full");
+    assert!(
+        Command::new(env!("CARGO_BIN_EXE_manirep"))
+            .args(args(&full))
+            .status()
+            .unwrap()
+            .success()
+    );
+
+    let killed = p("killed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_manirep"))
+        .args(args(&killed))
+        .spawn()
+        .unwrap();
+    // Kill it once it has passed its first checkpoint (SIGKILL: no cleanup runs).
+    let first = dir.path().join("killed/checkpoints/step_00000010.json");
+    let t0 = std::time::Instant::now();
+    while !first.exists() && t0.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let rows_before = std::fs::read_to_string(dir.path().join("killed/metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert!(
+        rows_before < 30,
+        "the run finished before it was killed ({rows_before} rows)"
+    );
+    let mut resume = args(&killed);
+    resume.push("--resume".into());
+    let out = Command::new(env!("CARGO_BIN_EXE_manirep"))
+        .args(&resume)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (a, b) = (
+        curve(dir.path().join("full").as_path()),
+        curve(dir.path().join("killed").as_path()),
+    );
+    assert_eq!(a.len(), 30);
+    assert_eq!(
+        a, b,
+        "the resumed run's loss curve differs from the uninterrupted one"
+    );
+}

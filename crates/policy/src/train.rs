@@ -212,7 +212,13 @@ fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
         return Ok(Vec::new());
     }
     let text = std::fs::read_to_string(path)?;
-    text.lines()
+    // A process killed mid-write leaves at most one partial row, the last: it is dropped.
+    let complete = match text.rfind('\n') {
+        Some(i) => &text[..=i],
+        None => "",
+    };
+    complete
+        .lines()
         .filter(|l| !l.trim().is_empty())
         .enumerate()
         .map(|(i, l)| {
