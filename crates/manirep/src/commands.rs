@@ -83,7 +83,19 @@ pub fn eval(
     if let Some(s) = sampler {
         policy.sampler = s.parse().map_err(anyhow::Error::msg)?;
     }
-    let policy = Arc::new(policy);
+    evaluate_policy(Arc::new(policy), task, episodes, seed, threads, out)
+}
+
+/// Roll `policy` out on scenarios `seed..seed + episodes` and write `out/results.jsonl`.
+fn evaluate_policy(
+    policy: Arc<DiffusionPolicy>,
+    task: &str,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+    out: &Path,
+) -> Result<Vec<EpisodeResult>> {
+    manirep_sim::make(task).map_err(anyhow::Error::msg)?;
     let seeds: Vec<u64> = (seed..seed + episodes as u64).collect();
     let make_env = || manirep_sim::make(task).expect("checked above");
     let make_policy = || Box::new(Runner::new(policy.clone())) as Box<dyn Policy>;
@@ -156,16 +168,29 @@ pub fn quickstart(out: &Path, steps: usize) -> Result<()> {
     let set = vec![format!("train.steps={steps}")];
     train("reach", Some(store.clone()), &run, &set, resume, true).context("training")?;
     let trained = eval(&run, "reach", 50, 100_000, 2, None, &out.join("eval"))?;
-    let (s, r) = summarize(&trained);
+    // The same network untrained (same normalisers), so the report shows what training bought.
+    let side = checkpoint::read_sidecar(&checkpoint::resolve(&run)?)?;
+    let device =
+        backend::device(manirep_nn::backend::DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+    device.seed(side.config.train.seed + 1);
+    let fresh = manirep_policy::model::DiffusionModel::new(&side.config.policy, side.dims, &device);
+    let untrained = Arc::new(DiffusionPolicy::from_parts(fresh, &side, device));
+    let untrained = evaluate_policy(
+        untrained,
+        "reach",
+        50,
+        100_000,
+        2,
+        &out.join("eval-untrained"),
+    )?;
+    let ((s, r), (s0, r0)) = (summarize(&trained), summarize(&untrained));
     let report = format!(
         "# manirep quickstart\n\nTask: synthetic reach (a point must move onto a dot that only the images show).\n\n\
          - demonstrations: `{}`\n- run: `{}` ({} steps, preset `reach`)\n- evaluation: 50 scenarios (seeds 100000..100049)\n\n\
-         | metric | value |\n|---|---|\n| success rate | {:.3} |\n| mean max reward | {:.3} |\n",
+         | metric | trained (EMA weights) | untrained |\n|---|---|---|\n| success rate | {s:.3} | {s0:.3} |\n| mean max reward | {r:.3} | {r0:.3} |\n",
         store.display(),
         run.display(),
         steps,
-        s,
-        r
     );
     std::fs::write(out.join("report.md"), &report)?;
     println!("report: {}", out.join("report.md").display());
