@@ -50,10 +50,11 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Normalise low-dim and actions with the given normalisers (fitted on training episodes).
-    pub fn normalize(&mut self, low_dim: &MinMax, action: &MinMax) {
-        if self.low_dim_dim > 0 {
-            low_dim.normalize(&mut self.low_dim);
+    /// Normalise low-dim (when the policy has any) and actions with the given normalisers
+    /// (fitted on training episodes).
+    pub fn normalize(&mut self, low_dim: Option<&MinMax>, action: &MinMax) {
+        if let Some(n) = low_dim {
+            n.normalize(&mut self.low_dim);
         }
         action.normalize(&mut self.actions);
     }

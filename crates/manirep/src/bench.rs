@@ -53,35 +53,29 @@ pub enum BenchCmd {
     },
 }
 
-/// Task shapes of a preset: (image side, dims). The paper preset uses robomimic's shapes
-/// (76 x 76 crops, 9-D proprioception, 10-D actions) as REFERENCE.md §6 measured them.
-fn shapes(preset: &str) -> (usize, Dims) {
-    match preset {
-        "paper" => (
+/// Task shapes of a preset: (image side, dims). Images are the preset's crop size; the paper
+/// preset uses robomimic's shapes instead (76 x 76 crops, 9-D proprioception, 10-D actions), as
+/// REFERENCE.md §6 measured them and `tools/bench_torch.py` runs them.
+fn shapes(preset: &str, cfg: &RunConfig) -> (usize, Dims) {
+    if preset == "paper" {
+        return (
             76,
             Dims {
                 cameras: 2,
                 low_dim: 9,
                 action: 10,
             },
-        ),
-        "reach" => (
-            22,
-            Dims {
-                cameras: 2,
-                low_dim: 2,
-                action: 2,
-            },
-        ),
-        _ => (
-            56,
-            Dims {
-                cameras: 2,
-                low_dim: 2,
-                action: 2,
-            },
-        ),
+        );
     }
+    let side = cfg.policy.crop.map_or(64, |[h, _]| h);
+    (
+        side,
+        Dims {
+            cameras: 2,
+            low_dim: 2,
+            action: 2,
+        },
+    )
 }
 
 fn random_batch(
@@ -194,7 +188,7 @@ fn data_batch_ms(
 fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json::Value> {
     let cfg = RunConfig::load(preset, &[]).map_err(anyhow::Error::msg)?;
     let p = &cfg.policy;
-    let (side, dims) = shapes(preset);
+    let (side, dims) = shapes(preset, &cfg);
     let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
     dev.seed(0);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -204,19 +198,21 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
     let mut ema = Some(model.as_ref().expect("set").valid());
     let mut adam = AdamState::default();
     let oc = &cfg.train.optim;
-    let mut step = 0usize;
-    let whole = time(repeats, || {
-        let m = model.take().expect("model");
-        let loss = diffusion_loss(
-            &m,
+    let loss_at = |m: &DiffusionModel, step: usize| {
+        diffusion_loss(
+            m,
             &schedule,
             &b,
             dims,
             p.horizon,
             &mut step_rng(0, step),
             &dev,
-        );
-        let grads = loss.backward();
+        )
+    };
+    let mut step = 0usize;
+    let whole = time(repeats, || {
+        let m = model.take().expect("model");
+        let grads = loss_at(&m, step).backward();
         let g = params::collect_grads(&m, &grads);
         let (m, _) = adamw_step(m, g, &mut adam, oc, 1e-4);
         ema = Some(ema_update(ema.take().expect("ema"), &m, oc, step));
@@ -259,16 +255,7 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
             .mean()
             .backward();
     });
-    let loss = diffusion_loss(
-        &m,
-        &schedule,
-        &b,
-        dims,
-        p.horizon,
-        &mut step_rng(0, 0),
-        &dev,
-    );
-    let grads = params::collect_grads(&m, &loss.backward());
+    let grads = params::collect_grads(&m, &loss_at(&m, 0).backward());
     let mut m_opt = Some(m);
     let optimiser = time(repeats, || {
         let (m2, _) = adamw_step(
@@ -302,7 +289,7 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
 fn infer_bench(preset: &str, repeats: usize) -> Result<serde_json::Value> {
     let cfg = RunConfig::load(preset, &[]).map_err(anyhow::Error::msg)?;
     let p = &cfg.policy;
-    let (side, dims) = shapes(preset);
+    let (side, dims) = shapes(preset, &cfg);
     let dev: Device = backend::device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
     dev.seed(0);
     let model = DiffusionModel::new(p, dims, &dev);

@@ -76,14 +76,16 @@ pub fn eval(
     sampler: Option<&str>,
     out: &Path,
 ) -> Result<Vec<EpisodeResult>> {
-    manirep_sim::make(task).map_err(anyhow::Error::msg)?;
-    let device =
-        backend::device(manirep_nn::backend::DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
-    let mut policy = DiffusionPolicy::load(ckpt, true, &device)?;
+    let mut policy = DiffusionPolicy::load(ckpt, true, &cpu()?)?;
     if let Some(s) = sampler {
         policy.sampler = s.parse().map_err(anyhow::Error::msg)?;
     }
     evaluate_policy(Arc::new(policy), task, episodes, seed, threads, out)
+}
+
+/// The CPU inference device.
+fn cpu() -> Result<manirep_nn::Device> {
+    backend::device(manirep_nn::backend::DeviceKind::Cpu).map_err(anyhow::Error::msg)
 }
 
 /// Roll `policy` out on scenarios `seed..seed + episodes` and write `out/results.jsonl`.

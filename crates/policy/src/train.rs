@@ -185,11 +185,7 @@ pub fn load_data(cfg: &DataConfig, seed: u64) -> Result<LoadedData> {
             keep,
         )
     });
-    if let Some(l) = &low {
-        dataset.normalize(l, &action);
-    } else {
-        action.normalize(&mut dataset.actions);
-    }
+    dataset.normalize(low.as_ref(), &action);
     let dims = Dims {
         cameras: cfg.cameras.len(),
         low_dim: keep,
