@@ -7,6 +7,7 @@
 //! Must not know: policies, training or files. An environment only steps.
 
 pub mod env;
+pub mod pusht;
 pub mod reach;
 
 pub use env::{Env, EnvSpec, Step};
