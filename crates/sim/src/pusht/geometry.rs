@@ -90,7 +90,8 @@ pub fn clip_convex(subject: &[Vec2], clip: &[Vec2]) -> Vec<Vec2> {
         }
         let (a, b) = (clip[i], clip[(i + 1) % clip.len()]);
         // Positive when `p` lies on the inner side of edge a -> b.
-        let side = |p: Vec2| orient * ((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]));
+        let side =
+            |p: Vec2| orient * ((b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]));
         let input = std::mem::take(&mut out);
         for j in 0..input.len() {
             let (p, q) = (input[j], input[(j + 1) % input.len()]);
