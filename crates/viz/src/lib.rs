@@ -1,0 +1,20 @@
+//! Pictures of manirep: turns camera frames, instance-id maps, binary masks and optical flow
+//! into RGB canvases and writes them as PNG files that a person can open.
+//!
+//! Owns: the [`Canvas`] (an RGB raster with rectangles, nearest-neighbour blits and a built-in
+//! 5x7 bitmap font), the colour codes for flow ([`flow_color`]) and instance ids
+//! ([`id_color`]), the [`filmstrip`] layout and atomic PNG writing ([`write_png`]).
+//! Must not know: environments, models or stores. Callers hand in plain
+//! [`manirep_data::Image`]s and per-pixel slices; nothing here reads episodes or runs policies.
+
+mod canvas;
+mod color;
+mod film;
+mod font;
+mod png_io;
+
+pub use canvas::Canvas;
+pub use color::{flow_color, id_color};
+pub use film::{FilmFrame, FilmOptions, filmstrip};
+pub use font::{GLYPH_ADVANCE, GLYPH_HEIGHT, GLYPH_WIDTH, text_width};
+pub use png_io::write_png;
