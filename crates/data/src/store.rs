@@ -226,6 +226,40 @@ impl ArrayData {
     pub fn frame_shape(&self) -> &[usize] {
         self.shape.get(1..).unwrap_or(&[])
     }
+
+    /// Stack per-frame arrays (all of one shape and dtype) along a new first dimension.
+    pub fn stack(frames: &[ArrayData]) -> Result<ArrayData, String> {
+        let first = frames.first().ok_or("no frames to stack")?;
+        let mut shape = vec![frames.len()];
+        shape.extend(&first.shape);
+        macro_rules! gather {
+            ($variant:ident) => {{
+                let mut out = Vec::with_capacity(first.values.len() * frames.len());
+                for (i, f) in frames.iter().enumerate() {
+                    match &f.values {
+                        Values::$variant(v) if f.shape == first.shape => out.extend_from_slice(v),
+                        _ => {
+                            return Err(format!(
+                                "frame {i} is {} {:?}, frame 0 is {} {:?}",
+                                f.dtype(),
+                                f.shape,
+                                first.dtype(),
+                                first.shape
+                            ));
+                        }
+                    }
+                }
+                Values::$variant(out)
+            }};
+        }
+        let values = match &first.values {
+            Values::U8(_) => gather!(U8),
+            Values::F32(_) => gather!(F32),
+            Values::I32(_) => gather!(I32),
+            Values::I64(_) => gather!(I64),
+        };
+        Ok(ArrayData::new(shape, values))
+    }
 }
 
 /// One key of a store.

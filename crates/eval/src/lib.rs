@@ -128,50 +128,170 @@ fn rows(v: &[Vec<f32>]) -> ArrayData {
     )
 }
 
-/// Collect `episodes` successful expert demonstrations into `writer`, trying seeds from
-/// `seed` upward; returns (kept, tried). Each frame holds the observation before the action.
-pub fn collect_demos(
-    env: &mut dyn Env,
+/// Per-key frames of ground truth, stacked along a new time axis at the end.
+#[derive(Default)]
+struct Extras {
+    keys: Vec<String>,
+    frames: Vec<Vec<ArrayData>>,
+}
+
+impl Extras {
+    fn push(&mut self, t: usize, arrays: Vec<(String, ArrayData)>) {
+        for (key, a) in arrays {
+            let k = match self.keys.iter().position(|x| *x == key) {
+                Some(k) => k,
+                None => {
+                    self.keys.push(key);
+                    self.frames.push(Vec::new());
+                    self.keys.len() - 1
+                }
+            };
+            assert_eq!(
+                self.frames[k].len(),
+                t,
+                "ground truth '{}' skipped a frame",
+                self.keys[k]
+            );
+            self.frames[k].push(a);
+        }
+    }
+
+    fn stacked(self) -> Result<Vec<(String, ArrayData)>> {
+        self.keys
+            .into_iter()
+            .zip(self.frames)
+            .map(|(key, frames)| {
+                let stacked = ArrayData::stack(&frames)
+                    .map_err(|e| anyhow::anyhow!("stacking ground truth '{key}': {e}"))?;
+                Ok((key, stacked))
+            })
+            .collect()
+    }
+}
+
+/// Run the expert on scenario `seed`; the episode if it succeeded. Each frame holds the
+/// observation before the action, the task's ground truth of that frame, and the ground truth
+/// of the step that follows it (optical flow to the next frame). Images are stored as
+/// `image_<camera>`.
+pub fn demo_episode(env: &mut dyn Env, seed: u64) -> Result<Option<Episode>> {
+    let cams = env.spec().cameras.clone();
+    let mut obs = env.reset(seed);
+    let (mut frames, mut actions, mut states) = (Vec::new(), Vec::new(), Vec::new());
+    let mut extras = Extras::default();
+    let mut success = false;
+    for t in 0..env.spec().max_steps {
+        let a = env.expert_action();
+        states.push(env.state());
+        let mut truth = env.frame_extras();
+        let step = env.step(&a);
+        truth.extend(env.step_extras());
+        extras.push(t, truth);
+        frames.push(obs);
+        actions.push(a);
+        obs = step.obs;
+        success |= step.success;
+        if step.done {
+            break;
+        }
+    }
+    if !success {
+        return Ok(None);
+    }
+    let mut ep = Episode::new();
+    for (c, name) in cams.iter().enumerate() {
+        ep.insert(format!("image_{name}"), to_frames(&frames, c));
+    }
+    let low: Vec<Vec<f32>> = frames.iter().map(|o| o.low_dim.clone()).collect();
+    ep.insert("agent_pos", rows(&low));
+    ep.insert("action", rows(&actions));
+    ep.insert("state", rows(&states));
+    for (key, a) in extras.stacked()? {
+        ep.insert(key, a);
+    }
+    Ok(Some(ep))
+}
+
+/// Where a collection stands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Collected {
+    /// Successful episodes appended.
+    pub kept: usize,
+    /// Scenarios tried.
+    pub tried: usize,
+    /// The first seed not yet tried (the place to resume from).
+    pub next_seed: u64,
+}
+
+/// Collect up to `episodes` successful expert demonstrations into `writer` from scenarios
+/// `seed, seed + 1, ...` (at most `max_tries`), `threads` episodes at a time. Episodes are
+/// appended in seed order whatever the thread count, so the store is the same on every
+/// machine; after each scenario the writer's `next_seed` attribute records where to resume.
+pub fn collect_demos<E>(
+    make_env: E,
     writer: &mut StoreWriter,
     episodes: usize,
     seed: u64,
     max_tries: usize,
-) -> Result<(usize, usize)> {
-    let (mut kept, mut tried) = (0, 0);
-    let cams = env.spec().cameras.clone();
-    while kept < episodes && tried < max_tries {
-        let s = seed + tried as u64;
-        tried += 1;
-        let mut obs = env.reset(s);
-        let (mut frames, mut actions, mut states) = (Vec::new(), Vec::new(), Vec::new());
-        let mut success = false;
-        for _ in 0..env.spec().max_steps {
-            let a = env.expert_action();
-            states.push(env.state());
-            let step = env.step(&a);
-            frames.push(obs);
-            actions.push(a);
-            obs = step.obs;
-            if step.success {
-                success = true;
-            }
-            if step.done {
-                break;
-            }
-        }
-        if !success {
-            continue;
-        }
-        let mut ep = Episode::new();
-        for (c, name) in cams.iter().enumerate() {
-            ep.insert(name.clone(), to_frames(&frames, c));
-        }
-        let low: Vec<Vec<f32>> = frames.iter().map(|o| o.low_dim.clone()).collect();
-        ep.insert("agent_pos", rows(&low));
-        ep.insert("action", rows(&actions));
-        ep.insert("state", rows(&states));
-        writer.append_episode(&ep)?;
-        kept += 1;
+    threads: usize,
+    mut progress: impl FnMut(Collected),
+) -> Result<Collected>
+where
+    E: Fn() -> Box<dyn Env> + Sync,
+{
+    let next = AtomicUsize::new(0);
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let mut done = Collected {
+        kept: 0,
+        tried: 0,
+        next_seed: seed,
+    };
+    if episodes == 0 {
+        return Ok(done);
     }
-    Ok((kept, tried))
+    std::thread::scope(|s| -> Result<()> {
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Option<Episode>>)>();
+        for _ in 0..threads.clamp(1, max_tries.max(1)) {
+            let tx = tx.clone();
+            let (next, stop, make_env) = (&next, &stop, &make_env);
+            s.spawn(move || {
+                let mut env = make_env();
+                while !stop.load(Ordering::Relaxed) {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= max_tries {
+                        break;
+                    }
+                    let ep = demo_episode(env.as_mut(), seed + i as u64);
+                    if tx.send((i, ep)).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        let result = (|| {
+            let mut pending = std::collections::BTreeMap::new();
+            for (i, ep) in rx.iter() {
+                pending.insert(i, ep);
+                while let Some(ep) = pending.remove(&done.tried) {
+                    if let Some(ep) = ep? {
+                        writer.append_episode(&ep)?;
+                        done.kept += 1;
+                    }
+                    done.tried += 1;
+                    done.next_seed = seed + done.tried as u64;
+                    writer.set_attr("next_seed", done.next_seed.into())?;
+                    progress(done);
+                    if done.kept == episodes {
+                        return Ok(());
+                    }
+                }
+            }
+            Ok(())
+        })();
+        // Stop the workers (on success or error) and let the scope join them.
+        stop.store(true, Ordering::Relaxed);
+        drop(rx);
+        result
+    })?;
+    Ok(done)
 }

@@ -16,10 +16,10 @@ use std::sync::{Arc, OnceLock};
 
 fn demo_store(dir: &Path, episodes: usize) -> PathBuf {
     let path = dir.join("reach.zarr");
-    let mut env = Reach::new(ReachConfig::default());
     let mut w = StoreWriter::create(&path, Default::default()).unwrap();
-    let (kept, _) = collect_demos(&mut env, &mut w, episodes, 0, episodes * 5).unwrap();
-    assert_eq!(kept, episodes);
+    let make = || Box::new(Reach::new(ReachConfig::default())) as Box<dyn Env>;
+    let done = collect_demos(make, &mut w, episodes, 0, episodes * 5, 2, |_| ()).unwrap();
+    assert_eq!(done.kept, episodes);
     path
 }
 
@@ -218,8 +218,8 @@ fn nan_in_actions_is_named() {
         }
         let img = || ArrayData::new(vec![t, 24, 24, 3], Values::U8(vec![128; t * 24 * 24 * 3]));
         let ep = Episode::new()
-            .with("top", img())
-            .with("wrist", img())
+            .with("image_top", img())
+            .with("image_wrist", img())
             .with(
                 "agent_pos",
                 ArrayData::new(vec![t, 2], Values::F32(vec![0.3; t * 2])),

@@ -39,6 +39,28 @@ pub enum BenchCmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Environment steps per second with both cameras rendered, one thread and all threads;
+    /// with --reference, the reference gym-pusht measured in the same run.
+    Env {
+        /// Task name.
+        #[arg(long, default_value = "pusht")]
+        task: String,
+        /// Timed steps per measurement (random actions, reset when an episode ends).
+        #[arg(long, default_value_t = 20_000)]
+        steps: usize,
+        /// Threads for the parallel measurement (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Repetitions; medians are reported.
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Python with gym-pusht installed: also run tools/bench_gym_pusht.py and report ratios.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        /// Write the results as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Median ms per action chunk at batch 1, DDPM-100 and DDIM-16.
     Infer {
         /// Preset: paper or cpu-small.
@@ -322,6 +344,128 @@ fn infer_bench(preset: &str, repeats: usize) -> Result<serde_json::Value> {
     }))
 }
 
+/// Steps per second of `threads` environments stepping `steps` random actions each.
+fn env_rate(task: &str, steps: usize, threads: usize) -> Result<f64> {
+    manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+    let start = Instant::now();
+    std::thread::scope(|s| {
+        for t in 0..threads {
+            s.spawn(move || {
+                let mut env = manirep_sim::make(task).expect("made above");
+                let mut rng = ChaCha8Rng::seed_from_u64(t as u64);
+                let (lo, hi) = (
+                    env.spec().action_low.clone(),
+                    env.spec().action_high.clone(),
+                );
+                let mut seed = t as u64 * 1_000_000;
+                env.reset(seed);
+                for _ in 0..steps {
+                    let a: Vec<f32> = lo
+                        .iter()
+                        .zip(&hi)
+                        .map(|(l, h)| rand::Rng::random_range(&mut rng, *l..*h))
+                        .collect();
+                    if env.step(&a).done {
+                        seed += 1;
+                        env.reset(seed);
+                    }
+                }
+            });
+        }
+    });
+    Ok((steps * threads) as f64 / start.elapsed().as_secs_f64())
+}
+
+/// PushT physics and coverage alone (no rendering), steps per second on one thread.
+fn physics_rate(steps: usize) -> f64 {
+    use manirep_sim::pusht::{geometry, physics, sample_scenario};
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut p = physics::Physics::new(physics::PhysicsConfig::default());
+    let start = Instant::now();
+    let mut seed = 0;
+    for i in 0..steps {
+        if i % 300 == 0 {
+            p = physics::Physics::new(physics::PhysicsConfig::default());
+            let (a, b) = sample_scenario(seed);
+            p.set_state(a, b);
+            seed += 1;
+        }
+        let a = [0, 1].map(|_| rand::Rng::random_range(&mut rng, 0.0..512.0));
+        p.step(a);
+        std::hint::black_box(geometry::coverage(&p.block_pose(), &geometry::GOAL));
+    }
+    steps as f64 / start.elapsed().as_secs_f64()
+}
+
+fn env_bench(
+    task: &str,
+    steps: usize,
+    threads: usize,
+    repeats: usize,
+    reference: Option<&std::path::Path>,
+) -> Result<serde_json::Value> {
+    // The reference first, so neither measurement runs while the other's threads are busy.
+    let reference = match reference {
+        Some(py) => {
+            let out =
+                std::env::temp_dir().join(format!("manirep-gym-pusht-{}.json", std::process::id()));
+            let status = std::process::Command::new(py)
+                .args(["tools/bench_gym_pusht.py", "--steps", "3000", "--procs"])
+                .arg(threads.to_string())
+                .args(["--repeats", &repeats.to_string(), "--out"])
+                .arg(&out)
+                .stdout(std::process::Stdio::null())
+                .status()
+                .map_err(|e| anyhow::anyhow!("--reference {}: cannot run it: {e}", py.display()))?;
+            if !status.success() {
+                anyhow::bail!(
+                    "--reference {}: tools/bench_gym_pusht.py failed ({status}); is gym-pusht installed there?",
+                    py.display()
+                );
+            }
+            let text = std::fs::read_to_string(&out)?;
+            let _ = std::fs::remove_file(&out);
+            Some(serde_json::from_str::<serde_json::Value>(&text)?)
+        }
+        None => None,
+    };
+    let mut single = Vec::new();
+    let mut parallel = Vec::new();
+    let mut physics = Vec::new();
+    for _ in 0..repeats {
+        single.push(env_rate(task, steps, 1)?);
+        parallel.push(env_rate(task, steps, threads)?);
+        physics.push(physics_rate(steps));
+    }
+    let (s, p, ph) = (
+        median(single.clone()),
+        median(parallel.clone()),
+        median(physics.clone()),
+    );
+    let mut v = json!({
+        "task": task, "steps": steps, "threads": threads, "repeats": repeats,
+        "cameras_rendered": manirep_sim::make(task).map_err(anyhow::Error::msg)?.spec().cameras,
+        "steps_per_s_1_thread": s, "steps_per_s_all_threads": p, "physics_only_steps_per_s": ph,
+        "runs": { "single": single, "parallel": parallel, "physics": physics },
+    });
+    if let Some(r) = reference {
+        let rs = r["pixels_single"]["steps_per_s_median"]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        let rp = r["pixels_parallel"]["steps_per_s_median"]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        let rst = r["state_single"]["steps_per_s_median"]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        v["reference"] = r;
+        v["ratio_1_thread"] = json!(s / rs);
+        v["ratio_all_threads"] = json!(p / rp);
+        v["ratio_physics_only"] = json!(ph / rst);
+    }
+    Ok(v)
+}
+
 /// Run a benchmark and print (and optionally write) its JSON.
 pub fn run(cmd: BenchCmd) -> Result<()> {
     let (value, out) = match cmd {
@@ -336,6 +480,25 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             repeats,
             out,
         } => (infer_bench(&preset, repeats.max(1))?, out),
+        BenchCmd::Env {
+            task,
+            steps,
+            threads,
+            repeats,
+            reference,
+            out,
+        } => {
+            let threads = threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let v = env_bench(
+                &task,
+                steps.max(1),
+                threads.max(1),
+                repeats.max(1),
+                reference.as_deref(),
+            )?;
+            (v, out)
+        }
     };
     let text = serde_json::to_string_pretty(&value)?;
     println!("{text}");

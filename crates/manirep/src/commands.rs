@@ -11,25 +11,86 @@ use manirep_policy::{DiffusionPolicy, Policy, RunConfig};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// `manirep demos`.
-pub fn demos(task: &str, episodes: usize, seed: u64, out: &Path) -> Result<()> {
-    let mut env = manirep_sim::make(task).map_err(anyhow::Error::msg)?;
-    let mut attrs = serde_json::Map::new();
-    attrs.insert("task".into(), task.into());
-    attrs.insert("seed".into(), seed.into());
-    attrs.insert("spec".into(), serde_json::to_value(env.spec())?);
-    attrs.insert(
-        "writer".into(),
-        format!("manirep {}", env!("CARGO_PKG_VERSION")).into(),
-    );
-    let mut writer = StoreWriter::create(out, attrs)?;
-    let (kept, tried) = collect_demos(env.as_mut(), &mut writer, episodes, seed, episodes * 10)?;
+/// `manirep demos`: scripted demonstrations into a new store, or, when `out` already holds
+/// an unfinished collection of the same task and seed, the rest of it (a killed collection
+/// resumes where it stopped; finished episodes are never redone).
+pub fn demos(
+    task: &str,
+    episodes: usize,
+    seed: u64,
+    out: &Path,
+    threads: usize,
+    progress: bool,
+) -> Result<()> {
+    let env = manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+    let (mut writer, have, from) = if out.join("zarr.json").exists() {
+        let w = StoreWriter::open_append(out)?;
+        let same = |k: &str, v: serde_json::Value| w.attrs().get(k) == Some(&v);
+        if !same("task", task.into()) || !same("seed", seed.into()) {
+            bail!(
+                "{}: holds a collection of another task or seed (attributes task={:?}, seed={:?}); choose a new --out",
+                out.display(),
+                w.attrs().get("task"),
+                w.attrs().get("seed")
+            );
+        }
+        let next = w
+            .attrs()
+            .get("next_seed")
+            .and_then(|v| v.as_u64())
+            .unwrap_or(seed);
+        let have = w.num_episodes();
+        (w, have, next)
+    } else {
+        let mut attrs = serde_json::Map::new();
+        attrs.insert("task".into(), task.into());
+        attrs.insert("seed".into(), seed.into());
+        attrs.insert("spec".into(), serde_json::to_value(env.spec())?);
+        attrs.insert("task_info".into(), env.describe());
+        attrs.insert(
+            "writer".into(),
+            format!("manirep {}", env!("CARGO_PKG_VERSION")).into(),
+        );
+        (StoreWriter::create(out, attrs)?, 0, seed)
+    };
+    drop(env);
+    let want = episodes.saturating_sub(have);
+    let bar = progress.then(|| {
+        let bar = indicatif::ProgressBar::new(episodes as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} demonstrations  eta {eta}  {msg}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar.set_position(have as u64);
+        bar
+    });
+    let make_env = || manirep_sim::make(task).expect("made above");
+    let max_tries = (want * 10).max(10);
+    let done = collect_demos(make_env, &mut writer, want, from, max_tries, threads, |c| {
+        if let Some(b) = &bar {
+            b.set_position((have + c.kept) as u64);
+            b.set_message(format!("{} scenarios tried", c.tried));
+        }
+    })?;
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let kept = have + done.kept;
     println!(
-        "{}: kept {kept} successful demonstrations of {tried} tried",
-        out.display()
+        "{}: {kept} successful demonstrations ({} of {} scenarios this run succeeded)",
+        out.display(),
+        done.kept,
+        done.tried
     );
     if kept < episodes {
-        bail!("the expert succeeded only {kept} times in {tried} tries");
+        bail!(
+            "the expert succeeded only {} times in {} tries",
+            done.kept,
+            done.tried
+        );
     }
     Ok(())
 }
@@ -163,7 +224,7 @@ pub fn policy_info(ckpt: &Path) -> Result<()> {
 pub fn quickstart(out: &Path, steps: usize) -> Result<()> {
     let store = out.join("reach.zarr");
     if !store.exists() {
-        demos("reach", 60, 0, &store)?;
+        demos("reach", 60, 0, &store, 2, false)?;
     }
     let run = out.join("run");
     let resume = checkpoint::latest(&run.join("checkpoints"))?.is_some();

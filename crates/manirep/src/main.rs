@@ -3,6 +3,7 @@
 
 mod bench;
 mod commands;
+mod film;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -28,7 +29,7 @@ enum Command {
     },
     /// Collect scripted-expert demonstrations into a new episode store.
     Demos {
-        /// Task name (native tasks: reach).
+        /// Task name: pusht[:shadow][:clutter][:light][:ood-object][:ood-dim][:SIZE], reach[:N].
         #[arg(long)]
         task: String,
         /// Successful episodes to keep.
@@ -37,9 +38,15 @@ enum Command {
         /// First scenario seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Store path (must not exist).
+        /// Store path: a new one, or an unfinished collection of the same task and seed to resume.
         #[arg(long)]
         out: PathBuf,
+        /// Episodes simulated at a time (the store's content does not depend on it).
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
     },
     /// Train a policy.
     Train {
@@ -96,6 +103,33 @@ enum Command {
         #[command(subcommand)]
         what: DataCmd,
     },
+    /// Write a filmstrip PNG of an episode: live from a task's expert, or a stored episode.
+    Render {
+        /// Task whose expert plays scenario --seed (e.g. pusht:shadow).
+        #[arg(long, conflicts_with = "store", required_unless_present = "store")]
+        task: Option<String>,
+        /// Scenario seed (with --task).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Episode store to read instead of a live episode.
+        #[arg(long)]
+        store: Option<PathBuf>,
+        /// Stored episode index (with --store).
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Camera to show.
+        #[arg(long, default_value = "top")]
+        camera: String,
+        /// Frames shown, spread evenly over the episode.
+        #[arg(long, default_value_t = 10)]
+        frames: usize,
+        /// Extra rows, comma-separated: ids (instance ids), mask (active objects), flow.
+        #[arg(long, default_value = "")]
+        overlay: String,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Benchmarks (median times, peak memory).
     Bench {
         #[command(subcommand)]
@@ -134,7 +168,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             episodes,
             seed,
             out,
-        } => commands::demos(&task, episodes, seed, &out),
+            threads,
+            quiet,
+        } => commands::demos(&task, episodes, seed, &out, threads, !quiet),
         Command::Train {
             config,
             store,
@@ -181,6 +217,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 r.keys.len()
             );
             Ok(())
+        }
+        Command::Render {
+            task,
+            seed,
+            store,
+            episode,
+            camera,
+            frames,
+            overlay,
+            out,
+        } => {
+            let source = match (&task, &store) {
+                (Some(task), _) => film::Source::Live { task, seed },
+                (None, Some(store)) => film::Source::Stored { store, episode },
+                (None, None) => anyhow::bail!("render: give --task or --store"),
+            };
+            let overlays = film::Overlays::parse(&overlay)?;
+            film::render(source, &camera, frames, overlays, &out)
         }
         Command::Bench { what } => bench::run(what),
     }

@@ -57,6 +57,8 @@ fn every_command_has_help() {
         &["eval", "--help"],
         &["demos", "--help"],
         &["bench", "train", "--help"],
+        &["bench", "env", "--help"],
+        &["render", "--help"],
         &["data", "check", "--help"],
         &["policy", "info", "--help"],
         &["quickstart", "--help"],
@@ -254,4 +256,169 @@ fn sigkill_then_resume_gives_the_same_loss_curve() {
         a, b,
         "the resumed run's loss curve differs from the uninterrupted one"
     );
+}
+
+fn zarr_attr(store: &str, key: &str) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(std::path::Path::new(store).join("zarr.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v["attributes"].get(key).cloned()
+}
+
+/// A collection killed mid-way leaves a valid store of its finished episodes; rerunning the
+/// same command finishes it without redoing them, and the result equals an uninterrupted run.
+#[test]
+fn pusht_demos_survive_sigkill_and_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |s: &str| dir.path().join(s).to_str().unwrap().to_string();
+    let args = |out: &str| -> Vec<String> {
+        [
+            "demos",
+            "--task",
+            "pusht:32",
+            "--episodes",
+            "3",
+            "--seed",
+            "0",
+            "--quiet",
+            "--out",
+            out,
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let whole = p("whole.zarr");
+    let out = Command::new(env!("CARGO_BIN_EXE_manirep"))
+        .args(args(&whole))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let cut = p("cut.zarr");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_manirep"))
+        .args(args(&cut))
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while zarr_attr(&cut, "next_seed").is_none() && t0.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let check = manirep(&["data", "check", &cut]);
+    assert!(
+        check.status.success(),
+        "killed store invalid: {}",
+        String::from_utf8_lossy(&check.stderr)
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_manirep"))
+        .args(args(&cut))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for key in [
+        "image_top",
+        "ids_wrist",
+        "flow_top",
+        "action",
+        "state",
+        "block_pose",
+    ] {
+        let a = manirep_data::store::EpisodeStore::open(std::path::Path::new(&whole)).unwrap();
+        let b = manirep_data::store::EpisodeStore::open(std::path::Path::new(&cut)).unwrap();
+        assert_eq!(a.episode_ends(), b.episode_ends());
+        let n = a.num_frames();
+        assert_eq!(
+            a.read(key, 0..n).unwrap(),
+            b.read(key, 0..n).unwrap(),
+            "{key}"
+        );
+    }
+    // Another task into the same store is refused.
+    let mut other = args(&cut);
+    other[2] = "pusht:shadow:32".into();
+    let err = one_line_error(&manirep(
+        &other.iter().map(String::as_str).collect::<Vec<_>>(),
+    ));
+    assert!(err.contains("another task"), "{err}");
+
+    // A filmstrip of a stored episode, with every overlay.
+    let png = p("film.png");
+    let out = manirep(&[
+        "render",
+        "--store",
+        &cut,
+        "--episode",
+        "1",
+        "--overlay",
+        "ids,flow",
+        "--out",
+        &png,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    let err = one_line_error(&manirep(&[
+        "render",
+        "--store",
+        &cut,
+        "--episode",
+        "9",
+        "--out",
+        &png,
+    ]));
+    assert!(err.contains("--episode 9"), "{err}");
+}
+
+#[test]
+fn render_live_episode_and_bad_options() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("f.png");
+    let png = png.to_str().unwrap();
+    let out = manirep(&[
+        "render",
+        "--task",
+        "pusht:shadow:32",
+        "--seed",
+        "0",
+        "--frames",
+        "4",
+        "--overlay",
+        "mask,flow",
+        "--out",
+        png,
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(std::path::Path::new(png).exists());
+    let err = one_line_error(&manirep(&["render", "--task", "pusht:fog", "--out", png]));
+    assert!(err.contains("'fog'"), "{err}");
+    let err = one_line_error(&manirep(&[
+        "render", "--task", "pusht", "--camera", "side", "--out", png,
+    ]));
+    assert!(err.contains("side"), "{err}");
+    let err = one_line_error(&manirep(&[
+        "render",
+        "--task",
+        "reach",
+        "--overlay",
+        "flow",
+        "--out",
+        png,
+    ]));
+    assert!(err.contains("flow"), "{err}");
 }

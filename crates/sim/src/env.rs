@@ -1,6 +1,7 @@
 //! The environment contract shared by native tasks and (later) Python-worker environments.
 
 use manirep_data::Observation;
+use manirep_data::store::ArrayData;
 use serde::{Deserialize, Serialize};
 
 /// What an environment offers: cameras, observation and action widths, limits.
@@ -49,4 +50,18 @@ pub trait Env: Send {
     fn state(&self) -> Vec<f32>;
     /// The scripted expert's action for the current state.
     fn expert_action(&mut self) -> Vec<f32>;
+    /// Ground truth of the current frame to record beside the observation (instance ids,
+    /// privileged poses, contacts), one array per key without the time axis.
+    fn frame_extras(&mut self) -> Vec<(String, ArrayData)> {
+        Vec::new()
+    }
+    /// Ground truth of the last step (optical flow from the frame before it to the frame after
+    /// it), one array per key without the time axis; recorded with the frame before the step.
+    fn step_extras(&mut self) -> Vec<(String, ArrayData)> {
+        Vec::new()
+    }
+    /// What a store should remember about the task: version, variant, camera models.
+    fn describe(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
 }

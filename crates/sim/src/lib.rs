@@ -1,8 +1,9 @@
 //! Native tasks and the environment contract.
 //!
 //! Owns: the [`Env`] trait (reset by seed, step by action, privileged state), task
-//! specifications, and native tasks with their scripted experts. Today that is the synthetic
-//! [`reach`] task used to test the policy stack end to end.
+//! specifications, and native tasks with their scripted experts: [`pusht`] (the Diffusion
+//! Policy benchmark with exact instance ids and optical flow) and the synthetic [`reach`]
+//! task used to test the policy stack end to end.
 //!
 //! Must not know: policies, training or files. An environment only steps.
 
@@ -31,8 +32,18 @@ pub fn make(name: &str) -> Result<Box<dyn Env>, String> {
             }
             Ok(Box::new(reach::Reach::new(cfg)))
         }
+        "pusht" => {
+            let tokens: Vec<&str> = arg.map_or(Vec::new(), |a| a.split(':').collect());
+            let (variant, size) = pusht::Variant::parse(name, &tokens)?;
+            let cfg = pusht::PushTConfig {
+                variant,
+                resolution: size.unwrap_or(96),
+                ..Default::default()
+            };
+            Ok(Box::new(pusht::PushT::new(cfg)))
+        }
         _ => Err(format!(
-            "unknown task '{name}' (native tasks: reach, reach:N)"
+            "unknown task '{name}' (native tasks: pusht[:shadow][:clutter][:light][:ood-object][:ood-dim][:SIZE], reach, reach:N)"
         )),
     }
 }

@@ -1,0 +1,284 @@
+//! `manirep render`: a filmstrip PNG of one episode, live from a task's expert or from a
+//! store, with optional instance-id, active-object mask and optical-flow rows.
+
+use anyhow::{Context, Result, bail};
+use manirep_data::Image;
+use manirep_data::store::{EpisodeStore, Values};
+use manirep_viz::{FilmFrame, FilmOptions, filmstrip, write_png};
+use std::path::Path;
+
+/// Which extra rows to draw.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Overlays {
+    /// Instance ids, tinted per object.
+    pub ids: bool,
+    /// The active-object mask (the task's active ids).
+    pub mask: bool,
+    /// Optical flow to the next frame.
+    pub flow: bool,
+}
+
+impl Overlays {
+    /// Parse a comma-separated list of `ids`, `mask`, `flow`.
+    pub fn parse(list: &str) -> Result<Self> {
+        let mut o = Self::default();
+        for t in list.split(',').map(str::trim).filter(|t| !t.is_empty()) {
+            match t {
+                "ids" => o.ids = true,
+                "mask" => o.mask = true,
+                "flow" => o.flow = true,
+                _ => bail!("--overlay: unknown overlay '{t}' (ids, mask, flow)"),
+            }
+        }
+        Ok(o)
+    }
+}
+
+/// One camera's frames of an episode and whatever ground truth came with them.
+struct Reel {
+    images: Vec<Image>,
+    ids: Option<Vec<Vec<u8>>>,
+    flow: Option<Vec<Vec<f32>>>,
+    id_names: Vec<(u8, String)>,
+    active: Vec<u8>,
+}
+
+fn names_and_active(info: &serde_json::Value) -> (Vec<(u8, String)>, Vec<u8>) {
+    let names = info["ids"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|p| Some((p[0].as_u64()? as u8, p[1].as_str()?.to_string())))
+                .collect()
+        })
+        .unwrap_or_default();
+    let active = info["active_ids"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_u64().map(|x| x as u8))
+                .collect()
+        })
+        .unwrap_or_default();
+    (names, active)
+}
+
+/// Run the task's expert on `seed` and keep camera `camera`'s frames.
+fn live_reel(task: &str, seed: u64, camera: &str) -> Result<Reel> {
+    let mut env = manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+    let c = camera_index(&env.spec().cameras, camera)?;
+    let (id_key, flow_key) = (format!("ids_{camera}"), format!("flow_{camera}"));
+    let mut reel = Reel {
+        images: vec![env.reset(seed).images[c].clone()],
+        ids: Some(Vec::new()),
+        flow: Some(Vec::new()),
+        id_names: Vec::new(),
+        active: Vec::new(),
+    };
+    (reel.id_names, reel.active) = names_and_active(&env.describe());
+    let take = |arrays: Vec<(String, manirep_data::store::ArrayData)>, key: &str| {
+        arrays
+            .into_iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, a)| a.values)
+    };
+    for _ in 0..env.spec().max_steps {
+        match take(env.frame_extras(), &id_key) {
+            Some(Values::U8(v)) => reel.ids.as_mut().map(|x| x.push(v)),
+            _ => reel.ids.take().map(|_| ()),
+        };
+        let a = env.expert_action();
+        let step = env.step(&a);
+        match take(env.step_extras(), &flow_key) {
+            Some(Values::F32(v)) => reel.flow.as_mut().map(|x| x.push(v)),
+            _ => reel.flow.take().map(|_| ()),
+        };
+        reel.images.push(step.obs.images[c].clone());
+        if step.done {
+            break;
+        }
+    }
+    // The last frame has ids but no step after it: show it with zero flow.
+    if let Some(ids) = reel.ids.as_mut() {
+        match take(env.frame_extras(), &id_key) {
+            Some(Values::U8(v)) => ids.push(v),
+            _ => reel.ids = None,
+        }
+    }
+    if let Some(f) = reel.flow.as_mut() {
+        let len = f.first().map_or(0, Vec::len);
+        f.push(vec![0.0; len]);
+    }
+    Ok(reel)
+}
+
+fn camera_index(cameras: &[String], camera: &str) -> Result<usize> {
+    cameras.iter().position(|c| c == camera).with_context(|| {
+        format!(
+            "--camera: no camera '{camera}' (cameras: {})",
+            cameras.join(", ")
+        )
+    })
+}
+
+/// Camera `camera`'s frames of stored episode `episode`.
+fn stored_reel(path: &Path, episode: usize, camera: &str) -> Result<Reel> {
+    let store = EpisodeStore::open(path)?;
+    if episode >= store.num_episodes() {
+        bail!(
+            "{}: --episode {episode} does not exist (the store has {} episodes)",
+            path.display(),
+            store.num_episodes()
+        );
+    }
+    let range = store.episode_range(episode);
+    let image_key = [format!("image_{camera}"), camera.to_string()]
+        .into_iter()
+        .find(|k| store.key(k).is_some())
+        .with_context(|| {
+            format!(
+                "{}: no images for camera '{camera}' (keys image_{camera} or {camera})",
+                path.display()
+            )
+        })?;
+    let images = store.read(&image_key, range.clone())?;
+    let frame = images.frame_shape().to_vec();
+    if frame.len() != 3 || frame[2] != 3 {
+        bail!(
+            "{}: key '{image_key}' has frames of shape {frame:?}, expected (H, W, 3)",
+            path.display()
+        );
+    }
+    let (h, w) = (frame[0], frame[1]);
+    let bytes: Vec<u8> = match images.values {
+        Values::U8(v) => v,
+        // The reference stores images as float32 0..255.
+        other => other
+            .to_f32()
+            .iter()
+            .map(|&x| x.clamp(0.0, 255.0) as u8)
+            .collect(),
+    };
+    let frames = bytes
+        .chunks(h * w * 3)
+        .map(|c| Image {
+            height: h,
+            width: w,
+            data: c.to_vec(),
+        })
+        .collect();
+    let per_frame = |key: &str, len: usize| -> Result<Option<Values>> {
+        let Some(info) = store.key(key) else {
+            return Ok(None);
+        };
+        if info.frame_shape().iter().product::<usize>() != len {
+            bail!(
+                "{}: key '{key}' has frames of shape {:?}, which do not match {h} x {w} images",
+                path.display(),
+                info.frame_shape()
+            );
+        }
+        Ok(Some(store.read(key, range.clone())?.values))
+    };
+    let ids = match per_frame(&format!("ids_{camera}"), h * w)? {
+        Some(Values::U8(v)) => Some(v.chunks(h * w).map(<[u8]>::to_vec).collect()),
+        _ => None,
+    };
+    let flow = match per_frame(&format!("flow_{camera}"), h * w * 2)? {
+        Some(Values::F32(v)) => Some(v.chunks(h * w * 2).map(<[f32]>::to_vec).collect()),
+        _ => None,
+    };
+    let info = store.attrs().get("task_info").cloned().unwrap_or_default();
+    let (id_names, active) = names_and_active(&info);
+    Ok(Reel {
+        images: frames,
+        ids,
+        flow,
+        id_names,
+        active,
+    })
+}
+
+/// Where the episode comes from.
+pub enum Source<'a> {
+    /// A task's expert on a seed.
+    Live { task: &'a str, seed: u64 },
+    /// A stored episode.
+    Stored { store: &'a Path, episode: usize },
+}
+
+/// Write a filmstrip of `frames` frames spread evenly over the episode.
+pub fn render(
+    source: Source,
+    camera: &str,
+    frames: usize,
+    overlays: Overlays,
+    out: &Path,
+) -> Result<()> {
+    let (reel, title) = match source {
+        Source::Live { task, seed } => (
+            live_reel(task, seed, camera)?,
+            format!("{task}  seed {seed}  camera {camera}"),
+        ),
+        Source::Stored { store, episode } => (
+            stored_reel(store, episode, camera)?,
+            format!("{}  episode {episode}  camera {camera}", store.display()),
+        ),
+    };
+    let n = reel.images.len();
+    if (overlays.ids || overlays.mask) && reel.ids.is_none() {
+        bail!("--overlay ids/mask: this episode has no instance ids for camera '{camera}'");
+    }
+    if overlays.flow && reel.flow.is_none() {
+        bail!("--overlay flow: this episode has no optical flow for camera '{camera}'");
+    }
+    let count = frames.clamp(1, n);
+    let picks: Vec<usize> = (0..count)
+        .map(|k| {
+            if count == 1 {
+                0
+            } else {
+                k * (n - 1) / (count - 1)
+            }
+        })
+        .collect();
+    let masks: Vec<Vec<u8>> = match (&reel.ids, overlays.mask && !overlays.ids) {
+        (Some(ids), true) => picks
+            .iter()
+            .map(|&t| {
+                ids[t]
+                    .iter()
+                    .map(|i| reel.active.contains(i) as u8)
+                    .collect()
+            })
+            .collect(),
+        _ => Vec::new(),
+    };
+    let film: Vec<FilmFrame> = picks
+        .iter()
+        .enumerate()
+        .map(|(k, &t)| FilmFrame {
+            rgb: &reel.images[t],
+            ids: reel
+                .ids
+                .as_ref()
+                .filter(|_| overlays.ids)
+                .map(|v| v[t].as_slice()),
+            mask: masks.get(k).map(Vec::as_slice),
+            flow: reel
+                .flow
+                .as_ref()
+                .filter(|_| overlays.flow)
+                .map(|v| v[t].as_slice()),
+            label: format!("t={t}"),
+        })
+        .collect();
+    let opts = FilmOptions {
+        title,
+        id_names: reel.id_names.clone(),
+        ..FilmOptions::default()
+    };
+    write_png(out, &filmstrip(&film, &opts))?;
+    println!("{}: {count} of {n} frames", out.display());
+    Ok(())
+}
