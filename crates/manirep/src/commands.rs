@@ -220,40 +220,73 @@ pub fn policy_info(ckpt: &Path) -> Result<()> {
     Ok(())
 }
 
-/// `manirep quickstart`: the synthetic reach task end to end.
-pub fn quickstart(out: &Path, steps: usize) -> Result<()> {
-    let store = out.join("reach.zarr");
-    if !store.exists() {
-        demos("reach", 60, 0, &store, 2, false)?;
-    }
+/// What `manirep quickstart` runs for one of its tasks.
+struct QuickPlan {
+    /// Task name as environments know it.
+    env_task: &'static str,
+    /// Training preset.
+    preset: &'static str,
+    demos: usize,
+    default_steps: usize,
+    eval_episodes: usize,
+    description: &'static str,
+}
+
+fn quick_plan(task: &str) -> Result<QuickPlan> {
+    Ok(match task {
+        "pusht" => QuickPlan {
+            // cpu-small crops 40 x 40 from 48 x 48 renders.
+            env_task: "pusht:48",
+            preset: "cpu-small",
+            demos: 100,
+            default_steps: 1000,
+            eval_episodes: 50,
+            description: "PushT (push the T block onto the goal; reward = goal coverage / 0.95, success above 95 % coverage), 48 x 48 top and wrist cameras",
+        },
+        "reach" => QuickPlan {
+            env_task: "reach",
+            preset: "reach",
+            demos: 60,
+            default_steps: 600,
+            eval_episodes: 50,
+            description: "synthetic reach (a point must move onto a dot that only the images show)",
+        },
+        other => bail!("quickstart: unknown task '{other}' (pusht or reach)"),
+    })
+}
+
+/// `manirep quickstart`: demonstrations, a short training run, evaluation of the trained
+/// policy against the same network untrained, and `report.md`. Rerunning resumes.
+pub fn quickstart(out: &Path, task: &str, steps: Option<usize>) -> Result<()> {
+    let plan = quick_plan(task)?;
+    let steps = steps.unwrap_or(plan.default_steps);
+    let store = out.join(format!("{task}.zarr"));
+    demos(plan.env_task, plan.demos, 0, &store, 2, true)?;
     let run = out.join("run");
     let resume = checkpoint::latest(&run.join("checkpoints"))?.is_some();
     let set = vec![format!("train.steps={steps}")];
-    train("reach", Some(store.clone()), &run, &set, resume, true).context("training")?;
-    let trained = eval(&run, "reach", 50, 100_000, 2, None, &out.join("eval"))?;
+    train(plan.preset, Some(store.clone()), &run, &set, resume, true).context("training")?;
+    let (n, first) = (plan.eval_episodes, 100_000);
+    let trained = eval(&run, plan.env_task, n, first, 2, None, &out.join("eval"))?;
     // The same network untrained (same normalisers), so the report shows what training bought.
     let side = checkpoint::read_sidecar(&checkpoint::resolve(&run)?)?;
-    let device =
-        backend::device(manirep_nn::backend::DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+    let device = cpu()?;
     device.seed(side.config.train.seed + 1);
     let fresh = manirep_policy::model::DiffusionModel::new(&side.config.policy, side.dims, &device);
     let untrained = Arc::new(DiffusionPolicy::from_parts(fresh, &side, device));
-    let untrained = evaluate_policy(
-        untrained,
-        "reach",
-        50,
-        100_000,
-        2,
-        &out.join("eval-untrained"),
-    )?;
+    let untrained = evaluate_policy(untrained, plan.env_task, n, first, 2, &out.join("eval-untrained"))?;
     let ((s, r), (s0, r0)) = (summarize(&trained), summarize(&untrained));
     let report = format!(
-        "# manirep quickstart\n\nTask: synthetic reach (a point must move onto a dot that only the images show).\n\n\
-         - demonstrations: `{}`\n- run: `{}` ({} steps, preset `reach`)\n- evaluation: 50 scenarios (seeds 100000..100049)\n\n\
+        "# manirep quickstart\n\nTask: {}.\n\n\
+         - demonstrations: `{}` ({} scripted-expert episodes)\n- run: `{}` ({steps} steps, preset `{}`)\n\
+         - evaluation: {n} scenarios (seeds {first}..{}), results in `eval/results.jsonl`\n\n\
          | metric | trained (EMA weights) | untrained |\n|---|---|---|\n| success rate | {s:.3} | {s0:.3} |\n| mean max reward | {r:.3} | {r0:.3} |\n",
+        plan.description,
         store.display(),
+        plan.demos,
         run.display(),
-        steps,
+        plan.preset,
+        first + n as u64 - 1,
     );
     std::fs::write(out.join("report.md"), &report)?;
     println!("report: {}", out.join("report.md").display());

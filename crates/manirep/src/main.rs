@@ -23,9 +23,12 @@ enum Command {
         /// Output directory.
         #[arg(long, default_value = "runs/quickstart")]
         out: PathBuf,
-        /// Training steps.
-        #[arg(long, default_value_t = 600)]
-        steps: usize,
+        /// Task: pusht (the default) or reach (a one-minute check of the whole stack).
+        #[arg(long, default_value = "pusht")]
+        task: String,
+        /// Training steps (default: 1000 for pusht, 600 for reach).
+        #[arg(long)]
+        steps: Option<usize>,
     },
     /// Collect scripted-expert demonstrations into a new episode store.
     Demos {
@@ -162,7 +165,7 @@ enum DataCmd {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Quickstart { out, steps } => commands::quickstart(&out, steps),
+        Command::Quickstart { out, task, steps } => commands::quickstart(&out, &task, steps),
         Command::Demos {
             task,
             episodes,
