@@ -274,7 +274,14 @@ pub fn quickstart(out: &Path, task: &str, steps: Option<usize>) -> Result<()> {
     device.seed(side.config.train.seed + 1);
     let fresh = manirep_policy::model::DiffusionModel::new(&side.config.policy, side.dims, &device);
     let untrained = Arc::new(DiffusionPolicy::from_parts(fresh, &side, device));
-    let untrained = evaluate_policy(untrained, plan.env_task, n, first, 2, &out.join("eval-untrained"))?;
+    let untrained = evaluate_policy(
+        untrained,
+        plan.env_task,
+        n,
+        first,
+        2,
+        &out.join("eval-untrained"),
+    )?;
     let ((s, r), (s0, r0)) = (summarize(&trained), summarize(&untrained));
     let report = format!(
         "# manirep quickstart\n\nTask: {}.\n\n\
