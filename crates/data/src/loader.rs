@@ -32,6 +32,19 @@ impl CameraFrames {
     }
 }
 
+/// Ground truth of auxiliary tasks for one camera, every frame (only what training asks for).
+#[derive(Clone, Debug, Default)]
+pub struct CameraAux {
+    /// Active-object masks, `frames * height * width`, 0 or 1.
+    pub mask: Option<Vec<u8>>,
+    /// Optical flow to the next frame, `frames * height * width * 2`, pixels.
+    pub flow: Option<Vec<f32>>,
+    /// Keypoints, `frames * 8` ((u, v) pixel coordinates of up to four keypoints).
+    pub keypoints: Option<Vec<f32>>,
+    /// Which of the four keypoints exist, `frames * 4`, 0 or 1.
+    pub keypoints_valid: Option<Vec<f32>>,
+}
+
 /// Training data held in memory, low-dim and actions already normalised.
 #[derive(Clone, Debug)]
 pub struct Dataset {
@@ -47,6 +60,8 @@ pub struct Dataset {
     pub actions: Vec<f32>,
     /// Width of an action.
     pub action_dim: usize,
+    /// Auxiliary ground truth per camera (empty when training has no auxiliary task).
+    pub aux: Vec<CameraAux>,
 }
 
 impl Dataset {
@@ -96,6 +111,21 @@ pub struct ImageBatch {
     pub data: Vec<f32>,
 }
 
+/// Auxiliary targets of one camera for a batch, cropped like the images. Single-frame tasks
+/// are labelled at each window's current frame (its last observation); flow at the frame
+/// before it, towards the current one.
+#[derive(Clone, Debug, Default)]
+pub struct AuxBatch {
+    /// (B, 1, h, w) masks.
+    pub mask: Option<Vec<f32>>,
+    /// (B, 2, h, w) flow from the previous observation's crop to the current one's, pixels.
+    pub flow: Option<Vec<f32>>,
+    /// (B, 4, 2) keypoints in the crop, scaled to [-1, 1] by the crop size.
+    pub keypoints: Option<Vec<f32>>,
+    /// (B, 4) keypoint validity.
+    pub keypoints_valid: Option<Vec<f32>>,
+}
+
 /// One training batch.
 #[derive(Clone, Debug)]
 pub struct Batch {
@@ -109,6 +139,8 @@ pub struct Batch {
     pub low_dim: Vec<f32>,
     /// (B, horizon, action_dim).
     pub actions: Vec<f32>,
+    /// Per camera with auxiliary ground truth, its targets (empty otherwise).
+    pub aux: Vec<AuxBatch>,
 }
 
 /// Copy an HWC u8 crop into planar f32 in [0, 1].
@@ -145,9 +177,11 @@ pub fn make_batch(
     let mut rng =
         ChaCha8Rng::seed_from_u64(seed.wrapping_add(0xC0FFEE) ^ (step as u64).rotate_left(17));
     let mut images = Vec::with_capacity(data.cameras.len());
+    let mut offsets = Vec::with_capacity(data.cameras.len());
     for cam in &data.cameras {
         let (ch, cw) = spec.crop.unwrap_or((cam.height, cam.width));
         let mut buf = Vec::with_capacity(idx.len() * to * 3 * ch * cw);
+        let mut cam_offsets = Vec::with_capacity(idx.len() * to);
         for &i in &idx {
             let w = sampler.window(i);
             for t in 0..to {
@@ -159,6 +193,7 @@ pub fn make_batch(
                 } else {
                     ((cam.height - ch) / 2, (cam.width - cw) / 2)
                 };
+                cam_offsets.push((top, left));
                 crop_to_planar(
                     cam.frame(w.frame(t)),
                     cam.width,
@@ -176,7 +211,15 @@ pub fn make_batch(
             width: cw,
             data: buf,
         });
+        offsets.push(cam_offsets);
     }
+    let aux = data
+        .aux
+        .iter()
+        .zip(&data.cameras)
+        .zip(&offsets)
+        .map(|((gt, cam), offs)| aux_batch(gt, cam, offs, &idx, sampler, spec))
+        .collect();
     let (s, a) = (data.low_dim_dim, data.action_dim);
     let mut low_dim = Vec::with_capacity(idx.len() * to * s);
     let mut actions = Vec::with_capacity(idx.len() * sampler.horizon * a);
@@ -197,7 +240,80 @@ pub fn make_batch(
         images,
         low_dim,
         actions,
+        aux,
     }
+}
+
+/// Auxiliary targets of one camera, cropped with the offsets the images used
+/// (`offsets[b * To + t]` = (top, left) of window b's frame t).
+fn aux_batch(
+    gt: &CameraAux,
+    cam: &CameraFrames,
+    offsets: &[(usize, usize)],
+    idx: &[usize],
+    sampler: &SequenceSampler,
+    spec: &BatchSpec,
+) -> AuxBatch {
+    let to = spec.n_obs_steps;
+    let (h, w) = (cam.height, cam.width);
+    let (ch, cw) = spec.crop.unwrap_or((h, w));
+    let cur = to - 1;
+    let mut out = AuxBatch::default();
+    if let Some(mask) = &gt.mask {
+        let mut buf = Vec::with_capacity(idx.len() * ch * cw);
+        for (b, &i) in idx.iter().enumerate() {
+            let f = sampler.window(i).frame(cur);
+            let (top, left) = offsets[b * to + cur];
+            for y in 0..ch {
+                let row = (f * h + top + y) * w + left;
+                buf.extend(mask[row..row + cw].iter().map(|&m| m as f32));
+            }
+        }
+        out.mask = Some(buf);
+    }
+    if let (Some(kp), Some(valid)) = (&gt.keypoints, &gt.keypoints_valid) {
+        let mut pts = Vec::with_capacity(idx.len() * 8);
+        let mut ok = Vec::with_capacity(idx.len() * 4);
+        for (b, &i) in idx.iter().enumerate() {
+            let f = sampler.window(i).frame(cur);
+            let (top, left) = offsets[b * to + cur];
+            for k in 0..4 {
+                let (u, v) = (kp[f * 8 + 2 * k], kp[f * 8 + 2 * k + 1]);
+                pts.push((u - left as f32) / cw as f32 * 2.0 - 1.0);
+                pts.push((v - top as f32) / ch as f32 * 2.0 - 1.0);
+            }
+            ok.extend_from_slice(&valid[f * 4..f * 4 + 4]);
+        }
+        out.keypoints = Some(pts);
+        out.keypoints_valid = Some(ok);
+    }
+    if let (Some(flow), true) = (&gt.flow, to >= 2) {
+        // Flow of the previous observation towards the current one, in crop coordinates: the
+        // stored flow plus the shift between the two crops. A window padded at the episode
+        // start repeats a frame, which then does not move.
+        let prev = to - 2;
+        let mut buf = vec![0.0; idx.len() * 2 * ch * cw];
+        for (b, &i) in idx.iter().enumerate() {
+            let win = sampler.window(i);
+            let (f0, f1) = (win.frame(prev), win.frame(cur));
+            let (t0, l0) = offsets[b * to + prev];
+            let (t1, l1) = offsets[b * to + cur];
+            let shift = [l0 as f32 - l1 as f32, t0 as f32 - t1 as f32];
+            let plane = ch * cw;
+            for y in 0..ch {
+                for x in 0..cw {
+                    let src = ((f0 * h + t0 + y) * w + l0 + x) * 2;
+                    let moved = f0 != f1;
+                    for c in 0..2 {
+                        let f = if moved { flow[src + c] } else { 0.0 };
+                        buf[b * 2 * plane + c * plane + y * cw + x] = f + shift[c];
+                    }
+                }
+            }
+        }
+        out.flow = Some(buf);
+    }
+    out
 }
 
 /// A background thread producing the batches of consecutive steps.

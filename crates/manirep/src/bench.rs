@@ -128,6 +128,7 @@ fn random_batch(
             .iter()
             .map(|v| v.clamp(-1.0, 1.0))
             .collect(),
+        aux: Vec::new(),
     }
 }
 
@@ -190,6 +191,7 @@ fn data_batch_ms(
         low_dim_dim: dims.low_dim,
         actions: vec![0.0; frames * dims.action],
         action_dim: dims.action,
+        aux: Vec::new(),
     };
     let episodes: Vec<usize> = (0..20).collect();
     let sampler = SequenceSampler::new(&data.episode_ends, &episodes, horizon, to - 1, 7);

@@ -10,6 +10,7 @@
 //! of their inputs and parameters.
 
 pub mod backend;
+pub mod decoders;
 pub mod obs;
 pub mod params;
 pub mod temporal;

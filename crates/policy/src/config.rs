@@ -126,6 +126,152 @@ fn d_prefetch() -> usize {
     4
 }
 
+/// An auxiliary task of seed 000 (Table III).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AuxTask {
+    /// Reconstruct the current frame (L2 on [-1, 1] pixels).
+    Image,
+    /// Active-object mask of the current frame (binary cross-entropy).
+    Mask,
+    /// The episode's (up to) four keypoints, from the current frame (L2 on the valid ones).
+    Keypoints,
+    /// Optical flow from the previous observation to the current one (L2, pixels).
+    Flow,
+}
+
+impl AuxTask {
+    /// Every task, in the order losses are reported.
+    pub const ALL: [AuxTask; 4] = [
+        AuxTask::Image,
+        AuxTask::Mask,
+        AuxTask::Keypoints,
+        AuxTask::Flow,
+    ];
+
+    /// The lowercase name used in configs and metrics.
+    pub fn name(self) -> &'static str {
+        match self {
+            AuxTask::Image => "image",
+            AuxTask::Mask => "mask",
+            AuxTask::Keypoints => "keypoints",
+            AuxTask::Flow => "flow",
+        }
+    }
+}
+
+/// How the auxiliary losses are combined with each other.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AuxWeighting {
+    /// L_aux = the sum of the task losses.
+    #[default]
+    Sum,
+    /// L_aux = sum_i exp(-s_i) L_i + s_i with learnable log-variances s_i (Kendall et al.).
+    Uncertainty,
+}
+
+/// Auxiliary-task joint training: L_total = weight * L_aux + L_action.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AuxConfig {
+    /// Tasks trained with the policy; empty = the baseline. On the command line a list may be
+    /// written `--set aux.tasks=[mask,flow]`.
+    #[serde(default, deserialize_with = "tasks_list")]
+    pub tasks: Vec<AuxTask>,
+    /// w in L_total = w * L_aux + L_action (the seed uses 0.2, and 0.5 where 0.2 learns poorly).
+    #[serde(default = "d_aux_weight")]
+    pub weight: f64,
+    /// How several task losses are combined.
+    #[serde(default)]
+    pub weighting: AuxWeighting,
+    /// First-stage width of the map decoders (the seed: 512; halved at each stage).
+    #[serde(default = "d_dec_channels")]
+    pub decoder_channels: usize,
+    /// Upsampling stages of the map decoders (the seed: 5).
+    #[serde(default = "d_dec_stages")]
+    pub decoder_stages: usize,
+    /// Narrowest decoder stage (the seed: 16).
+    #[serde(default = "d_dec_min")]
+    pub decoder_min_channels: usize,
+    /// Log the cosine between the action and auxiliary gradients on the encoders every this
+    /// many steps (0 = never); costs one extra forward and backward pass each time.
+    #[serde(default = "d_interference")]
+    pub interference_every: usize,
+    /// Write ground truth vs prediction pictures with every checkpoint.
+    #[serde(default = "d_true")]
+    pub pictures: bool,
+}
+
+impl Default for AuxConfig {
+    fn default() -> Self {
+        Self {
+            tasks: Vec::new(),
+            weight: d_aux_weight(),
+            weighting: AuxWeighting::default(),
+            decoder_channels: d_dec_channels(),
+            decoder_stages: d_dec_stages(),
+            decoder_min_channels: d_dec_min(),
+            interference_every: d_interference(),
+            pictures: true,
+        }
+    }
+}
+
+fn d_aux_weight() -> f64 {
+    0.2
+}
+fn d_dec_channels() -> usize {
+    512
+}
+fn d_dec_stages() -> usize {
+    5
+}
+fn d_dec_min() -> usize {
+    16
+}
+fn d_interference() -> usize {
+    100
+}
+fn d_true() -> bool {
+    true
+}
+
+/// Accept a list of task names, or one string of comma-separated names (optionally in
+/// brackets), which is what a bare `--set aux.tasks=[mask,flow]` parses to.
+fn tasks_list<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<AuxTask>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        List(Vec<String>),
+        One(String),
+    }
+    let names = match Raw::deserialize(d)? {
+        Raw::List(v) => v,
+        Raw::One(s) => s
+            .trim_matches(|c| c == '[' || c == ']')
+            .split(',')
+            .map(|t| t.trim().trim_matches('"').to_string())
+            .filter(|t| !t.is_empty())
+            .collect(),
+    };
+    let mut tasks = Vec::new();
+    for n in names {
+        let t = AuxTask::ALL
+            .into_iter()
+            .find(|t| t.name() == n)
+            .ok_or_else(|| {
+                serde::de::Error::custom(format!(
+                    "aux.tasks: unknown task '{n}' (image, mask, keypoints, flow)"
+                ))
+            })?;
+        if !tasks.contains(&t) {
+            tasks.push(t);
+        }
+    }
+    Ok(tasks)
+}
+
 /// A whole run.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -142,6 +288,9 @@ pub struct RunConfig {
     pub policy: PolicyConfig,
     /// Training.
     pub train: TrainConfig,
+    /// Auxiliary tasks trained with the policy (none by default).
+    #[serde(default)]
+    pub aux: AuxConfig,
 }
 
 /// Configuration presets shipped inside the binary, by name.
@@ -149,6 +298,26 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("paper", include_str!("../../../configs/paper.toml")),
     ("cpu-small", include_str!("../../../configs/cpu-small.toml")),
     ("reach", include_str!("../../../configs/reach.toml")),
+    (
+        "pusht-baseline",
+        include_str!("../../../configs/pusht-baseline.toml"),
+    ),
+    (
+        "pusht-image",
+        include_str!("../../../configs/pusht-image.toml"),
+    ),
+    (
+        "pusht-mask",
+        include_str!("../../../configs/pusht-mask.toml"),
+    ),
+    (
+        "pusht-keypoints",
+        include_str!("../../../configs/pusht-keypoints.toml"),
+    ),
+    (
+        "pusht-flow",
+        include_str!("../../../configs/pusht-flow.toml"),
+    ),
 ];
 
 /// Parse a TOML value given on the command line; bare words become strings.
@@ -157,6 +326,48 @@ fn parse_value(raw: &str) -> toml::Value {
         .ok()
         .and_then(|mut t| t.remove("v"))
         .unwrap_or_else(|| toml::Value::String(raw.to_string()))
+}
+
+/// The TOML table of `text` with its `extends` chain merged in (at most 8 levels).
+fn resolve_extends(text: &str, origin: &str, depth: usize) -> Result<toml::Table, String> {
+    let mut table: toml::Table = toml::from_str(text)
+        .map_err(|e| format!("config {origin}: {}", one_line(&e.to_string())))?;
+    let Some(base) = table.remove("extends") else {
+        return Ok(table);
+    };
+    let name = base
+        .as_str()
+        .ok_or_else(|| format!("config {origin}: 'extends' must be a preset name or a path"))?;
+    if depth >= 8 {
+        return Err(format!(
+            "config {origin}: 'extends' nests more than 8 levels"
+        ));
+    }
+    let (base_text, base_origin) = match PRESETS.iter().find(|(n, _)| *n == name) {
+        Some((_, t)) => (t.to_string(), format!("preset '{name}'")),
+        None => {
+            let dir = Path::new(origin).parent().unwrap_or(Path::new("."));
+            let path = dir.join(name);
+            let t = std::fs::read_to_string(&path)
+                .map_err(|e| format!("config {origin}: extends {}: {e}", path.display()))?;
+            (t, path.display().to_string())
+        }
+    };
+    let mut merged = resolve_extends(&base_text, &base_origin, depth + 1)?;
+    merge(&mut merged, table);
+    Ok(merged)
+}
+
+/// Overlay `top` onto `base`: tables merge key by key, anything else replaces.
+fn merge(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
 }
 
 /// Apply `a.b.c=value` overrides to a TOML table.
@@ -181,10 +392,11 @@ pub fn apply_overrides(table: &mut toml::Table, overrides: &[String]) -> Result<
 }
 
 impl RunConfig {
-    /// Parse TOML text (from `origin`, for messages) with overrides.
+    /// Parse TOML text (from `origin`, for messages) with overrides. A top-level
+    /// `extends = "NAME"` (a preset, or a file relative to `origin`'s directory) starts from that
+    /// configuration and overrides it table by table.
     pub fn from_toml(text: &str, origin: &str, overrides: &[String]) -> Result<Self, String> {
-        let mut table: toml::Table = toml::from_str(text)
-            .map_err(|e| format!("config {origin}: {}", one_line(&e.to_string())))?;
+        let mut table = resolve_extends(text, origin, 0)?;
         apply_overrides(&mut table, overrides)?;
         let cfg: RunConfig =
             toml::Value::Table(table)
@@ -240,6 +452,20 @@ impl RunConfig {
                 "policy.inference.steps = {s} must be in 1..={}",
                 p.noise.num_train_timesteps
             ));
+        }
+        let a = &self.aux;
+        if !a.weight.is_finite() || a.weight < 0.0 {
+            return Err(format!("aux.weight = {} must be finite and >= 0", a.weight));
+        }
+        if a.tasks.contains(&AuxTask::Flow) && p.n_obs_steps < 2 {
+            return Err("aux.tasks: flow needs policy.n_obs_steps >= 2 (it is predicted from the previous and current observations)".into());
+        }
+        if !a.tasks.is_empty()
+            && (a.decoder_stages == 0
+                || a.decoder_min_channels == 0
+                || a.decoder_channels < a.decoder_min_channels)
+        {
+            return Err("aux: decoder_stages and decoder_min_channels must be positive and decoder_channels >= decoder_min_channels".into());
         }
         if self.train.batch_size == 0 || self.train.steps == 0 {
             return Err("train.batch_size and train.steps must be positive".into());

@@ -6,6 +6,7 @@
 //! Must not know: file formats of episode stores (it asks `manirep-data`), environments or
 //! studies.
 
+pub mod aux;
 pub mod checkpoint;
 pub mod config;
 pub mod model;

@@ -1,7 +1,8 @@
 //! The Diffusion Policy network (observation encoder + ConditionalUnet1D), its training loss
 //! and its denoising loop.
 
-use crate::config::PolicyConfig;
+use crate::aux::AuxHeads;
+use crate::config::{AuxConfig, PolicyConfig};
 use crate::scheduler::{NoiseSchedule, Sampler};
 use manirep_data::loader::{Batch, ImageBatch};
 use manirep_nn::burn;
@@ -25,13 +26,17 @@ pub struct Dims {
     pub action: usize,
 }
 
-/// Observation encoder and noise-prediction network, trained together.
+/// Observation encoder and noise-prediction network, trained together, with the auxiliary
+/// decoders of joint training when there are any (inference never uses them, and a policy
+/// loads from a checkpoint without them).
 #[derive(Module, Debug)]
 pub struct DiffusionModel {
     /// Per-camera encoders plus low-dim state.
     pub obs_encoder: ObsEncoder,
     /// Noise-prediction network.
     pub unet: ConditionalUnet1d,
+    /// Auxiliary decoders: empty, or one set.
+    pub aux: Vec<AuxHeads>,
 }
 
 impl DiffusionModel {
@@ -40,7 +45,36 @@ impl DiffusionModel {
         let obs_encoder = ObsEncoder::new(&cfg.encoder, dims.cameras, dims.low_dim, device);
         let cond = obs_encoder.out_dim() * cfg.n_obs_steps;
         let unet = cfg.unet.init(dims.action, cond, device);
-        Self { obs_encoder, unet }
+        Self {
+            obs_encoder,
+            unet,
+            aux: Vec::new(),
+        }
+    }
+
+    /// The policy with auxiliary decoders for `aux.tasks` (none when the list is empty); the
+    /// decoders are initialised after the policy, so the policy's initial weights do not
+    /// depend on them.
+    pub fn with_aux(cfg: &PolicyConfig, aux: &AuxConfig, dims: Dims, device: &Device) -> Self {
+        let mut m = Self::new(cfg, dims, device);
+        if !aux.tasks.is_empty() {
+            let crop = cfg
+                .crop
+                .expect("joint training needs policy.crop (checked on load)");
+            m.aux = vec![AuxHeads::new(
+                aux,
+                cfg.encoder.out_dim,
+                dims.cameras,
+                crop,
+                device,
+            )];
+        }
+        m
+    }
+
+    /// Per-frame features (N, out_dim) of per-camera images (N, 3, h, w) and low-dim (N, S).
+    pub fn features(&self, images: Vec<Tensor<4>>, low_dim: Tensor<2>) -> Tensor<2> {
+        self.obs_encoder.forward(images, low_dim)
     }
 
     /// Global condition (B, To * F) from per-camera images (B * To, 3, h, w) and low-dim
@@ -74,6 +108,21 @@ pub fn step_rng(seed: u64, step: usize) -> ChaCha8Rng {
     )
 }
 
+/// The batch's images as tensors, one (B * To, 3, h, w) per camera, and its low-dim state.
+pub fn batch_inputs(batch: &Batch, dims: Dims, device: &Device) -> (Vec<Tensor<4>>, Tensor<2>) {
+    let images = batch
+        .images
+        .iter()
+        .map(|i| image_tensor(i, device))
+        .collect();
+    let n_frames = batch.images.first().map(|i| i.n).unwrap_or(batch.size);
+    let low_dim = Tensor::from_data(
+        TensorData::new(batch.low_dim.clone(), [n_frames, dims.low_dim]),
+        device,
+    );
+    (images, low_dim)
+}
+
 /// The epsilon-prediction MSE of one batch.
 pub fn diffusion_loss(
     model: &DiffusionModel,
@@ -84,19 +133,26 @@ pub fn diffusion_loss(
     rng: &mut ChaCha8Rng,
     device: &Device,
 ) -> Tensor<1> {
-    let b = batch.size;
-    let images = batch
-        .images
-        .iter()
-        .map(|i| image_tensor(i, device))
-        .collect();
-    let n_frames = batch.images.first().map(|i| i.n).unwrap_or(b);
-    let low_dim = Tensor::from_data(
-        TensorData::new(batch.low_dim.clone(), [n_frames, dims.low_dim]),
-        device,
-    );
-    let cond = model.condition(images, low_dim, b);
+    let (images, low_dim) = batch_inputs(batch, dims, device);
+    let feats = model.features(images, low_dim);
+    action_loss(model, schedule, feats, batch, dims, horizon, rng, device)
+}
 
+/// The epsilon-prediction MSE given the batch's per-frame features (B * To, F).
+#[allow(clippy::too_many_arguments)]
+pub fn action_loss(
+    model: &DiffusionModel,
+    schedule: &NoiseSchedule,
+    feats: Tensor<2>,
+    batch: &Batch,
+    dims: Dims,
+    horizon: usize,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> Tensor<1> {
+    let b = batch.size;
+    let [n, f] = feats.dims();
+    let cond = feats.reshape([b, n / b * f]);
     let actions = Tensor::<3>::from_data(
         TensorData::new(batch.actions.clone(), [b, horizon, dims.action]),
         device,

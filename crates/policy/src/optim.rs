@@ -113,8 +113,11 @@ pub fn global_norm(grads: &[Named]) -> f64 {
         .iter()
         .map(|g| g.value.clone().powi_scalar(2).sum())
         .collect();
-    let total: f32 = Tensor::cat(sq, 0).sum().into_scalar();
-    (total as f64).sqrt()
+    // Per-parameter sums added on the host in a fixed order: a device-side sum's rounding
+    // depends on how many parameters there are, and parameters whose gradient is exactly zero
+    // (auxiliary decoders at w = 0) must not change the norm.
+    let per_param = params::to_vec(&Tensor::cat(sq, 0));
+    per_param.iter().map(|&x| x as f64).sum::<f64>().sqrt()
 }
 
 /// Apply one AdamW step with learning rate `lr` to `module`, given its gradients. Returns the

@@ -5,20 +5,24 @@
 //! `(seed, s)`, and the checkpoint holds the model, EMA and Adam state bit for bit, so a run
 //! resumed from a checkpoint logs the same losses as one that was never interrupted.
 
+use crate::aux::{aux_losses, gradient_cosine};
 use crate::checkpoint::{self, Normalizers, Sidecar, TensorMap};
-use crate::config::{DataConfig, RunConfig};
-use crate::model::{DiffusionModel, Dims, diffusion_loss, step_rng};
+use crate::config::{AuxTask, DataConfig, RunConfig};
+use crate::model::{DiffusionModel, Dims, action_loss, batch_inputs, step_rng};
 use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update};
 use crate::scheduler::NoiseSchedule;
 use anyhow::{Context, Result, bail};
 use manirep_data::MinMax;
-use manirep_data::loader::{BatchSpec, CameraFrames, Dataset, Loader};
-use manirep_data::sampler::{SequenceSampler, split_episodes};
+use manirep_data::loader::{
+    Batch, BatchSpec, CameraAux, CameraFrames, Dataset, Loader, make_batch,
+};
+use manirep_data::sampler::{BatchOrder, SequenceSampler, split_episodes};
 use manirep_data::store::{EpisodeStore, Values};
 use manirep_nn::backend;
 use manirep_nn::burn::module::Module;
 use manirep_nn::params;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -54,6 +58,21 @@ pub struct MetricsRow {
     pub step_ms: f64,
     /// Mean time a step waited for the data loader (ms).
     pub data_wait_ms: f64,
+    /// Action loss of the last step, when auxiliary tasks are trained (`loss` is then the total).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_loss: Option<f64>,
+    /// Each auxiliary task's loss of the last step (unweighted).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub aux_losses: BTreeMap<String, f64>,
+    /// Cosine between the gradients of L_action and of w * L_aux on the encoders, at this step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_cos: Option<f64>,
+    /// Norm of L_action's gradient on the encoders, at this step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_norm_action: Option<f64>,
+    /// Norm of w * L_aux's gradient on the encoders, at this step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grad_norm_aux: Option<f64>,
 }
 
 /// What a finished (or stopped) run reports.
@@ -162,6 +181,7 @@ pub fn load_data(cfg: &DataConfig, seed: u64) -> Result<LoadedData> {
         low_dim_dim: keep,
         actions,
         action_dim,
+        aux: Vec::new(),
     };
     let (train_episodes, val_episodes) = split_episodes(
         store.num_episodes(),
@@ -246,6 +266,7 @@ fn resume_state(
     let side = checkpoint::read_sidecar(side_path)?;
     if side.config.policy != cfg.policy
         || side.config.data != cfg.data
+        || side.config.aux != cfg.aux
         || side.config.train.seed != cfg.train.seed
     {
         bail!(
@@ -261,7 +282,7 @@ fn resume_state(
     }
     let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
     let inner = train_dev.clone().inner();
-    let model = DiffusionModel::new(&cfg.policy, data.dims, train_dev);
+    let model = DiffusionModel::with_aux(&cfg.policy, &cfg.aux, data.dims, train_dev);
     let model = checkpoint::load_module(model, &tensors, "model", train_dev, side_path)?;
     let ema = checkpoint::load_module(model.valid(), &tensors, "ema", &inner, side_path)?;
     let adam = checkpoint::load_adam(&tensors, side.adam_t, &inner);
@@ -292,6 +313,214 @@ fn save_state(dir: &Path, cfg: &RunConfig, data: &LoadedData, st: &State) -> Res
     checkpoint::save(dir, &mut side, &tensors)
 }
 
+/// A training step's objective and its parts (as plain numbers, for the metrics).
+struct StepLoss {
+    total: manirep_nn::Tensor<1>,
+    action: f64,
+    aux: Vec<(AuxTask, f64)>,
+    /// w * L_aux (none without auxiliary tasks).
+    weighted_aux: Option<manirep_nn::Tensor<1>>,
+    action_tensor: manirep_nn::Tensor<1>,
+}
+
+/// L_total = w * L_aux + L_action of one batch; the noise of the diffusion loss is drawn from
+/// the step's own RNG, so recomputing a step gives the same numbers.
+fn step_loss(
+    model: &DiffusionModel,
+    cfg: &RunConfig,
+    schedule: &NoiseSchedule,
+    batch: &Batch,
+    dims: Dims,
+    device: &manirep_nn::Device,
+) -> StepLoss {
+    let p = &cfg.policy;
+    let mut rng = step_rng(cfg.train.seed, batch.step);
+    let (images, low_dim) = batch_inputs(batch, dims, device);
+    let feats = model.features(images.clone(), low_dim);
+    let action = action_loss(
+        model,
+        schedule,
+        feats.clone(),
+        batch,
+        dims,
+        p.horizon,
+        &mut rng,
+        device,
+    );
+    let action_v = action.clone().into_scalar::<f32>() as f64;
+    let Some(heads) = model.aux.first() else {
+        return StepLoss {
+            total: action.clone(),
+            action: action_v,
+            aux: Vec::new(),
+            weighted_aux: None,
+            action_tensor: action,
+        };
+    };
+    let l = aux_losses(
+        heads,
+        &cfg.aux,
+        &feats,
+        &images,
+        batch,
+        p.encoder.out_dim,
+        p.n_obs_steps,
+        device,
+    );
+    let aux = l
+        .tasks
+        .iter()
+        .map(|(t, v)| (*t, v.clone().into_scalar::<f32>() as f64))
+        .collect();
+    let weighted = l.total * cfg.aux.weight as f32;
+    StepLoss {
+        total: weighted.clone() + action.clone(),
+        action: action_v,
+        aux,
+        weighted_aux: Some(weighted),
+        action_tensor: action,
+    }
+}
+
+/// (cosine, |grad L_action|, |grad w L_aux|) on the encoders' parameters, each gradient from
+/// its own pass over the step's batch (the training step itself is not touched).
+fn interference(
+    model: &DiffusionModel,
+    cfg: &RunConfig,
+    schedule: &NoiseSchedule,
+    batch: &Batch,
+    dims: Dims,
+    device: &manirep_nn::Device,
+) -> (f64, f64, f64) {
+    let a = step_loss(model, cfg, schedule, batch, dims, device);
+    let ga = params::collect_grads(&model.obs_encoder, &a.action_tensor.backward());
+    let x = step_loss(model, cfg, schedule, batch, dims, device);
+    let gx = match x.weighted_aux {
+        Some(w) => params::collect_grads(&model.obs_encoder, &w.backward()),
+        None => Vec::new(),
+    };
+    gradient_cosine(&ga, &gx)
+}
+
+/// A fixed batch of centred crops (validation windows when there are any) on which every
+/// checkpoint draws its auxiliary predictions, so pictures of successive checkpoints compare.
+fn picture_batch(cfg: &RunConfig, data: &LoadedData, spec: &BatchSpec) -> Option<Batch> {
+    if cfg.aux.tasks.is_empty() || !cfg.aux.pictures {
+        return None;
+    }
+    let p = &cfg.policy;
+    let window = |eps: &[usize]| {
+        SequenceSampler::new(
+            &data.dataset.episode_ends,
+            eps,
+            p.horizon,
+            p.n_obs_steps - 1,
+            p.n_action_steps - 1,
+        )
+    };
+    let mut sampler = window(&data.val_episodes);
+    if sampler.is_empty() {
+        sampler = window(&data.train_episodes);
+    }
+    let n = 8.min(sampler.len());
+    let mut order = BatchOrder::new(cfg.train.seed ^ 0x5ee_d1c7, sampler.len(), n);
+    let spec = BatchSpec {
+        batch_size: n,
+        random_crop: false,
+        ..spec.clone()
+    };
+    Some(make_batch(
+        &data.dataset,
+        &sampler,
+        &mut order,
+        &spec,
+        cfg.train.seed,
+        0,
+    ))
+}
+
+/// Suffix naming a camera's ground truth: `image_top` -> `top`, other keys unchanged.
+fn camera_suffix(key: &str) -> &str {
+    key.strip_prefix("image_").unwrap_or(key)
+}
+
+/// Ground truth of the auxiliary tasks for every camera (empty without such tasks). Masks come
+/// from `mask_<camera>`, or are computed from `ids_<camera>` and the task's active ids (native
+/// tasks); keypoints from `keypoints_<camera>`; flow from `flow_<camera>`.
+fn load_aux(cfg: &DataConfig, tasks: &[AuxTask]) -> Result<Vec<CameraAux>> {
+    let needs = |t| tasks.contains(&t);
+    if !(needs(AuxTask::Mask) || needs(AuxTask::Keypoints) || needs(AuxTask::Flow)) {
+        return Ok(Vec::new());
+    }
+    let store = EpisodeStore::open(&cfg.store)?;
+    let n = store.num_frames();
+    let missing = |key: &str, hint: &str| {
+        anyhow::anyhow!(
+            "store {}: no key '{key}' for the auxiliary task; {hint}",
+            cfg.store.display()
+        )
+    };
+    let f32s = |key: &str| -> Result<Vec<f32>> { Ok(store.read_f32(key, 0..n)?.1) };
+    let active: Vec<u8> = store
+        .attrs()
+        .get("task_info")
+        .and_then(|i| i.get("active_ids"))
+        .and_then(|a| a.as_array())
+        .map(|a| {
+            a.iter()
+                .filter_map(|v| v.as_u64().map(|x| x as u8))
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut out = Vec::new();
+    for cam in &cfg.cameras {
+        let sfx = camera_suffix(cam);
+        let mut aux = CameraAux::default();
+        if needs(AuxTask::Mask) {
+            let (mk, ik) = (format!("mask_{sfx}"), format!("ids_{sfx}"));
+            let bytes = |key: &str| -> Result<Vec<u8>> {
+                match store.read(key, 0..n)?.values {
+                    Values::U8(v) => Ok(v),
+                    other => bail!(
+                        "store {}: key '{key}' is {}, expected uint8",
+                        cfg.store.display(),
+                        other.dtype()
+                    ),
+                }
+            };
+            aux.mask = Some(if store.key(&mk).is_some() {
+                bytes(&mk)?
+            } else if store.key(&ik).is_some() && !active.is_empty() {
+                bytes(&ik)?
+                    .iter()
+                    .map(|i| active.contains(i) as u8)
+                    .collect()
+            } else {
+                return Err(missing(&mk, "run `manirep annotate STORE --aux mask`"));
+            });
+        }
+        if needs(AuxTask::Keypoints) {
+            let (kk, vk) = (format!("keypoints_{sfx}"), format!("keypoints_valid_{sfx}"));
+            if store.key(&kk).is_none() || store.key(&vk).is_none() {
+                return Err(missing(&kk, "run `manirep annotate STORE --aux keypoints`"));
+            }
+            aux.keypoints = Some(f32s(&kk)?);
+            aux.keypoints_valid = Some(f32s(&vk)?);
+        }
+        if needs(AuxTask::Flow) {
+            let fk = format!("flow_{sfx}");
+            if store.key(&fk).is_none() {
+                return Err(missing(&fk, "run `manirep annotate STORE --aux flow`"));
+            }
+            let v = f32s(&fk)?;
+            first_non_finite(&cfg.store, &fk, &v, 1)?;
+            aux.flow = Some(v);
+        }
+        out.push(aux);
+    }
+    Ok(out)
+}
+
 fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return 0.0;
@@ -304,6 +533,13 @@ fn median(v: &mut [f64]) -> f64 {
 pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &cfg.train;
     let data = load_data(&cfg.data, tc.seed)?;
+    let mut data = data;
+    data.dataset.aux = load_aux(&cfg.data, &cfg.aux.tasks)?;
+    if !cfg.aux.tasks.is_empty() && cfg.policy.crop.is_none() {
+        bail!(
+            "aux.tasks: joint training needs policy.crop (the decoders are built for the crop size)"
+        );
+    }
     let out = &opts.out_dir;
     let ckpt_dir = out.join("checkpoints");
     let existing = checkpoint::latest(&ckpt_dir)?;
@@ -318,7 +554,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         Some(side) => resume_state(&side, cfg, &data, &train_dev)?,
         None => {
             train_dev.seed(tc.seed);
-            let model = DiffusionModel::new(&cfg.policy, data.dims, &train_dev);
+            let model = DiffusionModel::with_aux(&cfg.policy, &cfg.aux, data.dims, &train_dev);
             let ema = model.valid();
             State {
                 model,
@@ -378,6 +614,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             );
         }
     }
+    let picture_batch = picture_batch(cfg, &data, &spec);
     let schedule = NoiseSchedule::new(p.noise.clone());
     let total = tc.steps;
     let end = opts.stop_after.map_or(total, |s| s.min(total));
@@ -396,19 +633,27 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let (mut total_wait, mut total_time) = (0.0, 0.0);
     let mut last = (0.0, 0.0, 0.0);
     let mut checkpoint_path = None;
+    let mut last_interference: Option<(f64, f64, f64)> = None;
     while st.step < end {
         let (batch, wait) = loader.next_batch();
         let t0 = Instant::now();
-        let mut rng = step_rng(tc.seed, st.step);
-        let loss = diffusion_loss(
-            &st.model, &schedule, &batch, data.dims, p.horizon, &mut rng, &train_dev,
-        );
+        // The interference passes run before the step's own forward pass: each backward pass
+        // frees its graph, and the step's graph must not share nodes with theirs.
+        let interference = (!cfg.aux.tasks.is_empty()
+            && cfg.aux.interference_every > 0
+            && (st.step + 1) % cfg.aux.interference_every == 0)
+            .then(|| interference(&st.model, cfg, &schedule, &batch, data.dims, &train_dev));
+        let parts = step_loss(&st.model, cfg, &schedule, &batch, data.dims, &train_dev);
+        let loss = parts.total.clone();
         let loss_v: f32 = loss.clone().into_scalar();
         if !loss_v.is_finite() {
             bail!(
                 "step {}: loss is {loss_v}; lower train.optim.lr or set train.optim.grad_clip",
                 st.step
             );
+        }
+        if let Some(i) = interference {
+            last_interference = Some(i);
         }
         let grads = loss.backward();
         let g = params::collect_grads(&st.model, &grads);
@@ -427,6 +672,11 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         window_ms += ms + wait_ms;
         window_wait += wait_ms;
         last = (loss_v as f64, lr, norm);
+        let aux_now: BTreeMap<String, f64> = parts
+            .aux
+            .iter()
+            .map(|(t, l)| (t.name().to_string(), *l))
+            .collect();
         if st.step % tc.log_every == 0 || st.step == total {
             let k = window_loss.len() as f64;
             let row = MetricsRow {
@@ -437,7 +687,13 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 grad_norm: norm,
                 step_ms: window_ms / k,
                 data_wait_ms: window_wait / k,
+                action_loss: (!aux_now.is_empty()).then_some(parts.action),
+                aux_losses: aux_now.clone(),
+                grad_cos: last_interference.map(|x| x.0),
+                grad_norm_action: last_interference.map(|x| x.1),
+                grad_norm_aux: last_interference.map(|x| x.2),
             };
+            last_interference = None;
             writeln!(metrics_file, "{}", serde_json::to_string(&row)?)?;
             metrics_file.flush()?;
             (window_loss, window_ms, window_wait) = (Vec::new(), 0.0, 0.0);
@@ -446,6 +702,20 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             // Keep the checkpoint consistent with the metrics it follows.
             metrics_file.sync_data()?;
             checkpoint_path = Some(save_state(&ckpt_dir, cfg, &data, &st)?);
+            if let Some(pb) = &picture_batch {
+                let inner = train_dev.clone().inner();
+                crate::aux::write_pictures(
+                    &st.model.valid(),
+                    cfg,
+                    pb,
+                    data.dims,
+                    &cfg.data.cameras,
+                    8,
+                    &out.join("aux"),
+                    st.step,
+                    &inner,
+                )?;
+            }
         }
         if let Some(b) = &bar {
             b.set_position(st.step as u64);

@@ -11,10 +11,12 @@ mod canvas;
 mod color;
 mod film;
 mod font;
+mod grid;
 mod png_io;
 
 pub use canvas::Canvas;
 pub use color::{flow_color, id_color};
 pub use film::{FilmFrame, FilmOptions, filmstrip};
 pub use font::{GLYPH_ADVANCE, GLYPH_HEIGHT, GLYPH_WIDTH, text_width};
+pub use grid::grid;
 pub use png_io::write_png;

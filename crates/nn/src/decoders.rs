@@ -1,0 +1,360 @@
+//! Seed 000's auxiliary-task decoders and their losses.
+//!
+//! * [`MapDecoder`]: a DCGAN-style generator for dense maps (image reconstruction, mask logits,
+//!   optical flow). The latent is projected by one linear layer to a `channels x H' x W'` map,
+//!   where `H' x W'` is the encoder's output grid, then `stages` blocks of
+//!   [x2 upsample, 3x3 conv, GroupNorm, ReLU] double the resolution and halve the width
+//!   (512 -> 256 -> 128 -> 64 -> 32 -> 16 in the paper), a 3x3 conv head gives the task's
+//!   channels at `2^stages x` the grid, and a bilinear resize brings it to the target size.
+//! * [`KeypointDecoder`]: an MLP latent -> 128 -> 64 -> 4 x 2.
+//! * Losses: [`mse`], [`masked_mse`] (keypoints with a validity mask), [`bce_with_logits`]
+//!   (the paper's sigmoid + BCE in its stable form) and [`UncertaintyWeights`], learnable
+//!   homoscedastic-uncertainty weights over several task losses.
+//!
+//! One decoder per task and per camera; the trainer owns that bookkeeping.
+
+use burn::module::{Module, Param};
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::activation::relu;
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+use burn::tensor::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// How each decoder stage doubles its input's resolution.
+///
+/// Both modes use half-pixel centres (PyTorch's `align_corners=False`), so an exact x2 resize
+/// is symmetric. Bilinear is the default: it is what the paper's figure and DCGAN-style
+/// upsampling decoders use, it avoids the blocky 2x2 artefacts that nearest leaves for the
+/// 3x3 conv to smooth out, and on the flex backend it costs about the same as nearest (see
+/// `examples/decoder_speed.rs`: the 3x3 convolutions dominate a step at every width).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum UpsampleKind {
+    /// Bilinear interpolation.
+    #[default]
+    Bilinear,
+    /// Nearest neighbour (each pixel repeated 2 x 2).
+    Nearest,
+}
+
+impl UpsampleKind {
+    fn mode(self) -> InterpolateMode {
+        match self {
+            Self::Bilinear => InterpolateMode::Bilinear,
+            Self::Nearest => InterpolateMode::Nearest,
+        }
+    }
+}
+
+/// Shape of a [`MapDecoder`].
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct MapDecoderConfig {
+    /// Width of the latent vector it reads (256 in the paper).
+    pub latent: usize,
+    /// Channels of the projected map, the first stage's input (512 in the paper).
+    pub channels: usize,
+    /// Upsampling stages, each doubling the resolution (5 in the paper: 32x, undoing
+    /// ResNet-18's downsampling).
+    pub stages: usize,
+    /// Floor of the channel halving (16 in the paper).
+    pub min_channels: usize,
+    /// The projected map's grid `[H', W']`: the encoder's output resolution,
+    /// `[ceil(H / 32), ceil(W / 32)]` for ResNet-18 on an `H x W` image.
+    pub grid: [usize; 2],
+    /// Resolution doubling of each stage.
+    #[serde(default)]
+    pub upsample: UpsampleKind,
+}
+
+impl MapDecoderConfig {
+    /// The paper's decoder: latent 256, 512 channels, five stages down to 16 channels.
+    pub fn paper(grid: [usize; 2]) -> Self {
+        Self {
+            latent: 256,
+            channels: 512,
+            stages: 5,
+            min_channels: 16,
+            grid,
+            upsample: UpsampleKind::default(),
+        }
+    }
+
+    /// A CPU-sized decoder for the `cpu-small` encoder's 64-d latent: 64 channels, five stages
+    /// (64 -> 32 -> 16 -> 16 -> 16 -> 16).
+    pub fn cpu_small(grid: [usize; 2]) -> Self {
+        Self {
+            latent: 64,
+            channels: 64,
+            stages: 5,
+            min_channels: 16,
+            grid,
+            upsample: UpsampleKind::default(),
+        }
+    }
+
+    /// Output channels of each stage: `max(channels / 2^(i+1), min_channels)`.
+    pub fn stage_channels(&self) -> Vec<usize> {
+        (0..self.stages)
+            .map(|i| {
+                self.channels
+                    .checked_shr(i as u32 + 1)
+                    .unwrap_or(0)
+                    .max(self.min_channels)
+            })
+            .collect()
+    }
+
+    /// Resolution of the head's output before the final resize: `grid * 2^stages`.
+    pub fn native_hw(&self) -> [usize; 2] {
+        let f = 1usize << self.stages;
+        [self.grid[0] * f, self.grid[1] * f]
+    }
+
+    /// Build a decoder whose head has `out_channels` channels (3 for an image, 2 for flow,
+    /// 1 for a mask logit).
+    pub fn init(&self, out_channels: usize, device: &Device) -> MapDecoder {
+        assert!(
+            self.latent > 0
+                && self.channels > 0
+                && self.min_channels > 0
+                && out_channels > 0
+                && self.grid[0] > 0
+                && self.grid[1] > 0,
+            "MapDecoderConfig has a zero size: {self:?}, out_channels {out_channels}"
+        );
+        let [gh, gw] = self.grid;
+        let mut cin = self.channels;
+        let mut stages = Vec::with_capacity(self.stages);
+        for cout in self.stage_channels() {
+            stages.push(UpStage {
+                conv: conv3x3(cin, cout, device),
+                norm: GroupNormConfig::new(group_count(cout), cout).init(device),
+            });
+            cin = cout;
+        }
+        MapDecoder {
+            project: LinearConfig::new(self.latent, gh * gw * self.channels).init(device),
+            stages,
+            head: conv3x3(cin, out_channels, device),
+            channels: self.channels,
+            grid: self.grid,
+            upsample: self.upsample,
+        }
+    }
+}
+
+/// GroupNorm groups for `channels`: the largest count up to 8 that divides the channels and
+/// leaves at least two channels per group (8 for 16 and more channels, 1 for 2 or fewer).
+pub fn group_count(channels: usize) -> usize {
+    (1..=8)
+        .rev()
+        .find(|&g| channels.is_multiple_of(g) && channels / g >= 2)
+        .unwrap_or(1)
+}
+
+fn conv3x3(cin: usize, cout: usize, device: &Device) -> Conv2d {
+    Conv2dConfig::new([cin, cout], [3, 3])
+        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+        .init(device)
+}
+
+fn resize(x: Tensor<4>, hw: [usize; 2], mode: InterpolateMode) -> Tensor<4> {
+    interpolate(
+        x,
+        InterpolateOptions::new(mode)
+            .with_align_corners(false)
+            .with_output_size(hw),
+    )
+}
+
+/// One [x2 upsample, conv 3x3, GroupNorm, ReLU] block.
+#[derive(Module, Debug)]
+pub struct UpStage {
+    conv: Conv2d,
+    norm: GroupNorm,
+}
+
+/// DCGAN-style decoder from a latent vector to a dense map; see the module docs.
+#[derive(Module, Debug)]
+pub struct MapDecoder {
+    project: Linear,
+    stages: Vec<UpStage>,
+    head: Conv2d,
+    #[module(skip)]
+    channels: usize,
+    #[module(skip)]
+    grid: [usize; 2],
+    #[module(skip)]
+    upsample: UpsampleKind,
+}
+
+impl MapDecoder {
+    /// Latent (B, latent) -> map (B, out_channels, H, W) with `[H, W] = out_hw`. Raw head
+    /// outputs: apply a sigmoid to mask logits (or feed them to [`bce_with_logits`]).
+    pub fn forward(&self, latent: Tensor<2>, out_hw: [usize; 2]) -> Tensor<4> {
+        let [b, _] = latent.dims();
+        let [gh, gw] = self.grid;
+        let mut x = self
+            .project
+            .forward(latent)
+            .reshape([b, self.channels, gh, gw]);
+        let mode = self.upsample.mode();
+        for s in &self.stages {
+            let [_, _, h, w] = x.dims();
+            x = resize(x, [2 * h, 2 * w], mode.clone());
+            x = relu(s.norm.forward(s.conv.forward(x)));
+        }
+        let y = self.head.forward(x);
+        let [_, _, h, w] = y.dims();
+        if [h, w] == out_hw {
+            y
+        } else {
+            resize(y, out_hw, InterpolateMode::Bilinear)
+        }
+    }
+
+    /// Resolution of the head's output before the final resize.
+    pub fn native_hw(&self) -> [usize; 2] {
+        let f = 1usize << self.stages.len();
+        [self.grid[0] * f, self.grid[1] * f]
+    }
+}
+
+/// Keypoints predicted per image.
+pub const KEYPOINTS: usize = 4;
+
+/// Shape of a [`KeypointDecoder`].
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct KeypointDecoderConfig {
+    /// Width of the latent vector it reads (256 in the paper).
+    pub latent: usize,
+    /// Hidden widths ([128, 64] in the paper).
+    pub hidden: [usize; 2],
+}
+
+impl KeypointDecoderConfig {
+    /// The paper's MLP: latent 256 -> 128 -> 64 -> 8.
+    pub fn paper() -> Self {
+        Self {
+            latent: 256,
+            hidden: [128, 64],
+        }
+    }
+
+    /// Build the MLP.
+    pub fn init(&self, device: &Device) -> KeypointDecoder {
+        let [h1, h2] = self.hidden;
+        KeypointDecoder {
+            fc1: LinearConfig::new(self.latent, h1).init(device),
+            fc2: LinearConfig::new(h1, h2).init(device),
+            out: LinearConfig::new(h2, 2 * KEYPOINTS).init(device),
+        }
+    }
+}
+
+/// MLP regressing [`KEYPOINTS`] (x, y) pairs from the latent.
+#[derive(Module, Debug)]
+pub struct KeypointDecoder {
+    fc1: Linear,
+    fc2: Linear,
+    out: Linear,
+}
+
+impl KeypointDecoder {
+    /// Latent (B, latent) -> keypoints (B, 4, 2), x then y.
+    pub fn forward(&self, latent: Tensor<2>) -> Tensor<3> {
+        let [b, _] = latent.dims();
+        let h = relu(self.fc1.forward(latent));
+        let h = relu(self.fc2.forward(h));
+        self.out.forward(h).reshape([b, KEYPOINTS, 2])
+    }
+}
+
+/// Mean squared error over all elements (the paper's L2 for images, flow and keypoints).
+pub fn mse<const D: usize>(pred: Tensor<D>, target: Tensor<D>) -> Tensor<1> {
+    (pred - target).powi_scalar(2).mean()
+}
+
+/// Mean squared error over the valid entries of `pred`/`target` (B, K, C): `mask` (B, K) marks
+/// item k of sample b valid where it is above 0.5, and the mean runs over the valid items'
+/// `C` coordinates. Invalid entries contribute neither value nor gradient, even if they hold
+/// NaN; with no valid entry the loss is 0 (and its gradient zero), not NaN.
+pub fn masked_mse(pred: Tensor<3>, target: Tensor<3>, mask: Tensor<2>) -> Tensor<1> {
+    let [b, k, c] = pred.dims();
+    assert_eq!(target.dims(), [b, k, c], "masked_mse: target shape");
+    assert_eq!(mask.dims(), [b, k], "masked_mse: mask shape");
+    let valid = mask.greater_elem(0.5);
+    let invalid = valid
+        .clone()
+        .bool_not()
+        .unsqueeze_dim::<3>(2)
+        .expand([b, k, c]);
+    let pred = pred.mask_fill(invalid.clone(), 0.0);
+    let target = target.mask_fill(invalid, 0.0);
+    let count = valid.float().sum().mul_scalar(c as f32).clamp_min(1.0);
+    (pred - target).powi_scalar(2).sum() / count
+}
+
+/// Mean binary cross-entropy between `sigmoid(logits)` and `target` in [0, 1], computed as
+/// `max(x, 0) - x t + ln(1 + exp(-|x|))`, which equals `-[t ln s + (1 - t) ln(1 - s)]` with
+/// `s = sigmoid(x)` but neither overflows nor takes the log of 0 for large |x|.
+pub fn bce_with_logits<const D: usize>(logits: Tensor<D>, target: Tensor<D>) -> Tensor<1> {
+    let softplus_neg_abs = logits.clone().abs().neg().exp().log1p();
+    (logits.clone().clamp_min(0.0) - logits * target + softplus_neg_abs).mean()
+}
+
+/// Learnable task weights from homoscedastic uncertainty (Kendall, Gal and Cipolla, "Multi-Task
+/// Learning Using Uncertainty to Weigh Losses", CVPR 2018).
+///
+/// Each task i has a log-variance `s_i = ln sigma_i^2` (initialised to 0, i.e. weight 1) and
+/// the combined loss is `sum_i exp(-s_i) L_i + s_i`. A task whose loss stays large gets a
+/// larger s_i and so a smaller weight, and the `+ s_i` term keeps s_i from growing without
+/// bound: at the optimum `exp(-s_i) = 1 / L_i`. The paper's Gaussian derivation has factors
+/// 1/2 on both terms (and 1 for classification losses); the uniform form used here, common in
+/// practice, differs from it by a constant factor per task and has the same optimum weights
+/// up to that factor. The gradient with respect to s_i is `1 - exp(-s_i) L_i`.
+#[derive(Module, Debug)]
+pub struct UncertaintyWeights {
+    log_vars: Param<Tensor<1>>,
+}
+
+impl UncertaintyWeights {
+    /// `tasks` log-variances, all 0.
+    pub fn new(tasks: usize, device: &Device) -> Self {
+        assert!(tasks > 0, "UncertaintyWeights needs at least one task");
+        Self {
+            log_vars: Param::from_tensor(Tensor::zeros([tasks], device)),
+        }
+    }
+
+    /// Number of tasks.
+    pub fn tasks(&self) -> usize {
+        self.log_vars.val().dims()[0]
+    }
+
+    /// The log-variances s_i (tasks,).
+    pub fn log_vars(&self) -> Tensor<1> {
+        self.log_vars.val()
+    }
+
+    /// The current weights exp(-s_i) (tasks,).
+    pub fn weights(&self) -> Tensor<1> {
+        self.log_vars.val().neg().exp()
+    }
+
+    /// `sum_i exp(-s_i) L_i + s_i` for one scalar loss (shape [1]) per task, in task order.
+    pub fn combine(&self, losses: Vec<Tensor<1>>) -> Tensor<1> {
+        assert_eq!(
+            losses.len(),
+            self.tasks(),
+            "UncertaintyWeights::combine: one loss per task"
+        );
+        let l = Tensor::cat(losses, 0);
+        let s = self.log_vars.val();
+        (s.clone().neg().exp() * l + s).sum()
+    }
+}

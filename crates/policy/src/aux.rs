@@ -1,0 +1,504 @@
+//! Auxiliary-task joint training (seed 000): decoders on the policy's own per-camera encoder
+//! latents, their losses (Table III), the joint objective L = w * L_aux + L_action, and the
+//! cosine between the two objectives' gradients on the shared encoders.
+//!
+//! How the encoder sees the frames: exactly as the policy does. A training window holds To
+//! observations; every frame goes through the camera's encoder once, and the same latents feed
+//! the U-Net's condition and the decoders. Image, mask and keypoints are decoded from the
+//! current observation's latent (frame To - 1); optical flow from the previous and the current
+//! latents concatenated [z_{t-1}, z_t], predicting the flow at frame t - 1 towards frame t
+//! (so flow needs To >= 2, and costs no extra encoder pass).
+
+use crate::config::{AuxConfig, AuxTask, AuxWeighting};
+use manirep_data::Image;
+use manirep_data::loader::{AuxBatch, Batch};
+use manirep_nn::burn;
+use manirep_nn::burn::module::Module;
+use manirep_nn::decoders::{
+    KeypointDecoder, KeypointDecoderConfig, MapDecoder, MapDecoderConfig, UncertaintyWeights,
+    bce_with_logits, masked_mse, mse,
+};
+use manirep_nn::params::{self, Named};
+use manirep_nn::{Device, Tensor, TensorData};
+
+/// Decoders of every auxiliary task, one per camera.
+#[derive(Module, Debug)]
+pub struct AuxHeads {
+    image: Vec<MapDecoder>,
+    mask: Vec<MapDecoder>,
+    keypoints: Vec<KeypointDecoder>,
+    flow: Vec<MapDecoder>,
+    /// Learnable log-variances when the losses are uncertainty-weighted (empty otherwise).
+    uncertainty: Vec<UncertaintyWeights>,
+}
+
+/// The decoders' source grid for a crop: ResNet-18's 32x downsampling, rounded up.
+pub fn decoder_grid(crop: [usize; 2]) -> [usize; 2] {
+    [crop[0].div_ceil(32), crop[1].div_ceil(32)]
+}
+
+impl AuxHeads {
+    /// Decoders for `cfg.tasks`, reading per-camera latents of width `latent`.
+    pub fn new(
+        cfg: &AuxConfig,
+        latent: usize,
+        cameras: usize,
+        crop: [usize; 2],
+        device: &Device,
+    ) -> Self {
+        let map = |latent: usize| MapDecoderConfig {
+            latent,
+            channels: cfg.decoder_channels,
+            stages: cfg.decoder_stages,
+            min_channels: cfg.decoder_min_channels,
+            grid: decoder_grid(crop),
+            upsample: Default::default(),
+        };
+        let has = |t| cfg.tasks.contains(&t);
+        let per_camera = |on: bool, f: &dyn Fn() -> MapDecoder| {
+            if on {
+                (0..cameras).map(|_| f()).collect()
+            } else {
+                Vec::new()
+            }
+        };
+        let image = per_camera(has(AuxTask::Image), &|| map(latent).init(3, device));
+        let mask = per_camera(has(AuxTask::Mask), &|| map(latent).init(1, device));
+        let keypoints = if has(AuxTask::Keypoints) {
+            let k = KeypointDecoderConfig {
+                latent,
+                hidden: [128, 64],
+            };
+            (0..cameras).map(|_| k.init(device)).collect()
+        } else {
+            Vec::new()
+        };
+        let flow = per_camera(has(AuxTask::Flow), &|| map(2 * latent).init(2, device));
+        let uncertainty = match cfg.weighting {
+            AuxWeighting::Uncertainty => vec![UncertaintyWeights::new(cfg.tasks.len(), device)],
+            AuxWeighting::Sum => Vec::new(),
+        };
+        Self {
+            image,
+            mask,
+            keypoints,
+            flow,
+            uncertainty,
+        }
+    }
+}
+
+/// One batch's auxiliary losses.
+pub struct AuxLosses {
+    /// Per task (in `cfg.tasks` order), the mean over cameras.
+    pub tasks: Vec<(AuxTask, Tensor<1>)>,
+    /// L_aux: their sum, or the uncertainty-weighted combination.
+    pub total: Tensor<1>,
+}
+
+/// Per-camera decoder outputs for one batch (for pictures).
+pub struct AuxOutputs {
+    /// Per camera, (B, 3, h, w) in [-1, 1] space.
+    pub image: Vec<Tensor<4>>,
+    /// Per camera, (B, 1, h, w) mask probabilities.
+    pub mask: Vec<Tensor<4>>,
+    /// Per camera, (B, 4, 2) keypoints in [-1, 1] crop coordinates.
+    pub keypoints: Vec<Tensor<3>>,
+    /// Per camera, (B, 2, h, w) flow in pixels.
+    pub flow: Vec<Tensor<4>>,
+}
+
+/// The current (`back = 0`) or previous (`back = 1`) observation's latent of camera `c`:
+/// (B, latent) out of the per-frame features (B * To, cameras * latent + low_dim).
+fn latent(
+    feats: &Tensor<2>,
+    c: usize,
+    width: usize,
+    b: usize,
+    to: usize,
+    back: usize,
+) -> Tensor<2> {
+    let n = feats.dims()[0];
+    feats
+        .clone()
+        .slice([0..n, c * width..(c + 1) * width])
+        .reshape([b, to, width])
+        .slice([0..b, to - 1 - back..to - back, 0..width])
+        .reshape([b, width])
+}
+
+fn planar(values: &[f32], shape: [usize; 4], device: &Device) -> Tensor<4> {
+    Tensor::from_data(TensorData::new(values.to_vec(), shape), device)
+}
+
+fn target<'a>(field: &'a Option<Vec<f32>>, what: &str, c: usize) -> &'a [f32] {
+    field.as_deref().unwrap_or_else(|| {
+        panic!(
+            "batch lacks {what} targets for camera {c} (the loader is built from the same config)"
+        )
+    })
+}
+
+/// Run every decoder on the batch's latents.
+pub fn decode(
+    heads: &AuxHeads,
+    feats: &Tensor<2>,
+    width: usize,
+    b: usize,
+    to: usize,
+    hw: [usize; 2],
+) -> AuxOutputs {
+    let cur = |c| latent(feats, c, width, b, to, 0);
+    AuxOutputs {
+        image: heads
+            .image
+            .iter()
+            .enumerate()
+            .map(|(c, d)| d.forward(cur(c), hw))
+            .collect(),
+        mask: heads
+            .mask
+            .iter()
+            .enumerate()
+            .map(|(c, d)| d.forward(cur(c), hw))
+            .collect(),
+        keypoints: heads
+            .keypoints
+            .iter()
+            .enumerate()
+            .map(|(c, d)| d.forward(cur(c)))
+            .collect(),
+        flow: heads
+            .flow
+            .iter()
+            .enumerate()
+            .map(|(c, d)| {
+                let pair = Tensor::cat(vec![latent(feats, c, width, b, to, 1), cur(c)], 1);
+                d.forward(pair, hw)
+            })
+            .collect(),
+    }
+}
+
+/// The auxiliary losses of one batch. `images` are the encoder's inputs (B * To, 3, h, w) in
+/// [0, 1] per camera, `feats` the per-frame features.
+#[allow(clippy::too_many_arguments)]
+pub fn aux_losses(
+    heads: &AuxHeads,
+    cfg: &AuxConfig,
+    feats: &Tensor<2>,
+    images: &[Tensor<4>],
+    batch: &Batch,
+    width: usize,
+    to: usize,
+    device: &Device,
+) -> AuxLosses {
+    let b = batch.size;
+    let [_, _, h, w] = images[0].dims();
+    let mut out = decode(heads, feats, width, b, to, [h, w]);
+    let targets: &[AuxBatch] = &batch.aux;
+    let mean = |v: Vec<Tensor<1>>| {
+        let k = v.len() as f32;
+        v.into_iter()
+            .reduce(|a, x| a + x)
+            .expect("at least one camera")
+            / k
+    };
+    let mut tasks = Vec::new();
+    for &task in &cfg.tasks {
+        let per_camera: Vec<Tensor<1>> = match task {
+            AuxTask::Image => std::mem::take(&mut out.image)
+                .into_iter()
+                .zip(images)
+                .map(|(pred, img)| {
+                    let cur = img.clone().reshape([b, to, 3, h, w]).slice([
+                        0..b,
+                        to - 1..to,
+                        0..3,
+                        0..h,
+                        0..w,
+                    ]);
+                    // The seed reconstructs images normalised to [-1, 1].
+                    mse(pred, cur.reshape([b, 3, h, w]) * 2.0 - 1.0)
+                })
+                .collect(),
+            AuxTask::Mask => std::mem::take(&mut out.mask)
+                .into_iter()
+                .enumerate()
+                .map(|(c, logits)| {
+                    let t = planar(target(&targets[c].mask, "mask", c), [b, 1, h, w], device);
+                    bce_with_logits(logits, t)
+                })
+                .collect(),
+            AuxTask::Keypoints => std::mem::take(&mut out.keypoints)
+                .into_iter()
+                .enumerate()
+                .map(|(c, pred)| {
+                    let t = Tensor::<3>::from_data(
+                        TensorData::new(
+                            target(&targets[c].keypoints, "keypoint", c).to_vec(),
+                            [b, 4, 2],
+                        ),
+                        device,
+                    );
+                    let valid = Tensor::<2>::from_data(
+                        TensorData::new(
+                            target(&targets[c].keypoints_valid, "keypoint validity", c).to_vec(),
+                            [b, 4],
+                        ),
+                        device,
+                    );
+                    masked_mse(pred, t, valid)
+                })
+                .collect(),
+            AuxTask::Flow => std::mem::take(&mut out.flow)
+                .into_iter()
+                .enumerate()
+                .map(|(c, pred)| {
+                    let t = planar(target(&targets[c].flow, "flow", c), [b, 2, h, w], device);
+                    mse(pred, t)
+                })
+                .collect(),
+        };
+        tasks.push((task, mean(per_camera)));
+    }
+    let losses: Vec<Tensor<1>> = tasks.iter().map(|(_, l)| l.clone()).collect();
+    let total = match heads.uncertainty.first() {
+        Some(u) => u.combine(losses),
+        None => losses
+            .into_iter()
+            .reduce(|a, x| a + x)
+            .expect("at least one task"),
+    };
+    AuxLosses { tasks, total }
+}
+
+/// Cosine similarity and norms of two gradients over the parameters they share (by path).
+pub fn gradient_cosine(a: &[Named], b: &[Named]) -> (f64, f64, f64) {
+    let (mut dot, mut na, mut nb) = (0.0f64, 0.0f64, 0.0f64);
+    for ga in a {
+        let sq = |t: &Tensor<1>| {
+            params::to_vec(t)
+                .iter()
+                .map(|&x| x as f64 * x as f64)
+                .sum::<f64>()
+        };
+        na += sq(&ga.value);
+        if let Some(gb) = b.iter().find(|g| g.path == ga.path) {
+            let (va, vb) = (params::to_vec(&ga.value), params::to_vec(&gb.value));
+            dot += va
+                .iter()
+                .zip(&vb)
+                .map(|(&x, &y)| x as f64 * y as f64)
+                .sum::<f64>();
+        }
+    }
+    for gb in b {
+        nb += params::to_vec(&gb.value)
+            .iter()
+            .map(|&x| x as f64 * x as f64)
+            .sum::<f64>();
+    }
+    let (na, nb) = (na.sqrt(), nb.sqrt());
+    let cos = if na > 0.0 && nb > 0.0 {
+        dot / (na * nb)
+    } else {
+        0.0
+    };
+    (cos, na, nb)
+}
+
+/// One planar (C, h, w) slice of a (B, C, h, w) buffer.
+fn plane(values: &[f32], k: usize, c: usize, hw: usize) -> &[f32] {
+    &values[(k * c) * hw..(k * c + c) * hw]
+}
+
+/// An RGB picture from planar values mapped to 0..255 by `f`.
+fn picture(h: usize, w: usize, mut f: impl FnMut(usize) -> [u8; 3]) -> Image {
+    Image {
+        height: h,
+        width: w,
+        data: (0..h * w).flat_map(&mut f).collect(),
+    }
+}
+
+fn to_byte(x: f32) -> u8 {
+    (x.clamp(0.0, 1.0) * 255.0).round() as u8
+}
+
+fn rgb(planar: &[f32], h: usize, w: usize, unit: impl Fn(f32) -> f32) -> Image {
+    let hw = h * w;
+    picture(h, w, |i| {
+        [0, 1, 2].map(|c| to_byte(unit(planar[c * hw + i])))
+    })
+}
+
+fn gray(values: &[f32], h: usize, w: usize) -> Image {
+    picture(h, w, |i| [to_byte(values[i]); 3])
+}
+
+fn flow_picture(planar: &[f32], h: usize, w: usize, max: f32) -> Image {
+    let hw = h * w;
+    picture(h, w, |i| {
+        manirep_viz::flow_color(planar[i], planar[hw + i], max)
+    })
+}
+
+/// Crosses at keypoints given in [-1, 1] crop coordinates (only the valid ones).
+fn with_keypoints(mut img: Image, pts: &[f32], valid: &[f32], color: [u8; 3]) -> Image {
+    let (h, w) = (img.height as isize, img.width as isize);
+    for k in 0..4 {
+        if valid[k] < 0.5 {
+            continue;
+        }
+        let u = ((pts[2 * k] + 1.0) / 2.0 * w as f32) as isize;
+        let v = ((pts[2 * k + 1] + 1.0) / 2.0 * h as f32) as isize;
+        for d in -2..=2isize {
+            for (x, y) in [(u + d, v), (u, v + d)] {
+                if (0..w).contains(&x) && (0..h).contains(&y) {
+                    let i = (y * w + x) as usize * 3;
+                    img.data[i..i + 3].copy_from_slice(&color);
+                }
+            }
+        }
+    }
+    img
+}
+
+/// Ground truth versus prediction for each auxiliary task on `batch` (at most `count`
+/// windows), one PNG per task and camera in `dir`: `step_<step>_<task>_<camera>.png`.
+#[allow(clippy::too_many_arguments)]
+pub fn write_pictures(
+    model: &crate::model::DiffusionModel,
+    cfg: &crate::RunConfig,
+    batch: &Batch,
+    dims: crate::model::Dims,
+    cameras: &[String],
+    count: usize,
+    dir: &std::path::Path,
+    step: usize,
+    device: &Device,
+) -> anyhow::Result<()> {
+    let Some(heads) = model.aux.first() else {
+        return Ok(());
+    };
+    let (images, low_dim) = crate::model::batch_inputs(batch, dims, device);
+    let feats = model.features(images, low_dim);
+    let to = cfg.policy.n_obs_steps;
+    let (h, w) = (batch.images[0].height, batch.images[0].width);
+    let out = decode(
+        heads,
+        &feats,
+        cfg.policy.encoder.out_dim,
+        batch.size,
+        to,
+        [h, w],
+    );
+    let values =
+        |t: &Tensor<4>| params::to_vec(&t.clone().reshape([t.dims().iter().product::<usize>()]));
+    let hw = h * w;
+    let k = count.min(batch.size);
+    std::fs::create_dir_all(dir)?;
+    for (c, cam) in cameras.iter().enumerate() {
+        let frames = &batch.images[c].data;
+        let frame =
+            |b: usize, t: usize| &frames[((b * to + t) * 3) * hw..((b * to + t) * 3 + 3) * hw];
+        let input = |b| rgb(frame(b, to - 1), h, w, |x| x);
+        let inputs: Vec<Image> = (0..k).map(input).collect();
+        for &task in &cfg.aux.tasks {
+            let rows: Vec<(String, Vec<Image>)> = match task {
+                AuxTask::Image => {
+                    let p = values(&out.image[c]);
+                    let pred = (0..k)
+                        .map(|b| rgb(plane(&p, b, 3, hw), h, w, |x| (x + 1.0) / 2.0))
+                        .collect();
+                    vec![("truth".into(), inputs.clone()), ("predicted".into(), pred)]
+                }
+                AuxTask::Mask => {
+                    let p = values(&out.mask[c]);
+                    let t = batch.aux[c].mask.as_deref().unwrap_or(&[]);
+                    let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
+                    let pred = (0..k)
+                        .map(|b| {
+                            gray(
+                                &plane(&p, b, 1, hw)
+                                    .iter()
+                                    .map(|&x| sig(x))
+                                    .collect::<Vec<_>>(),
+                                h,
+                                w,
+                            )
+                        })
+                        .collect();
+                    let truth = (0..k).map(|b| gray(plane(t, b, 1, hw), h, w)).collect();
+                    vec![
+                        ("input".into(), inputs.clone()),
+                        ("truth".into(), truth),
+                        ("predicted".into(), pred),
+                    ]
+                }
+                AuxTask::Keypoints => {
+                    let n = out.keypoints[c].dims().iter().product::<usize>();
+                    let p = params::to_vec(&out.keypoints[c].clone().reshape([n]));
+                    let a = &batch.aux[c];
+                    let (t, v) = (
+                        a.keypoints.as_deref().unwrap_or(&[]),
+                        a.keypoints_valid.as_deref().unwrap_or(&[]),
+                    );
+                    let truth = (0..k)
+                        .map(|b| {
+                            with_keypoints(
+                                input(b),
+                                &t[b * 8..b * 8 + 8],
+                                &v[b * 4..b * 4 + 4],
+                                [0, 200, 0],
+                            )
+                        })
+                        .collect();
+                    let pred = (0..k)
+                        .map(|b| {
+                            with_keypoints(
+                                input(b),
+                                &p[b * 8..b * 8 + 8],
+                                &v[b * 4..b * 4 + 4],
+                                [230, 0, 0],
+                            )
+                        })
+                        .collect();
+                    vec![("truth".into(), truth), ("predicted".into(), pred)]
+                }
+                AuxTask::Flow => {
+                    let p = values(&out.flow[c]);
+                    let t = batch.aux[c].flow.as_deref().unwrap_or(&[]);
+                    let max = t.chunks(1).fold(0.0f32, |m, x| m.max(x[0].abs())).max(1e-3);
+                    let prev = (0..k).map(|b| rgb(frame(b, to - 2), h, w, |x| x)).collect();
+                    let truth = (0..k)
+                        .map(|b| flow_picture(plane(t, b, 2, hw), h, w, max))
+                        .collect();
+                    let pred = (0..k)
+                        .map(|b| flow_picture(plane(&p, b, 2, hw), h, w, max))
+                        .collect();
+                    vec![
+                        ("frame t-1".into(), prev),
+                        ("frame t".into(), inputs.clone()),
+                        (format!("truth |f|<={max:.1}px"), truth),
+                        ("predicted".into(), pred),
+                    ]
+                }
+            };
+            let title = format!("step {step}  {}  camera {cam}", task.name());
+            let canvas = manirep_viz::grid(&title, &rows, 3);
+            let path = dir.join(format!(
+                "step_{step:08}_{}_{}.png",
+                task.name(),
+                camera_name(cam)
+            ));
+            manirep_viz::write_png(&path, &canvas)?;
+        }
+    }
+    Ok(())
+}
+
+fn camera_name(key: &str) -> &str {
+    key.strip_prefix("image_").unwrap_or(key)
+}

@@ -1,0 +1,277 @@
+//! Joint training with auxiliary tasks: w = 0 changes nothing, the interference metric means
+//! what it says, and a joint run logs its parts and draws its pictures.
+
+use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
+use manirep_nn::burn::module::Module;
+use manirep_nn::{Tensor, TensorData, backend, params};
+use manirep_policy::RunConfig;
+use manirep_policy::aux::gradient_cosine;
+use manirep_policy::checkpoint;
+use manirep_policy::train::{TrainOptions, metrics, train};
+use std::path::{Path, PathBuf};
+
+/// A small store with everything the auxiliary tasks read: images, masks, flow, keypoints.
+fn aux_store(dir: &Path, truth: bool) -> PathBuf {
+    let path = dir.join(if truth { "aux.zarr" } else { "plain.zarr" });
+    let mut w = StoreWriter::create(&path, Default::default()).unwrap();
+    let (h, wd) = (24, 24);
+    for e in 0..3usize {
+        let t = 12;
+        let f =
+            |n: usize, k: usize| (0..n).map(move |i| ((i * 7 + k * 13 + e * 5) % 17) as f32 / 17.0);
+        let img: Vec<u8> = (0..t * h * wd * 3)
+            .map(|i| ((i * 31 + e * 7) % 251) as u8)
+            .collect();
+        let mut ep = Episode::new();
+        for cam in ["top", "wrist"] {
+            ep.insert(
+                format!("image_{cam}"),
+                ArrayData::new(vec![t, h, wd, 3], Values::U8(img.clone())),
+            );
+            if !truth {
+                continue;
+            }
+            let mask: Vec<u8> = (0..t * h * wd).map(|i| ((i / 5) % 2) as u8).collect();
+            ep.insert(
+                format!("mask_{cam}"),
+                ArrayData::new(vec![t, h, wd], Values::U8(mask)),
+            );
+            ep.insert(
+                format!("flow_{cam}"),
+                ArrayData::new(
+                    vec![t, h, wd, 2],
+                    Values::F32(f(t * h * wd * 2, 1).map(|x| x - 0.5).collect()),
+                ),
+            );
+            ep.insert(
+                format!("keypoints_{cam}"),
+                ArrayData::new(
+                    vec![t, 4, 2],
+                    Values::F32(f(t * 8, 2).map(|x| x * 24.0).collect()),
+                ),
+            );
+            let valid: Vec<f32> = (0..t * 4)
+                .map(|i| if i % 4 < 3 { 1.0 } else { 0.0 })
+                .collect();
+            ep.insert(
+                format!("keypoints_valid_{cam}"),
+                ArrayData::new(vec![t, 4], Values::F32(valid)),
+            );
+        }
+        ep.insert(
+            "agent_pos",
+            ArrayData::new(vec![t, 2], Values::F32(f(t * 2, 3).collect())),
+        );
+        ep.insert(
+            "action",
+            ArrayData::new(vec![t, 2], Values::F32(f(t * 2, 4).collect())),
+        );
+        w.append_episode(&ep).unwrap();
+    }
+    path
+}
+
+fn config(store: &Path, extra: &[&str]) -> RunConfig {
+    let mut o: Vec<String> = [
+        "train.steps=6",
+        "train.batch_size=4",
+        "train.log_every=1",
+        "train.checkpoint_every=6",
+        "policy.crop=[20, 20]",
+        "data.val_ratio=0.0",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    o.extend(extra.iter().map(|s| s.to_string()));
+    let mut cfg = RunConfig::load("reach", &o).unwrap();
+    cfg.data.store = store.to_path_buf();
+    cfg
+}
+
+fn run(cfg: &RunConfig, dir: &Path) -> PathBuf {
+    let opts = TrainOptions {
+        out_dir: dir.to_path_buf(),
+        resume: false,
+        progress: false,
+        stop_after: None,
+    };
+    train(cfg, &opts).unwrap();
+    dir.to_path_buf()
+}
+
+/// The policy's own tensors (encoders and U-Net) of a run's final checkpoint.
+fn policy_tensors(run: &Path) -> Vec<(String, Vec<f32>)> {
+    let side = checkpoint::resolve(run).unwrap();
+    let s = checkpoint::read_sidecar(&side).unwrap();
+    let t = checkpoint::read_safetensors(&side.with_file_name(&s.tensors)).unwrap();
+    let mut v: Vec<(String, Vec<f32>)> = t
+        .into_iter()
+        .filter(|(k, _)| (k.starts_with("model/") || k.starts_with("ema/")) && !k.contains("/aux."))
+        .map(|(k, (_, v))| (k, v))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+#[test]
+fn weight_zero_equals_the_baseline_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = aux_store(dir.path(), true);
+    let base = run(&config(&store, &[]), &dir.path().join("base"));
+    let joint = run(
+        &config(
+            &store,
+            &[
+                "aux.tasks=[image,mask,keypoints,flow]",
+                "aux.weight=0.0",
+                "aux.decoder_channels=16",
+                "aux.interference_every=2",
+            ],
+        ),
+        &dir.path().join("joint"),
+    );
+    let (a, b) = (metrics(&base).unwrap(), metrics(&joint).unwrap());
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(
+            x.loss.to_bits(),
+            y.loss.to_bits(),
+            "step {}: {} vs {}",
+            x.step,
+            x.loss,
+            y.loss
+        );
+        assert_eq!(
+            x.grad_norm.to_bits(),
+            y.grad_norm.to_bits(),
+            "step {}",
+            x.step
+        );
+    }
+    // The joint run did compute its auxiliary losses (and they are not zero).
+    assert!(
+        b.iter()
+            .all(|r| r.aux_losses.len() == 4 && r.aux_losses.values().all(|&l| l > 0.0))
+    );
+    let (pa, pb) = (policy_tensors(&base), policy_tensors(&joint));
+    assert_eq!(pa.len(), pb.len());
+    for ((ka, va), (kb, vb)) in pa.iter().zip(&pb) {
+        assert_eq!(ka, kb);
+        assert!(
+            va.iter().zip(vb).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "{ka} differs"
+        );
+    }
+}
+
+#[test]
+fn joint_run_logs_losses_interference_and_pictures() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = aux_store(dir.path(), true);
+    let out = run(
+        &config(
+            &store,
+            &[
+                "aux.tasks=[mask,flow]",
+                "aux.weight=0.5",
+                "aux.decoder_channels=16",
+                "aux.interference_every=3",
+            ],
+        ),
+        &dir.path().join("joint"),
+    );
+    let rows = metrics(&out).unwrap();
+    let with_cos: Vec<_> = rows.iter().filter(|r| r.grad_cos.is_some()).collect();
+    assert_eq!(
+        with_cos.iter().map(|r| r.step).collect::<Vec<_>>(),
+        vec![3, 6]
+    );
+    for r in &with_cos {
+        let c = r.grad_cos.unwrap();
+        assert!(
+            (-1.0..=1.0).contains(&c)
+                && r.grad_norm_action.unwrap() > 0.0
+                && r.grad_norm_aux.unwrap() > 0.0,
+            "{r:?}"
+        );
+    }
+    // total = w * (mask + flow) + action
+    let r = rows.last().unwrap();
+    let aux: f64 = r.aux_losses.values().sum();
+    let total = 0.5 * aux + r.action_loss.unwrap();
+    assert!(
+        (total - r.loss).abs() < 1e-4 * r.loss.abs().max(1.0),
+        "{total} vs {}",
+        r.loss
+    );
+    for name in ["mask_top", "mask_wrist", "flow_top", "flow_wrist"] {
+        let png = out.join(format!("aux/step_00000006_{name}.png"));
+        assert!(png.exists(), "{} missing", png.display());
+    }
+    // Resuming a joint run is refused under a different auxiliary configuration.
+    let cfg = config(&store, &["aux.tasks=[mask]", "aux.decoder_channels=16"]);
+    let opts = TrainOptions {
+        out_dir: out.clone(),
+        resume: true,
+        progress: false,
+        stop_after: None,
+    };
+    let e = train(&cfg, &opts).unwrap_err().to_string();
+    assert!(e.contains("configuration differs"), "{e}");
+}
+
+#[test]
+fn missing_ground_truth_names_the_key_and_the_fix() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = aux_store(dir.path(), false);
+    let cfg = config(&store, &["aux.tasks=[flow]"]);
+    let opts = TrainOptions {
+        out_dir: dir.path().join("r"),
+        resume: false,
+        progress: false,
+        stop_after: None,
+    };
+    let e = format!("{:#}", train(&cfg, &opts).unwrap_err());
+    assert!(
+        e.contains("'flow_top'") && e.contains("manirep annotate"),
+        "{e}"
+    );
+    assert!(
+        !dir.path().join("r").exists(),
+        "a failed run left a directory"
+    );
+    let bad = RunConfig::load("reach", &["aux.tasks=[depth]".to_string()]).unwrap_err();
+    assert!(bad.contains("depth"), "{bad}");
+}
+
+#[test]
+fn interference_metric_is_plus_one_for_identical_and_minus_one_for_opposed_objectives() {
+    // A toy model: one linear layer; objectives L, L and -L.
+    let device = backend::train_device(backend::DeviceKind::Cpu).unwrap();
+    device.seed(3);
+    let layer = manirep_nn::burn::nn::LinearConfig::new(5, 3).init(&device);
+    let x = Tensor::<2>::from_data(
+        TensorData::new((0..20).map(|i| i as f32 / 7.0).collect::<Vec<_>>(), [4, 5]),
+        &device,
+    );
+    let loss = || layer.forward(x.clone()).powi_scalar(2).mean();
+    let g = |l: Tensor<1>| params::collect_grads(&layer, &l.backward());
+    let (same, _, _) = gradient_cosine(&g(loss()), &g(loss()));
+    let (opposed, na, nb) = gradient_cosine(&g(loss()), &g(loss() * -1.0));
+    assert!((same - 1.0).abs() < 1e-9, "{same}");
+    assert!((opposed + 1.0).abs() < 1e-9, "{opposed}");
+    assert!((na - nb).abs() < 1e-9 * na);
+    // Orthogonal gradients: two objectives on disjoint outputs of the layer's weight rows.
+    let first = || layer.forward(x.clone()).slice([0..4, 0..1]).sum();
+    let second = || layer.forward(x.clone()).slice([0..4, 1..2]).sum();
+    let w_only = |l: Tensor<1>| {
+        params::collect_grads(&layer, &l.backward())
+            .into_iter()
+            .filter(|n| n.path.contains("weight"))
+            .collect::<Vec<_>>()
+    };
+    let (orth, _, _) = gradient_cosine(&w_only(first()), &w_only(second()));
+    assert!(orth.abs() < 1e-9, "{orth}");
+    let _ = layer.num_params();
+}
