@@ -1,10 +1,11 @@
-//! Data of manirep: the episode store, observations, the sequence sampler, min-max normalisers
-//! and the prefetching batch loader.
+//! Data of manirep: the episode store, observations, the sequence sampler, min-max normalisers,
+//! the prefetching batch loader, and the ground truth of auxiliary tasks (`annotate`).
 //!
 //! Owns: everything between files on disk and a batch of plain `f32` buffers.
 //! Must not know: models, tensors, schedulers or environments. The sampler knows nothing of
 //! models; the loader hands out host buffers that the policy turns into tensors.
 
+pub mod annotate;
 pub mod loader;
 pub mod normalizer;
 pub mod observation;

@@ -20,6 +20,19 @@
 //! content. A process killed at any point therefore leaves a store whose episode ends
 //! describe only complete episodes: readers ignore frames past the last end, and
 //! [`StoreWriter::open_append`] truncates them.
+//!
+//! Adding keys after collection ([`StoreWriter::add_array`], [`StoreWriter::begin_array`],
+//! used by `annotate` to store ground truth): the new array is written whole under
+//! `data/.tmp-<key>-...` (a name no key can have), renamed to `data/<key>`, and only then
+//! recorded in the key set of `data/zarr.json`, which is what readers and [`check`] go by.
+//! A process killed at any point leaves the store either without the key or with all of
+//! it; the leftovers (a temporary directory, or a renamed directory the key set does not
+//! name) are ignored by readers and removed by the next key added. Replacing a key first
+//! drops it from the key set, so a crash while replacing leaves the store without the key,
+//! never with a mixture. (Other Zarr readers that list `data/` rather than read the key set,
+//! such as Python's `group.array_keys()`, do show a leftover `.tmp-` array until then.)
+//! Once a key is added, every later [`StoreWriter::append_episode`] must supply it too:
+//! annotate after collecting.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -65,6 +78,9 @@ const CACHE_BYTES_PER_KEY: u64 = 32 << 20;
 /// Frames per block when `check` scans an array: about this many bytes.
 const CHECK_BLOCK_BYTES: usize = 16 << 20;
 const ENDS_KEY: &str = "meta/episode_ends";
+/// Directory-name prefix under `data/` of an array being added ([`StoreWriter::begin_array`])
+/// before it is renamed into place. Key names cannot start with '.', so it never collides.
+const TMP_ARRAY_PREFIX: &str = ".tmp-";
 
 // ---------------------------------------------------------------------------------------------
 // Values
@@ -197,6 +213,42 @@ impl Values {
         match self {
             Values::F32(v) => v,
             other => other.to_f32(),
+        }
+    }
+
+    /// No values of `dtype`.
+    pub fn empty(dtype: DType) -> Values {
+        match dtype {
+            DType::U8 => Values::U8(Vec::new()),
+            DType::F32 => Values::F32(Vec::new()),
+            DType::I32 => Values::I32(Vec::new()),
+            DType::I64 => Values::I64(Vec::new()),
+        }
+    }
+
+    /// Appends `other` (same dtype; `false` and nothing appended otherwise).
+    fn extend_from(&mut self, other: &Values) -> bool {
+        match (self, other) {
+            (Values::U8(a), Values::U8(b)) => a.extend_from_slice(b),
+            (Values::F32(a), Values::F32(b)) => a.extend_from_slice(b),
+            (Values::I32(a), Values::I32(b)) => a.extend_from_slice(b),
+            (Values::I64(a), Values::I64(b)) => a.extend_from_slice(b),
+            _ => return false,
+        }
+        true
+    }
+
+    /// Removes and returns the first `n` values.
+    fn split_front(&mut self, n: usize) -> Values {
+        fn take<T>(v: &mut Vec<T>, n: usize) -> Vec<T> {
+            let rest = v.split_off(n);
+            std::mem::replace(v, rest)
+        }
+        match self {
+            Values::U8(v) => Values::U8(take(v, n)),
+            Values::F32(v) => Values::F32(take(v, n)),
+            Values::I32(v) => Values::I32(take(v, n)),
+            Values::I64(v) => Values::I64(take(v, n)),
         }
     }
 }
@@ -510,6 +562,43 @@ impl WritableStorageTraits for AtomicFsStore {
 type ReadArray = Array<dyn ReadableStorageTraits>;
 type WriteArray = Array<AtomicFsStore>;
 
+/// A new, empty array for `schema` at `node` (e.g. `/data/action`): chunked along frames
+/// (about [`TARGET_CHUNK_BYTES`] a chunk, full extent in the other dimensions), zstd.
+/// Nothing is written until chunks or metadata are stored.
+fn new_array(
+    store: &Arc<AtomicFsStore>,
+    node: &str,
+    schema: &KeySchema,
+    frames: usize,
+) -> Result<WriteArray, zarrs::array::ArrayCreateError> {
+    let chunk: Vec<u64> = std::iter::once(frames_per_chunk(&schema.shape, schema.dtype))
+        .chain(schema.shape.iter().map(|&d| d.max(1) as u64))
+        .collect();
+    let mut array = ArrayBuilder::new(
+        shape_u64(frames, &schema.shape),
+        chunk,
+        schema.dtype.to_zarr(),
+        0u8,
+    )
+    .bytes_to_bytes_codecs(vec![Arc::new(ZstdCodec::new(ZSTD_LEVEL, false))])
+    .build(store.clone(), node)?;
+    array.set_codec_options(write_codec_options());
+    Ok(array)
+}
+
+fn store_values(
+    array: &WriteArray,
+    sub: &ArraySubset,
+    values: &Values,
+) -> Result<(), zarrs::array::ArrayError> {
+    match values {
+        Values::U8(v) => array.store_array_subset(sub, v.as_slice()),
+        Values::F32(v) => array.store_array_subset(sub, v.as_slice()),
+        Values::I32(v) => array.store_array_subset(sub, v.as_slice()),
+        Values::I64(v) => array.store_array_subset(sub, v.as_slice()),
+    }
+}
+
 fn write_codec_options() -> CodecOptions {
     // Write every chunk, even all-zero ones, so that `check` can tell a lost chunk file.
     CodecOptions::default().with_store_empty_chunks(true)
@@ -669,7 +758,8 @@ fn list_array_dirs(path: &Path, dir: &Path) -> Result<Vec<String>, StoreError> {
     for entry in rd {
         let entry = entry.map_err(|e| io_err(path, format!("cannot list {}", dir.display()), e))?;
         let p = entry.path();
-        if !p.is_dir() {
+        // '.'-names are never keys (e.g. an array being added, see `TMP_ARRAY_PREFIX`).
+        if !p.is_dir() || entry.file_name().to_string_lossy().starts_with('.') {
             continue;
         }
         let is_array = p.join(".zarray").is_file()
@@ -1072,6 +1162,12 @@ pub enum CrashPoint {
     AfterShapes,
     /// After the new `meta/episode_ends` chunk, before its extended shape (the commit).
     AfterEndsData,
+    /// Adding a key: after the whole array was written under its temporary name, before
+    /// it is renamed into place.
+    AddBeforeRename,
+    /// Adding a key: after the rename, before the key set of `data/zarr.json` names it
+    /// (the commit).
+    AddAfterRename,
 }
 
 struct WriteKey {
@@ -1470,7 +1566,7 @@ impl StoreWriter {
                     return Err(key_err(
                         path,
                         &key,
-                        "is missing from the episode (the store's keys are fixed by its first episode)",
+                        "is missing from the episode (every episode must supply every key of the store: those of its first episode and any added later, e.g. by annotation; annotate after collecting)",
                     ));
                 };
                 if a.dtype() != k.schema.dtype {
@@ -1532,26 +1628,14 @@ impl StoreWriter {
                     dtype: a.dtype(),
                     shape: a.frame_shape().to_vec(),
                 };
-                let chunk: Vec<u64> =
-                    std::iter::once(frames_per_chunk(&schema.shape, schema.dtype))
-                        .chain(schema.shape.iter().map(|&d| d.max(1) as u64))
-                        .collect();
-                let mut array = ArrayBuilder::new(
-                    shape_u64(0, &schema.shape),
-                    chunk,
-                    schema.dtype.to_zarr(),
-                    0u8,
-                )
-                .bytes_to_bytes_codecs(vec![Arc::new(ZstdCodec::new(ZSTD_LEVEL, false))])
-                .build(self.store.clone(), &format!("/{key}"))
-                .map_err(|e| {
-                    key_err(
-                        &self.path,
-                        &key,
-                        format!("cannot create array: {}", one_line(e)),
-                    )
-                })?;
-                array.set_codec_options(write_codec_options());
+                let array =
+                    new_array(&self.store, &format!("/{key}"), &schema, 0).map_err(|e| {
+                        key_err(
+                            &self.path,
+                            &key,
+                            format!("cannot create array: {}", one_line(e)),
+                        )
+                    })?;
                 keys.insert(name.clone(), WriteKey { schema, array });
             }
             self.keys = keys;
@@ -1585,13 +1669,7 @@ impl StoreWriter {
                 .set_shape(shape_u64(n + t, &k.schema.shape))
                 .map_err(|e| key_err(&path, &key, one_line(e)))?;
             let sub = subset(n..n + t, &k.schema.shape);
-            let r = match &a.values {
-                Values::U8(v) => k.array.store_array_subset(&sub, v.as_slice()),
-                Values::F32(v) => k.array.store_array_subset(&sub, v.as_slice()),
-                Values::I32(v) => k.array.store_array_subset(&sub, v.as_slice()),
-                Values::I64(v) => k.array.store_array_subset(&sub, v.as_slice()),
-            };
-            r.map_err(|e| {
+            store_values(&k.array, &sub, &a.values).map_err(|e| {
                 key_err(
                     &path,
                     &key,
@@ -1660,6 +1738,339 @@ impl StoreWriter {
         })?;
         self.ends.push(n + t);
         Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Adding keys to a store with episodes
+// ---------------------------------------------------------------------------------------------
+
+impl StoreWriter {
+    /// Adds a new key holding one value per frame already in the store (`data.shape[0]` must
+    /// be [`num_frames`](Self::num_frames)), crash-safely (see the module documentation).
+    /// Refuses a key the store has; [`replace_array`](Self::replace_array) overwrites one.
+    /// Chunking and compression are those of every other array.
+    pub fn add_array(&mut self, key: &str, data: &ArrayData) -> Result<KeyInfo, StoreError> {
+        self.put_array(key, data, false)
+    }
+
+    /// Like [`add_array`](Self::add_array), but replaces the key if the store has it (its
+    /// dtype and per-frame shape may change).
+    pub fn replace_array(&mut self, key: &str, data: &ArrayData) -> Result<KeyInfo, StoreError> {
+        self.put_array(key, data, true)
+    }
+
+    fn put_array(
+        &mut self,
+        key: &str,
+        data: &ArrayData,
+        replace: bool,
+    ) -> Result<KeyInfo, StoreError> {
+        let name = key.strip_prefix("data/").unwrap_or(key);
+        let count: usize = data.shape.iter().product();
+        if data.shape.is_empty() || data.values.len() != count {
+            return Err(key_err(
+                &self.path,
+                &data_key(name),
+                format!(
+                    "has {} values but shape {:?} needs {count} (and a frame dimension first)",
+                    data.values.len(),
+                    data.shape
+                ),
+            ));
+        }
+        if data.num_frames() != self.num_frames() {
+            return Err(key_err(
+                &self.path,
+                &data_key(name),
+                format!(
+                    "has {} frames but the store has {} (one value per frame)",
+                    data.num_frames(),
+                    self.num_frames()
+                ),
+            ));
+        }
+        let mut new = self.begin_array(name, data.dtype(), data.frame_shape(), replace)?;
+        new.write(&data.values)?;
+        new.finish()
+    }
+
+    /// Starts adding key `key` (dtype `dtype`, per-frame shape `frame_shape`) to a store with
+    /// episodes, for values produced piece by piece: [`NewArray::write`] them in frame order,
+    /// then [`NewArray::finish`] commits the key. Dropping the [`NewArray`] unfinished removes
+    /// what it wrote. Refuses an existing key unless `replace`.
+    ///
+    /// Leftovers of an earlier add that was cut off are removed first (this writer holds the
+    /// store's lock, so nothing else is writing them).
+    pub fn begin_array(
+        &mut self,
+        key: &str,
+        dtype: DType,
+        frame_shape: &[usize],
+        replace: bool,
+    ) -> Result<NewArray<'_>, StoreError> {
+        self.check_usable()?;
+        let name = key.strip_prefix("data/").unwrap_or(key).to_string();
+        validate_key_name(&self.path, &name)?;
+        let dkey = data_key(&name);
+        if self.ends.is_empty() || self.keys.is_empty() {
+            return Err(key_err(
+                &self.path,
+                &dkey,
+                "cannot be added: the store has no episodes (keys are added after collection)",
+            ));
+        }
+        if self.keys.contains_key(&name) && !replace {
+            return Err(key_err(
+                &self.path,
+                &dkey,
+                "already exists (ask to replace it to overwrite)",
+            ));
+        }
+        let elems: usize = frame_shape.iter().product();
+        if elems == 0 {
+            return Err(key_err(
+                &self.path,
+                &dkey,
+                format!("per-frame shape {frame_shape:?} holds no values"),
+            ));
+        }
+        self.remove_add_leftovers()?;
+        let n = self.store.counter.fetch_add(1, Ordering::Relaxed);
+        let tmp = format!("{TMP_ARRAY_PREFIX}{name}-{}-{n}", std::process::id());
+        let schema = KeySchema {
+            dtype,
+            shape: frame_shape.to_vec(),
+        };
+        let total = self.num_frames();
+        let array =
+            new_array(&self.store, &format!("/data/{tmp}"), &schema, total).map_err(|e| {
+                key_err(
+                    &self.path,
+                    &dkey,
+                    format!("cannot create array: {}", one_line(e)),
+                )
+            })?;
+        let chunk_frames = frames_per_chunk(&schema.shape, dtype) as usize;
+        Ok(NewArray {
+            writer: self,
+            name,
+            tmp,
+            pending: Values::empty(dtype),
+            schema,
+            array,
+            total,
+            written: 0,
+            flushed: 0,
+            elems,
+            chunk_frames,
+            finished: false,
+        })
+    }
+
+    /// Removes `data/.tmp-*` directories: arrays whose adding was cut off.
+    fn remove_add_leftovers(&self) -> Result<(), StoreError> {
+        let dir = self.path.join("data");
+        let rd = std::fs::read_dir(&dir)
+            .map_err(|e| io_err(&self.path, format!("cannot list {}", dir.display()), e))?;
+        for entry in rd.flatten() {
+            let fname = entry.file_name().to_string_lossy().into_owned();
+            if fname.starts_with(TMP_ARRAY_PREFIX) && entry.path().is_dir() {
+                std::fs::remove_dir_all(entry.path()).map_err(|e| {
+                    io_err(
+                        &self.path,
+                        format!("cannot remove leftover {}", entry.path().display()),
+                        e,
+                    )
+                })?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the key set of `data/zarr.json` from `self.keys`, keeping its other attributes.
+    fn store_key_set(&self) -> Result<(), StoreError> {
+        let path = &self.path;
+        let mut attrs = Group::open(self.store.clone(), "/data")
+            .map(|g| g.attributes().clone())
+            .map_err(|e| invalid(path, format!("data/zarr.json unreadable: {}", one_line(e))))?;
+        let schema: BTreeMap<&String, &KeySchema> =
+            self.keys.iter().map(|(n, k)| (n, &k.schema)).collect();
+        attrs.insert(
+            KEYS_ATTR.to_string(),
+            serde_json::to_value(schema).expect("schema serialises"),
+        );
+        build_group(&self.store, "/data", attrs)
+            .store_metadata()
+            .map_err(|e| {
+                invalid(
+                    path,
+                    format!("cannot write data/zarr.json: {}", one_line(e)),
+                )
+            })
+    }
+
+    /// Moves the finished array `data/<tmp>` into place as key `name` and records it.
+    fn commit_array(&mut self, name: &str, tmp: &str, schema: KeySchema) -> Result<(), StoreError> {
+        let path = self.path.clone();
+        let dkey = data_key(name);
+        let data_dir = path.join("data");
+        let target = data_dir.join(name);
+        if self.keys.remove(name).is_some() {
+            // Replacing: the key leaves the key set first, so that no crash below leaves a
+            // key set naming a missing or half-moved array.
+            self.store_key_set()?;
+        }
+        // The old array, or a directory renamed into place by an add that was cut off before
+        // its commit (the key set does not name it).
+        if target.exists() {
+            std::fs::remove_dir_all(&target)
+                .map_err(|e| io_err(&path, format!("cannot remove old {dkey}"), e))?;
+        }
+        self.crash_point(CrashPoint::AddBeforeRename)?;
+        std::fs::rename(data_dir.join(tmp), &target)
+            .map_err(|e| io_err(&path, format!("cannot move {dkey} into place"), e))?;
+        if self.store.sync.load(Ordering::Relaxed)
+            && let Ok(d) = std::fs::File::open(&data_dir)
+        {
+            let _ = d.sync_all();
+        }
+        self.crash_point(CrashPoint::AddAfterRename)?;
+        let mut array: WriteArray = Array::open(self.store.clone(), &format!("/{dkey}"))
+            .map_err(|e| key_err(&path, &dkey, format!("cannot reopen: {}", one_line(e))))?;
+        array.set_codec_options(write_codec_options());
+        self.keys
+            .insert(name.to_string(), WriteKey { schema, array });
+        // The commit.
+        if let Err(e) = self.store_key_set() {
+            self.keys.remove(name);
+            return Err(e);
+        }
+        Ok(())
+    }
+}
+
+/// A key being added to a store ([`StoreWriter::begin_array`]): values go to a temporary
+/// array, chunk by chunk, and [`finish`](Self::finish) moves it into place.
+pub struct NewArray<'w> {
+    writer: &'w mut StoreWriter,
+    name: String,
+    /// Directory name under `data/` while being written.
+    tmp: String,
+    schema: KeySchema,
+    array: WriteArray,
+    /// Frames to write (the store's).
+    total: usize,
+    /// Frames received.
+    written: usize,
+    /// Frames stored to chunks.
+    flushed: usize,
+    /// Received values not yet stored (less than a chunk).
+    pending: Values,
+    /// Values per frame.
+    elems: usize,
+    chunk_frames: usize,
+    finished: bool,
+}
+
+impl fmt::Debug for NewArray<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("NewArray")
+            .field("key", &self.name)
+            .field("written", &self.written)
+            .field("total", &self.total)
+            .finish()
+    }
+}
+
+impl NewArray<'_> {
+    fn err(&self, msg: impl Into<String>) -> StoreError {
+        key_err(&self.writer.path, &data_key(&self.name), msg)
+    }
+
+    /// Frames written so far.
+    pub fn frames_written(&self) -> usize {
+        self.written
+    }
+
+    /// Appends the values of the next frames (a whole number of frames, row-major).
+    pub fn write(&mut self, values: &Values) -> Result<(), StoreError> {
+        if values.dtype() != self.schema.dtype {
+            return Err(self.err(format!(
+                "values are {} but the key is {}",
+                values.dtype(),
+                self.schema.dtype
+            )));
+        }
+        if !values.len().is_multiple_of(self.elems) {
+            return Err(self.err(format!(
+                "{} values are not a whole number of frames of {:?}",
+                values.len(),
+                self.schema.shape
+            )));
+        }
+        let n = values.len() / self.elems;
+        if self.written + n > self.total {
+            return Err(self.err(format!(
+                "has {} frames but the store has {} (one value per frame)",
+                self.written + n,
+                self.total
+            )));
+        }
+        self.pending.extend_from(values);
+        self.written += n;
+        while self.pending.len() >= self.chunk_frames * self.elems {
+            let chunk = self.pending.split_front(self.chunk_frames * self.elems);
+            self.store_frames(&chunk)?;
+        }
+        Ok(())
+    }
+
+    fn store_frames(&mut self, values: &Values) -> Result<(), StoreError> {
+        let n = values.len() / self.elems;
+        let (a, b) = (self.flushed, self.flushed + n);
+        store_values(&self.array, &subset(a..b, &self.schema.shape), values)
+            .map_err(|e| self.err(format!("cannot write frames {a}..{b}: {}", one_line(e))))?;
+        self.flushed = b;
+        Ok(())
+    }
+
+    /// Checks that every frame was written, then moves the array into place and records the
+    /// key (the commit). The key is in the store once this returns `Ok`.
+    pub fn finish(mut self) -> Result<KeyInfo, StoreError> {
+        if self.written != self.total {
+            return Err(self.err(format!(
+                "has {} frames but the store has {} (one value per frame)",
+                self.written, self.total
+            )));
+        }
+        if !self.pending.is_empty() {
+            let rest = std::mem::replace(&mut self.pending, Values::empty(self.schema.dtype));
+            self.store_frames(&rest)?;
+        }
+        self.array
+            .store_metadata()
+            .map_err(|e| self.err(format!("cannot write metadata: {}", one_line(e))))?;
+        let (name, tmp) = (self.name.clone(), self.tmp.clone());
+        let schema = self.schema.clone();
+        let result = self.writer.commit_array(&name, &tmp, schema.clone());
+        // On success the temporary directory is gone; on failure Drop removes it (unless a
+        // test crash point left it as a killed process would).
+        self.finished = result.is_ok();
+        result?;
+        Ok(KeyInfo {
+            name,
+            dtype: schema.dtype,
+            shape: std::iter::once(self.total).chain(schema.shape).collect(),
+        })
+    }
+}
+
+impl Drop for NewArray<'_> {
+    fn drop(&mut self) {
+        if !self.finished && !self.writer.poisoned {
+            let _ = std::fs::remove_dir_all(self.writer.path.join("data").join(&self.tmp));
+        }
     }
 }
 
