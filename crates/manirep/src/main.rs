@@ -106,6 +106,21 @@ enum Command {
         #[command(subcommand)]
         what: DataCmd,
     },
+    /// Add auxiliary-task ground truth to a store: active-object masks (Algorithm 1), keypoints
+    /// (Algorithm 2), optical flow (kept when the simulator wrote it, else global matching).
+    Annotate {
+        /// Store path.
+        store: PathBuf,
+        /// Comma-separated: mask, keypoints, flow.
+        #[arg(long, default_value = "mask,keypoints,flow")]
+        aux: String,
+        /// Algorithm 2's threshold on the gripper (PushT: contact) trace.
+        #[arg(long, default_value_t = manirep_data::annotate::CONTACT_EPSILON)]
+        epsilon: f64,
+        /// Overwrite keys the store already has (exact simulator flow is never overwritten).
+        #[arg(long)]
+        replace: bool,
+    },
     /// Write a filmstrip PNG of an episode: live from a task's expert, or a stored episode.
     Render {
         /// Task whose expert plays scenario --seed (e.g. pusht:shadow).
@@ -219,6 +234,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 r.frames,
                 r.keys.len()
             );
+            Ok(())
+        }
+        Command::Annotate {
+            store,
+            aux,
+            epsilon,
+            replace,
+        } => {
+            let tasks = aux
+                .split(',')
+                .map(str::trim)
+                .filter(|t| !t.is_empty())
+                .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e}")))
+                .collect::<anyhow::Result<Vec<manirep_data::annotate::AuxGt>>>()?;
+            let report = manirep_data::annotate::annotate_store(&store, &tasks, epsilon, replace)?;
+            println!("{report}");
             Ok(())
         }
         Command::Render {

@@ -59,6 +59,7 @@ fn every_command_has_help() {
         &["bench", "train", "--help"],
         &["bench", "env", "--help"],
         &["render", "--help"],
+        &["annotate", "--help"],
         &["data", "check", "--help"],
         &["policy", "info", "--help"],
         &["quickstart", "--help"],
