@@ -61,6 +61,19 @@ pub enum BenchCmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Median ms per training step of the PushT baseline and of each auxiliary task
+    /// (pusht-* presets, one run), with the overhead relative to the baseline.
+    Aux {
+        /// Timed repetitions (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Batch size.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Write the results as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Median ms per action chunk at batch 1, DDPM-100 and DDIM-16.
     Infer {
         /// Preset: paper or cpu-small.
@@ -468,6 +481,77 @@ fn env_bench(
     Ok(v)
 }
 
+/// Random auxiliary targets for every camera of `b`.
+fn random_aux(b: &mut Batch, rng: &mut ChaCha8Rng) {
+    let (n, h, w) = (b.size, b.images[0].height, b.images[0].width);
+    b.aux = (0..b.images.len())
+        .map(|_| manirep_data::loader::AuxBatch {
+            mask: Some(
+                randn(rng, n * h * w)
+                    .iter()
+                    .map(|v| (*v > 0.0) as u8 as f32)
+                    .collect(),
+            ),
+            flow: Some(randn(rng, n * 2 * h * w)),
+            keypoints: Some(
+                randn(rng, n * 8)
+                    .iter()
+                    .map(|v| v.clamp(-1.0, 1.0))
+                    .collect(),
+            ),
+            keypoints_valid: Some(vec![1.0; n * 4]),
+        })
+        .collect();
+}
+
+/// One joint training step (forward, backward, AdamW, EMA) per preset, timed side by side.
+fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
+    let presets = [
+        "pusht-baseline",
+        "pusht-image",
+        "pusht-mask",
+        "pusht-keypoints",
+        "pusht-flow",
+    ];
+    let mut rows = Vec::new();
+    let mut base_ms = f64::NAN;
+    for preset in presets {
+        let cfg = RunConfig::load(preset, &[]).map_err(anyhow::Error::msg)?;
+        let p = &cfg.policy;
+        let (side, dims) = shapes("cpu-small", &cfg);
+        let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+        dev.seed(0);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut b = random_batch(batch, p.n_obs_steps, side, dims, p.horizon, &mut rng);
+        random_aux(&mut b, &mut rng);
+        let schedule = NoiseSchedule::new(p.noise.clone());
+        let mut model = Some(DiffusionModel::with_aux(p, &cfg.aux, dims, &dev));
+        let mut ema = Some(model.as_ref().expect("set").valid());
+        let mut adam = AdamState::default();
+        let oc = &cfg.train.optim;
+        let ms = time(repeats, || {
+            let m = model.take().expect("model");
+            let l = manirep_policy::train::joint_loss(&m, &cfg, &schedule, &b, dims, &dev);
+            let g = params::collect_grads(&m, &l.total.backward());
+            let (m, _) = adamw_step(m, g, &mut adam, oc, 1e-4);
+            ema = Some(ema_update(ema.take().expect("ema"), &m, oc, 0));
+            model = Some(m);
+        });
+        let med = median(ms.clone());
+        if preset == "pusht-baseline" {
+            base_ms = med;
+        }
+        let m = model.expect("model");
+        rows.push(json!({
+            "preset": preset, "tasks": cfg.aux.tasks, "step_ms": stats(&ms),
+            "overhead": med / base_ms - 1.0, "params": params::count(&m),
+        }));
+    }
+    Ok(
+        json!({ "bench": "aux", "batch": batch, "image": 40, "runs": rows, "peak_rss_mb": peak_rss_mb() }),
+    )
+}
+
 /// Run a benchmark and print (and optionally write) its JSON.
 pub fn run(cmd: BenchCmd) -> Result<()> {
     let (value, out) = match cmd {
@@ -482,6 +566,11 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             repeats,
             out,
         } => (infer_bench(&preset, repeats.max(1))?, out),
+        BenchCmd::Aux {
+            repeats,
+            batch,
+            out,
+        } => (aux_bench(repeats.max(1), batch)?, out),
         BenchCmd::Env {
             task,
             steps,

@@ -483,3 +483,48 @@ impl RunConfig {
 pub fn one_line(s: &str) -> String {
     s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_loads() {
+        for (name, _) in PRESETS {
+            RunConfig::load(name, &[]).unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+        let mask = RunConfig::load("pusht-mask", &[]).unwrap();
+        let base = RunConfig::load("cpu-small", &[]).unwrap();
+        assert_eq!(mask.policy, base.policy);
+        assert_eq!(mask.aux.tasks, vec![AuxTask::Mask]);
+        assert_eq!(mask.name, "pusht-mask");
+    }
+
+    #[test]
+    fn extends_merges_tables_and_names_a_missing_base() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mine.toml");
+        std::fs::write(&path, "extends = \"cpu-small\"\n[train]\nbatch_size = 8\n[aux]\ntasks = [\"flow\", \"mask\"]\n").unwrap();
+        let cfg = RunConfig::load(path.to_str().unwrap(), &["aux.weight=0.5".into()]).unwrap();
+        assert_eq!(cfg.train.batch_size, 8);
+        assert_eq!(
+            cfg.train.steps,
+            RunConfig::load("cpu-small", &[]).unwrap().train.steps
+        );
+        assert_eq!(cfg.aux.tasks, vec![AuxTask::Flow, AuxTask::Mask]);
+        assert_eq!(cfg.aux.weight, 0.5);
+        let child = dir.path().join("child.toml");
+        std::fs::write(&child, "extends = \"mine.toml\"\n[aux]\nweight = 0.3\n").unwrap();
+        let c = RunConfig::load(child.to_str().unwrap(), &[]).unwrap();
+        assert_eq!((c.train.batch_size, c.aux.weight), (8, 0.3));
+        std::fs::write(&child, "extends = \"nowhere.toml\"\n").unwrap();
+        let e = RunConfig::load(child.to_str().unwrap(), &[]).unwrap_err();
+        assert!(e.contains("nowhere.toml"), "{e}");
+        let e = RunConfig::load(
+            "cpu-small",
+            &["aux.tasks=[flow]".into(), "policy.n_obs_steps=1".into()],
+        )
+        .unwrap_err();
+        assert!(e.contains("n_obs_steps"), "{e}");
+    }
+}

@@ -313,26 +313,30 @@ fn save_state(dir: &Path, cfg: &RunConfig, data: &LoadedData, st: &State) -> Res
     checkpoint::save(dir, &mut side, &tensors)
 }
 
-/// A training step's objective and its parts (as plain numbers, for the metrics).
-struct StepLoss {
-    total: manirep_nn::Tensor<1>,
-    action: f64,
-    aux: Vec<(AuxTask, f64)>,
+/// A training step's objective and its parts.
+pub struct JointLoss {
+    /// L_total = w * L_aux + L_action (L_action alone without auxiliary tasks).
+    pub total: manirep_nn::Tensor<1>,
+    /// L_action's value.
+    pub action: f64,
+    /// Each auxiliary task's loss value (unweighted).
+    pub aux: Vec<(AuxTask, f64)>,
     /// w * L_aux (none without auxiliary tasks).
-    weighted_aux: Option<manirep_nn::Tensor<1>>,
-    action_tensor: manirep_nn::Tensor<1>,
+    pub weighted_aux: Option<manirep_nn::Tensor<1>>,
+    /// L_action.
+    pub action_tensor: manirep_nn::Tensor<1>,
 }
 
 /// L_total = w * L_aux + L_action of one batch; the noise of the diffusion loss is drawn from
 /// the step's own RNG, so recomputing a step gives the same numbers.
-fn step_loss(
+pub fn joint_loss(
     model: &DiffusionModel,
     cfg: &RunConfig,
     schedule: &NoiseSchedule,
     batch: &Batch,
     dims: Dims,
     device: &manirep_nn::Device,
-) -> StepLoss {
+) -> JointLoss {
     let p = &cfg.policy;
     let mut rng = step_rng(cfg.train.seed, batch.step);
     let (images, low_dim) = batch_inputs(batch, dims, device);
@@ -349,7 +353,7 @@ fn step_loss(
     );
     let action_v = action.clone().into_scalar::<f32>() as f64;
     let Some(heads) = model.aux.first() else {
-        return StepLoss {
+        return JointLoss {
             total: action.clone(),
             action: action_v,
             aux: Vec::new(),
@@ -373,7 +377,7 @@ fn step_loss(
         .map(|(t, v)| (*t, v.clone().into_scalar::<f32>() as f64))
         .collect();
     let weighted = l.total * cfg.aux.weight as f32;
-    StepLoss {
+    JointLoss {
         total: weighted.clone() + action.clone(),
         action: action_v,
         aux,
@@ -392,9 +396,9 @@ fn interference(
     dims: Dims,
     device: &manirep_nn::Device,
 ) -> (f64, f64, f64) {
-    let a = step_loss(model, cfg, schedule, batch, dims, device);
+    let a = joint_loss(model, cfg, schedule, batch, dims, device);
     let ga = params::collect_grads(&model.obs_encoder, &a.action_tensor.backward());
-    let x = step_loss(model, cfg, schedule, batch, dims, device);
+    let x = joint_loss(model, cfg, schedule, batch, dims, device);
     let gx = match x.weighted_aux {
         Some(w) => params::collect_grads(&model.obs_encoder, &w.backward()),
         None => Vec::new(),
@@ -643,7 +647,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             && cfg.aux.interference_every > 0
             && (st.step + 1) % cfg.aux.interference_every == 0)
             .then(|| interference(&st.model, cfg, &schedule, &batch, data.dims, &train_dev));
-        let parts = step_loss(&st.model, cfg, &schedule, &batch, data.dims, &train_dev);
+        let parts = joint_loss(&st.model, cfg, &schedule, &batch, data.dims, &train_dev);
         let loss = parts.total.clone();
         let loss_v: f32 = loss.clone().into_scalar();
         if !loss_v.is_finite() {
