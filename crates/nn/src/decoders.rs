@@ -22,20 +22,27 @@ use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-/// How each decoder stage doubles its input's resolution.
+/// How each decoder stage doubles its input's resolution (the final resize to the target size
+/// is always bilinear, as the paper states).
 ///
-/// Both modes use half-pixel centres (PyTorch's `align_corners=False`), so an exact x2 resize
-/// is symmetric. Bilinear is the default: it is what the paper's figure and DCGAN-style
-/// upsampling decoders use, it avoids the blocky 2x2 artefacts that nearest leaves for the
-/// 3x3 conv to smooth out, and on the flex backend it costs about the same as nearest (see
-/// `examples/decoder_speed.rs`: the 3x3 convolutions dominate a step at every width).
+/// Nearest is the default. The paper does not name the stages' upsampling; both modes are
+/// followed by a learned 3x3 conv, which can itself do the smoothing that separates them (an
+/// exact x2 bilinear with half-pixel centres is nearest followed by a fixed [1, 2, 1] / 4
+/// blur), and burn-flex's bilinear kernel is several times slower than its nearest one.
+/// Measured with `examples/decoder_speed.rs` (flex, 2 busy cores, batch 64, forward +
+/// backward): the x2 resize alone of the last stage's input takes 90-97 ms bilinear against
+/// 10-11 ms nearest at the cpu-small shape (16 x 32 x 32) and 470-520 ms against 120-160 ms at
+/// the paper's (32 x 48 x 48); a whole decoder step takes 5.3 s against 4.0 s at the paper's
+/// shape and 740 ms against 630 ms at cpu-small with 64 channels. Writing the bilinear x2 as
+/// tensor ops (edge-clamped shifted copies weighted 0.25 / 0.75, interleaved) is exact but was
+/// slower than burn's kernel.
 #[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "kebab-case")]
 pub enum UpsampleKind {
-    /// Bilinear interpolation.
-    #[default]
+    /// Bilinear interpolation, half-pixel centres (PyTorch's `align_corners=False`).
     Bilinear,
-    /// Nearest neighbour (each pixel repeated 2 x 2).
+    /// Nearest neighbour: each pixel repeated 2 x 2.
+    #[default]
     Nearest,
 }
 
@@ -64,7 +71,7 @@ pub struct MapDecoderConfig {
     /// The projected map's grid `[H', W']`: the encoder's output resolution,
     /// `[ceil(H / 32), ceil(W / 32)]` for ResNet-18 on an `H x W` image.
     pub grid: [usize; 2],
-    /// Resolution doubling of each stage.
+    /// Resolution doubling of each stage (default nearest; see [`UpsampleKind`]).
     #[serde(default)]
     pub upsample: UpsampleKind,
 }
@@ -346,7 +353,7 @@ impl UncertaintyWeights {
         self.log_vars.val().neg().exp()
     }
 
-    /// `sum_i exp(-s_i) L_i + s_i` for one scalar loss (shape [1]) per task, in task order.
+    /// `sum_i exp(-s_i) L_i + s_i` for one scalar loss (shape `[1]`) per task, in task order.
     pub fn combine(&self, losses: Vec<Tensor<1>>) -> Tensor<1> {
         assert_eq!(
             losses.len(),

@@ -1,10 +1,10 @@
 //! Neural-network modules of manirep and the thin layer over burn.
 //!
 //! Owns: vision encoders (ResNet-18 with GroupNorm, a small CPU CNN, spatial-softmax and
-//! average-pool heads), the multi-camera observation encoder, and the ConditionalUnet1D
-//! noise-prediction network of Diffusion Policy. Also owns [`backend`] and [`params`], the only
-//! places that know how burn selects devices and walks parameters, so that a burn upgrade touches
-//! this crate alone.
+//! average-pool heads), the multi-camera observation encoder, seed 000's auxiliary-task
+//! decoders and losses, and the ConditionalUnet1D noise-prediction network of Diffusion Policy.
+//! Also owns [`backend`] and [`params`], the only places that know how burn selects devices and
+//! walks parameters, so that a burn upgrade touches this crate alone.
 //!
 //! Must not know: files, datasets, noise schedulers or training loops. Modules are pure functions
 //! of their inputs and parameters.

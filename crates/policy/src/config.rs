@@ -171,6 +171,19 @@ pub enum AuxWeighting {
     Uncertainty,
 }
 
+/// How the two objectives' gradients are combined.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GradientRule {
+    /// The gradient of L_total (the seed's joint training).
+    #[default]
+    Sum,
+    /// PCGrad (Yu et al. 2020): where the auxiliary gradient on the encoders conflicts with
+    /// the action gradient (negative dot product), its component along the action gradient is
+    /// removed before the two are added. Costs a second forward and backward pass per step.
+    Pcgrad,
+}
+
 /// Auxiliary-task joint training: L_total = weight * L_aux + L_action.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -185,6 +198,9 @@ pub struct AuxConfig {
     /// How several task losses are combined.
     #[serde(default)]
     pub weighting: AuxWeighting,
+    /// How the action and auxiliary gradients are combined on the shared encoders.
+    #[serde(default)]
+    pub gradients: GradientRule,
     /// First-stage width of the map decoders (the seed: 512; halved at each stage).
     #[serde(default = "d_dec_channels")]
     pub decoder_channels: usize,
@@ -209,6 +225,7 @@ impl Default for AuxConfig {
             tasks: Vec::new(),
             weight: d_aux_weight(),
             weighting: AuxWeighting::default(),
+            gradients: GradientRule::default(),
             decoder_channels: d_dec_channels(),
             decoder_stages: d_dec_stages(),
             decoder_min_channels: d_dec_min(),

@@ -7,7 +7,7 @@
 
 use crate::aux::{aux_losses, gradient_cosine};
 use crate::checkpoint::{self, Normalizers, Sidecar, TensorMap};
-use crate::config::{AuxTask, DataConfig, RunConfig};
+use crate::config::{AuxTask, DataConfig, GradientRule, RunConfig};
 use crate::model::{DiffusionModel, Dims, action_loss, batch_inputs, step_rng};
 use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update};
 use crate::scheduler::NoiseSchedule;
@@ -443,6 +443,57 @@ fn picture_batch(cfg: &RunConfig, data: &LoadedData, spec: &BatchSpec) -> Option
     ))
 }
 
+/// PCGrad on the encoders: the gradients of L_action (from the step's forward pass `parts`)
+/// and of w * L_aux (a second pass), the auxiliary one projected off the action one on the
+/// encoder parameters when they conflict, then added. Also returns the cosine before
+/// projection and the two norms.
+fn pcgrad(
+    model: &DiffusionModel,
+    cfg: &RunConfig,
+    schedule: &NoiseSchedule,
+    batch: &Batch,
+    dims: Dims,
+    device: &manirep_nn::Device,
+    parts: JointLoss,
+) -> (Vec<params::Named>, (f64, f64, f64)) {
+    let ga = params::collect_grads(model, &parts.action_tensor.backward());
+    let again = joint_loss(model, cfg, schedule, batch, dims, device);
+    let gx = match again.weighted_aux {
+        Some(w) => params::collect_grads(model, &w.backward()),
+        None => Vec::new(),
+    };
+    let encoder = |n: &params::Named| n.path.starts_with("obs_encoder.");
+    let enc_a: Vec<params::Named> = ga.iter().filter(|n| encoder(n)).cloned().collect();
+    let enc_x: Vec<params::Named> = gx.iter().filter(|n| encoder(n)).cloned().collect();
+    let (cos, na, nx) = gradient_cosine(&enc_a, &enc_x);
+    // g_x <- g_x - (g_x . g_a / |g_a|^2) g_a on the encoders, when g_x . g_a < 0.
+    let coef = if cos < 0.0 && na > 0.0 {
+        (cos * nx / na) as f32
+    } else {
+        0.0
+    };
+    let mut by_path: BTreeMap<String, params::Named> =
+        ga.into_iter().map(|n| (n.path.clone(), n)).collect();
+    for mut x in gx {
+        if encoder(&x)
+            && coef != 0.0
+            && let Some(a) = by_path.get(&x.path)
+        {
+            x.value = x.value - a.value.clone() * coef;
+        }
+        match by_path.get_mut(&x.path) {
+            Some(a) => a.value = a.value.clone() + x.value,
+            None => {
+                by_path.insert(x.path.clone(), x);
+            }
+        }
+    }
+    // Back in the module's visiting order, which the optimiser state follows.
+    let order: Vec<String> = params::collect(model).into_iter().map(|n| n.path).collect();
+    let g = order.iter().filter_map(|p| by_path.remove(p)).collect();
+    (g, (cos, na, nx))
+}
+
 /// Suffix naming a camera's ground truth: `image_top` -> `top`, other keys unchanged.
 fn camera_suffix(key: &str) -> &str {
     key.strip_prefix("image_").unwrap_or(key)
@@ -643,9 +694,13 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         let t0 = Instant::now();
         // The interference passes run before the step's own forward pass: each backward pass
         // frees its graph, and the step's graph must not share nodes with theirs.
-        let interference = (!cfg.aux.tasks.is_empty()
+        let joint = !cfg.aux.tasks.is_empty();
+        let measure = joint
             && cfg.aux.interference_every > 0
-            && (st.step + 1) % cfg.aux.interference_every == 0)
+            && (st.step + 1) % cfg.aux.interference_every == 0;
+        // PCGrad computes both gradients anyway and measures on the way.
+        let pc = joint && cfg.aux.gradients == GradientRule::Pcgrad;
+        let interference = (measure && !pc)
             .then(|| interference(&st.model, cfg, &schedule, &batch, data.dims, &train_dev));
         let parts = joint_loss(&st.model, cfg, &schedule, &batch, data.dims, &train_dev);
         let loss = parts.total.clone();
@@ -659,8 +714,24 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         if let Some(i) = interference {
             last_interference = Some(i);
         }
-        let grads = loss.backward();
-        let g = params::collect_grads(&st.model, &grads);
+        let action_now = parts.action;
+        let aux_now: BTreeMap<String, f64> = parts
+            .aux
+            .iter()
+            .map(|(t, l)| (t.name().to_string(), *l))
+            .collect();
+        let g = if pc {
+            drop(loss);
+            let (g, measured) = pcgrad(
+                &st.model, cfg, &schedule, &batch, data.dims, &train_dev, parts,
+            );
+            if measure {
+                last_interference = Some(measured);
+            }
+            g
+        } else {
+            params::collect_grads(&st.model, &loss.backward())
+        };
         let lr = cosine_lr(&tc.optim, st.step, total);
         let (model, norm) = adamw_step(st.model, g, &mut st.adam, &tc.optim, lr);
         st.model = model;
@@ -676,11 +747,6 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         window_ms += ms + wait_ms;
         window_wait += wait_ms;
         last = (loss_v as f64, lr, norm);
-        let aux_now: BTreeMap<String, f64> = parts
-            .aux
-            .iter()
-            .map(|(t, l)| (t.name().to_string(), *l))
-            .collect();
         if st.step % tc.log_every == 0 || st.step == total {
             let k = window_loss.len() as f64;
             let row = MetricsRow {
@@ -691,7 +757,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 grad_norm: norm,
                 step_ms: window_ms / k,
                 data_wait_ms: window_wait / k,
-                action_loss: (!aux_now.is_empty()).then_some(parts.action),
+                action_loss: (!aux_now.is_empty()).then_some(action_now),
                 aux_losses: aux_now.clone(),
                 grad_cos: last_interference.map(|x| x.0),
                 grad_norm_action: last_interference.map(|x| x.1),

@@ -275,3 +275,56 @@ fn interference_metric_is_plus_one_for_identical_and_minus_one_for_opposed_objec
     assert!(orth.abs() < 1e-9, "{orth}");
     let _ = layer.num_params();
 }
+
+#[test]
+fn pcgrad_trains_and_measures_every_interference_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = aux_store(dir.path(), true);
+    let out = run(
+        &config(
+            &store,
+            &[
+                "aux.tasks=[mask,keypoints]",
+                "aux.gradients=pcgrad",
+                "aux.weighting=uncertainty",
+                "aux.decoder_channels=16",
+                "aux.interference_every=2",
+            ],
+        ),
+        &dir.path().join("pc"),
+    );
+    let rows = metrics(&out).unwrap();
+    assert_eq!(
+        rows.iter()
+            .filter(|r| r.grad_cos.is_some())
+            .map(|r| r.step)
+            .collect::<Vec<_>>(),
+        vec![2, 4, 6]
+    );
+    assert!(rows.iter().all(|r| r.loss.is_finite() && r.grad_norm > 0.0));
+    // The same run with summed gradients differs (the projection did something, or at least
+    // the second pass did not leave the step unchanged) but starts from the same loss.
+    let sum = run(
+        &config(
+            &store,
+            &[
+                "aux.tasks=[mask,keypoints]",
+                "aux.weighting=uncertainty",
+                "aux.decoder_channels=16",
+                "aux.interference_every=2",
+            ],
+        ),
+        &dir.path().join("sum"),
+    );
+    let srows = metrics(&sum).unwrap();
+    assert_eq!(rows[0].loss.to_bits(), srows[0].loss.to_bits());
+    let projected = rows
+        .iter()
+        .zip(&srows)
+        .any(|(a, b)| a.grad_cos.is_some_and(|c| c < 0.0) && a.grad_norm != b.grad_norm);
+    let conflicted = rows.iter().any(|r| r.grad_cos.is_some_and(|c| c < 0.0));
+    assert!(
+        !conflicted || projected,
+        "a conflicting step was not projected"
+    );
+}
