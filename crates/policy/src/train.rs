@@ -386,8 +386,43 @@ pub fn joint_loss(
     }
 }
 
-/// (cosine, |grad L_action|, |grad w L_aux|) on the encoders' parameters, each gradient from
-/// its own pass over the step's batch (the training step itself is not touched).
+/// Full-model gradients of L_action (from the step's forward pass `first`) and of w * L_aux
+/// (from a second pass: a backward pass frees its graph).
+fn separate_gradients(
+    model: &DiffusionModel,
+    cfg: &RunConfig,
+    schedule: &NoiseSchedule,
+    batch: &Batch,
+    dims: Dims,
+    device: &manirep_nn::Device,
+    first: JointLoss,
+) -> (Vec<params::Named>, Vec<params::Named>) {
+    let ga = params::collect_grads(model, &first.action_tensor.backward());
+    let again = joint_loss(model, cfg, schedule, batch, dims, device);
+    let gx = match again.weighted_aux {
+        Some(w) => params::collect_grads(model, &w.backward()),
+        None => Vec::new(),
+    };
+    (ga, gx)
+}
+
+fn on_encoders(n: &params::Named) -> bool {
+    n.path.starts_with("obs_encoder.")
+}
+
+/// (cosine, |grad L_action|, |grad w L_aux|) restricted to the encoders' parameters.
+fn encoder_cosine(ga: &[params::Named], gx: &[params::Named]) -> (f64, f64, f64) {
+    let enc = |g: &[params::Named]| {
+        g.iter()
+            .filter(|n| on_encoders(n))
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    gradient_cosine(&enc(ga), &enc(gx))
+}
+
+/// The interference measurement of a step, from its own passes over the step's batch (the
+/// training step itself is not touched).
 fn interference(
     model: &DiffusionModel,
     cfg: &RunConfig,
@@ -396,14 +431,9 @@ fn interference(
     dims: Dims,
     device: &manirep_nn::Device,
 ) -> (f64, f64, f64) {
-    let a = joint_loss(model, cfg, schedule, batch, dims, device);
-    let ga = params::collect_grads(&model.obs_encoder, &a.action_tensor.backward());
-    let x = joint_loss(model, cfg, schedule, batch, dims, device);
-    let gx = match x.weighted_aux {
-        Some(w) => params::collect_grads(&model.obs_encoder, &w.backward()),
-        None => Vec::new(),
-    };
-    gradient_cosine(&ga, &gx)
+    let first = joint_loss(model, cfg, schedule, batch, dims, device);
+    let (ga, gx) = separate_gradients(model, cfg, schedule, batch, dims, device, first);
+    encoder_cosine(&ga, &gx)
 }
 
 /// A fixed batch of centred crops (validation windows when there are any) on which every
@@ -456,16 +486,8 @@ fn pcgrad(
     device: &manirep_nn::Device,
     parts: JointLoss,
 ) -> (Vec<params::Named>, (f64, f64, f64)) {
-    let ga = params::collect_grads(model, &parts.action_tensor.backward());
-    let again = joint_loss(model, cfg, schedule, batch, dims, device);
-    let gx = match again.weighted_aux {
-        Some(w) => params::collect_grads(model, &w.backward()),
-        None => Vec::new(),
-    };
-    let encoder = |n: &params::Named| n.path.starts_with("obs_encoder.");
-    let enc_a: Vec<params::Named> = ga.iter().filter(|n| encoder(n)).cloned().collect();
-    let enc_x: Vec<params::Named> = gx.iter().filter(|n| encoder(n)).cloned().collect();
-    let (cos, na, nx) = gradient_cosine(&enc_a, &enc_x);
+    let (ga, gx) = separate_gradients(model, cfg, schedule, batch, dims, device, parts);
+    let (cos, na, nx) = encoder_cosine(&ga, &gx);
     // g_x <- g_x - (g_x . g_a / |g_a|^2) g_a on the encoders, when g_x . g_a < 0.
     let coef = if cos < 0.0 && na > 0.0 {
         (cos * nx / na) as f32
@@ -475,7 +497,7 @@ fn pcgrad(
     let mut by_path: BTreeMap<String, params::Named> =
         ga.into_iter().map(|n| (n.path.clone(), n)).collect();
     for mut x in gx {
-        if encoder(&x)
+        if on_encoders(&x)
             && coef != 0.0
             && let Some(a) = by_path.get(&x.path)
         {
