@@ -2,7 +2,6 @@
 //! what it says, and a joint run logs its parts and draws its pictures.
 
 use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
-use manirep_nn::burn::module::Module;
 use manirep_nn::{Tensor, TensorData, backend, params};
 use manirep_policy::RunConfig;
 use manirep_policy::aux::gradient_cosine;
@@ -273,7 +272,6 @@ fn interference_metric_is_plus_one_for_identical_and_minus_one_for_opposed_objec
     };
     let (orth, _, _) = gradient_cosine(&w_only(first()), &w_only(second()));
     assert!(orth.abs() < 1e-9, "{orth}");
-    let _ = layer.num_params();
 }
 
 #[test]
