@@ -1701,21 +1701,7 @@ impl StoreWriter {
             }
         }
         if first {
-            let schema: BTreeMap<&String, &KeySchema> =
-                self.keys.iter().map(|(n, k)| (n, &k.schema)).collect();
-            let mut attrs = Map::new();
-            attrs.insert(
-                KEYS_ATTR.to_string(),
-                serde_json::to_value(schema).expect("schema serialises"),
-            );
-            build_group(&self.store, "/data", attrs)
-                .store_metadata()
-                .map_err(|e| {
-                    invalid(
-                        &path,
-                        format!("cannot write data/zarr.json: {}", one_line(e)),
-                    )
-                })?;
+            self.store_key_set()?;
         }
         self.crash_point(CrashPoint::AfterShapes)?;
 

@@ -169,11 +169,11 @@ impl Extras {
     }
 }
 
-/// Run the expert on scenario `seed`; the episode if it succeeded. Each frame holds the
-/// observation before the action, the task's ground truth of that frame, and the ground truth
-/// of the step that follows it (optical flow to the next frame). Images are stored as
-/// `image_<camera>`.
-pub fn demo_episode(env: &mut dyn Env, seed: u64) -> Result<Option<Episode>> {
+/// Run the expert on scenario `seed` and record the episode, with whether it succeeded. Each
+/// frame holds the observation before the action, the task's ground truth of that frame, and
+/// the ground truth of the step that follows it (optical flow to the next frame). Images are
+/// stored as `image_<camera>`.
+pub fn record_episode(env: &mut dyn Env, seed: u64) -> Result<(Episode, bool)> {
     let cams = env.spec().cameras.clone();
     let mut obs = env.reset(seed);
     let (mut frames, mut actions, mut states) = (Vec::new(), Vec::new(), Vec::new());
@@ -194,9 +194,6 @@ pub fn demo_episode(env: &mut dyn Env, seed: u64) -> Result<Option<Episode>> {
             break;
         }
     }
-    if !success {
-        return Ok(None);
-    }
     let mut ep = Episode::new();
     for (c, name) in cams.iter().enumerate() {
         ep.insert(format!("image_{name}"), to_frames(&frames, c));
@@ -208,7 +205,13 @@ pub fn demo_episode(env: &mut dyn Env, seed: u64) -> Result<Option<Episode>> {
     for (key, a) in extras.stacked()? {
         ep.insert(key, a);
     }
-    Ok(Some(ep))
+    Ok((ep, success))
+}
+
+/// The expert's episode on scenario `seed` if it succeeded (see [`record_episode`]).
+pub fn demo_episode(env: &mut dyn Env, seed: u64) -> Result<Option<Episode>> {
+    let (ep, success) = record_episode(env, seed)?;
+    Ok(success.then_some(ep))
 }
 
 /// Where a collection stands.

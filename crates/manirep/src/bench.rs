@@ -359,14 +359,14 @@ fn infer_bench(preset: &str, repeats: usize) -> Result<serde_json::Value> {
     }))
 }
 
-/// Steps per second of `threads` environments stepping `steps` random actions each.
-fn env_rate(task: &str, steps: usize, threads: usize) -> Result<f64> {
-    manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+/// Steps per second of `threads` environments stepping `steps` random actions each (`task`
+/// must be a valid task name).
+fn env_rate(task: &str, steps: usize, threads: usize) -> f64 {
     let start = Instant::now();
     std::thread::scope(|s| {
         for t in 0..threads {
             s.spawn(move || {
-                let mut env = manirep_sim::make(task).expect("made above");
+                let mut env = manirep_sim::make(task).expect("checked by the caller");
                 let mut rng = ChaCha8Rng::seed_from_u64(t as u64);
                 let (lo, hi) = (
                     env.spec().action_low.clone(),
@@ -388,7 +388,7 @@ fn env_rate(task: &str, steps: usize, threads: usize) -> Result<f64> {
             });
         }
     });
-    Ok((steps * threads) as f64 / start.elapsed().as_secs_f64())
+    (steps * threads) as f64 / start.elapsed().as_secs_f64()
 }
 
 /// PushT physics and coverage alone (no rendering), steps per second on one thread.
@@ -419,6 +419,11 @@ fn env_bench(
     repeats: usize,
     reference: Option<&std::path::Path>,
 ) -> Result<serde_json::Value> {
+    let cameras = manirep_sim::make(task)
+        .map_err(anyhow::Error::msg)?
+        .spec()
+        .cameras
+        .clone();
     // The reference first, so neither measurement runs while the other's threads are busy.
     let reference = match reference {
         Some(py) => {
@@ -448,8 +453,8 @@ fn env_bench(
     let mut parallel = Vec::new();
     let mut physics = Vec::new();
     for _ in 0..repeats {
-        single.push(env_rate(task, steps, 1)?);
-        parallel.push(env_rate(task, steps, threads)?);
+        single.push(env_rate(task, steps, 1));
+        parallel.push(env_rate(task, steps, threads));
         physics.push(physics_rate(steps));
     }
     let (s, p, ph) = (
@@ -459,7 +464,7 @@ fn env_bench(
     );
     let mut v = json!({
         "task": task, "steps": steps, "threads": threads, "repeats": repeats,
-        "cameras_rendered": manirep_sim::make(task).map_err(anyhow::Error::msg)?.spec().cameras,
+        "cameras_rendered": cameras,
         "steps_per_s_1_thread": s, "steps_per_s_all_threads": p, "physics_only_steps_per_s": ph,
         "runs": { "single": single, "parallel": parallel, "physics": physics },
     });
@@ -531,7 +536,15 @@ fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
         let oc = &cfg.train.optim;
         let ms = time(repeats, || {
             let m = model.take().expect("model");
-            let l = manirep_policy::train::joint_loss(&m, &cfg, &schedule, &b, dims, &dev);
+            let pass = manirep_policy::aux::StepPass {
+                model: &m,
+                cfg: &cfg,
+                schedule: &schedule,
+                batch: &b,
+                dims,
+                device: &dev,
+            };
+            let l = pass.loss();
             let g = params::collect_grads(&m, &l.total.backward());
             let (m, _) = adamw_step(m, g, &mut adam, oc, 1e-4);
             ema = Some(ema_update(ema.take().expect("ema"), &m, oc, 0));

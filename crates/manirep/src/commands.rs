@@ -55,18 +55,7 @@ pub fn demos(
     };
     drop(env);
     let want = episodes.saturating_sub(have);
-    let bar = progress.then(|| {
-        let bar = indicatif::ProgressBar::new(episodes as u64);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} demonstrations  eta {eta}  {msg}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        bar.set_position(have as u64);
-        bar
-    });
+    let bar = manirep_policy::train::progress_bar(progress, episodes, have, "demonstrations");
     let make_env = || manirep_sim::make(task).expect("made above");
     let max_tries = (want * 10).max(10);
     let done = collect_demos(make_env, &mut writer, want, from, max_tries, threads, |c| {

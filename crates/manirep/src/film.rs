@@ -3,7 +3,7 @@
 
 use anyhow::{Context, Result, bail};
 use manirep_data::Image;
-use manirep_data::store::{EpisodeStore, Values};
+use manirep_data::store::{Episode, EpisodeStore, Values};
 use manirep_viz::{FilmFrame, FilmOptions, filmstrip, write_png};
 use std::path::Path;
 
@@ -66,59 +66,15 @@ fn names_and_active(info: &serde_json::Value) -> (Vec<(u8, String)>, Vec<u8>) {
 /// Run the task's expert on `seed` and keep camera `camera`'s frames.
 fn live_reel(task: &str, seed: u64, camera: &str) -> Result<Reel> {
     let mut env = manirep_sim::make(task).map_err(anyhow::Error::msg)?;
-    let c = camera_index(&env.spec().cameras, camera)?;
-    let (id_key, flow_key) = (format!("ids_{camera}"), format!("flow_{camera}"));
-    let mut reel = Reel {
-        images: vec![env.reset(seed).images[c].clone()],
-        ids: Some(Vec::new()),
-        flow: Some(Vec::new()),
-        id_names: Vec::new(),
-        active: Vec::new(),
-    };
-    (reel.id_names, reel.active) = names_and_active(&env.describe());
-    let take = |arrays: Vec<(String, manirep_data::store::ArrayData)>, key: &str| {
-        arrays
-            .into_iter()
-            .find(|(k, _)| k == key)
-            .map(|(_, a)| a.values)
-    };
-    for _ in 0..env.spec().max_steps {
-        match take(env.frame_extras(), &id_key) {
-            Some(Values::U8(v)) => reel.ids.as_mut().map(|x| x.push(v)),
-            _ => reel.ids.take().map(|_| ()),
-        };
-        let a = env.expert_action();
-        let step = env.step(&a);
-        match take(env.step_extras(), &flow_key) {
-            Some(Values::F32(v)) => reel.flow.as_mut().map(|x| x.push(v)),
-            _ => reel.flow.take().map(|_| ()),
-        };
-        reel.images.push(step.obs.images[c].clone());
-        if step.done {
-            break;
-        }
-    }
-    // The last frame has ids but no step after it: show it with zero flow.
-    if let Some(ids) = reel.ids.as_mut() {
-        match take(env.frame_extras(), &id_key) {
-            Some(Values::U8(v)) => ids.push(v),
-            _ => reel.ids = None,
-        }
-    }
-    if let Some(f) = reel.flow.as_mut() {
-        let len = f.first().map_or(0, Vec::len);
-        f.push(vec![0.0; len]);
-    }
-    Ok(reel)
-}
-
-fn camera_index(cameras: &[String], camera: &str) -> Result<usize> {
-    cameras.iter().position(|c| c == camera).with_context(|| {
-        format!(
+    let cameras = &env.spec().cameras;
+    if !cameras.iter().any(|c| c == camera) {
+        bail!(
             "--camera: no camera '{camera}' (cameras: {})",
             cameras.join(", ")
-        )
-    })
+        );
+    }
+    let (episode, _) = manirep_eval::record_episode(env.as_mut(), seed)?;
+    reel(episode, camera, &env.describe(), &format!("task {task}"))
 }
 
 /// Camera `camera`'s frames of stored episode `episode`.
@@ -131,23 +87,27 @@ fn stored_reel(path: &Path, episode: usize, camera: &str) -> Result<Reel> {
             store.num_episodes()
         );
     }
-    let range = store.episode_range(episode);
+    let info = store.attrs().get("task_info").cloned().unwrap_or_default();
+    reel(
+        store.read_episode(episode)?,
+        camera,
+        &info,
+        &path.display().to_string(),
+    )
+}
+
+/// One camera's frames, ids and flow out of an episode's arrays (`origin` names it in errors).
+fn reel(mut ep: Episode, camera: &str, info: &serde_json::Value, origin: &str) -> Result<Reel> {
     let image_key = [format!("image_{camera}"), camera.to_string()]
         .into_iter()
-        .find(|k| store.key(k).is_some())
+        .find(|k| ep.arrays.contains_key(k))
         .with_context(|| {
-            format!(
-                "{}: no images for camera '{camera}' (keys image_{camera} or {camera})",
-                path.display()
-            )
+            format!("{origin}: no images for camera '{camera}' (keys image_{camera} or {camera})")
         })?;
-    let images = store.read(&image_key, range.clone())?;
+    let images = ep.arrays.remove(&image_key).expect("found above");
     let frame = images.frame_shape().to_vec();
     if frame.len() != 3 || frame[2] != 3 {
-        bail!(
-            "{}: key '{image_key}' has frames of shape {frame:?}, expected (H, W, 3)",
-            path.display()
-        );
+        bail!("{origin}: key '{image_key}' has frames of shape {frame:?}, expected (H, W, 3)");
     }
     let (h, w) = (frame[0], frame[1]);
     let bytes: Vec<u8> = match images.values {
@@ -167,18 +127,17 @@ fn stored_reel(path: &Path, episode: usize, camera: &str) -> Result<Reel> {
             data: c.to_vec(),
         })
         .collect();
-    let per_frame = |key: &str, len: usize| -> Result<Option<Values>> {
-        let Some(info) = store.key(key) else {
+    let mut per_frame = |key: &str, len: usize| -> Result<Option<Values>> {
+        let Some(a) = ep.arrays.remove(key) else {
             return Ok(None);
         };
-        if info.frame_shape().iter().product::<usize>() != len {
+        if a.frame_shape().iter().product::<usize>() != len {
             bail!(
-                "{}: key '{key}' has frames of shape {:?}, which do not match {h} x {w} images",
-                path.display(),
-                info.frame_shape()
+                "{origin}: key '{key}' has frames of shape {:?}, which do not match {h} x {w} images",
+                a.frame_shape()
             );
         }
-        Ok(Some(store.read(key, range.clone())?.values))
+        Ok(Some(a.values))
     };
     let ids = match per_frame(&format!("ids_{camera}"), h * w)? {
         Some(Values::U8(v)) => Some(v.chunks(h * w).map(<[u8]>::to_vec).collect()),
@@ -188,8 +147,7 @@ fn stored_reel(path: &Path, episode: usize, camera: &str) -> Result<Reel> {
         Some(Values::F32(v)) => Some(v.chunks(h * w * 2).map(<[f32]>::to_vec).collect()),
         _ => None,
     };
-    let info = store.attrs().get("task_info").cloned().unwrap_or_default();
-    let (id_names, active) = names_and_active(&info);
+    let (id_names, active) = names_and_active(info);
     Ok(Reel {
         images: frames,
         ids,

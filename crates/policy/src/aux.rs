@@ -9,7 +9,10 @@
 //! latents concatenated [z_{t-1}, z_t], predicting the flow at frame t - 1 towards frame t
 //! (so flow needs To >= 2, and costs no extra encoder pass).
 
+use crate::RunConfig;
 use crate::config::{AuxConfig, AuxTask, AuxWeighting};
+use crate::model::{DiffusionModel, Dims, action_loss, batch_inputs, step_rng};
+use crate::scheduler::NoiseSchedule;
 use manirep_data::Image;
 use manirep_data::loader::{AuxBatch, Batch};
 use manirep_nn::burn;
@@ -20,6 +23,7 @@ use manirep_nn::decoders::{
 };
 use manirep_nn::params::{self, Named};
 use manirep_nn::{Device, Tensor, TensorData};
+use std::collections::BTreeMap;
 
 /// Decoders of every auxiliary task, one per camera.
 #[derive(Module, Debug)]
@@ -275,37 +279,188 @@ pub fn aux_losses(
 
 /// Cosine similarity and norms of two gradients over the parameters they share (by path).
 pub fn gradient_cosine(a: &[Named], b: &[Named]) -> (f64, f64, f64) {
-    let (mut dot, mut na, mut nb) = (0.0f64, 0.0f64, 0.0f64);
-    for ga in a {
-        let sq = |t: &Tensor<1>| {
-            params::to_vec(t)
-                .iter()
-                .map(|&x| x as f64 * x as f64)
-                .sum::<f64>()
-        };
-        na += sq(&ga.value);
-        if let Some(gb) = b.iter().find(|g| g.path == ga.path) {
-            let (va, vb) = (params::to_vec(&ga.value), params::to_vec(&gb.value));
-            dot += va
-                .iter()
-                .zip(&vb)
-                .map(|(&x, &y)| x as f64 * y as f64)
-                .sum::<f64>();
-        }
-    }
-    for gb in b {
-        nb += params::to_vec(&gb.value)
-            .iter()
+    let values = |g: &[Named]| -> BTreeMap<String, Vec<f32>> {
+        g.iter()
+            .map(|n| (n.path.clone(), params::to_vec(&n.value)))
+            .collect()
+    };
+    let (va, vb) = (values(a), values(b));
+    let sq = |v: &BTreeMap<String, Vec<f32>>| {
+        v.values()
+            .flatten()
             .map(|&x| x as f64 * x as f64)
-            .sum::<f64>();
-    }
-    let (na, nb) = (na.sqrt(), nb.sqrt());
+            .sum::<f64>()
+            .sqrt()
+    };
+    let dot: f64 = va
+        .iter()
+        .filter_map(|(path, x)| vb.get(path).map(|y| (x, y)))
+        .map(|(x, y)| {
+            x.iter()
+                .zip(y)
+                .map(|(&p, &q)| p as f64 * q as f64)
+                .sum::<f64>()
+        })
+        .sum();
+    let (na, nb) = (sq(&va), sq(&vb));
     let cos = if na > 0.0 && nb > 0.0 {
         dot / (na * nb)
     } else {
         0.0
     };
     (cos, na, nb)
+}
+
+/// A training step's objective and its parts.
+pub struct JointLoss {
+    /// L_total = w * L_aux + L_action (L_action alone without auxiliary tasks).
+    pub total: Tensor<1>,
+    /// L_action's value.
+    pub action: f64,
+    /// Each auxiliary task's loss value (unweighted).
+    pub aux: Vec<(AuxTask, f64)>,
+    /// w * L_aux (none without auxiliary tasks).
+    pub weighted_aux: Option<Tensor<1>>,
+    /// L_action.
+    pub action_tensor: Tensor<1>,
+}
+
+/// Everything one training step's passes read: the model as it is before the step, and the
+/// step's batch. Every pass draws the diffusion noise from the step's own RNG, so recomputing a
+/// step gives the same numbers.
+pub struct StepPass<'a> {
+    /// The model before the step.
+    pub model: &'a DiffusionModel,
+    /// The run's configuration.
+    pub cfg: &'a RunConfig,
+    /// The noise schedule.
+    pub schedule: &'a NoiseSchedule,
+    /// The step's batch.
+    pub batch: &'a Batch,
+    /// Network widths.
+    pub dims: Dims,
+    /// The training device.
+    pub device: &'a Device,
+}
+
+fn on_encoders(n: &Named) -> bool {
+    n.path.starts_with("obs_encoder.")
+}
+
+/// (cosine, |grad L_action|, |grad w L_aux|) restricted to the encoders' parameters.
+fn encoder_cosine(ga: &[Named], gx: &[Named]) -> (f64, f64, f64) {
+    let enc = |g: &[Named]| {
+        g.iter()
+            .filter(|n| on_encoders(n))
+            .cloned()
+            .collect::<Vec<_>>()
+    };
+    gradient_cosine(&enc(ga), &enc(gx))
+}
+
+impl StepPass<'_> {
+    /// L_total = w * L_aux + L_action of the batch.
+    pub fn loss(&self) -> JointLoss {
+        let (model, p) = (self.model, &self.cfg.policy);
+        let mut rng = step_rng(self.cfg.train.seed, self.batch.step);
+        let (images, low_dim) = batch_inputs(self.batch, self.dims, self.device);
+        let feats = model.features(images.clone(), low_dim);
+        let action = action_loss(
+            model,
+            self.schedule,
+            feats.clone(),
+            self.batch,
+            self.dims,
+            p.horizon,
+            &mut rng,
+            self.device,
+        );
+        let action_v = action.clone().into_scalar::<f32>() as f64;
+        let Some(heads) = model.aux.first() else {
+            return JointLoss {
+                total: action.clone(),
+                action: action_v,
+                aux: Vec::new(),
+                weighted_aux: None,
+                action_tensor: action,
+            };
+        };
+        let l = aux_losses(
+            heads,
+            &self.cfg.aux,
+            &feats,
+            &images,
+            self.batch,
+            p.encoder.out_dim,
+            p.n_obs_steps,
+            self.device,
+        );
+        let aux = l
+            .tasks
+            .iter()
+            .map(|(t, v)| (*t, v.clone().into_scalar::<f32>() as f64))
+            .collect();
+        let weighted = l.total * self.cfg.aux.weight as f32;
+        JointLoss {
+            total: weighted.clone() + action.clone(),
+            action: action_v,
+            aux,
+            weighted_aux: Some(weighted),
+            action_tensor: action,
+        }
+    }
+
+    /// Full-model gradients of L_action (from the forward pass `first`) and of w * L_aux
+    /// (from a second pass: a backward pass frees its graph).
+    fn separate_gradients(&self, first: JointLoss) -> (Vec<Named>, Vec<Named>) {
+        let ga = params::collect_grads(self.model, &first.action_tensor.backward());
+        let gx = match self.loss().weighted_aux {
+            Some(w) => params::collect_grads(self.model, &w.backward()),
+            None => Vec::new(),
+        };
+        (ga, gx)
+    }
+
+    /// The interference measurement, from passes of its own (the step itself is not touched):
+    /// (cosine, |grad L_action|, |grad w L_aux|) on the encoders.
+    pub fn interference(&self) -> (f64, f64, f64) {
+        let (ga, gx) = self.separate_gradients(self.loss());
+        encoder_cosine(&ga, &gx)
+    }
+
+    /// PCGrad on the encoders: the gradients of L_action (from the step's forward pass
+    /// `first`) and of w * L_aux (a second pass), the auxiliary one projected off the action
+    /// one on the encoder parameters when they conflict, then added. Also returns the
+    /// interference measurement before projection.
+    pub fn pcgrad(&self, first: JointLoss) -> (Vec<Named>, (f64, f64, f64)) {
+        let (ga, gx) = self.separate_gradients(first);
+        let (cos, na, nx) = encoder_cosine(&ga, &gx);
+        // g_x <- g_x - (g_x . g_a / |g_a|^2) g_a on the encoders, when g_x . g_a < 0.
+        let coef = if cos < 0.0 && na > 0.0 {
+            (cos * nx / na) as f32
+        } else {
+            0.0
+        };
+        let index: BTreeMap<String, usize> = ga
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.path.clone(), i))
+            .collect();
+        let mut sum = ga;
+        for mut x in gx {
+            match index.get(&x.path) {
+                Some(&i) => {
+                    if coef != 0.0 && on_encoders(&x) {
+                        x.value = x.value - sum[i].value.clone() * coef;
+                    }
+                    sum[i].value = sum[i].value.clone() + x.value;
+                }
+                // Parameters only the auxiliary loss reaches: the decoders.
+                None => sum.push(x),
+            }
+        }
+        (sum, (cos, na, nx))
+    }
 }
 
 /// One planar (C, h, w) slice of a (B, C, h, w) buffer.
@@ -369,10 +524,10 @@ fn with_keypoints(mut img: Image, pts: &[f32], valid: &[f32], color: [u8; 3]) ->
 /// windows), one PNG per task and camera in `dir`: `step_<step>_<task>_<camera>.png`.
 #[allow(clippy::too_many_arguments)]
 pub fn write_pictures(
-    model: &crate::model::DiffusionModel,
-    cfg: &crate::RunConfig,
+    model: &DiffusionModel,
+    cfg: &RunConfig,
     batch: &Batch,
-    dims: crate::model::Dims,
+    dims: Dims,
     cameras: &[String],
     count: usize,
     dir: &std::path::Path,
@@ -382,7 +537,7 @@ pub fn write_pictures(
     let Some(heads) = model.aux.first() else {
         return Ok(());
     };
-    let (images, low_dim) = crate::model::batch_inputs(batch, dims, device);
+    let (images, low_dim) = batch_inputs(batch, dims, device);
     let feats = model.features(images, low_dim);
     let to = cfg.policy.n_obs_steps;
     let (h, w) = (batch.images[0].height, batch.images[0].width);

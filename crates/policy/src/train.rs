@@ -5,10 +5,10 @@
 //! `(seed, s)`, and the checkpoint holds the model, EMA and Adam state bit for bit, so a run
 //! resumed from a checkpoint logs the same losses as one that was never interrupted.
 
-use crate::aux::{aux_losses, gradient_cosine};
+use crate::aux::StepPass;
 use crate::checkpoint::{self, Normalizers, Sidecar, TensorMap};
 use crate::config::{AuxTask, DataConfig, GradientRule, RunConfig};
-use crate::model::{DiffusionModel, Dims, action_loss, batch_inputs, step_rng};
+use crate::model::{DiffusionModel, Dims};
 use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update};
 use crate::scheduler::NoiseSchedule;
 use anyhow::{Context, Result, bail};
@@ -118,8 +118,9 @@ fn first_non_finite(store: &Path, key: &str, values: &[f32], width: usize) -> Re
     Ok(())
 }
 
-/// Load the arrays a policy needs and fit normalisers on the training split.
-pub fn load_data(cfg: &DataConfig, seed: u64) -> Result<LoadedData> {
+/// Load the arrays a policy needs (with the ground truth of `aux` tasks) and fit normalisers
+/// on the training split.
+pub fn load_data(cfg: &DataConfig, aux: &[AuxTask], seed: u64) -> Result<LoadedData> {
     if cfg.store.as_os_str().is_empty() {
         bail!("no episode store given (set data.store or pass --store)");
     }
@@ -181,7 +182,7 @@ pub fn load_data(cfg: &DataConfig, seed: u64) -> Result<LoadedData> {
         low_dim_dim: keep,
         actions,
         action_dim,
-        aux: Vec::new(),
+        aux: load_aux(&store, cfg, aux)?,
     };
     let (train_episodes, val_episodes) = split_episodes(
         store.num_episodes(),
@@ -313,129 +314,6 @@ fn save_state(dir: &Path, cfg: &RunConfig, data: &LoadedData, st: &State) -> Res
     checkpoint::save(dir, &mut side, &tensors)
 }
 
-/// A training step's objective and its parts.
-pub struct JointLoss {
-    /// L_total = w * L_aux + L_action (L_action alone without auxiliary tasks).
-    pub total: manirep_nn::Tensor<1>,
-    /// L_action's value.
-    pub action: f64,
-    /// Each auxiliary task's loss value (unweighted).
-    pub aux: Vec<(AuxTask, f64)>,
-    /// w * L_aux (none without auxiliary tasks).
-    pub weighted_aux: Option<manirep_nn::Tensor<1>>,
-    /// L_action.
-    pub action_tensor: manirep_nn::Tensor<1>,
-}
-
-/// L_total = w * L_aux + L_action of one batch; the noise of the diffusion loss is drawn from
-/// the step's own RNG, so recomputing a step gives the same numbers.
-pub fn joint_loss(
-    model: &DiffusionModel,
-    cfg: &RunConfig,
-    schedule: &NoiseSchedule,
-    batch: &Batch,
-    dims: Dims,
-    device: &manirep_nn::Device,
-) -> JointLoss {
-    let p = &cfg.policy;
-    let mut rng = step_rng(cfg.train.seed, batch.step);
-    let (images, low_dim) = batch_inputs(batch, dims, device);
-    let feats = model.features(images.clone(), low_dim);
-    let action = action_loss(
-        model,
-        schedule,
-        feats.clone(),
-        batch,
-        dims,
-        p.horizon,
-        &mut rng,
-        device,
-    );
-    let action_v = action.clone().into_scalar::<f32>() as f64;
-    let Some(heads) = model.aux.first() else {
-        return JointLoss {
-            total: action.clone(),
-            action: action_v,
-            aux: Vec::new(),
-            weighted_aux: None,
-            action_tensor: action,
-        };
-    };
-    let l = aux_losses(
-        heads,
-        &cfg.aux,
-        &feats,
-        &images,
-        batch,
-        p.encoder.out_dim,
-        p.n_obs_steps,
-        device,
-    );
-    let aux = l
-        .tasks
-        .iter()
-        .map(|(t, v)| (*t, v.clone().into_scalar::<f32>() as f64))
-        .collect();
-    let weighted = l.total * cfg.aux.weight as f32;
-    JointLoss {
-        total: weighted.clone() + action.clone(),
-        action: action_v,
-        aux,
-        weighted_aux: Some(weighted),
-        action_tensor: action,
-    }
-}
-
-/// Full-model gradients of L_action (from the step's forward pass `first`) and of w * L_aux
-/// (from a second pass: a backward pass frees its graph).
-fn separate_gradients(
-    model: &DiffusionModel,
-    cfg: &RunConfig,
-    schedule: &NoiseSchedule,
-    batch: &Batch,
-    dims: Dims,
-    device: &manirep_nn::Device,
-    first: JointLoss,
-) -> (Vec<params::Named>, Vec<params::Named>) {
-    let ga = params::collect_grads(model, &first.action_tensor.backward());
-    let again = joint_loss(model, cfg, schedule, batch, dims, device);
-    let gx = match again.weighted_aux {
-        Some(w) => params::collect_grads(model, &w.backward()),
-        None => Vec::new(),
-    };
-    (ga, gx)
-}
-
-fn on_encoders(n: &params::Named) -> bool {
-    n.path.starts_with("obs_encoder.")
-}
-
-/// (cosine, |grad L_action|, |grad w L_aux|) restricted to the encoders' parameters.
-fn encoder_cosine(ga: &[params::Named], gx: &[params::Named]) -> (f64, f64, f64) {
-    let enc = |g: &[params::Named]| {
-        g.iter()
-            .filter(|n| on_encoders(n))
-            .cloned()
-            .collect::<Vec<_>>()
-    };
-    gradient_cosine(&enc(ga), &enc(gx))
-}
-
-/// The interference measurement of a step, from its own passes over the step's batch (the
-/// training step itself is not touched).
-fn interference(
-    model: &DiffusionModel,
-    cfg: &RunConfig,
-    schedule: &NoiseSchedule,
-    batch: &Batch,
-    dims: Dims,
-    device: &manirep_nn::Device,
-) -> (f64, f64, f64) {
-    let first = joint_loss(model, cfg, schedule, batch, dims, device);
-    let (ga, gx) = separate_gradients(model, cfg, schedule, batch, dims, device, first);
-    encoder_cosine(&ga, &gx)
-}
-
 /// A fixed batch of centred crops (validation windows when there are any) on which every
 /// checkpoint draws its auxiliary predictions, so pictures of successive checkpoints compare.
 fn picture_batch(cfg: &RunConfig, data: &LoadedData, spec: &BatchSpec) -> Option<Batch> {
@@ -473,49 +351,6 @@ fn picture_batch(cfg: &RunConfig, data: &LoadedData, spec: &BatchSpec) -> Option
     ))
 }
 
-/// PCGrad on the encoders: the gradients of L_action (from the step's forward pass `parts`)
-/// and of w * L_aux (a second pass), the auxiliary one projected off the action one on the
-/// encoder parameters when they conflict, then added. Also returns the cosine before
-/// projection and the two norms.
-fn pcgrad(
-    model: &DiffusionModel,
-    cfg: &RunConfig,
-    schedule: &NoiseSchedule,
-    batch: &Batch,
-    dims: Dims,
-    device: &manirep_nn::Device,
-    parts: JointLoss,
-) -> (Vec<params::Named>, (f64, f64, f64)) {
-    let (ga, gx) = separate_gradients(model, cfg, schedule, batch, dims, device, parts);
-    let (cos, na, nx) = encoder_cosine(&ga, &gx);
-    // g_x <- g_x - (g_x . g_a / |g_a|^2) g_a on the encoders, when g_x . g_a < 0.
-    let coef = if cos < 0.0 && na > 0.0 {
-        (cos * nx / na) as f32
-    } else {
-        0.0
-    };
-    let mut by_path: BTreeMap<String, params::Named> =
-        ga.into_iter().map(|n| (n.path.clone(), n)).collect();
-    for mut x in gx {
-        if on_encoders(&x)
-            && coef != 0.0
-            && let Some(a) = by_path.get(&x.path)
-        {
-            x.value = x.value - a.value.clone() * coef;
-        }
-        match by_path.get_mut(&x.path) {
-            Some(a) => a.value = a.value.clone() + x.value,
-            None => {
-                by_path.insert(x.path.clone(), x);
-            }
-        }
-    }
-    // Back in the module's visiting order, which the optimiser state follows.
-    let order: Vec<String> = params::collect(model).into_iter().map(|n| n.path).collect();
-    let g = order.iter().filter_map(|p| by_path.remove(p)).collect();
-    (g, (cos, na, nx))
-}
-
 /// Suffix naming a camera's ground truth: `image_top` -> `top`, other keys unchanged.
 fn camera_suffix(key: &str) -> &str {
     key.strip_prefix("image_").unwrap_or(key)
@@ -524,12 +359,11 @@ fn camera_suffix(key: &str) -> &str {
 /// Ground truth of the auxiliary tasks for every camera (empty without such tasks). Masks come
 /// from `mask_<camera>`, or are computed from `ids_<camera>` and the task's active ids (native
 /// tasks); keypoints from `keypoints_<camera>`; flow from `flow_<camera>`.
-fn load_aux(cfg: &DataConfig, tasks: &[AuxTask]) -> Result<Vec<CameraAux>> {
+fn load_aux(store: &EpisodeStore, cfg: &DataConfig, tasks: &[AuxTask]) -> Result<Vec<CameraAux>> {
     let needs = |t| tasks.contains(&t);
     if !(needs(AuxTask::Mask) || needs(AuxTask::Keypoints) || needs(AuxTask::Flow)) {
         return Ok(Vec::new());
     }
-    let store = EpisodeStore::open(&cfg.store)?;
     let n = store.num_frames();
     let missing = |key: &str, hint: &str| {
         anyhow::anyhow!(
@@ -609,9 +443,7 @@ fn median(v: &mut [f64]) -> f64 {
 /// Train (or resume) a policy.
 pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &cfg.train;
-    let data = load_data(&cfg.data, tc.seed)?;
-    let mut data = data;
-    data.dataset.aux = load_aux(&cfg.data, &cfg.aux.tasks)?;
+    let data = load_data(&cfg.data, &cfg.aux.tasks, tc.seed)?;
     if !cfg.aux.tasks.is_empty() && cfg.policy.crop.is_none() {
         bail!(
             "aux.tasks: joint training needs policy.crop (the decoders are built for the crop size)"
@@ -704,7 +536,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         tc.prefetch,
     );
 
-    let bar = progress_bar(opts.progress, total, st.step);
+    let bar = progress_bar(opts.progress, total, st.step, "steps");
     let (mut step_times, mut window_loss, mut window_ms, mut window_wait) =
         (Vec::new(), Vec::new(), 0.0, 0.0);
     let (mut total_wait, mut total_time) = (0.0, 0.0);
@@ -722,19 +554,22 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             && (st.step + 1) % cfg.aux.interference_every == 0;
         // PCGrad computes both gradients anyway and measures on the way.
         let pc = joint && cfg.aux.gradients == GradientRule::Pcgrad;
-        let interference = (measure && !pc)
-            .then(|| interference(&st.model, cfg, &schedule, &batch, data.dims, &train_dev));
-        let parts = joint_loss(&st.model, cfg, &schedule, &batch, data.dims, &train_dev);
-        let loss = parts.total.clone();
-        let loss_v: f32 = loss.clone().into_scalar();
+        let pass = StepPass {
+            model: &st.model,
+            cfg,
+            schedule: &schedule,
+            batch: &batch,
+            dims: data.dims,
+            device: &train_dev,
+        };
+        let mut measured = (measure && !pc).then(|| pass.interference());
+        let parts = pass.loss();
+        let loss_v: f32 = parts.total.clone().into_scalar();
         if !loss_v.is_finite() {
             bail!(
                 "step {}: loss is {loss_v}; lower train.optim.lr or set train.optim.grad_clip",
                 st.step
             );
-        }
-        if let Some(i) = interference {
-            last_interference = Some(i);
         }
         let action_now = parts.action;
         let aux_now: BTreeMap<String, f64> = parts
@@ -743,17 +578,15 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             .map(|(t, l)| (t.name().to_string(), *l))
             .collect();
         let g = if pc {
-            drop(loss);
-            let (g, measured) = pcgrad(
-                &st.model, cfg, &schedule, &batch, data.dims, &train_dev, parts,
-            );
-            if measure {
-                last_interference = Some(measured);
-            }
+            let (g, m) = pass.pcgrad(parts);
+            measured = measure.then_some(m);
             g
         } else {
-            params::collect_grads(&st.model, &loss.backward())
+            params::collect_grads(&st.model, &parts.total.backward())
         };
+        if measured.is_some() {
+            last_interference = measured;
+        }
         let lr = cosine_lr(&tc.optim, st.step, total);
         let (model, norm) = adamw_step(st.model, g, &mut st.adam, &tc.optim, lr);
         st.model = model;
@@ -831,15 +664,21 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     })
 }
 
-fn progress_bar(show: bool, total: usize, start: usize) -> Option<indicatif::ProgressBar> {
+/// A progress bar on stderr counting `unit`s up to `total` from `start` (none unless `show`).
+pub fn progress_bar(
+    show: bool,
+    total: usize,
+    start: usize,
+    unit: &str,
+) -> Option<indicatif::ProgressBar> {
     if !show {
         return None;
     }
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} steps  {per_sec}  eta {eta}  {msg}",
-        )
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}} {unit}  {{per_sec}}  eta {{eta}}  {{msg}}"
+        ))
         .expect("valid template")
         .progress_chars("=> "),
     );

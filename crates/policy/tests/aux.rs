@@ -88,14 +88,17 @@ fn config(store: &Path, extra: &[&str]) -> RunConfig {
     cfg
 }
 
-fn run(cfg: &RunConfig, dir: &Path) -> PathBuf {
-    let opts = TrainOptions {
+fn opts(dir: &Path, resume: bool) -> TrainOptions {
+    TrainOptions {
         out_dir: dir.to_path_buf(),
-        resume: false,
+        resume,
         progress: false,
         stop_after: None,
-    };
-    train(cfg, &opts).unwrap();
+    }
+}
+
+fn run(cfg: &RunConfig, dir: &Path) -> PathBuf {
+    train(cfg, &opts(dir, false)).unwrap();
     dir.to_path_buf()
 }
 
@@ -210,13 +213,7 @@ fn joint_run_logs_losses_interference_and_pictures() {
     }
     // Resuming a joint run is refused under a different auxiliary configuration.
     let cfg = config(&store, &["aux.tasks=[mask]", "aux.decoder_channels=16"]);
-    let opts = TrainOptions {
-        out_dir: out.clone(),
-        resume: true,
-        progress: false,
-        stop_after: None,
-    };
-    let e = train(&cfg, &opts).unwrap_err().to_string();
+    let e = train(&cfg, &opts(&out, true)).unwrap_err().to_string();
     assert!(e.contains("configuration differs"), "{e}");
 }
 
@@ -225,13 +222,10 @@ fn missing_ground_truth_names_the_key_and_the_fix() {
     let dir = tempfile::tempdir().unwrap();
     let store = aux_store(dir.path(), false);
     let cfg = config(&store, &["aux.tasks=[flow]"]);
-    let opts = TrainOptions {
-        out_dir: dir.path().join("r"),
-        resume: false,
-        progress: false,
-        stop_after: None,
-    };
-    let e = format!("{:#}", train(&cfg, &opts).unwrap_err());
+    let e = format!(
+        "{:#}",
+        train(&cfg, &opts(&dir.path().join("r"), false)).unwrap_err()
+    );
     assert!(
         e.contains("'flow_top'") && e.contains("manirep annotate"),
         "{e}"
