@@ -1,0 +1,627 @@
+//! oneDNN's CPU convolutions for manirep, through a thin FFI of our own.
+//!
+//! The library is loaded at run time (`libdnnl.so.2`, Debian's `libdnnl2`/`libdnnl-dev`,
+//! or the file named by `MANIREP_DNNL_LIB`), so manirep builds and runs where it is absent and
+//! the caller falls back to burn's kernels. Set `MANIREP_CONV=burn` to force that fallback.
+//!
+//! Callers pass plain row-major buffers (NCHW activations, OIHW weights). Each primitive is
+//! created once per shape with oneDNN's preferred ("any") layouts and cached; where a preferred
+//! layout differs from the plain one, the call reorders into a temporary and back, which costs
+//! far less than the convolution it enables (blocked layouts are what its AVX-512/AMX kernels
+//! run on). Scratchpads are per call (user scratchpad mode), so one primitive may run on several
+//! threads at once, as parallel evaluation does.
+
+#[allow(clippy::all, clippy::pedantic, unsafe_op_in_unsafe_fn)]
+mod ffi;
+
+use ffi::*;
+use std::collections::HashMap;
+use std::ffi::c_int;
+use std::ptr::{null, null_mut};
+use std::sync::{Arc, Mutex, OnceLock};
+
+/// The loaded library and its CPU engine.
+pub struct Library {
+    api: Dnnl,
+    engine: dnnl_engine_t,
+    ops: Mutex<HashMap<(Conv2dShape, Pass), Option<Arc<Op>>>>,
+}
+
+// The engine is immutable after creation and oneDNN documents it as thread-safe.
+unsafe impl Send for Library {}
+unsafe impl Sync for Library {}
+
+/// oneDNN, when it can be loaded and is not switched off by `MANIREP_CONV=burn`.
+pub fn library() -> Option<&'static Library> {
+    static LIB: OnceLock<Option<Library>> = OnceLock::new();
+    LIB.get_or_init(|| {
+        if std::env::var("MANIREP_CONV").is_ok_and(|v| v == "burn") {
+            return None;
+        }
+        let path = std::env::var("MANIREP_DNNL_LIB").unwrap_or_else(|_| "libdnnl.so.2".into());
+        Library::load(&path).ok()
+    })
+    .as_ref()
+}
+
+impl Library {
+    /// Load the library at `path` and create its CPU engine.
+    fn load(path: &str) -> Result<Self, String> {
+        // SAFETY: loading runs the library's initialisers; libdnnl has no unusual ones.
+        let api = unsafe { Dnnl::new(path) }.map_err(|e| format!("{path}: {e}"))?;
+        let mut engine = null_mut();
+        // SAFETY: out-pointer to a local; index 0 is the only CPU engine.
+        check(
+            unsafe { api.dnnl_engine_create(&mut engine, dnnl_cpu, 0) },
+            "engine",
+        )?;
+        Ok(Self {
+            api,
+            engine,
+            ops: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// (major, minor, patch) of the loaded library.
+    pub fn version(&self) -> (i32, i32, i32) {
+        // SAFETY: returns a pointer to a static struct.
+        let v = unsafe { &*self.api.dnnl_version() };
+        (v.major, v.minor, v.patch)
+    }
+
+    /// Whether oneDNN implements every pass of this convolution (primitives are created and
+    /// cached on the first question).
+    pub fn supports(&'static self, shape: &Conv2dShape) -> bool {
+        [Pass::Forward, Pass::BackwardData, Pass::BackwardWeights]
+            .iter()
+            .all(|&p| self.op(shape, p).is_some())
+    }
+
+    /// `y = conv(x, w)`; x (N, Cin, H, W), w (Cout, Cin, Kh, Kw), y (N, Cout, Ho, Wo).
+    pub fn conv2d_forward(&'static self, s: &Conv2dShape, x: &[f32], w: &[f32], y: &mut [f32]) {
+        let op = self.expect_op(s, Pass::Forward);
+        self.run(&op, &[x.as_ptr(), w.as_ptr()], &mut [y.as_mut_ptr()], s);
+    }
+
+    /// dx from dy and w.
+    pub fn conv2d_backward_data(
+        &'static self,
+        s: &Conv2dShape,
+        dy: &[f32],
+        w: &[f32],
+        dx: &mut [f32],
+    ) {
+        let op = self.expect_op(s, Pass::BackwardData);
+        self.run(&op, &[dy.as_ptr(), w.as_ptr()], &mut [dx.as_mut_ptr()], s);
+    }
+
+    /// dw from x and dy.
+    pub fn conv2d_backward_weights(
+        &'static self,
+        s: &Conv2dShape,
+        x: &[f32],
+        dy: &[f32],
+        dw: &mut [f32],
+    ) {
+        let op = self.expect_op(s, Pass::BackwardWeights);
+        self.run(&op, &[x.as_ptr(), dy.as_ptr()], &mut [dw.as_mut_ptr()], s);
+    }
+
+    fn expect_op(&'static self, s: &Conv2dShape, pass: Pass) -> Arc<Op> {
+        self.op(s, pass).unwrap_or_else(|| {
+            panic!("oneDNN has no {pass:?} primitive for {s:?}; ask supports() first")
+        })
+    }
+
+    fn op(&'static self, s: &Conv2dShape, pass: Pass) -> Option<Arc<Op>> {
+        let mut ops = self.ops.lock().unwrap();
+        ops.entry((*s, pass))
+            .or_insert_with(|| Op::create(self, s, pass).ok().map(Arc::new))
+            .clone()
+    }
+
+    /// Execute `op` on user buffers: inputs first, then outputs, in the op's argument order.
+    fn run(
+        &'static self,
+        op: &Op,
+        inputs: &[*const f32],
+        outputs: &mut [*mut f32],
+        s: &Conv2dShape,
+    ) {
+        assert_eq!(
+            inputs.len() + outputs.len(),
+            op.args.len(),
+            "{s:?}: argument count"
+        );
+        let stream = STREAM.with(|st| st.get(self));
+        let user: Vec<*mut f32> = inputs
+            .iter()
+            .map(|&p| p.cast_mut())
+            .chain(outputs.iter().copied())
+            .collect();
+        // Per argument: the caller's buffer and, where the layouts differ, a temporary in the
+        // primitive's layout (filled from the caller's buffer for inputs).
+        let mut temps: Vec<Vec<u8>> = Vec::new();
+        let mut mems: Vec<(Memory, Option<Memory>)> = Vec::with_capacity(op.args.len());
+        for (a, &ptr) in op.args.iter().zip(&user) {
+            let user_mem = Memory::new(self, &a.user, ptr.cast());
+            let internal = a.reorder.as_ref().map(|reorder| {
+                temps.push(vec![0u8; a.internal_bytes]);
+                let buf = temps.last_mut().unwrap().as_mut_ptr().cast();
+                let internal = Memory::new(self, &a.internal, buf);
+                if a.input {
+                    reorder.execute(self, stream, &user_mem, &internal);
+                }
+                internal
+            });
+            mems.push((user_mem, internal));
+        }
+        let mut scratch = vec![0u8; op.scratch_bytes];
+        let scratch_mem = Memory::new(self, &op.scratch, scratch.as_mut_ptr().cast());
+        let exec: Vec<dnnl_exec_arg_t> = op
+            .args
+            .iter()
+            .zip(&mems)
+            .map(|(a, (user, internal))| dnnl_exec_arg_t {
+                arg: a.arg,
+                memory: internal.as_ref().unwrap_or(user).0,
+            })
+            .chain([dnnl_exec_arg_t {
+                arg: DNNL_ARG_SCRATCHPAD as c_int,
+                memory: scratch_mem.0,
+            }])
+            .collect();
+        // SAFETY: every memory in `exec` wraps a live buffer of its descriptor's size.
+        check(
+            unsafe {
+                self.api
+                    .dnnl_primitive_execute(op.prim, stream, exec.len() as c_int, exec.as_ptr())
+            },
+            "execute",
+        )
+        .unwrap_or_else(|e| panic!("{s:?}: {e}"));
+        // Outputs computed in a blocked layout go back to the caller's plain one.
+        for (a, (user, internal)) in op.args.iter().zip(&mems) {
+            if let (false, Some(reorder), Some(internal)) = (a.input, &a.reorder, internal) {
+                reorder.execute(self, stream, internal, user);
+            }
+        }
+        // SAFETY: stream from this thread's cache.
+        check(unsafe { self.api.dnnl_stream_wait(stream) }, "wait").unwrap();
+    }
+}
+
+/// Arithmetic of a convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Precision {
+    /// f32 throughout.
+    #[default]
+    F32,
+    /// f32 tensors, products in bf16 (oneDNN's `fpmath_mode` bf16: AMX / AVX-512-BF16 units
+    /// where the CPU has them), accumulation in f32.
+    Bf16,
+}
+
+/// A 2-D convolution (groups 1, dilation 1) with symmetric padding.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Conv2dShape {
+    /// Batch.
+    pub n: usize,
+    /// Input channels.
+    pub cin: usize,
+    /// Input rows, columns.
+    pub hw: [usize; 2],
+    /// Output channels.
+    pub cout: usize,
+    /// Kernel rows, columns.
+    pub kernel: [usize; 2],
+    /// Strides (rows, columns).
+    pub stride: [usize; 2],
+    /// Zero padding (rows, columns), both sides.
+    pub padding: [usize; 2],
+    /// Arithmetic.
+    pub precision: Precision,
+}
+
+impl Conv2dShape {
+    /// Output rows, columns.
+    pub fn out_hw(&self) -> [usize; 2] {
+        [0, 1].map(|i| (self.hw[i] + 2 * self.padding[i] - self.kernel[i]) / self.stride[i] + 1)
+    }
+    fn src(&self) -> [i64; 4] {
+        dims([self.n, self.cin, self.hw[0], self.hw[1]])
+    }
+    fn weights(&self) -> [i64; 4] {
+        dims([self.cout, self.cin, self.kernel[0], self.kernel[1]])
+    }
+    fn dst(&self) -> [i64; 4] {
+        let [ho, wo] = self.out_hw();
+        dims([self.n, self.cout, ho, wo])
+    }
+}
+
+fn dims(d: [usize; 4]) -> [i64; 4] {
+    d.map(|v| v as i64)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+enum Pass {
+    Forward,
+    BackwardData,
+    BackwardWeights,
+}
+
+/// One argument of a primitive: the caller's plain layout, the primitive's, and the reorder
+/// between them when they differ.
+struct Arg {
+    arg: c_int,
+    input: bool,
+    user: dnnl_memory_desc_t,
+    internal: dnnl_memory_desc_t,
+    internal_bytes: usize,
+    reorder: Option<Primitive>,
+}
+
+/// A created primitive with its arguments (inputs first, then outputs).
+struct Op {
+    prim: dnnl_primitive_t,
+    args: Vec<Arg>,
+    scratch: dnnl_memory_desc_t,
+    scratch_bytes: usize,
+}
+
+// Primitives are immutable once created; oneDNN executes them concurrently with per-call
+// scratchpads. They live in the library's cache for the program's lifetime, never destroyed.
+unsafe impl Send for Op {}
+unsafe impl Sync for Op {}
+
+impl Op {
+    fn create(lib: &'static Library, s: &Conv2dShape, pass: Pass) -> Result<Self, String> {
+        let api = &lib.api;
+        let any = |d: [i64; 4]| md(api, d, dnnl_format_tag_any);
+        let plain = |d: [i64; 4]| md(api, d, dnnl_nchw);
+        let (src, wei, dst) = (s.src(), s.weights(), s.dst());
+        let strides = [s.stride[0] as i64, s.stride[1] as i64];
+        let pad = [s.padding[0] as i64, s.padding[1] as i64];
+        let attr = Attr::new(api, s.precision)?;
+        let fwd_desc = {
+            let mut d = unsafe { std::mem::zeroed::<dnnl_convolution_desc_t>() };
+            // SAFETY: all descriptors are initialised locals; strides/padding have 2 entries.
+            check(
+                unsafe {
+                    api.dnnl_convolution_forward_desc_init(
+                        &mut d,
+                        dnnl_forward_training,
+                        dnnl_convolution_direct,
+                        &any(src)?,
+                        &any(wei)?,
+                        null(),
+                        &any(dst)?,
+                        strides.as_ptr(),
+                        pad.as_ptr(),
+                        pad.as_ptr(),
+                    )
+                },
+                "convolution forward descriptor",
+            )?;
+            d
+        };
+        let fwd_pd = PrimitiveDesc::new(
+            api,
+            lib.engine,
+            (&fwd_desc as *const dnnl_convolution_desc_t).cast(),
+            &attr,
+            null(),
+        )?;
+        let (desc, ins, outs) = match pass {
+            Pass::Forward => (
+                fwd_desc,
+                vec![
+                    (DNNL_ARG_SRC, dnnl_query_src_md, src),
+                    (DNNL_ARG_WEIGHTS, dnnl_query_weights_md, wei),
+                ],
+                vec![(DNNL_ARG_DST, dnnl_query_dst_md, dst)],
+            ),
+            Pass::BackwardData => {
+                let mut d = unsafe { std::mem::zeroed::<dnnl_convolution_desc_t>() };
+                // SAFETY: as above.
+                check(
+                    unsafe {
+                        api.dnnl_convolution_backward_data_desc_init(
+                            &mut d,
+                            dnnl_convolution_direct,
+                            &any(src)?,
+                            &any(wei)?,
+                            &any(dst)?,
+                            strides.as_ptr(),
+                            pad.as_ptr(),
+                            pad.as_ptr(),
+                        )
+                    },
+                    "convolution backward-data descriptor",
+                )?;
+                (
+                    d,
+                    vec![
+                        (DNNL_ARG_DIFF_DST, dnnl_query_diff_dst_md, dst),
+                        (DNNL_ARG_WEIGHTS, dnnl_query_weights_md, wei),
+                    ],
+                    vec![(DNNL_ARG_DIFF_SRC, dnnl_query_diff_src_md, src)],
+                )
+            }
+            Pass::BackwardWeights => {
+                let mut d = unsafe { std::mem::zeroed::<dnnl_convolution_desc_t>() };
+                // SAFETY: as above.
+                check(
+                    unsafe {
+                        api.dnnl_convolution_backward_weights_desc_init(
+                            &mut d,
+                            dnnl_convolution_direct,
+                            &any(src)?,
+                            &any(wei)?,
+                            null(),
+                            &any(dst)?,
+                            strides.as_ptr(),
+                            pad.as_ptr(),
+                            pad.as_ptr(),
+                        )
+                    },
+                    "convolution backward-weights descriptor",
+                )?;
+                (
+                    d,
+                    vec![
+                        (DNNL_ARG_SRC, dnnl_query_src_md, src),
+                        (DNNL_ARG_DIFF_DST, dnnl_query_diff_dst_md, dst),
+                    ],
+                    vec![(DNNL_ARG_DIFF_WEIGHTS, dnnl_query_diff_weights_md, wei)],
+                )
+            }
+        };
+        let pd = match pass {
+            Pass::Forward => fwd_pd,
+            _ => PrimitiveDesc::new(
+                api,
+                lib.engine,
+                (&desc as *const dnnl_convolution_desc_t).cast(),
+                &attr,
+                fwd_pd.0,
+            )?,
+        };
+        let mut args = Vec::new();
+        for (input, list) in [(true, ins), (false, outs)] {
+            for (arg, query, d) in list {
+                let user = plain(d)?;
+                // SAFETY: the pd is live; the query returns a pointer into it, copied at once.
+                let internal = unsafe { *api.dnnl_primitive_desc_query_md(pd.0, query, 0) };
+                // SAFETY: both descriptors are initialised.
+                let same = unsafe { api.dnnl_memory_desc_equal(&user, &internal) } != 0;
+                let reorder = if same {
+                    None
+                } else if input {
+                    Some(Primitive::reorder(lib, &user, &internal)?)
+                } else {
+                    Some(Primitive::reorder(lib, &internal, &user)?)
+                };
+                args.push(Arg {
+                    arg: arg as c_int,
+                    input,
+                    user,
+                    // SAFETY: initialised descriptor.
+                    internal_bytes: unsafe { api.dnnl_memory_desc_get_size(&internal) },
+                    internal,
+                    reorder,
+                });
+            }
+        }
+        // SAFETY: as above.
+        let scratch =
+            unsafe { *api.dnnl_primitive_desc_query_md(pd.0, dnnl_query_scratchpad_md, 0) };
+        let mut prim = null_mut();
+        // SAFETY: the pd is live.
+        check(
+            unsafe { api.dnnl_primitive_create(&mut prim, pd.0) },
+            "primitive",
+        )?;
+        // The primitive keeps what it needs; its descriptor can go.
+        drop(pd);
+        Ok(Self {
+            prim,
+            args,
+            // SAFETY: initialised descriptor.
+            scratch_bytes: unsafe { api.dnnl_memory_desc_get_size(&scratch) },
+            scratch,
+        })
+    }
+}
+
+/// A plain or "any" descriptor of f32 dims (NCHW / OIHW share the tag).
+fn md(api: &Dnnl, d: [i64; 4], tag: dnnl_format_tag_t) -> Result<dnnl_memory_desc_t, String> {
+    let mut m = unsafe { std::mem::zeroed::<dnnl_memory_desc_t>() };
+    // SAFETY: out-pointer to a local; dims has 4 entries.
+    check(
+        unsafe { api.dnnl_memory_desc_init_by_tag(&mut m, 4, d.as_ptr(), dnnl_f32, tag) },
+        "memory descriptor",
+    )?;
+    Ok(m)
+}
+
+struct Attr<'a>(dnnl_primitive_attr_t, &'a Dnnl);
+
+impl<'a> Attr<'a> {
+    fn new(api: &'a Dnnl, precision: Precision) -> Result<Self, String> {
+        let mut a = null_mut();
+        // SAFETY: out-pointer to a local.
+        check(
+            unsafe { api.dnnl_primitive_attr_create(&mut a) },
+            "attributes",
+        )?;
+        let attr = Self(a, api);
+        // SAFETY: live attribute.
+        check(
+            unsafe { api.dnnl_primitive_attr_set_scratchpad_mode(a, dnnl_scratchpad_mode_user) },
+            "scratchpad mode",
+        )?;
+        if precision == Precision::Bf16 {
+            // SAFETY: live attribute.
+            check(
+                unsafe { api.dnnl_primitive_attr_set_fpmath_mode(a, dnnl_fpmath_mode_bf16) },
+                "fpmath mode",
+            )?;
+        }
+        Ok(attr)
+    }
+}
+
+impl Drop for Attr<'_> {
+    fn drop(&mut self) {
+        // SAFETY: created by Attr::new.
+        unsafe { self.1.dnnl_primitive_attr_destroy(self.0) };
+    }
+}
+
+struct PrimitiveDesc<'a>(dnnl_primitive_desc_t, &'a Dnnl);
+
+impl<'a> PrimitiveDesc<'a> {
+    fn new(
+        api: &'a Dnnl,
+        engine: dnnl_engine_t,
+        desc: const_dnnl_op_desc_t,
+        attr: &Attr,
+        hint: const_dnnl_primitive_desc_t,
+    ) -> Result<Self, String> {
+        let mut pd = null_mut();
+        // SAFETY: `desc` points at an initialised operation descriptor.
+        check(
+            unsafe { api.dnnl_primitive_desc_create(&mut pd, desc, attr.0, engine, hint) },
+            "primitive descriptor (no implementation for this shape)",
+        )?;
+        Ok(Self(pd, api))
+    }
+}
+
+impl Drop for PrimitiveDesc<'_> {
+    fn drop(&mut self) {
+        // SAFETY: created by PrimitiveDesc::new.
+        unsafe { self.1.dnnl_primitive_desc_destroy(self.0) };
+    }
+}
+
+/// A reorder between two layouts of the same tensor (cached with its op, never destroyed).
+struct Primitive(dnnl_primitive_t);
+
+unsafe impl Send for Primitive {}
+unsafe impl Sync for Primitive {}
+
+impl Primitive {
+    fn reorder(
+        lib: &'static Library,
+        from: &dnnl_memory_desc_t,
+        to: &dnnl_memory_desc_t,
+    ) -> Result<Self, String> {
+        let api = &lib.api;
+        let mut pd = null_mut();
+        // SAFETY: initialised descriptors, live engine, default attributes.
+        check(
+            unsafe {
+                api.dnnl_reorder_primitive_desc_create(
+                    &mut pd,
+                    from,
+                    lib.engine,
+                    to,
+                    lib.engine,
+                    null(),
+                )
+            },
+            "reorder descriptor",
+        )?;
+        let pd = PrimitiveDesc(pd, api);
+        let mut prim = null_mut();
+        // SAFETY: live pd.
+        check(
+            unsafe { api.dnnl_primitive_create(&mut prim, pd.0) },
+            "reorder",
+        )?;
+        Ok(Self(prim))
+    }
+
+    fn execute(&self, lib: &Library, stream: dnnl_stream_t, from: &Memory, to: &Memory) {
+        let args = [
+            dnnl_exec_arg_t {
+                arg: DNNL_ARG_FROM as c_int,
+                memory: from.0,
+            },
+            dnnl_exec_arg_t {
+                arg: DNNL_ARG_TO as c_int,
+                memory: to.0,
+            },
+        ];
+        // SAFETY: both memories wrap live buffers of their descriptors' sizes.
+        check(
+            unsafe {
+                lib.api
+                    .dnnl_primitive_execute(self.0, stream, 2, args.as_ptr())
+            },
+            "reorder",
+        )
+        .unwrap();
+    }
+}
+
+/// A memory object over a caller-owned buffer.
+struct Memory(dnnl_memory_t, &'static Library);
+
+impl Memory {
+    fn new(lib: &'static Library, desc: &dnnl_memory_desc_t, ptr: *mut std::ffi::c_void) -> Self {
+        let mut m = null_mut();
+        // SAFETY: `ptr` outlives the memory object (both live for one `run`).
+        check(
+            unsafe { lib.api.dnnl_memory_create(&mut m, desc, lib.engine, ptr) },
+            "memory",
+        )
+        .unwrap();
+        Self(m, lib)
+    }
+}
+
+impl Drop for Memory {
+    fn drop(&mut self) {
+        // SAFETY: created by Memory::new.
+        unsafe { self.1.api.dnnl_memory_destroy(self.0) };
+    }
+}
+
+/// One oneDNN stream per thread (streams are not shared between threads).
+struct StreamCache(std::cell::Cell<dnnl_stream_t>);
+
+impl StreamCache {
+    fn get(&self, lib: &Library) -> dnnl_stream_t {
+        if self.0.get().is_null() {
+            let mut s = null_mut();
+            // SAFETY: live engine; out-pointer to a local.
+            check(
+                unsafe {
+                    lib.api
+                        .dnnl_stream_create(&mut s, lib.engine, dnnl_stream_default_flags)
+                },
+                "stream",
+            )
+            .unwrap();
+            self.0.set(s);
+        }
+        self.0.get()
+    }
+}
+
+thread_local! {
+    // Streams are never destroyed: the library outlives every thread that uses it.
+    static STREAM: StreamCache = const { StreamCache(std::cell::Cell::new(null_mut())) };
+}
+
+fn check(status: dnnl_status_t, what: &str) -> Result<(), String> {
+    if status == dnnl_success {
+        Ok(())
+    } else {
+        Err(format!("oneDNN {what} failed with status {status}"))
+    }
+}

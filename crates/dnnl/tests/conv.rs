@@ -1,0 +1,124 @@
+//! oneDNN's three convolution passes against a direct loop implementation.
+
+use manirep_dnnl::{Conv2dShape, Precision, library};
+
+fn naive_forward(s: &Conv2dShape, x: &[f32], w: &[f32]) -> Vec<f32> {
+    let [h, wd] = s.hw;
+    let [ho, wo] = s.out_hw();
+    let [kh, kw] = s.kernel;
+    let mut y = vec![0.0; s.n * s.cout * ho * wo];
+    for n in 0..s.n {
+        for o in 0..s.cout {
+            for i in 0..ho {
+                for j in 0..wo {
+                    let mut acc = 0.0f64;
+                    for c in 0..s.cin {
+                        for a in 0..kh {
+                            for b in 0..kw {
+                                let yy = (i * s.stride[0] + a) as isize - s.padding[0] as isize;
+                                let xx = (j * s.stride[1] + b) as isize - s.padding[1] as isize;
+                                if yy < 0 || xx < 0 || yy >= h as isize || xx >= wd as isize {
+                                    continue;
+                                }
+                                let xv = x[((n * s.cin + c) * h + yy as usize) * wd + xx as usize];
+                                let wv = w[((o * s.cin + c) * kh + a) * kw + b];
+                                acc += (xv * wv) as f64;
+                            }
+                        }
+                    }
+                    y[((n * s.cout + o) * ho + i) * wo + j] = acc as f32;
+                }
+            }
+        }
+    }
+    y
+}
+
+fn values(n: usize, seed: u32) -> Vec<f32> {
+    let mut state = seed.wrapping_mul(2_654_435_761).max(1);
+    (0..n)
+        .map(|_| {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            (state as f32 / u32::MAX as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64) * (*y as f64))
+        .sum()
+}
+
+#[test]
+fn three_passes_match_direct_convolution() {
+    // CI installs Debian's libdnnl-dev (README); without it there is nothing to test.
+    let lib = library().expect("libdnnl.so.2 not found: apt-get install libdnnl-dev");
+    assert_eq!(
+        lib.version().0,
+        2,
+        "oneDNN {:?}: the FFI is for 2.x",
+        lib.version()
+    );
+    for s in [
+        Conv2dShape {
+            n: 2,
+            cin: 3,
+            hw: [13, 10],
+            cout: 5,
+            kernel: [3, 3],
+            stride: [1, 1],
+            padding: [1, 1],
+            precision: Precision::F32,
+        },
+        Conv2dShape {
+            n: 1,
+            cin: 4,
+            hw: [15, 12],
+            cout: 16,
+            kernel: [7, 7],
+            stride: [2, 2],
+            padding: [3, 3],
+            precision: Precision::F32,
+        },
+        Conv2dShape {
+            n: 3,
+            cin: 32,
+            hw: [6, 7],
+            cout: 16,
+            kernel: [1, 1],
+            stride: [2, 2],
+            padding: [0, 0],
+            precision: Precision::F32,
+        },
+    ] {
+        assert!(lib.supports(&s), "{s:?}");
+        let [ho, wo] = s.out_hw();
+        let x = values(s.n * s.cin * s.hw[0] * s.hw[1], 1);
+        let w = values(s.cout * s.cin * s.kernel[0] * s.kernel[1], 2);
+        let mut y = vec![0.0; s.n * s.cout * ho * wo];
+        lib.conv2d_forward(&s, &x, &w, &mut y);
+        let want = naive_forward(&s, &x, &w);
+        for (a, b) in y.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-4, "{s:?}: {a} vs {b}");
+        }
+        // Adjoint identities: <dy, conv(x, w)> = <conv_x^T(dy), x> = <conv_w^T(dy), w>.
+        let dy = values(y.len(), 3);
+        let mut dx = vec![0.0; x.len()];
+        lib.conv2d_backward_data(&s, &dy, &w, &mut dx);
+        let mut dw = vec![0.0; w.len()];
+        lib.conv2d_backward_weights(&s, &x, &dy, &mut dw);
+        let lhs = dot(&dy, &want);
+        assert!(
+            (dot(&dx, &x) - lhs).abs() < 1e-3 * lhs.abs().max(1.0),
+            "{s:?} dx"
+        );
+        assert!(
+            (dot(&dw, &w) - lhs).abs() < 1e-3 * lhs.abs().max(1.0),
+            "{s:?} dw"
+        );
+    }
+}
