@@ -96,6 +96,10 @@ pub struct BatchSpec {
     pub crop: Option<(usize, usize)>,
     /// Random crops (training) or centred crops.
     pub random_crop: bool,
+    /// With random crops: one offset per window, shared by its frames, instead of one per
+    /// frame. Per-frame offsets are Diffusion Policy's; a shared offset keeps the motion
+    /// between a window's frames the scene's own, which is what the flow task learns.
+    pub crop_per_window: bool,
 }
 
 /// Planar images of one camera for a batch: (n, 3, h, w) in [0, 1].
@@ -184,15 +188,19 @@ pub fn make_batch(
         let mut cam_offsets = Vec::with_capacity(idx.len() * to);
         for &i in &idx {
             let w = sampler.window(i);
-            for t in 0..to {
-                let (top, left) = if spec.random_crop {
+            let mut draw = || {
+                if spec.random_crop {
                     (
                         rng.random_range(0..=cam.height - ch),
                         rng.random_range(0..=cam.width - cw),
                     )
                 } else {
                     ((cam.height - ch) / 2, (cam.width - cw) / 2)
-                };
+                }
+            };
+            let shared = spec.crop_per_window.then(&mut draw);
+            for t in 0..to {
+                let (top, left) = shared.unwrap_or_else(&mut draw);
                 cam_offsets.push((top, left));
                 crop_to_planar(
                     cam.frame(w.frame(t)),
@@ -279,10 +287,16 @@ fn aux_batch(
             let (top, left) = offsets[b * to + cur];
             for k in 0..4 {
                 let (u, v) = (kp[f * 8 + 2 * k], kp[f * 8 + 2 * k + 1]);
-                pts.push((u - left as f32) / cw as f32 * 2.0 - 1.0);
-                pts.push((v - top as f32) / ch as f32 * 2.0 - 1.0);
+                let (x, y) = (
+                    (u - left as f32) / cw as f32 * 2.0 - 1.0,
+                    (v - top as f32) / ch as f32 * 2.0 - 1.0,
+                );
+                pts.extend([x, y]);
+                // A keypoint outside the crop is not in the picture the decoder sees (a wrist
+                // camera's view leaves most of the episode's contacts out): not supervised.
+                let inside = x.abs() <= 1.0 && y.abs() <= 1.0;
+                ok.push(if inside { valid[f * 4 + k] } else { 0.0 });
             }
-            ok.extend_from_slice(&valid[f * 4..f * 4 + 4]);
         }
         out.keypoints = Some(pts);
         out.keypoints_valid = Some(ok);
@@ -369,6 +383,100 @@ impl Drop for Loader {
         drop(self.rx.take());
         if let Some(h) = self.handle.take() {
             let _ = h.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One episode of `frames` 8 x 8 frames whose pixels hold their own coordinates (so a
+    /// crop's offset can be read back from it), stored flow (1, 2) everywhere, and keypoints
+    /// (4, 4), inside every 4 x 4 crop, and (50, 3), outside all of them.
+    fn dataset(frames: usize) -> Dataset {
+        let (h, w) = (8, 8);
+        let mut data = Vec::new();
+        for _ in 0..frames {
+            for y in 0..h {
+                for x in 0..w {
+                    data.extend([y as u8, x as u8, 0]);
+                }
+            }
+        }
+        let aux = CameraAux {
+            flow: Some([1.0, 2.0].repeat(frames * h * w)),
+            keypoints: Some([4.0, 4.0, 50.0, 3.0, 4.0, 4.0, 4.0, 4.0].repeat(frames)),
+            keypoints_valid: Some([1.0, 1.0, 1.0, 0.0].repeat(frames)),
+            ..CameraAux::default()
+        };
+        Dataset {
+            episode_ends: vec![frames],
+            cameras: vec![CameraFrames {
+                height: h,
+                width: w,
+                data,
+            }],
+            low_dim: vec![0.0; frames],
+            low_dim_dim: 1,
+            actions: vec![0.0; frames],
+            action_dim: 1,
+            aux: vec![aux],
+        }
+    }
+
+    fn batch(per_window: bool, step: usize) -> Batch {
+        let data = dataset(6);
+        let sampler = SequenceSampler::new(&data.episode_ends, &[0], 2, 0, 0);
+        let spec = BatchSpec {
+            batch_size: 4,
+            n_obs_steps: 2,
+            crop: Some((4, 4)),
+            random_crop: true,
+            crop_per_window: per_window,
+        };
+        let mut order = BatchOrder::new(3, sampler.len(), spec.batch_size);
+        make_batch(&data, &sampler, &mut order, &spec, 3, step)
+    }
+
+    /// (top, left) of image `n` of a batch, read from its first pixel.
+    fn offset(b: &Batch, n: usize) -> (usize, usize) {
+        let img = &b.images[0];
+        let plane = img.height * img.width;
+        let px = |c: usize| (img.data[n * 3 * plane + c * plane] * 255.0).round() as usize;
+        (px(0), px(1))
+    }
+
+    #[test]
+    fn shared_crops_leave_the_stored_flow_and_per_frame_crops_add_their_shift() {
+        let mut shifted = 0;
+        for step in 0..8 {
+            let shared = batch(true, step);
+            let flow = shared.aux[0].flow.as_ref().unwrap();
+            for b in 0..shared.size {
+                assert_eq!(offset(&shared, 2 * b), offset(&shared, 2 * b + 1));
+                let f = &flow[b * 32..(b + 1) * 32];
+                assert!(f[..16].iter().all(|&v| v == 1.0) && f[16..].iter().all(|&v| v == 2.0));
+            }
+            let own = batch(false, step);
+            let flow = own.aux[0].flow.as_ref().unwrap();
+            for b in 0..own.size {
+                let ((t0, l0), (t1, l1)) = (offset(&own, 2 * b), offset(&own, 2 * b + 1));
+                let want = [1.0 + l0 as f32 - l1 as f32, 2.0 + t0 as f32 - t1 as f32];
+                assert_eq!([flow[b * 32], flow[b * 32 + 16]], want);
+                shifted += usize::from((t0, l0) != (t1, l1));
+            }
+        }
+        assert!(shifted > 0, "per-frame crops never differed");
+    }
+
+    #[test]
+    fn keypoints_outside_the_crop_are_not_supervised() {
+        let b = batch(false, 0);
+        let valid = b.aux[0].keypoints_valid.as_ref().unwrap();
+        for s in 0..b.size {
+            // In the crop and valid, outside it, in it, invalid in the store.
+            assert_eq!(&valid[s * 4..s * 4 + 4], &[1.0, 0.0, 1.0, 0.0]);
         }
     }
 }

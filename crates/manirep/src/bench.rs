@@ -213,6 +213,7 @@ fn data_batch_ms(
         n_obs_steps: to,
         crop: Some((side, side)),
         random_crop: true,
+        crop_per_window: false,
     };
     let mut order = BatchOrder::new(0, sampler.len(), batch);
     let mut step = 0;

@@ -59,6 +59,10 @@ pub struct PolicyConfig {
     pub n_action_steps: usize,
     /// Crop (height, width) of every camera; random in training, centred in evaluation.
     pub crop: Option<[usize; 2]>,
+    /// One random crop per window, shared by its frames (default: one per frame, as
+    /// Diffusion Policy crops).
+    #[serde(default)]
+    pub crop_per_window: bool,
     /// Per-camera encoder.
     pub encoder: EncoderConfig,
     /// Noise-prediction network.

@@ -511,6 +511,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         n_obs_steps: p.n_obs_steps,
         crop: p.crop.map(|[h, w]| (h, w)),
         random_crop: true,
+        crop_per_window: p.crop_per_window,
     };
     for (cam, frames) in cfg.data.cameras.iter().zip(&data.dataset.cameras) {
         if let Some((h, w)) = spec.crop
