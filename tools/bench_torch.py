@@ -270,6 +270,62 @@ class ResNet18Encoder(nn.Module):
         return self.head(self.layers(x))
 
 
+def decoder_groups(c):
+    """GroupNorm groups of seed 000's decoder (manirep_nn::decoders::group_count): the largest
+    count up to 8 dividing c with at least two channels per group."""
+    for g in range(8, 0, -1):
+        if c % g == 0 and c // g >= 2:
+            return g
+    return 1
+
+
+class MapDecoder(nn.Module):
+    """Seed 000's decoder: Linear(latent -> C*g*g), then per stage [nearest x2, conv3x3, GN,
+    ReLU] with channels halving to 16, a conv3x3 head, bilinear resize to the image."""
+
+    def __init__(self, latent, grid, channels=512, stages=5, min_channels=16, out=3):
+        super().__init__()
+        self.grid, self.channels = grid, channels
+        self.project = nn.Linear(latent, channels * grid * grid)
+        layers, cin = [], channels
+        for i in range(stages):
+            cout = max(channels >> (i + 1), min_channels)
+            layers.append(nn.ModuleList([nn.Conv2d(cin, cout, 3, padding=1),
+                                         nn.GroupNorm(decoder_groups(cout), cout)]))
+            cin = cout
+        self.stages = nn.ModuleList(layers)
+        self.head = nn.Conv2d(cin, out, 3, padding=1)
+
+    def forward(self, z, size):
+        x = self.project(z).reshape(z.shape[0], self.channels, self.grid, self.grid)
+        for conv, norm in self.stages:
+            x = F.relu(norm(conv(F.interpolate(x, scale_factor=2, mode="nearest"))))
+        y = self.head(x)
+        if y.shape[-1] != size:
+            y = F.interpolate(y, size=(size, size), mode="bilinear", align_corners=False)
+        return y
+
+
+def bench_encdec(repeats, gen, batch, side):
+    """One camera's ResNet-18-GN encoder (spatial softmax, 64-d) + image decoder, L2
+    reconstruction, AdamW: manirep's `bench encdec`."""
+    enc = ResNet18Encoder()
+    dec = MapDecoder(FEATURE_DIM, -(-side // 32))
+    params = list(enc.parameters()) + list(dec.parameters())
+    opt = torch.optim.AdamW(params, lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+    images = torch.rand(batch, 3, side, side, generator=gen)
+    target = images * 2 - 1
+
+    def step():
+        loss = F.mse_loss(dec(enc(images), side), target)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.item()
+
+    return timed(step, repeats), sum(p.numel() for p in params)
+
+
 class SmallCnnEncoder(nn.Module):
     def __init__(self):
         super().__init__()
@@ -390,13 +446,14 @@ def main():
     ap.add_argument("--preset", choices=sorted(PRESETS), default="cpu-small")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--what", default="train,infer", help="comma list of: train, infer")
+    ap.add_argument("--what", default="train,infer", help="comma list of: train, infer, encdec")
+    ap.add_argument("--side", type=int, default=84, help="encdec image side")
     ap.add_argument("--batch", type=int, default=TRAIN_BATCH, help="training-step batch size")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the JSON result here (also printed)")
     args = ap.parse_args()
     what = {w.strip() for w in args.what.split(",") if w.strip()}
-    bad = what - {"train", "infer"}
+    bad = what - {"train", "infer", "encdec"}
     if bad:
         ap.error(f"unknown --what entries: {sorted(bad)}")
 
@@ -429,6 +486,10 @@ def main():
         print(f"ddpm100_ms median {result['ddpm100_ms']['median']:.1f}", file=sys.stderr)
         result["ddim16_ms"] = bench_infer(model, cfg, args.repeats, gen, make_ddim(), 16)
         print(f"ddim16_ms median {result['ddim16_ms']['median']:.1f}", file=sys.stderr)
+    if "encdec" in what:
+        result["encdec_step_ms"], result["encdec_params"] = bench_encdec(
+            args.repeats, gen, args.batch, args.side)
+        print(f"encdec_step_ms median {result['encdec_step_ms']['median']:.1f}", file=sys.stderr)
     result["loadavg_end"] = os.getloadavg()[0]
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 

@@ -20,11 +20,14 @@ use std::ffi::c_int;
 use std::ptr::{null, null_mut};
 use std::sync::{Arc, Mutex, OnceLock};
 
+/// Primitives by shape and pass; `None` where oneDNN has no implementation.
+type OpCache = HashMap<(Conv2dShape, Pass), Option<Arc<Op>>>;
+
 /// The loaded library and its CPU engine.
 pub struct Library {
     api: Dnnl,
     engine: dnnl_engine_t,
-    ops: Mutex<HashMap<(Conv2dShape, Pass), Option<Arc<Op>>>>,
+    ops: Mutex<OpCache>,
 }
 
 // The engine is immutable after creation and oneDNN documents it as thread-safe.
@@ -197,8 +200,8 @@ pub enum Precision {
     /// f32 throughout.
     #[default]
     F32,
-    /// f32 tensors, products in bf16 (oneDNN's `fpmath_mode` bf16: AMX / AVX-512-BF16 units
-    /// where the CPU has them), accumulation in f32.
+    /// f32 tensors in and out; the kernel reads its inputs rounded to bf16 and multiplies on
+    /// AMX / AVX-512-BF16 units where the CPU has them, accumulating and writing f32.
     Bf16,
 }
 
@@ -278,12 +281,18 @@ unsafe impl Sync for Op {}
 impl Op {
     fn create(lib: &'static Library, s: &Conv2dShape, pass: Pass) -> Result<Self, String> {
         let api = &lib.api;
-        let any = |d: [i64; 4]| md(api, d, dnnl_format_tag_any);
-        let plain = |d: [i64; 4]| md(api, d, dnnl_nchw);
+        // bf16: the primitive reads its inputs in bf16 (reordered from the caller's f32) and
+        // writes f32, so weights, activations and gradients stay f32 outside the kernel.
+        let (ti, to) = match s.precision {
+            Precision::F32 => (dnnl_f32, dnnl_f32),
+            Precision::Bf16 => (dnnl_bf16, dnnl_f32),
+        };
+        let any = |d: [i64; 4], t: dnnl_data_type_t| md(api, d, t, dnnl_format_tag_any);
+        let plain = |d: [i64; 4]| md(api, d, dnnl_f32, dnnl_nchw);
         let (src, wei, dst) = (s.src(), s.weights(), s.dst());
         let strides = [s.stride[0] as i64, s.stride[1] as i64];
         let pad = [s.padding[0] as i64, s.padding[1] as i64];
-        let attr = Attr::new(api, s.precision)?;
+        let attr = Attr::new(api)?;
         let fwd_desc = {
             let mut d = unsafe { std::mem::zeroed::<dnnl_convolution_desc_t>() };
             // SAFETY: all descriptors are initialised locals; strides/padding have 2 entries.
@@ -293,10 +302,10 @@ impl Op {
                         &mut d,
                         dnnl_forward_training,
                         dnnl_convolution_direct,
-                        &any(src)?,
-                        &any(wei)?,
+                        &any(src, ti)?,
+                        &any(wei, ti)?,
                         null(),
-                        &any(dst)?,
+                        &any(dst, to)?,
                         strides.as_ptr(),
                         pad.as_ptr(),
                         pad.as_ptr(),
@@ -330,9 +339,9 @@ impl Op {
                         api.dnnl_convolution_backward_data_desc_init(
                             &mut d,
                             dnnl_convolution_direct,
-                            &any(src)?,
-                            &any(wei)?,
-                            &any(dst)?,
+                            &any(src, to)?,
+                            &any(wei, ti)?,
+                            &any(dst, ti)?,
                             strides.as_ptr(),
                             pad.as_ptr(),
                             pad.as_ptr(),
@@ -357,10 +366,10 @@ impl Op {
                         api.dnnl_convolution_backward_weights_desc_init(
                             &mut d,
                             dnnl_convolution_direct,
-                            &any(src)?,
-                            &any(wei)?,
+                            &any(src, ti)?,
+                            &any(wei, to)?,
                             null(),
-                            &any(dst)?,
+                            &any(dst, ti)?,
                             strides.as_ptr(),
                             pad.as_ptr(),
                             pad.as_ptr(),
@@ -435,12 +444,17 @@ impl Op {
     }
 }
 
-/// A plain or "any" descriptor of f32 dims (NCHW / OIHW share the tag).
-fn md(api: &Dnnl, d: [i64; 4], tag: dnnl_format_tag_t) -> Result<dnnl_memory_desc_t, String> {
+/// A plain or "any" descriptor of 4-D dims (NCHW / OIHW share the tag).
+fn md(
+    api: &Dnnl,
+    d: [i64; 4],
+    t: dnnl_data_type_t,
+    tag: dnnl_format_tag_t,
+) -> Result<dnnl_memory_desc_t, String> {
     let mut m = unsafe { std::mem::zeroed::<dnnl_memory_desc_t>() };
     // SAFETY: out-pointer to a local; dims has 4 entries.
     check(
-        unsafe { api.dnnl_memory_desc_init_by_tag(&mut m, 4, d.as_ptr(), dnnl_f32, tag) },
+        unsafe { api.dnnl_memory_desc_init_by_tag(&mut m, 4, d.as_ptr(), t, tag) },
         "memory descriptor",
     )?;
     Ok(m)
@@ -449,7 +463,7 @@ fn md(api: &Dnnl, d: [i64; 4], tag: dnnl_format_tag_t) -> Result<dnnl_memory_des
 struct Attr<'a>(dnnl_primitive_attr_t, &'a Dnnl);
 
 impl<'a> Attr<'a> {
-    fn new(api: &'a Dnnl, precision: Precision) -> Result<Self, String> {
+    fn new(api: &'a Dnnl) -> Result<Self, String> {
         let mut a = null_mut();
         // SAFETY: out-pointer to a local.
         check(
@@ -462,13 +476,6 @@ impl<'a> Attr<'a> {
             unsafe { api.dnnl_primitive_attr_set_scratchpad_mode(a, dnnl_scratchpad_mode_user) },
             "scratchpad mode",
         )?;
-        if precision == Precision::Bf16 {
-            // SAFETY: live attribute.
-            check(
-                unsafe { api.dnnl_primitive_attr_set_fpmath_mode(a, dnnl_fpmath_mode_bf16) },
-                "fpmath mode",
-            )?;
-        }
         Ok(attr)
     }
 }

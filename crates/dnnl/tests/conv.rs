@@ -122,3 +122,47 @@ fn three_passes_match_direct_convolution() {
         );
     }
 }
+
+#[test]
+fn bf16_passes_stay_within_bf16_rounding() {
+    let lib = library().expect("libdnnl.so.2 not found: apt-get install libdnnl-dev");
+    let s = Conv2dShape {
+        n: 2,
+        cin: 16,
+        hw: [9, 7],
+        cout: 8,
+        kernel: [3, 3],
+        stride: [1, 1],
+        padding: [1, 1],
+        precision: Precision::Bf16,
+    };
+    assert!(lib.supports(&s), "no bf16 convolution on this CPU");
+    let [ho, wo] = s.out_hw();
+    let x = values(s.n * s.cin * s.hw[0] * s.hw[1], 5);
+    let w = values(s.cout * s.cin * 9, 6);
+    let mut y = vec![0.0; s.n * s.cout * ho * wo];
+    lib.conv2d_forward(&s, &x, &w, &mut y);
+    let want = naive_forward(&s, &x, &w);
+    // 144 products of values in [-1, 1], each input rounded to 8 mantissa bits.
+    let (mut worst, mut exact) = (0.0f32, true);
+    for (a, b) in y.iter().zip(&want) {
+        worst = worst.max((a - b).abs());
+        exact &= a == b;
+    }
+    assert!(worst < 0.1, "bf16 forward off by {worst}");
+    assert!(
+        !exact,
+        "bf16 gave the f32 result bit for bit: inputs were not rounded"
+    );
+    let dy = values(y.len(), 7);
+    let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
+    lib.conv2d_backward_data(&s, &dy, &w, &mut dx);
+    lib.conv2d_backward_weights(&s, &x, &dy, &mut dw);
+    let lhs = dot(&dy, &want);
+    for (name, got) in [("dx", dot(&dx, &x)), ("dw", dot(&dw, &w))] {
+        assert!(
+            (got - lhs).abs() < 2e-2 * lhs.abs().max(1.0),
+            "bf16 {name}: {got} vs {lhs}"
+        );
+    }
+}

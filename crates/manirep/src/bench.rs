@@ -7,6 +7,7 @@ use clap::Subcommand;
 use manirep_data::loader::{Batch, BatchSpec, CameraFrames, Dataset, ImageBatch, make_batch};
 use manirep_data::sampler::{BatchOrder, SequenceSampler};
 use manirep_nn::backend::{self, DeviceKind};
+use manirep_nn::burn;
 use manirep_nn::burn::module::Module;
 use manirep_nn::{Device, Tensor, TensorData, params};
 use manirep_policy::RunConfig;
@@ -29,6 +30,9 @@ pub enum BenchCmd {
         /// Preset: paper or cpu-small.
         #[arg(long, default_value = "cpu-small")]
         preset: String,
+        /// Convolution arithmetic: f32 or bf16.
+        #[arg(long, default_value = "f32")]
+        precision: String,
         /// Timed repetitions (after one warm-up).
         #[arg(long, default_value_t = 5)]
         repeats: usize,
@@ -74,6 +78,49 @@ pub enum BenchCmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Every operation of a training step at the shapes the model runs: forward, input- and
+    /// weight-gradient ms with GFLOP/s, convolutions on oneDNN and on burn's kernels, the
+    /// optimiser, EMA and loader; with --reference, PyTorch on the same shapes in the same run.
+    Ops {
+        /// Preset: paper or cpu-small.
+        #[arg(long, default_value = "cpu-small")]
+        preset: String,
+        /// Auxiliary tasks whose decoders join the step (comma-separated; empty for none).
+        #[arg(long, default_value = "image", value_delimiter = ',')]
+        aux: Vec<String>,
+        /// Batch size.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Timed repetitions per measurement (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Python with torch installed: also run tools/bench_ops.py on the same shapes.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        /// Write the results as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Median ms per training step of one camera's ResNet-18-GN encoder (the paper preset's)
+    /// and seed 000's image decoder (512 channels, five stages), L2 reconstruction, AdamW: the
+    /// convolution-bound benchmark of issue 5, shared with `tools/bench_torch.py --what encdec`.
+    Encdec {
+        /// Batch size.
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        /// Image side.
+        #[arg(long, default_value_t = 84)]
+        side: usize,
+        /// Convolution arithmetic: f32 or bf16.
+        #[arg(long, default_value = "f32")]
+        precision: String,
+        /// Timed repetitions (after one warm-up).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Write the results as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Median ms per action chunk at batch 1, DDPM-100 and DDIM-16.
     Infer {
         /// Preset: paper or cpu-small.
@@ -91,7 +138,7 @@ pub enum BenchCmd {
 /// Task shapes of a preset: (image side, dims). Images are the preset's crop size; the paper
 /// preset uses robomimic's shapes instead (76 x 76 crops, 9-D proprioception, 10-D actions), as
 /// REFERENCE.md §6 measured them and `tools/bench_torch.py` runs them.
-fn shapes(preset: &str, cfg: &RunConfig) -> (usize, Dims) {
+pub(crate) fn shapes(preset: &str, cfg: &RunConfig) -> (usize, Dims) {
     if preset == "paper" {
         return (
             76,
@@ -113,7 +160,7 @@ fn shapes(preset: &str, cfg: &RunConfig) -> (usize, Dims) {
     )
 }
 
-fn random_batch(
+pub(crate) fn random_batch(
     b: usize,
     to: usize,
     side: usize,
@@ -157,12 +204,12 @@ pub fn peak_rss_mb() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
 }
 
-fn time<F: FnMut()>(repeats: usize, mut f: F) -> Vec<f64> {
+pub(crate) fn time<F: FnMut()>(repeats: usize, mut f: F) -> Vec<f64> {
     f(); // warm-up: first-touch allocations and kernel selection
     (0..repeats)
         .map(|_| {
@@ -173,13 +220,13 @@ fn time<F: FnMut()>(repeats: usize, mut f: F) -> Vec<f64> {
         .collect()
 }
 
-fn stats(v: &[f64]) -> serde_json::Value {
+pub(crate) fn stats(v: &[f64]) -> serde_json::Value {
     json!({ "median": median(v.to_vec()), "all": v })
 }
 
 /// Time the loader's work for one batch (windows, crops, u8 -> f32) on 20 synthetic episodes of
 /// 100 frames rendered 8 pixels larger than the crop.
-fn data_batch_ms(
+pub(crate) fn data_batch_ms(
     repeats: usize,
     batch: usize,
     to: usize,
@@ -488,7 +535,7 @@ fn env_bench(
 }
 
 /// Random auxiliary targets for every camera of `b`.
-fn random_aux(b: &mut Batch, rng: &mut ChaCha8Rng) {
+pub(crate) fn random_aux(b: &mut Batch, rng: &mut ChaCha8Rng) {
     let (n, h, w) = (b.size, b.images[0].height, b.images[0].width);
     b.aux = (0..b.images.len())
         .map(|_| manirep_data::loader::AuxBatch {
@@ -566,15 +613,92 @@ fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
     )
 }
 
+fn set_precision(name: &str) -> Result<()> {
+    let p: manirep_nn::conv::ConvPrecision = serde_json::from_value(json!(name))
+        .map_err(|_| anyhow::anyhow!("--precision: expected f32 or bf16, got '{name}'"))?;
+    manirep_nn::conv::set_conv_precision(p);
+    Ok(())
+}
+
+/// ResNet-18-GN encoder + image decoder, one camera.
+#[derive(Module, Debug)]
+struct EncDec {
+    encoder: manirep_nn::vision::VisionEncoder,
+    decoder: manirep_nn::decoders::MapDecoder,
+}
+
+fn encdec_bench(batch: usize, side: usize, repeats: usize) -> Result<serde_json::Value> {
+    let cfg = RunConfig::load("paper", &[]).map_err(anyhow::Error::msg)?;
+    let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+    dev.seed(0);
+    let enc = &cfg.policy.encoder;
+    let grid = side.div_ceil(32);
+    let decoder = manirep_nn::decoders::MapDecoderConfig {
+        latent: enc.out_dim,
+        ..manirep_nn::decoders::MapDecoderConfig::paper([grid, grid])
+    };
+    let mut model = Some(EncDec {
+        encoder: enc.init(&dev),
+        decoder: decoder.init(3, &dev),
+    });
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let images = Tensor::<4>::from_data(
+        TensorData::new(
+            randn(&mut rng, batch * 3 * side * side)
+                .iter()
+                .map(|v| v.abs().min(1.0))
+                .collect(),
+            [batch, 3, side, side],
+        ),
+        &dev,
+    );
+    let target = images.clone().mul_scalar(2.0).sub_scalar(1.0);
+    let mut adam = AdamState::default();
+    let oc = &cfg.train.optim;
+    let ms = time(repeats, || {
+        let m = model.take().expect("model");
+        let latent = m.encoder.forward(images.clone());
+        let recon = m.decoder.forward(latent, [side, side]);
+        let loss = (recon - target.clone()).powi_scalar(2).mean();
+        let g = params::collect_grads(&m, &loss.backward());
+        model = Some(adamw_step(m, g, &mut adam, oc, 1e-4).0);
+    });
+    let m = model.expect("model");
+    Ok(json!({
+        "bench": "encdec", "batch": batch, "image": side, "decoder": decoder,
+        "params": params::count(&m), "train_step_ms": stats(&ms),
+        "conv_path": manirep_nn::conv::conv_path(), "peak_rss_mb": peak_rss_mb(),
+    }))
+}
+
 /// Run a benchmark and print (and optionally write) its JSON.
 pub fn run(cmd: BenchCmd) -> Result<()> {
     let (value, out) = match cmd {
+        BenchCmd::Encdec {
+            batch,
+            side,
+            precision,
+            repeats,
+            out,
+        } => {
+            set_precision(&precision)?;
+            let mut v = encdec_bench(batch, side, repeats.max(1))?;
+            v["precision"] = json!(precision);
+            (v, out)
+        }
         BenchCmd::Train {
             preset,
+            precision,
             repeats,
             batch,
             out,
-        } => (train_bench(&preset, repeats.max(1), batch)?, out),
+        } => {
+            set_precision(&precision)?;
+            let mut v = train_bench(&preset, repeats.max(1), batch)?;
+            v["precision"] = json!(precision);
+            v["conv_path"] = json!(manirep_nn::conv::conv_path());
+            (v, out)
+        }
         BenchCmd::Infer {
             preset,
             repeats,
@@ -585,6 +709,24 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             batch,
             out,
         } => (aux_bench(repeats.max(1), batch)?, out),
+        BenchCmd::Ops {
+            preset,
+            aux,
+            batch,
+            repeats,
+            reference,
+            out,
+        } => {
+            let aux: Vec<String> = aux.into_iter().filter(|t| !t.is_empty()).collect();
+            let v = crate::bench_ops::ops_bench(
+                &preset,
+                &aux,
+                batch,
+                repeats.max(1),
+                reference.as_deref(),
+            )?;
+            (v, out)
+        }
         BenchCmd::Env {
             task,
             steps,

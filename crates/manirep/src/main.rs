@@ -2,6 +2,7 @@
 //! Errors travel up as one readable line and a non-zero exit status.
 
 mod bench;
+mod bench_ops;
 mod commands;
 mod film;
 

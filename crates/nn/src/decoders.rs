@@ -13,9 +13,11 @@
 //!
 //! One decoder per task and per camera; the trainer owns that bookkeeping.
 
+use crate::conv::Conv2d;
+use crate::norm::group_norm;
+use crate::profile::{OpShape, linear, note};
 use burn::module::{Module, Param};
-use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
@@ -163,12 +165,15 @@ pub fn group_count(channels: usize) -> usize {
 }
 
 fn conv3x3(cin: usize, cout: usize, device: &Device) -> Conv2d {
-    Conv2dConfig::new([cin, cout], [3, 3])
-        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-        .init(device)
+    Conv2d::new([cin, cout], 3, 1, 1, true, device)
 }
 
 fn resize(x: Tensor<4>, hw: [usize; 2], mode: InterpolateMode) -> Tensor<4> {
+    note(|| OpShape::Resize {
+        x: x.dims(),
+        out: hw,
+        bilinear: matches!(mode, InterpolateMode::Bilinear),
+    });
     interpolate(
         x,
         InterpolateOptions::new(mode)
@@ -204,15 +209,12 @@ impl MapDecoder {
     pub fn forward(&self, latent: Tensor<2>, out_hw: [usize; 2]) -> Tensor<4> {
         let [b, _] = latent.dims();
         let [gh, gw] = self.grid;
-        let mut x = self
-            .project
-            .forward(latent)
-            .reshape([b, self.channels, gh, gw]);
+        let mut x = linear(&self.project, latent).reshape([b, self.channels, gh, gw]);
         let mode = self.upsample.mode();
         for s in &self.stages {
             let [_, _, h, w] = x.dims();
             x = resize(x, [2 * h, 2 * w], mode.clone());
-            x = relu(s.norm.forward(s.conv.forward(x)));
+            x = relu(group_norm(&s.norm, s.conv.forward(x)));
         }
         let y = self.head.forward(x);
         let [_, _, h, w] = y.dims();
@@ -275,9 +277,9 @@ impl KeypointDecoder {
     /// Latent (B, latent) -> keypoints (B, 4, 2), x then y.
     pub fn forward(&self, latent: Tensor<2>) -> Tensor<3> {
         let [b, _] = latent.dims();
-        let h = relu(self.fc1.forward(latent));
-        let h = relu(self.fc2.forward(h));
-        self.out.forward(h).reshape([b, KEYPOINTS, 2])
+        let h = relu(linear(&self.fc1, latent));
+        let h = relu(linear(&self.fc2, h));
+        linear(&self.out, h).reshape([b, KEYPOINTS, 2])
     }
 }
 

@@ -10,9 +10,12 @@
 //! of their inputs and parameters.
 
 pub mod backend;
+pub mod conv;
 pub mod decoders;
+pub mod norm;
 pub mod obs;
 pub mod params;
+pub mod profile;
 pub mod temporal;
 pub mod unet;
 pub mod vision;

@@ -6,6 +6,7 @@
 //! a single (B*T, Cin*K) x (Cin*K, Cout) product, forward and backward, with autodiff coming from
 //! the tensor ops. Parameters keep PyTorch's layout, so weights stay interchangeable.
 
+use crate::profile::{OpShape, note};
 use burn::module::{Module, Param};
 use burn::nn::PaddingConfig1d;
 use burn::nn::conv::{Conv1dConfig, ConvTranspose1dConfig};
@@ -48,6 +49,18 @@ impl TemporalConv {
         let w = self.weight.val();
         let [cout, _, k] = w.dims();
         let p = self.padding;
+        note(|| OpShape::Conv1d {
+            x: [b, cin, t],
+            w: [cout, cin, k],
+            stride: self.stride,
+            padding: p,
+        });
+        if let Some(y) = crate::conv::conv1d_onednn(&x, &w, self.stride, p) {
+            return match &self.bias {
+                Some(bias) => y + bias.val().reshape([1, cout, 1]),
+                None => y,
+            };
+        }
         let x = if p > 0 {
             let z = Tensor::<3>::zeros([b, cin, p], &x.device());
             Tensor::cat(vec![z.clone(), x, z], 2)
@@ -115,6 +128,10 @@ impl Upsample1d {
         let [b, cin, t] = x.dims();
         let w = self.weight.val();
         let cout = w.dims()[1];
+        note(|| OpShape::ConvTranspose1d {
+            x: [b, cin, t],
+            w: w.dims(),
+        });
         // Every input step times every tap in one product, with the weight in its stored
         // layout (Cin, Cout * 4); the taps are then shifted into place.
         let z = x
@@ -204,6 +221,15 @@ mod tests {
 
     #[test]
     fn temporal_conv_matches_burn_conv1d() {
+        // Both kernels: oneDNN's (where the library is present) and the batch-wide GEMM.
+        for gemm in [false, true] {
+            crate::conv::force_burn_kernels(gemm);
+            temporal_conv_cases();
+        }
+        crate::conv::force_burn_kernels(false);
+    }
+
+    fn temporal_conv_cases() {
         // (batch, cin, t), (cout, k, stride, padding)
         for (b, cin, t, cout, k, s, p) in [
             (2, 3, 16, 8, 5, 1, 2),

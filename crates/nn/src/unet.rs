@@ -4,6 +4,8 @@
 //! a sinusoidal diffusion-step embedding, GroupNorm and Mish, a down path with skip connections,
 //! two mid blocks and an up path. Tensors are (B, T, Da) outside and (B, Da, T) inside.
 
+use crate::norm::group_norm;
+use crate::profile::linear;
 use crate::temporal::{TemporalConv, Upsample1d};
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
@@ -122,7 +124,7 @@ impl ConvBlock {
     }
 
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(self.norm.forward(self.conv.forward(x)))
+        mish(group_norm(&self.norm, self.conv.forward(x)))
     }
 }
 
@@ -150,7 +152,7 @@ impl ResBlock {
     fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
         let c = self.out_channels;
         let h = self.block1.forward(x.clone());
-        let film = self.film.forward(mish(cond)); // (B, 2C): scale first, then bias
+        let film = linear(&self.film, mish(cond)); // (B, 2C): scale first, then bias
         let scale = film.clone().narrow(1, 0, c).unsqueeze_dim::<3>(2);
         let bias = film.narrow(1, c, c).unsqueeze_dim::<3>(2);
         let h = self.block2.forward(h * scale + bias);
@@ -214,7 +216,7 @@ impl ConditionalUnet1d {
     ) -> Tensor<3> {
         let x = sample.swap_dims(1, 2);
         let emb = sinusoidal_embedding(timesteps, self.step_embed_dim);
-        let emb = self.step_fc2.forward(mish(self.step_fc1.forward(emb)));
+        let emb = linear(&self.step_fc2, mish(linear(&self.step_fc1, emb)));
         let cond = Tensor::cat(vec![emb, global_cond], 1);
 
         let mut x = x;

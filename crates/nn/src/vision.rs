@@ -3,8 +3,10 @@
 //! spatial softmax (robomimic's keypoint head, 32 keypoints -> 64 features) and global average
 //! pooling (seed 000's 256-d latent that its decoders read).
 
+use crate::conv::Conv2d;
+use crate::norm::group_norm;
+use crate::profile::linear;
 use burn::module::Module;
-use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::activation::{relu, softmax};
@@ -98,7 +100,7 @@ impl EncoderConfig {
         let c = self.feature_channels();
         let head = match self.pool {
             PoolKind::SpatialSoftmax => Head::SpatialSoftmax(SpatialSoftmax {
-                keypoint_conv: Conv2dConfig::new([c, self.keypoints], [1, 1]).init(device),
+                keypoint_conv: Conv2d::new([c, self.keypoints], 1, 1, 0, true, device),
                 linear: LinearConfig::new(2 * self.keypoints, self.out_dim).init(device),
             }),
             PoolKind::AvgPool => Head::AvgPool(AvgPoolHead {
@@ -114,11 +116,7 @@ fn gn(channels: usize, device: &Device) -> GroupNorm {
 }
 
 fn conv(cin: usize, cout: usize, k: usize, stride: usize, bias: bool, device: &Device) -> Conv2d {
-    Conv2dConfig::new([cin, cout], [k, k])
-        .with_stride([stride, stride])
-        .with_padding(PaddingConfig2d::Explicit(k / 2, k / 2, k / 2, k / 2))
-        .with_bias(bias)
-        .init(device)
+    Conv2d::new([cin, cout], k, stride, k / 2, bias, device)
 }
 
 /// ResNet BasicBlock with GroupNorm.
@@ -153,10 +151,10 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let h = relu(self.norm1.forward(self.conv1.forward(x.clone())));
-        let h = self.norm2.forward(self.conv2.forward(h));
+        let h = relu(group_norm(&self.norm1, self.conv1.forward(x.clone())));
+        let h = group_norm(&self.norm2, self.conv2.forward(h));
         let skip = match &self.downsample {
-            Some(d) => d.norm.forward(d.conv.forward(x)),
+            Some(d) => group_norm(&d.norm, d.conv.forward(x)),
             None => x,
         };
         relu(h + skip)
@@ -194,7 +192,7 @@ impl Resnet18 {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(self.stem_norm.forward(self.stem.forward(x)));
+        let x = relu(group_norm(&self.stem_norm, self.stem.forward(x)));
         let mut x = self.pool.forward(x);
         for b in &self.blocks {
             x = b.forward(x);
@@ -224,7 +222,7 @@ impl SmallCnn {
 
     fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
         for (c, n) in self.convs.iter().zip(&self.norms) {
-            x = relu(n.forward(c.forward(x)));
+            x = relu(group_norm(n, c.forward(x)));
         }
         x
     }
@@ -277,7 +275,7 @@ impl SpatialSoftmax {
     }
 
     fn forward(&self, features: Tensor<4>) -> Tensor<2> {
-        self.linear.forward(self.keypoints(features))
+        linear(&self.linear, self.keypoints(features))
     }
 }
 
@@ -291,7 +289,7 @@ impl AvgPoolHead {
     fn forward(&self, features: Tensor<4>) -> Tensor<2> {
         let [b, c, h, w] = features.dims();
         let pooled = features.reshape([b, c, h * w]).mean_dim(2).reshape([b, c]);
-        self.linear.forward(pooled)
+        linear(&self.linear, pooled)
     }
 }
 

@@ -112,6 +112,10 @@ pub struct TrainConfig {
     /// Optimiser, schedule, EMA, clipping.
     #[serde(default)]
     pub optim: OptimConfig,
+    /// Convolution arithmetic: `f32`, or `bf16` (oneDNN reads inputs in bf16 on AMX /
+    /// AVX-512-BF16 units; weights, optimiser state and everything else stay f32).
+    #[serde(default)]
+    pub precision: manirep_nn::conv::ConvPrecision,
 }
 
 fn d_batch() -> usize {
@@ -516,7 +520,15 @@ mod tests {
         }
         let mask = RunConfig::load("pusht-mask", &[]).unwrap();
         let base = RunConfig::load("cpu-small", &[]).unwrap();
-        assert_eq!(mask.policy, base.policy);
+        // The PushT presets are cpu-small with one crop per window, baseline included.
+        let pusht_base = RunConfig::load("pusht-baseline", &[]).unwrap();
+        assert!(mask.policy.crop_per_window && !base.policy.crop_per_window);
+        assert_eq!(mask.policy, pusht_base.policy);
+        let per_window = PolicyConfig {
+            crop_per_window: true,
+            ..base.policy.clone()
+        };
+        assert_eq!(mask.policy, per_window);
         assert_eq!(mask.aux.tasks, vec![AuxTask::Mask]);
         assert_eq!(mask.name, "pusht-mask");
     }

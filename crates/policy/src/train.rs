@@ -443,6 +443,7 @@ fn median(v: &mut [f64]) -> f64 {
 /// Train (or resume) a policy.
 pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &cfg.train;
+    manirep_nn::conv::set_conv_precision(tc.precision);
     let data = load_data(&cfg.data, &cfg.aux.tasks, tc.seed)?;
     if !cfg.aux.tasks.is_empty() && cfg.policy.crop.is_none() {
         bail!(

@@ -1,0 +1,408 @@
+//! 2-D convolutions: oneDNN's kernels on the CPU where the library is present, burn's otherwise.
+//!
+//! burn-flex runs convolutions as im2col + GEMM, its weight gradients 3-10x slower than
+//! PyTorch's oneDNN path. This module routes a convolution on the `flex` device (with or without
+//! autodiff) to oneDNN (`manirep-dnnl`) through a burn backend extension with a handwritten
+//! backward pass (oneDNN's backward-data and backward-weights primitives); other devices, shapes
+//! oneDNN rejects, and `MANIREP_CONV=burn` take burn's own `conv2d`. The bias is added as a
+//! tensor op so that its gradient comes from autodiff on both paths.
+
+use burn::module::{Module, Param};
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2dConfig;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Device, Tensor};
+
+/// Conv2d(cin, cout, k x k, stride, padding) with weight (cout, cin, k, k) and optional bias;
+/// parameters named and initialised as burn's `Conv2d` (PyTorch's layout).
+#[derive(Module, Debug)]
+pub struct Conv2d {
+    weight: Param<Tensor<4>>,
+    bias: Option<Param<Tensor<1>>>,
+    stride: usize,
+    padding: usize,
+}
+
+impl Conv2d {
+    /// Square kernel `k`, symmetric zero padding.
+    pub fn new(
+        [cin, cout]: [usize; 2],
+        k: usize,
+        stride: usize,
+        padding: usize,
+        bias: bool,
+        device: &Device,
+    ) -> Self {
+        let c = Conv2dConfig::new([cin, cout], [k, k])
+            .with_stride([stride, stride])
+            .with_padding(PaddingConfig2d::Explicit(
+                padding, padding, padding, padding,
+            ))
+            .with_bias(bias)
+            .init(device);
+        Self {
+            weight: c.weight,
+            bias: c.bias,
+            stride,
+            padding,
+        }
+    }
+
+    /// (B, Cin, H, W) -> (B, Cout, Ho, Wo).
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        conv2d(
+            x,
+            self.weight.val(),
+            self.bias.as_ref().map(|b| b.val()),
+            self.stride,
+            self.padding,
+        )
+    }
+}
+
+/// `conv2d(x, w) + b` with square stride and symmetric padding, on oneDNN where it can run.
+pub fn conv2d(
+    x: Tensor<4>,
+    w: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    stride: usize,
+    padding: usize,
+) -> Tensor<4> {
+    crate::profile::note(|| crate::profile::OpShape::Conv2d {
+        x: x.dims(),
+        w: w.dims(),
+        stride,
+        padding,
+    });
+    match fast::plan(&x, &w, [stride; 2], [padding; 2]) {
+        Some(geometry) => {
+            let y = fast::conv2d(x, w, geometry);
+            match bias {
+                Some(b) => {
+                    let c = b.dims()[0];
+                    y + b.reshape([1, c, 1, 1])
+                }
+                None => y,
+            }
+        }
+        None => burn::tensor::module::conv2d(
+            x,
+            w,
+            bias,
+            ConvOptions::new([stride; 2], [padding; 2], [1, 1], 1),
+        ),
+    }
+}
+
+static FORCE_BURN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Route every later convolution to burn's kernels (`true`) or back to oneDNN where it can run;
+/// for side-by-side measurements and tests in one process (`MANIREP_CONV=burn` does the same
+/// for a whole run).
+pub fn force_burn_kernels(on: bool) {
+    FORCE_BURN.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn burn_forced() -> bool {
+    FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Which path convolutions take now: "onednn X.Y.Z" or "burn".
+pub fn conv_path() -> String {
+    #[cfg(feature = "dnnl")]
+    if let Some(lib) = manirep_dnnl::library()
+        && !burn_forced()
+    {
+        let (a, b, c) = lib.version();
+        return format!("onednn {a}.{b}.{c}");
+    }
+    "burn".into()
+}
+
+/// The U-Net's temporal convolution (B, Cin, T) * (Cout, Cin, K) on oneDNN, as a 2-D one of
+/// height 1; `None` where oneDNN cannot run it (the caller keeps its own kernel).
+pub fn conv1d_onednn(
+    x: &Tensor<3>,
+    w: &Tensor<3>,
+    stride: usize,
+    padding: usize,
+) -> Option<Tensor<3>> {
+    let [b, cin, t] = x.dims();
+    let [cout, wcin, k] = w.dims();
+    let x4 = x.clone().reshape([b, cin, 1, t]);
+    let w4 = w.clone().reshape([cout, wcin, 1, k]);
+    let g = fast::plan(&x4, &w4, [1, stride], [0, padding])?;
+    let y = fast::conv2d(x4, w4, g);
+    let [_, _, _, to] = y.dims();
+    Some(y.reshape([b, cout, to]))
+}
+
+/// Arithmetic of the oneDNN convolutions (burn's path is always f32).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConvPrecision {
+    /// f32 throughout.
+    #[default]
+    F32,
+    /// f32 tensors and weights, products in bf16 on AMX / AVX-512-BF16 units, f32 accumulation.
+    Bf16,
+}
+
+static BF16: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Set the arithmetic of every later convolution in this process (a run-wide choice).
+pub fn set_conv_precision(p: ConvPrecision) {
+    BF16.store(
+        p == ConvPrecision::Bf16,
+        std::sync::atomic::Ordering::Relaxed,
+    );
+}
+
+/// The arithmetic set by [`set_conv_precision`].
+pub fn conv_precision() -> ConvPrecision {
+    if BF16.load(std::sync::atomic::Ordering::Relaxed) {
+        ConvPrecision::Bf16
+    } else {
+        ConvPrecision::F32
+    }
+}
+
+#[cfg(feature = "dnnl")]
+mod fast {
+    use super::ConvPrecision;
+    use burn::backend::autodiff::checkpoint::base::Checkpointer;
+    use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+    use burn::backend::autodiff::grads::Gradients;
+    use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+    use burn::backend::autodiff::{Autodiff, NodeId};
+    use burn::backend::flex::FlexTensor;
+    use burn::backend::tensor::FloatTensor;
+    use burn::backend::{Dispatch, Flex, backend_extension};
+    use burn::tensor::{DType, Device, Tensor, TensorData};
+    use manirep_dnnl::{Conv2dShape, Precision, library};
+
+    /// Stride, padding and precision of one convolution (shapes come from the tensors).
+    #[derive(Clone, Copy, Debug)]
+    pub struct Geometry {
+        stride: [usize; 2],
+        padding: [usize; 2],
+        precision: Precision,
+    }
+
+    impl Geometry {
+        fn shape(&self, x: &[usize], w: &[usize]) -> Conv2dShape {
+            Conv2dShape {
+                n: x[0],
+                cin: x[1],
+                hw: [x[2], x[3]],
+                cout: w[0],
+                kernel: [w[2], w[3]],
+                stride: self.stride,
+                padding: self.padding,
+                precision: self.precision,
+            }
+        }
+    }
+
+    /// True on the flex CPU device (with or without autodiff).
+    fn is_flex(device: &Device) -> bool {
+        matches!(
+            device.clone().without_autodiff().as_dispatch(),
+            burn::backend::DispatchDevice::Flex(_)
+        )
+    }
+
+    /// The geometry when oneDNN can run this convolution, `None` for burn's path.
+    pub fn plan(
+        x: &Tensor<4>,
+        w: &Tensor<4>,
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> Option<Geometry> {
+        let lib = library()?;
+        if super::burn_forced()
+            || !is_flex(&x.device())
+            || x.dtype() != DType::F32
+            || w.dtype() != DType::F32
+        {
+            return None;
+        }
+        let [_, cin, _, _] = x.dims();
+        let [_, wcin, _, _] = w.dims();
+        if cin != wcin {
+            return None; // burn's path reports the mismatch
+        }
+        let g = Geometry {
+            stride,
+            padding,
+            precision: match super::conv_precision() {
+                ConvPrecision::F32 => Precision::F32,
+                ConvPrecision::Bf16 => Precision::Bf16,
+            },
+        };
+        lib.supports(&g.shape(&x.dims(), &w.dims())).then_some(g)
+    }
+
+    pub fn conv2d(x: Tensor<4>, w: Tensor<4>, g: Geometry) -> Tensor<4> {
+        Tensor::from_dispatch(Dispatch::dnnl_conv2d(
+            x.into_dispatch(),
+            w.into_dispatch(),
+            g,
+        ))
+    }
+
+    /// The forward convolution as a backend operation, so that autodiff can carry its own
+    /// backward pass.
+    #[backend_extension(Flex, Autodiff)]
+    pub trait DnnlConv: burn::backend::Backend {
+        fn dnnl_conv2d(
+            x: FloatTensor<Self>,
+            w: FloatTensor<Self>,
+            g: Geometry,
+        ) -> FloatTensor<Self>;
+    }
+
+    /// The two gradient passes, on the backend that runs them.
+    pub trait DnnlConvGrad: DnnlConv {
+        fn dnnl_conv2d_dx(
+            dy: FloatTensor<Self>,
+            w: FloatTensor<Self>,
+            x_shape: [usize; 4],
+            g: Geometry,
+        ) -> FloatTensor<Self>;
+        fn dnnl_conv2d_dw(
+            x: FloatTensor<Self>,
+            dy: FloatTensor<Self>,
+            w_shape: [usize; 4],
+            g: Geometry,
+        ) -> FloatTensor<Self>;
+    }
+
+    fn dims4(t: &FlexTensor) -> [usize; 4] {
+        let s = t.layout().shape();
+        [s[0], s[1], s[2], s[3]]
+    }
+
+    /// A contiguous f32 view, copying only when the tensor is strided.
+    fn contiguous(t: FlexTensor) -> FlexTensor {
+        if t.as_slice::<f32>().is_some() {
+            t
+        } else {
+            t.to_contiguous()
+        }
+    }
+
+    fn flex_tensor(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
+        FlexTensor::from_data(TensorData::new(values, shape))
+    }
+
+    impl DnnlConv for Flex {
+        fn dnnl_conv2d(x: FlexTensor, w: FlexTensor, g: Geometry) -> FlexTensor {
+            let (x, w) = (contiguous(x), contiguous(w));
+            let s = g.shape(&dims4(&x), &dims4(&w));
+            let [ho, wo] = s.out_hw();
+            let mut y = vec![0.0; s.n * s.cout * ho * wo];
+            let lib = library().expect("planned on oneDNN");
+            lib.conv2d_forward(&s, x.as_slice().unwrap(), w.as_slice().unwrap(), &mut y);
+            flex_tensor(y, [s.n, s.cout, ho, wo])
+        }
+    }
+
+    impl DnnlConvGrad for Flex {
+        fn dnnl_conv2d_dx(
+            dy: FlexTensor,
+            w: FlexTensor,
+            x_shape: [usize; 4],
+            g: Geometry,
+        ) -> FlexTensor {
+            let (dy, w) = (contiguous(dy), contiguous(w));
+            let s = g.shape(&x_shape, &dims4(&w));
+            let mut dx = vec![0.0; x_shape.iter().product()];
+            let lib = library().expect("planned on oneDNN");
+            lib.conv2d_backward_data(&s, dy.as_slice().unwrap(), w.as_slice().unwrap(), &mut dx);
+            flex_tensor(dx, x_shape)
+        }
+        fn dnnl_conv2d_dw(
+            x: FlexTensor,
+            dy: FlexTensor,
+            w_shape: [usize; 4],
+            g: Geometry,
+        ) -> FlexTensor {
+            let (x, dy) = (contiguous(x), contiguous(dy));
+            let s = g.shape(&dims4(&x), &w_shape);
+            let mut dw = vec![0.0; w_shape.iter().product()];
+            let lib = library().expect("planned on oneDNN");
+            lib.conv2d_backward_weights(&s, x.as_slice().unwrap(), dy.as_slice().unwrap(), &mut dw);
+            flex_tensor(dw, w_shape)
+        }
+    }
+
+    #[derive(Debug)]
+    struct Conv2dBackward;
+
+    impl<B: DnnlConvGrad> Backward<B, 2> for Conv2dBackward {
+        type State = (NodeId, NodeId, [usize; 4], [usize; 4], Geometry);
+
+        fn backward(
+            self,
+            ops: Ops<Self::State, 2>,
+            grads: &mut Gradients,
+            checkpointer: &mut Checkpointer,
+        ) {
+            let [node_x, node_w] = ops.parents;
+            let dy = grads.consume::<B>(&ops.node);
+            let (x_id, w_id, x_shape, w_shape, g) = ops.state;
+            let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
+            let w = checkpointer.retrieve_node_output::<FloatTensor<B>>(w_id);
+            if let Some(node) = node_x {
+                grads.register::<B>(node.id, B::dnnl_conv2d_dx(dy.clone(), w, x_shape, g));
+            }
+            if let Some(node) = node_w {
+                grads.register::<B>(node.id, B::dnnl_conv2d_dw(x, dy, w_shape, g));
+            }
+        }
+    }
+
+    impl<B: DnnlConvGrad, C: CheckpointStrategy> DnnlConv for Autodiff<B, C> {
+        fn dnnl_conv2d(
+            x: FloatTensor<Self>,
+            w: FloatTensor<Self>,
+            g: Geometry,
+        ) -> FloatTensor<Self> {
+            use burn::backend::TensorMetadata;
+            match Conv2dBackward
+                .prepare::<C>([x.node(), w.node()])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(mut prep) => {
+                    let xs = x.primitive().shape().dims::<4>();
+                    let ws = w.primitive().shape().dims::<4>();
+                    let state = (prep.checkpoint(&x), prep.checkpoint(&w), xs, ws, g);
+                    prep.finish(
+                        state,
+                        B::dnnl_conv2d(x.into_primitive(), w.into_primitive(), g),
+                    )
+                }
+                OpsKind::UnTracked(prep) => {
+                    prep.finish(B::dnnl_conv2d(x.into_primitive(), w.into_primitive(), g))
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(feature = "dnnl"))]
+mod fast {
+    use burn::tensor::Tensor;
+
+    pub enum Geometry {}
+
+    pub fn plan(_: &Tensor<4>, _: &Tensor<4>, _: [usize; 2], _: [usize; 2]) -> Option<Geometry> {
+        None
+    }
+
+    pub fn conv2d(_: Tensor<4>, _: Tensor<4>, g: Geometry) -> Tensor<4> {
+        match g {}
+    }
+}

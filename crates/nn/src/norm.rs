@@ -1,0 +1,351 @@
+//! GroupNorm as one fused kernel per pass on the CPU.
+//!
+//! burn composes GroupNorm from a dozen tensor ops (reshape, mean, variance, broadcasts, affine),
+//! each a pass over memory with its own allocation and autodiff node; on the decoders' 64 x 64
+//! maps that is 8x PyTorch's time forward and 7x backward (`manirep bench ops`). Here the forward
+//! is one pass for the statistics and one for the output, the backward two passes, parallel over
+//! (sample, group) blocks, through a burn backend extension with a handwritten backward pass.
+//! Other devices and non-affine norms take burn's module.
+
+use crate::profile::{OpShape, note};
+use burn::nn::GroupNorm;
+use burn::tensor::{DType, Device, Tensor};
+
+/// `norm.forward(x)` for x (N, C, ...), fused on the flex device.
+pub fn group_norm<const D: usize>(norm: &GroupNorm, x: Tensor<D>) -> Tensor<D> {
+    note(|| OpShape::GroupNorm {
+        x: x.dims().to_vec(),
+        groups: norm.num_groups,
+    });
+    match (&norm.gamma, &norm.beta) {
+        (Some(gamma), Some(beta)) if fused_applies(&x.device(), x.dtype()) => {
+            use fused::FusedGroupNorm;
+            Tensor::from_dispatch(fused::Dispatch::fused_group_norm(
+                x.into_dispatch(),
+                gamma.val().into_dispatch(),
+                beta.val().into_dispatch(),
+                norm.num_groups,
+                norm.epsilon,
+            ))
+        }
+        _ => norm.forward(x),
+    }
+}
+
+static FORCE_BURN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Route later GroupNorms to burn's composed module (`true`) or back to the fused kernel; for
+/// side-by-side measurements and tests in one process.
+pub fn force_burn_group_norm(on: bool) {
+    FORCE_BURN.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn fused_applies(device: &Device, dtype: DType) -> bool {
+    !FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed)
+        && dtype == DType::F32
+        && matches!(
+            device.clone().without_autodiff().as_dispatch(),
+            burn::backend::DispatchDevice::Flex(_)
+        )
+}
+
+/// Block geometry: `n` samples of `c` channels of `s` values, `groups` groups per sample.
+#[derive(Clone, Copy, Debug)]
+struct Blocks {
+    n: usize,
+    c: usize,
+    s: usize,
+    groups: usize,
+}
+
+impl Blocks {
+    fn of(dims: &[usize], groups: usize) -> Self {
+        assert!(
+            dims.len() >= 2,
+            "group norm needs (N, C, ...), got {dims:?}"
+        );
+        let c = dims[1];
+        assert!(
+            groups > 0 && c.is_multiple_of(groups),
+            "group norm: {c} channels in {groups} groups"
+        );
+        Self {
+            n: dims[0],
+            c,
+            s: dims[2..].iter().product(),
+            groups,
+        }
+    }
+    /// Values per (sample, group) block.
+    fn len(&self) -> usize {
+        self.c / self.groups * self.s
+    }
+}
+
+/// Mean and 1 / sqrt(variance + eps) of one block (biased variance, as PyTorch and burn), in
+/// two passes (mean, then squared deviations) so that a large mean costs no precision.
+fn stats(block: &[f32], eps: f64) -> (f32, f32) {
+    let m = block.len() as f64;
+    let mean = lane_sum(block, |v| v) / m;
+    let mf = mean as f32;
+    let var = lane_sum(block, |v| (v - mf) * (v - mf)) / m;
+    (mf, (1.0 / (var + eps).sqrt()) as f32)
+}
+
+/// Sum of `f(v)` over `v`: 16 f32 lanes (which the compiler vectorises) per run of 4096
+/// values, runs added in f64.
+fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f64 {
+    let mut total = 0.0f64;
+    for run in v.chunks(4096) {
+        let mut lanes = [0.0f32; 16];
+        let mut chunks = run.chunks_exact(16);
+        for c in &mut chunks {
+            for (l, &x) in lanes.iter_mut().zip(c) {
+                *l += f(x);
+            }
+        }
+        let tail: f32 = chunks.remainder().iter().map(|&x| f(x)).sum();
+        total += lanes.iter().map(|&l| l as f64).sum::<f64>() + tail as f64;
+    }
+    total
+}
+
+/// (sum of dy, sum of dy * xhat) over one channel's values.
+fn channel_sums(x: &[f32], dy: &[f32], mean: f32, rstd: f32) -> (f64, f64) {
+    let (mut total_d, mut total_dx) = (0.0f64, 0.0f64);
+    for (xr, dr) in x.chunks(4096).zip(dy.chunks(4096)) {
+        let (mut ld, mut ldx) = ([0.0f32; 16], [0.0f32; 16]);
+        let (mut xc, mut dc) = (xr.chunks_exact(16), dr.chunks_exact(16));
+        for (a, b) in (&mut xc).zip(&mut dc) {
+            for i in 0..16 {
+                ld[i] += b[i];
+                ldx[i] += b[i] * ((a[i] - mean) * rstd);
+            }
+        }
+        for (&a, &b) in xc.remainder().iter().zip(dc.remainder()) {
+            ld[0] += b;
+            ldx[0] += b * ((a - mean) * rstd);
+        }
+        total_d += ld.iter().map(|&l| l as f64).sum::<f64>();
+        total_dx += ldx.iter().map(|&l| l as f64).sum::<f64>();
+    }
+    (total_d, total_dx)
+}
+
+fn forward(x: &[f32], gamma: &[f32], beta: &[f32], b: Blocks, eps: f64) -> Vec<f32> {
+    use rayon::prelude::*;
+    let mut y = vec![0.0f32; x.len()];
+    let cg = b.c / b.groups;
+    y.par_chunks_mut(b.len())
+        .zip(x.par_chunks(b.len()))
+        .enumerate()
+        .for_each(|(i, (yb, xb))| {
+            let (mean, rstd) = stats(xb, eps);
+            let c0 = (i % b.groups) * cg;
+            for (k, (yc, xc)) in yb.chunks_mut(b.s).zip(xb.chunks(b.s)).enumerate() {
+                let scale = rstd * gamma[c0 + k];
+                let shift = beta[c0 + k] - mean * scale;
+                for (o, &v) in yc.iter_mut().zip(xc) {
+                    *o = v * scale + shift;
+                }
+            }
+        });
+    y
+}
+
+/// (dx, dgamma, dbeta) of y = GroupNorm(x) * gamma + beta for upstream gradient dy.
+fn backward(
+    x: &[f32],
+    gamma: &[f32],
+    dy: &[f32],
+    b: Blocks,
+    eps: f64,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    use rayon::prelude::*;
+    let cg = b.c / b.groups;
+    let mut dx = vec![0.0f32; x.len()];
+    // Per block and channel: sum(dy) and sum(dy * xhat), reduced over samples afterwards.
+    let mut partial = vec![[0.0f64; 2]; b.n * b.c];
+    dx.par_chunks_mut(b.len())
+        .zip(x.par_chunks(b.len()))
+        .zip(dy.par_chunks(b.len()))
+        .zip(partial.par_chunks_mut(cg))
+        .enumerate()
+        .for_each(|(i, (((dxb, xb), dyb), part))| {
+            let (mean, rstd) = stats(xb, eps);
+            let c0 = (i % b.groups) * cg;
+            // With g = dy * gamma: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)).
+            let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
+            for (k, (xc, dyc)) in xb.chunks(b.s).zip(dyb.chunks(b.s)).enumerate() {
+                let (sd, sdx) = channel_sums(xc, dyc, mean, rstd);
+                part[k] = [sd, sdx];
+                let g = gamma[c0 + k] as f64;
+                sum_g += g * sd;
+                sum_gx += g * sdx;
+            }
+            let m = b.len() as f64;
+            let (mean_g, mean_gx) = ((sum_g / m) as f32, (sum_gx / m) as f32);
+            for (k, ((dxc, xc), dyc)) in dxb
+                .chunks_mut(b.s)
+                .zip(xb.chunks(b.s))
+                .zip(dyb.chunks(b.s))
+                .enumerate()
+            {
+                let g = gamma[c0 + k];
+                for ((o, &v), &d) in dxc.iter_mut().zip(xc).zip(dyc) {
+                    let xhat = (v - mean) * rstd;
+                    *o = rstd * (d * g - mean_g - xhat * mean_gx);
+                }
+            }
+        });
+    let (mut dgamma, mut dbeta) = (vec![0.0f64; b.c], vec![0.0f64; b.c]);
+    for (i, p) in partial.iter().enumerate() {
+        dbeta[i % b.c] += p[0];
+        dgamma[i % b.c] += p[1];
+    }
+    let f32s = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect();
+    (dx, f32s(dgamma), f32s(dbeta))
+}
+
+mod fused {
+    use super::{Blocks, backward, forward};
+    use burn::backend::autodiff::checkpoint::base::Checkpointer;
+    use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+    use burn::backend::autodiff::grads::Gradients;
+    use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+    use burn::backend::autodiff::{Autodiff, NodeId};
+    use burn::backend::flex::FlexTensor;
+    use burn::backend::tensor::FloatTensor;
+    use burn::backend::{Flex, backend_extension};
+    use burn::tensor::TensorData;
+
+    pub use burn::backend::Dispatch;
+
+    #[backend_extension(Flex, Autodiff)]
+    pub trait FusedGroupNorm: burn::backend::Backend {
+        fn fused_group_norm(
+            x: FloatTensor<Self>,
+            gamma: FloatTensor<Self>,
+            beta: FloatTensor<Self>,
+            groups: usize,
+            eps: f64,
+        ) -> FloatTensor<Self>;
+    }
+
+    /// The backward pass, on the backend that runs it: (dx, dgamma, dbeta).
+    pub trait FusedGroupNormGrad: FusedGroupNorm {
+        fn fused_group_norm_backward(
+            x: FloatTensor<Self>,
+            gamma: FloatTensor<Self>,
+            dy: FloatTensor<Self>,
+            groups: usize,
+            eps: f64,
+        ) -> [FloatTensor<Self>; 3];
+    }
+
+    fn values(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+        match t.as_slice::<f32>() {
+            Some(s) => std::borrow::Cow::Borrowed(s),
+            None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().unwrap().to_vec()),
+        }
+    }
+
+    fn tensor(v: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
+        FlexTensor::from_data(TensorData::new(v, shape))
+    }
+
+    impl FusedGroupNorm for Flex {
+        fn fused_group_norm(
+            x: FlexTensor,
+            gamma: FlexTensor,
+            beta: FlexTensor,
+            groups: usize,
+            eps: f64,
+        ) -> FlexTensor {
+            let dims = x.layout().shape().to_vec();
+            let b = Blocks::of(&dims, groups);
+            let y = forward(&values(&x), &values(&gamma), &values(&beta), b, eps);
+            tensor(y, dims)
+        }
+    }
+
+    impl FusedGroupNormGrad for Flex {
+        fn fused_group_norm_backward(
+            x: FlexTensor,
+            gamma: FlexTensor,
+            dy: FlexTensor,
+            groups: usize,
+            eps: f64,
+        ) -> [FlexTensor; 3] {
+            let dims = x.layout().shape().to_vec();
+            let b = Blocks::of(&dims, groups);
+            let (dx, dg, db) = backward(&values(&x), &values(&gamma), &values(&dy), b, eps);
+            [
+                tensor(dx, dims),
+                tensor(dg, vec![b.c]),
+                tensor(db, vec![b.c]),
+            ]
+        }
+    }
+
+    #[derive(Debug)]
+    struct GroupNormBackward;
+
+    impl<B: FusedGroupNormGrad> Backward<B, 3> for GroupNormBackward {
+        type State = (NodeId, NodeId, usize, f64);
+
+        fn backward(
+            self,
+            ops: Ops<Self::State, 3>,
+            grads: &mut Gradients,
+            checkpointer: &mut Checkpointer,
+        ) {
+            let [node_x, node_gamma, node_beta] = ops.parents;
+            let dy = grads.consume::<B>(&ops.node);
+            let (x_id, gamma_id, groups, eps) = ops.state;
+            let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
+            let gamma = checkpointer.retrieve_node_output::<FloatTensor<B>>(gamma_id);
+            let [dx, dgamma, dbeta] = B::fused_group_norm_backward(x, gamma, dy, groups, eps);
+            for (node, g) in [(node_x, dx), (node_gamma, dgamma), (node_beta, dbeta)] {
+                if let Some(node) = node {
+                    grads.register::<B>(node.id, g);
+                }
+            }
+        }
+    }
+
+    impl<B: FusedGroupNormGrad, C: CheckpointStrategy> FusedGroupNorm for Autodiff<B, C> {
+        fn fused_group_norm(
+            x: FloatTensor<Self>,
+            gamma: FloatTensor<Self>,
+            beta: FloatTensor<Self>,
+            groups: usize,
+            eps: f64,
+        ) -> FloatTensor<Self> {
+            match GroupNormBackward
+                .prepare::<C>([x.node(), gamma.node(), beta.node()])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(mut prep) => {
+                    let state = (prep.checkpoint(&x), prep.checkpoint(&gamma), groups, eps);
+                    let y = B::fused_group_norm(
+                        x.into_primitive(),
+                        gamma.into_primitive(),
+                        beta.into_primitive(),
+                        groups,
+                        eps,
+                    );
+                    prep.finish(state, y)
+                }
+                OpsKind::UnTracked(prep) => prep.finish(B::fused_group_norm(
+                    x.into_primitive(),
+                    gamma.into_primitive(),
+                    beta.into_primitive(),
+                    groups,
+                    eps,
+                )),
+            }
+        }
+    }
+}

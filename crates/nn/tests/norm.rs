@@ -1,0 +1,127 @@
+//! The fused GroupNorm against burn's composed module and finite differences: forward, input,
+//! gamma and beta gradients on 3-D (U-Net) and 4-D (encoder, decoder) inputs, batch 1, one
+//! group and one channel per group.
+
+use manirep_nn::burn::module::Param;
+use manirep_nn::burn::nn::{GroupNorm, GroupNormConfig};
+use manirep_nn::norm::{force_burn_group_norm, group_norm};
+use manirep_nn::{Device, Tensor, TensorData};
+use std::sync::Mutex;
+
+/// The burn/fused switch is process-wide; tests that flip it take turns.
+static SWITCH: Mutex<()> = Mutex::new(());
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .as_slice::<f32>()
+        .unwrap()
+        .to_vec()
+}
+
+fn numbers(n: usize, seed: u64, scale: f32, offset: f32) -> Vec<f32> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            (((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale + offset
+        })
+        .collect()
+}
+
+fn norm(c: usize, groups: usize, seed: u64, d: &Device) -> GroupNorm {
+    let mut m = GroupNormConfig::new(groups, c).init(d);
+    let t = |v: Vec<f32>| Param::from_tensor(Tensor::<1>::from_data(TensorData::new(v, [c]), d));
+    m.gamma = Some(t(numbers(c, seed, 0.5, 1.0)));
+    m.beta = Some(t(numbers(c, seed + 1, 0.5, 0.0)));
+    m
+}
+
+/// <r, GN(x)> and its gradients (x, gamma, beta), fused or burn's.
+fn run<const D: usize>(dims: [usize; D], groups: usize, burn: bool) -> [Vec<f32>; 5] {
+    let d = Device::flex().autodiff();
+    let n: usize = dims.iter().product();
+    // An offset and spread per test keep the statistics away from the trivial 0 / 1.
+    let x =
+        Tensor::<D>::from_data(TensorData::new(numbers(n, 7, 3.0, 2.0), dims), &d).require_grad();
+    let m = norm(dims[1], groups, 3, &d);
+    force_burn_group_norm(burn);
+    let y = group_norm(&m, x.clone());
+    force_burn_group_norm(false);
+    let r = Tensor::<D>::from_data(TensorData::new(numbers(n, 9, 1.0, 0.0), dims), &d);
+    let out = values(y.clone());
+    let grads = (y * r).sum().backward();
+    let gx = values(x.grad(&grads).unwrap());
+    let gg = values(m.gamma.as_ref().unwrap().val().grad(&grads).unwrap());
+    let gb = values(m.beta.as_ref().unwrap().val().grad(&grads).unwrap());
+    [out, gx, gg, gb, numbers(n, 9, 1.0, 0.0)]
+}
+
+fn close(a: &[f32], b: &[f32], tol: f32, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            (x - y).abs() <= tol * (1.0 + y.abs()),
+            "{what}[{i}]: {x} vs {y}"
+        );
+    }
+}
+
+fn compare<const D: usize>(dims: [usize; D], groups: usize) {
+    let _guard = SWITCH.lock().unwrap();
+    let fused = run(dims, groups, false);
+    let reference = run(dims, groups, true);
+    for (k, name) in ["y", "dx", "dgamma", "dbeta"].iter().enumerate() {
+        close(
+            &fused[k],
+            &reference[k],
+            2e-4,
+            &format!("{dims:?} g{groups} {name}"),
+        );
+    }
+}
+
+#[test]
+fn fused_group_norm_matches_burns_module() {
+    compare([3, 8, 5], 4);
+    compare([1, 6, 7], 1);
+    compare([2, 4, 3, 5], 4);
+    compare([1, 16, 6, 4], 8);
+    compare([2, 3, 1, 1], 3);
+}
+
+#[test]
+fn fused_input_gradient_matches_finite_differences() {
+    let _guard = SWITCH.lock().unwrap();
+    let dims = [2, 4, 3, 2];
+    let n: usize = dims.iter().product();
+    let d = Device::flex();
+    let m = norm(4, 2, 3, &d);
+    let r = numbers(n, 9, 1.0, 0.0);
+    let loss = |x: &[f64]| -> f64 {
+        let xs: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+        let y = group_norm(&m, Tensor::<4>::from_data(TensorData::new(xs, dims), &d));
+        values(y)
+            .iter()
+            .zip(&r)
+            .map(|(a, b)| *a as f64 * *b as f64)
+            .sum()
+    };
+    let [_, gx, ..] = run(dims, 2, false);
+    let x0: Vec<f64> = numbers(n, 7, 3.0, 2.0).iter().map(|&v| v as f64).collect();
+    let h = 1e-2;
+    for j in [0, 5, n / 2, n - 1] {
+        let (mut up, mut down) = (x0.clone(), x0.clone());
+        up[j] += h;
+        down[j] -= h;
+        let fd = ((loss(&up) - loss(&down)) / (2.0 * h)) as f32;
+        assert!(
+            (gx[j] - fd).abs() < 2e-2 * (1.0 + fd.abs()),
+            "dx[{j}]: {} vs {fd}",
+            gx[j]
+        );
+    }
+}
