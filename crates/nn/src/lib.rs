@@ -9,11 +9,13 @@
 //! Must not know: files, datasets, noise schedulers or training loops. Modules are pure functions
 //! of their inputs and parameters.
 
+pub mod act;
 pub mod backend;
 pub mod conv;
 pub mod decoders;
 pub mod norm;
 pub mod obs;
+pub mod optim_kernels;
 pub mod params;
 pub mod profile;
 pub mod temporal;

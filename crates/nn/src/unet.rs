@@ -4,12 +4,12 @@
 //! a sinusoidal diffusion-step embedding, GroupNorm and Mish, a down path with skip connections,
 //! two mid blocks and an up path. Tensors are (B, T, Da) outside and (B, Da, T) inside.
 
+use crate::act::mish;
 use crate::norm::group_norm;
 use crate::profile::linear;
 use crate::temporal::{TemporalConv, Upsample1d};
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::mish;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 

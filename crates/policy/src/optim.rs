@@ -6,6 +6,7 @@
 
 use manirep_nn::Tensor;
 use manirep_nn::burn::module::Module;
+use manirep_nn::optim_kernels::{self, AdamScalars};
 use manirep_nn::params::{self, Named};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -144,27 +145,50 @@ pub fn adamw_step<M: Module>(
     let step_size = (lr / bc1) as f32;
     let decay = (1.0 - lr * cfg.weight_decay) as f32;
     let eps = cfg.eps as f32;
+    let scalars = AdamScalars {
+        b1: b1 as f32,
+        b2: b2 as f32,
+        step_size,
+        bc2_sqrt: bc2_sqrt as f32,
+        eps,
+        decay,
+        clip,
+    };
     let module = params::replace(module, |path, p| {
-        let mut g = by_path.remove(path)?;
-        if clip != 1.0 {
-            g = g.mul_scalar(clip);
-        }
-        let m = match state.m.remove(path) {
-            Some(m) => m.mul_scalar(b1 as f32) + g.clone().mul_scalar((1.0 - b1) as f32),
-            None => g.clone().mul_scalar((1.0 - b1) as f32),
+        let g = by_path.remove(path)?;
+        let zeros = || Tensor::<1>::zeros(g.dims(), &g.device());
+        let m = state.m.remove(path).unwrap_or_else(zeros);
+        let v = state.v.remove(path).unwrap_or_else(zeros);
+        // One pass per parameter on the CPU, composed tensor ops elsewhere.
+        let (p, m, v) = match optim_kernels::adamw(&p, &g, m, v, scalars) {
+            Ok(updated) => updated,
+            Err((m, v)) => adamw_composed(p, g, m, v, scalars),
         };
-        let g2 = g.powi_scalar(2).mul_scalar((1.0 - b2) as f32);
-        let v = match state.v.remove(path) {
-            Some(v) => v.mul_scalar(b2 as f32) + g2,
-            None => g2,
-        };
-        let denom = v.clone().sqrt().div_scalar(bc2_sqrt as f32).add_scalar(eps);
-        let updated = p.mul_scalar(decay) - (m.clone() / denom).mul_scalar(step_size);
         state.m.insert(path.to_string(), m);
         state.v.insert(path.to_string(), v);
-        Some(updated)
+        Some(p)
     });
     (module, norm)
+}
+
+/// The AdamW update of one flat parameter from tensor ops (any device).
+fn adamw_composed(
+    p: Tensor<1>,
+    g: Tensor<1>,
+    m: Tensor<1>,
+    v: Tensor<1>,
+    s: AdamScalars,
+) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+    let g = if s.clip != 1.0 {
+        g.mul_scalar(s.clip)
+    } else {
+        g
+    };
+    let m = m.mul_scalar(s.b1) + g.clone().mul_scalar(1.0 - s.b1);
+    let v = v.mul_scalar(s.b2) + g.powi_scalar(2).mul_scalar(1.0 - s.b2);
+    let denom = v.clone().sqrt().div_scalar(s.bc2_sqrt).add_scalar(s.eps);
+    let p = p.mul_scalar(s.decay) - (m.clone() / denom).mul_scalar(s.step_size);
+    (p, m, v)
 }
 
 /// Move `ema` toward `model` with the decay of `step`.
@@ -199,6 +223,70 @@ mod tests {
         assert!((cosine_lr(&cfg, 10, 100) - 1e-4).abs() < 1e-12);
         assert!(cosine_lr(&cfg, 100, 100).abs() < 1e-12);
         assert!((cosine_lr(&cfg, 55, 100) - 0.5e-4).abs() < 1e-9);
+    }
+
+    #[test]
+    fn fused_adamw_equals_the_composed_update() {
+        let d = manirep_nn::Device::flex();
+        let vals = |n: usize, k: f32| -> Tensor<1> {
+            params::from_vec((0..n).map(|i| (i as f32 * k).sin()).collect(), &d)
+        };
+        let n = 100_003; // several parallel chunks and a ragged end
+        let (p, g, m, v) = (
+            vals(n, 0.37),
+            vals(n, 1.3),
+            vals(n, 0.11),
+            vals(n, 0.7).abs(),
+        );
+        let s = AdamScalars {
+            b1: 0.95,
+            b2: 0.999,
+            step_size: 1e-3,
+            bc2_sqrt: 0.3,
+            eps: 1e-8,
+            decay: 0.9999,
+            clip: 0.5,
+        };
+        let composed = adamw_composed(p.clone(), g.clone(), m.clone(), v.clone(), s);
+        let fused = optim_kernels::adamw(&p, &g, m, v, s).expect("flex takes the fused path");
+        for (a, b) in [
+            (fused.0, composed.0),
+            (fused.1, composed.1),
+            (fused.2, composed.2),
+        ] {
+            let (a, b) = (params::to_vec(&a), params::to_vec(&b));
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 1e-6 * (1.0 + y.abs()), "{x} vs {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn adamw_first_step_moves_by_the_learning_rate() {
+        // PyTorch's AdamW at t = 1: m = (1 - b1) g, v = (1 - b2) g^2, so the bias-corrected
+        // step is lr * g / (|g| + eps') = lr * sign(g), after decay p (1 - lr wd).
+        let d = manirep_nn::Device::flex();
+        let module = manirep_nn::burn::nn::LinearConfig::new(3, 2).init(&d);
+        let before = params::collect(&module);
+        let grads: Vec<Named> = before
+            .iter()
+            .map(|p| Named {
+                path: p.path.clone(),
+                shape: p.shape.clone(),
+                value: p.value.clone().mul_scalar(0.0).add_scalar(-2.0),
+            })
+            .collect();
+        let cfg = OptimConfig::default();
+        let (module, _) = adamw_step(module, grads, &mut AdamState::default(), &cfg, 1e-3);
+        for (a, b) in before.iter().zip(params::collect(&module)) {
+            for (x, y) in params::to_vec(&a.value)
+                .iter()
+                .zip(params::to_vec(&b.value))
+            {
+                let want = x * (1.0 - 1e-3 * 1e-6) + 1e-3;
+                assert!((y - want).abs() < 1e-6, "{}: {y} vs {want}", a.path);
+            }
+        }
     }
 
     #[test]

@@ -1,0 +1,239 @@
+//! Mish as one fused kernel per pass on the CPU.
+//!
+//! burn builds `x * tanh(softplus(x))` from four element-wise ops, each a pass over memory with
+//! its own allocation and autodiff node, and the U-Net applies it some 35 times per step on
+//! small tensors, where that overhead is most of the cost. Here the forward is one pass and the
+//! backward one pass, through a burn backend extension with a handwritten backward pass; other
+//! devices take burn's composition.
+//!
+//! With e = exp(x) and n = e^2 + 2e, tanh(softplus(x)) = n / (n + 2), so
+//! mish(x) = x n / (n + 2) and mish'(x) = t + x (1 - t^2) sigmoid(x) with t = n / (n + 2).
+
+use burn::tensor::{DType, Tensor};
+
+/// Mish(x) = x tanh(ln(1 + e^x)), fused on the flex device.
+pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    if x.dtype() == DType::F32
+        && !FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed)
+        && matches!(
+            x.device().without_autodiff().as_dispatch(),
+            burn::backend::DispatchDevice::Flex(_)
+        )
+    {
+        use fused::FusedMish;
+        Tensor::from_dispatch(fused::Dispatch::fused_mish(x.into_dispatch()))
+    } else {
+        burn::tensor::activation::mish(x)
+    }
+}
+
+static FORCE_BURN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Route later Mish calls to burn's composition (`true`) or back to the fused kernel; for
+/// side-by-side measurements and tests in one process.
+pub fn force_burn_mish(on: bool) {
+    FORCE_BURN.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Above this, mish(x) = x and mish'(x) = 1 to f32 precision (and exp(2x) would overflow).
+const LINEAR_ABOVE: f32 = 20.0;
+
+fn tanh_softplus(x: f32) -> f32 {
+    let e = x.exp();
+    let n = e * (e + 2.0);
+    n / (n + 2.0)
+}
+
+fn forward_value(x: f32) -> f32 {
+    if x > LINEAR_ABOVE {
+        x
+    } else {
+        x * tanh_softplus(x)
+    }
+}
+
+fn derivative(x: f32) -> f32 {
+    if x > LINEAR_ABOVE {
+        return 1.0;
+    }
+    let e = x.exp();
+    let n = e * (e + 2.0);
+    let t = n / (n + 2.0);
+    t + x * (1.0 - t * t) * (e / (1.0 + e))
+}
+
+/// Element-wise map in parallel chunks.
+fn map(values: &[f32], f: impl Fn(usize, f32) -> f32 + Sync) -> Vec<f32> {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 14;
+    let mut out = vec![0.0f32; values.len()];
+    out.par_chunks_mut(CHUNK)
+        .zip(values.par_chunks(CHUNK))
+        .enumerate()
+        .for_each(|(c, (o, v))| {
+            for (i, (o, &x)) in o.iter_mut().zip(v).enumerate() {
+                *o = f(c * CHUNK + i, x);
+            }
+        });
+    out
+}
+
+mod fused {
+    use super::{derivative, forward_value, map};
+    use burn::backend::autodiff::checkpoint::base::Checkpointer;
+    use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+    use burn::backend::autodiff::grads::Gradients;
+    use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+    use burn::backend::autodiff::{Autodiff, NodeId};
+    use burn::backend::flex::FlexTensor;
+    use burn::backend::tensor::FloatTensor;
+    use burn::backend::{Flex, backend_extension};
+    use burn::tensor::TensorData;
+
+    pub use burn::backend::Dispatch;
+
+    #[backend_extension(Flex, Autodiff)]
+    pub trait FusedMish: burn::backend::Backend {
+        fn fused_mish(x: FloatTensor<Self>) -> FloatTensor<Self>;
+    }
+
+    /// dx = dy * mish'(x), on the backend that runs it.
+    pub trait FusedMishGrad: FusedMish {
+        fn fused_mish_backward(x: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self>;
+    }
+
+    fn contiguous(t: FlexTensor) -> FlexTensor {
+        if t.as_slice::<f32>().is_some() {
+            t
+        } else {
+            t.to_contiguous()
+        }
+    }
+
+    impl FusedMish for Flex {
+        fn fused_mish(x: FlexTensor) -> FlexTensor {
+            let x = contiguous(x);
+            let dims = x.layout().shape().to_vec();
+            let y = map(x.as_slice().unwrap(), |_, v| forward_value(v));
+            FlexTensor::from_data(TensorData::new(y, dims))
+        }
+    }
+
+    impl FusedMishGrad for Flex {
+        fn fused_mish_backward(x: FlexTensor, dy: FlexTensor) -> FlexTensor {
+            let (x, dy) = (contiguous(x), contiguous(dy));
+            let dims = x.layout().shape().to_vec();
+            let d = dy.as_slice::<f32>().unwrap();
+            let dx = map(x.as_slice().unwrap(), |i, v| d[i] * derivative(v));
+            FlexTensor::from_data(TensorData::new(dx, dims))
+        }
+    }
+
+    #[derive(Debug)]
+    struct MishBackward;
+
+    impl<B: FusedMishGrad> Backward<B, 1> for MishBackward {
+        type State = NodeId;
+
+        fn backward(
+            self,
+            ops: Ops<Self::State, 1>,
+            grads: &mut Gradients,
+            checkpointer: &mut Checkpointer,
+        ) {
+            let [node_x] = ops.parents;
+            let dy = grads.consume::<B>(&ops.node);
+            let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(ops.state);
+            if let Some(node) = node_x {
+                grads.register::<B>(node.id, B::fused_mish_backward(x, dy));
+            }
+        }
+    }
+
+    impl<B: FusedMishGrad, C: CheckpointStrategy> FusedMish for Autodiff<B, C> {
+        fn fused_mish(x: FloatTensor<Self>) -> FloatTensor<Self> {
+            match MishBackward
+                .prepare::<C>([x.node()])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(mut prep) => {
+                    let state = prep.checkpoint(&x);
+                    prep.finish(state, B::fused_mish(x.into_primitive()))
+                }
+                OpsKind::UnTracked(prep) => prep.finish(B::fused_mish(x.into_primitive())),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, TensorData};
+
+    fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data()
+            .convert::<f32>()
+            .as_slice::<f32>()
+            .unwrap()
+            .to_vec()
+    }
+
+    #[test]
+    fn fused_mish_matches_burns_composition_and_its_gradient() {
+        let d = Device::flex().autodiff();
+        let xs: Vec<f32> = (0..301).map(|i| (i as f32 - 150.0) * 0.2).collect(); // -30 .. 30
+        let run = |burn: bool| {
+            let x = Tensor::<2>::from_data(TensorData::new(xs.clone(), [7, 43]), &d).require_grad();
+            let y = if burn {
+                burn::tensor::activation::mish(x.clone())
+            } else {
+                mish(x.clone())
+            };
+            let r = Tensor::<2>::from_data(
+                TensorData::new(
+                    (0..301).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<_>>(),
+                    [7, 43],
+                ),
+                &d,
+            );
+            let g = (y.clone() * r).sum().backward();
+            (values(y), values(x.grad(&g).unwrap()))
+        };
+        let ((y, gx), (ry, rgx)) = (run(false), run(true));
+        for i in 0..xs.len() {
+            let tol = 1e-5 * (1.0 + ry[i].abs());
+            assert!(
+                (y[i] - ry[i]).abs() <= tol,
+                "mish({}) {} vs {}",
+                xs[i],
+                y[i],
+                ry[i]
+            );
+            let tol = 1e-4 * (1.0 + rgx[i].abs());
+            assert!(
+                (gx[i] - rgx[i]).abs() <= tol,
+                "mish'({}) {} vs {}",
+                xs[i],
+                gx[i],
+                rgx[i]
+            );
+        }
+    }
+
+    #[test]
+    fn derivative_matches_finite_differences() {
+        for x in [-8.0f32, -1.3, -0.2, 0.0, 0.4, 1.1, 3.7, 19.0, 25.0] {
+            let h = 1e-2f64;
+            let f = |v: f64| v * (v.exp().ln_1p()).tanh();
+            let fd = (f(x as f64 + h) - f(x as f64 - h)) / (2.0 * h);
+            assert!(
+                (derivative(x) as f64 - fd).abs() < 1e-3,
+                "mish'({x}) {} vs {fd}",
+                derivative(x)
+            );
+            assert!((forward_value(x) as f64 - f(x as f64)).abs() < 1e-5 * (1.0 + x.abs() as f64));
+        }
+    }
+}
