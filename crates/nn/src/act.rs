@@ -67,14 +67,22 @@ fn map(values: &[f32], f: impl Fn(usize, f32) -> f32 + Sync) -> Vec<f32> {
     use rayon::prelude::*;
     const CHUNK: usize = 1 << 14;
     let mut out = vec![0.0f32; values.len()];
-    out.par_chunks_mut(CHUNK)
-        .zip(values.par_chunks(CHUNK))
-        .enumerate()
-        .for_each(|(c, (o, v))| {
-            for (i, (o, &x)) in o.iter_mut().zip(v).enumerate() {
-                *o = f(c * CHUNK + i, x);
-            }
-        });
+    let chunk = |(c, (o, v)): (usize, (&mut [f32], &[f32]))| {
+        for (i, (o, &x)) in o.iter_mut().zip(v).enumerate() {
+            *o = f(c * CHUNK + i, x);
+        }
+    };
+    if values.len() < crate::norm::PARALLEL_FROM {
+        out.chunks_mut(CHUNK)
+            .zip(values.chunks(CHUNK))
+            .enumerate()
+            .for_each(chunk);
+    } else {
+        out.par_chunks_mut(CHUNK)
+            .zip(values.par_chunks(CHUNK))
+            .enumerate()
+            .for_each(chunk);
+    }
     out
 }
 

@@ -119,6 +119,9 @@ pub fn conv_path() -> String {
     "burn".into()
 }
 
+/// Output positions (batch x time) below which a temporal convolution keeps its GEMM kernel.
+const MIN_POSITIONS_PER_WEIGHT: usize = 64;
+
 /// The U-Net's temporal convolution (B, Cin, T) * (Cout, Cin, K) on oneDNN, as a 2-D one of
 /// height 1; `None` where oneDNN cannot run it (the caller keeps its own kernel).
 pub fn conv1d_onednn(
@@ -129,6 +132,13 @@ pub fn conv1d_onednn(
 ) -> Option<Tensor<3>> {
     let [b, cin, t] = x.dims();
     let [cout, wcin, k] = w.dims();
+    // oneDNN reorders the weight into its blocked layout at every call; with few output
+    // positions per weight (batch-1 inference of the paper U-Net streams 1 GB of weights per
+    // denoising step) that copy costs more than the product, and the caller's GEMM, which
+    // reads the weight in place, wins.
+    if b * t < MIN_POSITIONS_PER_WEIGHT {
+        return None;
+    }
     let x4 = x.clone().reshape([b, cin, 1, t]);
     let w4 = w.clone().reshape([cout, wcin, 1, k]);
     let g = fast::plan(&x4, &w4, [1, stride], [0, padding])?;

@@ -49,6 +49,10 @@ fn fused_applies(device: &Device, dtype: DType) -> bool {
         )
 }
 
+/// Tensors smaller than this run on the calling thread: waking the thread pool costs more
+/// than the work (GroupNorm runs ~35 times per U-Net call at batch 1 in inference).
+pub(crate) const PARALLEL_FROM: usize = 1 << 15;
+
 /// Block geometry: `n` samples of `c` channels of `s` values, `groups` groups per sample.
 #[derive(Clone, Copy, Debug)]
 struct Blocks {
@@ -136,20 +140,28 @@ fn forward(x: &[f32], gamma: &[f32], beta: &[f32], b: Blocks, eps: f64) -> Vec<f
     use rayon::prelude::*;
     let mut y = vec![0.0f32; x.len()];
     let cg = b.c / b.groups;
-    y.par_chunks_mut(b.len())
-        .zip(x.par_chunks(b.len()))
-        .enumerate()
-        .for_each(|(i, (yb, xb))| {
-            let (mean, rstd) = stats(xb, eps);
-            let c0 = (i % b.groups) * cg;
-            for (k, (yc, xc)) in yb.chunks_mut(b.s).zip(xb.chunks(b.s)).enumerate() {
-                let scale = rstd * gamma[c0 + k];
-                let shift = beta[c0 + k] - mean * scale;
-                for (o, &v) in yc.iter_mut().zip(xc) {
-                    *o = v * scale + shift;
-                }
+    let block = |(i, (yb, xb)): (usize, (&mut [f32], &[f32]))| {
+        let (mean, rstd) = stats(xb, eps);
+        let c0 = (i % b.groups) * cg;
+        for (k, (yc, xc)) in yb.chunks_mut(b.s).zip(xb.chunks(b.s)).enumerate() {
+            let scale = rstd * gamma[c0 + k];
+            let shift = beta[c0 + k] - mean * scale;
+            for (o, &v) in yc.iter_mut().zip(xc) {
+                *o = v * scale + shift;
             }
-        });
+        }
+    };
+    if x.len() < PARALLEL_FROM {
+        y.chunks_mut(b.len())
+            .zip(x.chunks(b.len()))
+            .enumerate()
+            .for_each(block);
+    } else {
+        y.par_chunks_mut(b.len())
+            .zip(x.par_chunks(b.len()))
+            .enumerate()
+            .for_each(block);
+    }
     y
 }
 
@@ -166,38 +178,53 @@ fn backward(
     let mut dx = vec![0.0f32; x.len()];
     // Per block and channel: sum(dy) and sum(dy * xhat), reduced over samples afterwards.
     let mut partial = vec![[0.0f64; 2]; b.n * b.c];
-    dx.par_chunks_mut(b.len())
-        .zip(x.par_chunks(b.len()))
-        .zip(dy.par_chunks(b.len()))
-        .zip(partial.par_chunks_mut(cg))
-        .enumerate()
-        .for_each(|(i, (((dxb, xb), dyb), part))| {
-            let (mean, rstd) = stats(xb, eps);
-            let c0 = (i % b.groups) * cg;
-            // With g = dy * gamma: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)).
-            let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
-            for (k, (xc, dyc)) in xb.chunks(b.s).zip(dyb.chunks(b.s)).enumerate() {
-                let (sd, sdx) = channel_sums(xc, dyc, mean, rstd);
-                part[k] = [sd, sdx];
-                let g = gamma[c0 + k] as f64;
-                sum_g += g * sd;
-                sum_gx += g * sdx;
+    type Item<'a> = (
+        usize,
+        (((&'a mut [f32], &'a [f32]), &'a [f32]), &'a mut [[f64; 2]]),
+    );
+    let block = |(i, (((dxb, xb), dyb), part)): Item| {
+        let (mean, rstd) = stats(xb, eps);
+        let c0 = (i % b.groups) * cg;
+        // With g = dy * gamma: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)).
+        let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
+        for (k, (xc, dyc)) in xb.chunks(b.s).zip(dyb.chunks(b.s)).enumerate() {
+            let (sd, sdx) = channel_sums(xc, dyc, mean, rstd);
+            part[k] = [sd, sdx];
+            let g = gamma[c0 + k] as f64;
+            sum_g += g * sd;
+            sum_gx += g * sdx;
+        }
+        let m = b.len() as f64;
+        let (mean_g, mean_gx) = ((sum_g / m) as f32, (sum_gx / m) as f32);
+        for (k, ((dxc, xc), dyc)) in dxb
+            .chunks_mut(b.s)
+            .zip(xb.chunks(b.s))
+            .zip(dyb.chunks(b.s))
+            .enumerate()
+        {
+            let g = gamma[c0 + k];
+            for ((o, &v), &d) in dxc.iter_mut().zip(xc).zip(dyc) {
+                let xhat = (v - mean) * rstd;
+                *o = rstd * (d * g - mean_g - xhat * mean_gx);
             }
-            let m = b.len() as f64;
-            let (mean_g, mean_gx) = ((sum_g / m) as f32, (sum_gx / m) as f32);
-            for (k, ((dxc, xc), dyc)) in dxb
-                .chunks_mut(b.s)
-                .zip(xb.chunks(b.s))
-                .zip(dyb.chunks(b.s))
-                .enumerate()
-            {
-                let g = gamma[c0 + k];
-                for ((o, &v), &d) in dxc.iter_mut().zip(xc).zip(dyc) {
-                    let xhat = (v - mean) * rstd;
-                    *o = rstd * (d * g - mean_g - xhat * mean_gx);
-                }
-            }
-        });
+        }
+    };
+    let len = b.len();
+    if x.len() < PARALLEL_FROM {
+        dx.chunks_mut(len)
+            .zip(x.chunks(len))
+            .zip(dy.chunks(len))
+            .zip(partial.chunks_mut(cg))
+            .enumerate()
+            .for_each(block);
+    } else {
+        dx.par_chunks_mut(len)
+            .zip(x.par_chunks(len))
+            .zip(dy.par_chunks(len))
+            .zip(partial.par_chunks_mut(cg))
+            .enumerate()
+            .for_each(block);
+    }
     let (mut dgamma, mut dbeta) = (vec![0.0f64; b.c], vec![0.0f64; b.c]);
     for (i, p) in partial.iter().enumerate() {
         dbeta[i % b.c] += p[0];

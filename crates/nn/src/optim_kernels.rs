@@ -125,18 +125,28 @@ mod fused {
             let (mut m, mut v) = (owned(m), owned(v));
             let (pv, gv) = (values(&p), values(&g));
             let mut out = vec![0.0f32; pv.len()];
-            out.par_chunks_mut(CHUNK)
-                .zip(m.storage_mut::<f32>().par_chunks_mut(CHUNK))
-                .zip(v.storage_mut::<f32>().par_chunks_mut(CHUNK))
-                .zip(pv.par_chunks(CHUNK).zip(gv.par_chunks(CHUNK)))
-                .for_each(|(((o, m), v), (p, g))| {
-                    for i in 0..o.len() {
-                        let gi = g[i] * clip;
-                        m[i] = m[i] * b1 + gi * (1.0 - b1);
-                        v[i] = v[i] * b2 + gi * gi * (1.0 - b2);
-                        o[i] = p[i] * decay - m[i] / (v[i].sqrt() / bc2_sqrt + eps) * step_size;
-                    }
-                });
+            type Item<'a> = (
+                ((&'a mut [f32], &'a mut [f32]), &'a mut [f32]),
+                (&'a [f32], &'a [f32]),
+            );
+            let chunk = |(((o, m), v), (p, g)): Item| {
+                for i in 0..o.len() {
+                    let gi = g[i] * clip;
+                    m[i] = m[i] * b1 + gi * (1.0 - b1);
+                    v[i] = v[i] * b2 + gi * gi * (1.0 - b2);
+                    o[i] = p[i] * decay - m[i] / (v[i].sqrt() / bc2_sqrt + eps) * step_size;
+                }
+            };
+            let (ms, vs) = (m.storage_mut::<f32>(), v.storage_mut::<f32>());
+            if pv.len() < CHUNK {
+                chunk((((&mut out[..], ms), vs), (&pv[..], &gv[..])));
+            } else {
+                out.par_chunks_mut(CHUNK)
+                    .zip(ms.par_chunks_mut(CHUNK))
+                    .zip(vs.par_chunks_mut(CHUNK))
+                    .zip(pv.par_chunks(CHUNK).zip(gv.par_chunks(CHUNK)))
+                    .for_each(chunk);
+            }
             let n = out.len();
             (FlexTensor::from_data(TensorData::new(out, [n])), m, v)
         }

@@ -237,6 +237,9 @@ mod tests {
             (3, 4, 7, 5, 1, 1, 0),
             (2, 6, 9, 4, 3, 2, 1),
             (1, 2, 4, 3, 5, 1, 2),
+            // Enough output positions for oneDNN (conv::MIN_POSITIONS_PER_WEIGHT).
+            (4, 6, 20, 5, 5, 1, 2),
+            (8, 4, 17, 6, 3, 2, 1),
         ] {
             let layer = TemporalConv {
                 weight: Param::from_tensor(Tensor::zeros([cout, cin, k], &Device::flex())),
