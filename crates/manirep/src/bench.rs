@@ -557,6 +557,32 @@ pub(crate) fn random_aux(b: &mut Batch, rng: &mut ChaCha8Rng) {
         .collect();
 }
 
+/// A joint training step's inputs on random data shaped like `shapes_of`'s task.
+pub(crate) struct JointSetup {
+    pub dev: Device,
+    pub batch: Batch,
+    pub schedule: NoiseSchedule,
+    pub dims: Dims,
+    pub model: DiffusionModel,
+}
+
+pub(crate) fn joint_setup(cfg: &RunConfig, shapes_of: &str, batch: usize) -> Result<JointSetup> {
+    let p = &cfg.policy;
+    let (side, dims) = shapes(shapes_of, cfg);
+    let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
+    dev.seed(0);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut b = random_batch(batch, p.n_obs_steps, side, dims, p.horizon, &mut rng);
+    random_aux(&mut b, &mut rng);
+    Ok(JointSetup {
+        schedule: NoiseSchedule::new(p.noise.clone()),
+        model: DiffusionModel::with_aux(p, &cfg.aux, dims, &dev),
+        dev,
+        batch: b,
+        dims,
+    })
+}
+
 /// One joint training step (forward, backward, AdamW, EMA) per preset, timed side by side.
 fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
     let presets = [
@@ -570,15 +596,14 @@ fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
     let mut base_ms = f64::NAN;
     for preset in presets {
         let cfg = RunConfig::load(preset, &[]).map_err(anyhow::Error::msg)?;
-        let p = &cfg.policy;
-        let (side, dims) = shapes("cpu-small", &cfg);
-        let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
-        dev.seed(0);
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let mut b = random_batch(batch, p.n_obs_steps, side, dims, p.horizon, &mut rng);
-        random_aux(&mut b, &mut rng);
-        let schedule = NoiseSchedule::new(p.noise.clone());
-        let mut model = Some(DiffusionModel::with_aux(p, &cfg.aux, dims, &dev));
+        let JointSetup {
+            dev,
+            batch: b,
+            schedule,
+            dims,
+            model,
+        } = joint_setup(&cfg, "cpu-small", batch)?;
+        let mut model = Some(model);
         let mut ema = Some(model.as_ref().expect("set").valid());
         let mut adam = AdamState::default();
         let oc = &cfg.train.optim;

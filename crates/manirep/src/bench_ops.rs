@@ -4,7 +4,7 @@
 //! kernels; then the optimiser, EMA and the loader's batch. With `--reference`, the same shapes
 //! run in PyTorch (`tools/bench_ops.py`) in the same process tree, one after the other.
 
-use crate::bench::{data_batch_ms, median, random_aux, random_batch, shapes, time};
+use crate::bench::{JointSetup, data_batch_ms, joint_setup, median, shapes, time};
 use anyhow::{Context, Result, bail};
 use manirep_nn::backend::{self, DeviceKind};
 use manirep_nn::burn::module::Module;
@@ -18,11 +18,7 @@ use manirep_nn::profile::{self, OpShape};
 use manirep_nn::temporal::{TemporalConv, Upsample1d};
 use manirep_nn::{Device, Tensor, params};
 use manirep_policy::RunConfig;
-use manirep_policy::model::DiffusionModel;
 use manirep_policy::optim::{AdamState, adamw_step, ema_update};
-use manirep_policy::scheduler::NoiseSchedule;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
 use std::path::Path;
 
@@ -202,14 +198,14 @@ pub fn ops_bench(
     }
     let cfg = RunConfig::load(preset, &sets).map_err(anyhow::Error::msg)?;
     let p = &cfg.policy;
-    let (side, dims) = shapes(preset, &cfg);
-    let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
-    dev.seed(0);
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut b = random_batch(batch, p.n_obs_steps, side, dims, p.horizon, &mut rng);
-    random_aux(&mut b, &mut rng);
-    let schedule = NoiseSchedule::new(p.noise.clone());
-    let model = DiffusionModel::with_aux(p, &cfg.aux, dims, &dev);
+    let (side, _) = shapes(preset, &cfg);
+    let JointSetup {
+        dev,
+        batch: b,
+        schedule,
+        dims,
+        model,
+    } = joint_setup(&cfg, preset, batch)?;
     let pass = manirep_policy::aux::StepPass {
         model: &model,
         cfg: &cfg,

@@ -9,16 +9,12 @@
 //! With e = exp(x) and n = e^2 + 2e, tanh(softplus(x)) = n / (n + 2), so
 //! mish(x) = x n / (n + 2) and mish'(x) = t + x (1 - t^2) sigmoid(x) with t = n / (n + 2).
 
-use burn::tensor::{DType, Tensor};
+use burn::tensor::Tensor;
 
 /// Mish(x) = x tanh(ln(1 + e^x)), fused on the flex device.
 pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if x.dtype() == DType::F32
-        && !FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed)
-        && matches!(
-            x.device().without_autodiff().as_dispatch(),
-            burn::backend::DispatchDevice::Flex(_)
-        )
+    if !FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed)
+        && crate::flex::on_flex(&x.device(), x.dtype())
     {
         use fused::FusedMish;
         Tensor::from_dispatch(fused::Dispatch::fused_mish(x.into_dispatch()))
@@ -88,6 +84,7 @@ fn map(values: &[f32], f: impl Fn(usize, f32) -> f32 + Sync) -> Vec<f32> {
 
 mod fused {
     use super::{derivative, forward_value, map};
+    use crate::flex::{tensor, values};
     use burn::backend::autodiff::checkpoint::base::Checkpointer;
     use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
     use burn::backend::autodiff::grads::Gradients;
@@ -96,7 +93,6 @@ mod fused {
     use burn::backend::flex::FlexTensor;
     use burn::backend::tensor::FloatTensor;
     use burn::backend::{Flex, backend_extension};
-    use burn::tensor::TensorData;
 
     pub use burn::backend::Dispatch;
 
@@ -110,30 +106,18 @@ mod fused {
         fn fused_mish_backward(x: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self>;
     }
 
-    fn contiguous(t: FlexTensor) -> FlexTensor {
-        if t.as_slice::<f32>().is_some() {
-            t
-        } else {
-            t.to_contiguous()
-        }
-    }
-
     impl FusedMish for Flex {
         fn fused_mish(x: FlexTensor) -> FlexTensor {
-            let x = contiguous(x);
-            let dims = x.layout().shape().to_vec();
-            let y = map(x.as_slice().unwrap(), |_, v| forward_value(v));
-            FlexTensor::from_data(TensorData::new(y, dims))
+            let y = map(&values(&x), |_, v| forward_value(v));
+            tensor(y, x.layout().shape().to_vec())
         }
     }
 
     impl FusedMishGrad for Flex {
         fn fused_mish_backward(x: FlexTensor, dy: FlexTensor) -> FlexTensor {
-            let (x, dy) = (contiguous(x), contiguous(dy));
-            let dims = x.layout().shape().to_vec();
-            let d = dy.as_slice::<f32>().unwrap();
-            let dx = map(x.as_slice().unwrap(), |i, v| d[i] * derivative(v));
-            FlexTensor::from_data(TensorData::new(dx, dims))
+            let d = values(&dy);
+            let dx = map(&values(&x), |i, v| d[i] * derivative(v));
+            tensor(dx, x.layout().shape().to_vec())
         }
     }
 

@@ -180,6 +180,7 @@ pub fn conv_precision() -> ConvPrecision {
 #[cfg(feature = "dnnl")]
 mod fast {
     use super::ConvPrecision;
+    use crate::flex::{on_flex, tensor, values};
     use burn::backend::autodiff::checkpoint::base::Checkpointer;
     use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
     use burn::backend::autodiff::grads::Gradients;
@@ -188,7 +189,7 @@ mod fast {
     use burn::backend::flex::FlexTensor;
     use burn::backend::tensor::FloatTensor;
     use burn::backend::{Dispatch, Flex, backend_extension};
-    use burn::tensor::{DType, Device, Tensor, TensorData};
+    use burn::tensor::Tensor;
     use manirep_dnnl::{Conv2dShape, Precision, library};
 
     /// Stride, padding and precision of one convolution (shapes come from the tensors).
@@ -214,14 +215,6 @@ mod fast {
         }
     }
 
-    /// True on the flex CPU device (with or without autodiff).
-    fn is_flex(device: &Device) -> bool {
-        matches!(
-            device.clone().without_autodiff().as_dispatch(),
-            burn::backend::DispatchDevice::Flex(_)
-        )
-    }
-
     /// The geometry when oneDNN can run this convolution, `None` for burn's path.
     pub fn plan(
         x: &Tensor<4>,
@@ -231,9 +224,8 @@ mod fast {
     ) -> Option<Geometry> {
         let lib = library()?;
         if super::burn_forced()
-            || !is_flex(&x.device())
-            || x.dtype() != DType::F32
-            || w.dtype() != DType::F32
+            || !on_flex(&x.device(), x.dtype())
+            || !on_flex(&w.device(), w.dtype())
         {
             return None;
         }
@@ -293,28 +285,14 @@ mod fast {
         [s[0], s[1], s[2], s[3]]
     }
 
-    /// A contiguous f32 view, copying only when the tensor is strided.
-    fn contiguous(t: FlexTensor) -> FlexTensor {
-        if t.as_slice::<f32>().is_some() {
-            t
-        } else {
-            t.to_contiguous()
-        }
-    }
-
-    fn flex_tensor(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
-        FlexTensor::from_data(TensorData::new(values, shape))
-    }
-
     impl DnnlConv for Flex {
         fn dnnl_conv2d(x: FlexTensor, w: FlexTensor, g: Geometry) -> FlexTensor {
-            let (x, w) = (contiguous(x), contiguous(w));
             let s = g.shape(&dims4(&x), &dims4(&w));
             let [ho, wo] = s.out_hw();
             let mut y = vec![0.0; s.n * s.cout * ho * wo];
             let lib = library().expect("planned on oneDNN");
-            lib.conv2d_forward(&s, x.as_slice().unwrap(), w.as_slice().unwrap(), &mut y);
-            flex_tensor(y, [s.n, s.cout, ho, wo])
+            lib.conv2d_forward(&s, &values(&x), &values(&w), &mut y);
+            tensor(y, vec![s.n, s.cout, ho, wo])
         }
     }
 
@@ -325,12 +303,11 @@ mod fast {
             x_shape: [usize; 4],
             g: Geometry,
         ) -> FlexTensor {
-            let (dy, w) = (contiguous(dy), contiguous(w));
             let s = g.shape(&x_shape, &dims4(&w));
             let mut dx = vec![0.0; x_shape.iter().product()];
             let lib = library().expect("planned on oneDNN");
-            lib.conv2d_backward_data(&s, dy.as_slice().unwrap(), w.as_slice().unwrap(), &mut dx);
-            flex_tensor(dx, x_shape)
+            lib.conv2d_backward_data(&s, &values(&dy), &values(&w), &mut dx);
+            tensor(dx, x_shape.to_vec())
         }
         fn dnnl_conv2d_dw(
             x: FlexTensor,
@@ -338,12 +315,11 @@ mod fast {
             w_shape: [usize; 4],
             g: Geometry,
         ) -> FlexTensor {
-            let (x, dy) = (contiguous(x), contiguous(dy));
             let s = g.shape(&dims4(&x), &w_shape);
             let mut dw = vec![0.0; w_shape.iter().product()];
             let lib = library().expect("planned on oneDNN");
-            lib.conv2d_backward_weights(&s, x.as_slice().unwrap(), dy.as_slice().unwrap(), &mut dw);
-            flex_tensor(dw, w_shape)
+            lib.conv2d_backward_weights(&s, &values(&x), &values(&dy), &mut dw);
+            tensor(dw, w_shape.to_vec())
         }
     }
 

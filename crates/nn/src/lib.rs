@@ -13,6 +13,7 @@ pub mod act;
 pub mod backend;
 pub mod conv;
 pub mod decoders;
+mod flex;
 pub mod norm;
 pub mod obs;
 pub mod optim_kernels;

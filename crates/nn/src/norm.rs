@@ -41,12 +41,7 @@ pub fn force_burn_group_norm(on: bool) {
 }
 
 fn fused_applies(device: &Device, dtype: DType) -> bool {
-    !FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed)
-        && dtype == DType::F32
-        && matches!(
-            device.clone().without_autodiff().as_dispatch(),
-            burn::backend::DispatchDevice::Flex(_)
-        )
+    !FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed) && crate::flex::on_flex(device, dtype)
 }
 
 /// Tensors smaller than this run on the calling thread: waking the thread pool costs more
@@ -236,6 +231,7 @@ fn backward(
 
 mod fused {
     use super::{Blocks, backward, forward};
+    use crate::flex::{tensor, values};
     use burn::backend::autodiff::checkpoint::base::Checkpointer;
     use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
     use burn::backend::autodiff::grads::Gradients;
@@ -244,7 +240,6 @@ mod fused {
     use burn::backend::flex::FlexTensor;
     use burn::backend::tensor::FloatTensor;
     use burn::backend::{Flex, backend_extension};
-    use burn::tensor::TensorData;
 
     pub use burn::backend::Dispatch;
 
@@ -268,17 +263,6 @@ mod fused {
             groups: usize,
             eps: f64,
         ) -> [FloatTensor<Self>; 3];
-    }
-
-    fn values(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
-        match t.as_slice::<f32>() {
-            Some(s) => std::borrow::Cow::Borrowed(s),
-            None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().unwrap().to_vec()),
-        }
-    }
-
-    fn tensor(v: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
-        FlexTensor::from_data(TensorData::new(v, shape))
     }
 
     impl FusedGroupNorm for Flex {

@@ -4,7 +4,7 @@
 //! another dtype) the caller composes tensor ops. (The EMA blend is two burn ops that already
 //! run in place; a fused version measured no faster.)
 
-use burn::tensor::{DType, Tensor};
+use burn::tensor::Tensor;
 
 /// Scalars of one AdamW step, PyTorch's update: p <- p * decay - step_size * m / (sqrt(v) /
 /// bc2_sqrt + eps) after m <- b1 m + (1 - b1) g and v <- b2 v + (1 - b2) g^2, with g scaled by
@@ -28,14 +28,8 @@ pub struct AdamScalars {
 }
 
 fn applies(ts: &[&Tensor<1>]) -> bool {
-    ts.iter().all(|t| {
-        t.dtype() == DType::F32
-            && !t.is_autodiff()
-            && matches!(
-                t.device().as_dispatch(),
-                burn::backend::DispatchDevice::Flex(_)
-            )
-    })
+    ts.iter()
+        .all(|t| !t.is_autodiff() && crate::flex::on_flex(&t.device(), t.dtype()))
 }
 
 /// (p', m', v') of one AdamW step; `m`, `v` are the moments before the step (zeros at the
@@ -72,25 +66,12 @@ pub fn adamw(
 
 const CHUNK: usize = 1 << 15;
 
-/// A unique, contiguous, offset-0 f32 buffer of `t`, copied only when `t` is shared or strided.
-fn owned(t: burn::backend::flex::FlexTensor) -> burn::backend::flex::FlexTensor {
-    let whole = t.as_slice::<f32>().map(|s| s.len()) == Some(t.storage::<f32>().len());
-    if t.is_unique() && whole {
-        t
-    } else {
-        burn::backend::flex::FlexTensor::from_data(burn::tensor::TensorData::new(
-            t.to_contiguous().as_slice::<f32>().unwrap().to_vec(),
-            t.layout().shape().to_vec(),
-        ))
-    }
-}
-
 mod fused {
-    use super::{CHUNK, owned};
+    use super::CHUNK;
+    use crate::flex::{owned, tensor, values};
     use burn::backend::flex::FlexTensor;
     use burn::backend::tensor::FloatTensor;
     use burn::backend::{Flex, backend_extension};
-    use burn::tensor::TensorData;
 
     pub use burn::backend::Dispatch;
 
@@ -103,13 +84,6 @@ mod fused {
             v: FloatTensor<Self>,
             scalars: [f32; 7],
         ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-    }
-
-    fn values(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
-        match t.as_slice::<f32>() {
-            Some(s) => std::borrow::Cow::Borrowed(s),
-            None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().unwrap().to_vec()),
-        }
     }
 
     impl FusedOptim for Flex {
@@ -148,7 +122,7 @@ mod fused {
                     .for_each(chunk);
             }
             let n = out.len();
-            (FlexTensor::from_data(TensorData::new(out, [n])), m, v)
+            (tensor(out, vec![n]), m, v)
         }
     }
 }
