@@ -80,10 +80,25 @@ impl Library {
             .all(|&p| self.op(shape, p).is_some())
     }
 
-    /// `y = conv(x, w)`; x (N, Cin, H, W), w (Cout, Cin, Kh, Kw), y (N, Cout, Ho, Wo).
-    pub fn conv2d_forward(&'static self, s: &Conv2dShape, x: &[f32], w: &[f32], y: &mut [f32]) {
+    /// `y = conv(x, w) + b`; x (N, Cin, H, W), w (Cout, Cin, Kh, Kw), b (Cout) exactly when
+    /// `s.bias`, y (N, Cout, Ho, Wo).
+    pub fn conv2d_forward(
+        &'static self,
+        s: &Conv2dShape,
+        x: &[f32],
+        w: &[f32],
+        b: Option<&[f32]>,
+        y: &mut [f32],
+    ) {
+        assert_eq!(
+            b.is_some(),
+            s.bias,
+            "{s:?}: bias given iff the shape has one"
+        );
         let op = self.expect_op(s, Pass::Forward);
-        self.run(&op, &[x.as_ptr(), w.as_ptr()], &mut [y.as_mut_ptr()], s);
+        let mut inputs = vec![x.as_ptr(), w.as_ptr()];
+        inputs.extend(b.map(|b| b.as_ptr()));
+        self.run(&op, &inputs, &mut [y.as_mut_ptr()], s);
     }
 
     /// dx from dy and w.
@@ -98,16 +113,24 @@ impl Library {
         self.run(&op, &[dy.as_ptr(), w.as_ptr()], &mut [dx.as_mut_ptr()], s);
     }
 
-    /// dw from x and dy.
+    /// dw (and db exactly when `s.bias`) from x and dy.
     pub fn conv2d_backward_weights(
         &'static self,
         s: &Conv2dShape,
         x: &[f32],
         dy: &[f32],
         dw: &mut [f32],
+        db: Option<&mut [f32]>,
     ) {
+        assert_eq!(
+            db.is_some(),
+            s.bias,
+            "{s:?}: bias gradient asked iff the shape has one"
+        );
         let op = self.expect_op(s, Pass::BackwardWeights);
-        self.run(&op, &[x.as_ptr(), dy.as_ptr()], &mut [dw.as_mut_ptr()], s);
+        let mut outputs = vec![dw.as_mut_ptr()];
+        outputs.extend(db.map(|b| b.as_mut_ptr()));
+        self.run(&op, &[x.as_ptr(), dy.as_ptr()], &mut outputs, s);
     }
 
     fn expect_op(&'static self, s: &Conv2dShape, pass: Pass) -> Arc<Op> {
@@ -222,6 +245,8 @@ pub struct Conv2dShape {
     pub stride: [usize; 2],
     /// Zero padding (rows, columns), both sides.
     pub padding: [usize; 2],
+    /// With a bias (added in the forward pass, its gradient from the weight pass).
+    pub bias: bool,
     /// Arithmetic.
     pub precision: Precision,
 }
@@ -287,9 +312,26 @@ impl Op {
             Precision::F32 => (dnnl_f32, dnnl_f32),
             Precision::Bf16 => (dnnl_bf16, dnnl_f32),
         };
-        let any = |d: [i64; 4], t: dnnl_data_type_t| md(api, d, t, dnnl_format_tag_any);
-        let plain = |d: [i64; 4]| md(api, d, dnnl_f32, dnnl_nchw);
+        let any = |d: &[i64], t: dnnl_data_type_t| md(api, d, t, dnnl_format_tag_any);
+        let plain = |d: &[i64]| {
+            md(
+                api,
+                d,
+                dnnl_f32,
+                if d.len() == 1 { dnnl_x } else { dnnl_nchw },
+            )
+        };
         let (src, wei, dst) = (s.src(), s.weights(), s.dst());
+        let bias = [s.cout as i64];
+        // The bias stays f32 in both precisions.
+        let bias_md = if s.bias {
+            Some(any(&bias, dnnl_f32)?)
+        } else {
+            None
+        };
+        let bias_ptr = bias_md
+            .as_ref()
+            .map_or(null(), |m| m as *const dnnl_memory_desc_t);
         let strides = [s.stride[0] as i64, s.stride[1] as i64];
         let pad = [s.padding[0] as i64, s.padding[1] as i64];
         let attr = Attr::new(api)?;
@@ -302,10 +344,10 @@ impl Op {
                         &mut d,
                         dnnl_forward_training,
                         dnnl_convolution_direct,
-                        &any(src, ti)?,
-                        &any(wei, ti)?,
-                        null(),
-                        &any(dst, to)?,
+                        &any(&src, ti)?,
+                        &any(&wei, ti)?,
+                        bias_ptr,
+                        &any(&dst, to)?,
                         strides.as_ptr(),
                         pad.as_ptr(),
                         pad.as_ptr(),
@@ -323,14 +365,20 @@ impl Op {
             null(),
         )?;
         let (desc, ins, outs) = match pass {
-            Pass::Forward => (
-                fwd_desc,
-                vec![
-                    (DNNL_ARG_SRC, dnnl_query_src_md, src),
-                    (DNNL_ARG_WEIGHTS, dnnl_query_weights_md, wei),
-                ],
-                vec![(DNNL_ARG_DST, dnnl_query_dst_md, dst)],
-            ),
+            Pass::Forward => {
+                let mut ins = vec![
+                    (DNNL_ARG_SRC, (dnnl_query_src_md, 0), &src[..]),
+                    (DNNL_ARG_WEIGHTS, (dnnl_query_weights_md, 0), &wei[..]),
+                ];
+                if s.bias {
+                    ins.push((DNNL_ARG_BIAS, (dnnl_query_weights_md, 1), &bias[..]));
+                }
+                (
+                    fwd_desc,
+                    ins,
+                    vec![(DNNL_ARG_DST, (dnnl_query_dst_md, 0), &dst[..])],
+                )
+            }
             Pass::BackwardData => {
                 let mut d = unsafe { std::mem::zeroed::<dnnl_convolution_desc_t>() };
                 // SAFETY: as above.
@@ -339,9 +387,9 @@ impl Op {
                         api.dnnl_convolution_backward_data_desc_init(
                             &mut d,
                             dnnl_convolution_direct,
-                            &any(src, to)?,
-                            &any(wei, ti)?,
-                            &any(dst, ti)?,
+                            &any(&src, to)?,
+                            &any(&wei, ti)?,
+                            &any(&dst, ti)?,
                             strides.as_ptr(),
                             pad.as_ptr(),
                             pad.as_ptr(),
@@ -352,10 +400,10 @@ impl Op {
                 (
                     d,
                     vec![
-                        (DNNL_ARG_DIFF_DST, dnnl_query_diff_dst_md, dst),
-                        (DNNL_ARG_WEIGHTS, dnnl_query_weights_md, wei),
+                        (DNNL_ARG_DIFF_DST, (dnnl_query_diff_dst_md, 0), &dst[..]),
+                        (DNNL_ARG_WEIGHTS, (dnnl_query_weights_md, 0), &wei[..]),
                     ],
-                    vec![(DNNL_ARG_DIFF_SRC, dnnl_query_diff_src_md, src)],
+                    vec![(DNNL_ARG_DIFF_SRC, (dnnl_query_diff_src_md, 0), &src[..])],
                 )
             }
             Pass::BackwardWeights => {
@@ -366,10 +414,10 @@ impl Op {
                         api.dnnl_convolution_backward_weights_desc_init(
                             &mut d,
                             dnnl_convolution_direct,
-                            &any(src, ti)?,
-                            &any(wei, to)?,
-                            null(),
-                            &any(dst, ti)?,
+                            &any(&src, ti)?,
+                            &any(&wei, to)?,
+                            bias_ptr,
+                            &any(&dst, ti)?,
                             strides.as_ptr(),
                             pad.as_ptr(),
                             pad.as_ptr(),
@@ -377,13 +425,25 @@ impl Op {
                     },
                     "convolution backward-weights descriptor",
                 )?;
+                let mut outs = vec![(
+                    DNNL_ARG_DIFF_WEIGHTS,
+                    (dnnl_query_diff_weights_md, 0),
+                    &wei[..],
+                )];
+                if s.bias {
+                    outs.push((
+                        DNNL_ARG_DIFF_BIAS,
+                        (dnnl_query_diff_weights_md, 1),
+                        &bias[..],
+                    ));
+                }
                 (
                     d,
                     vec![
-                        (DNNL_ARG_SRC, dnnl_query_src_md, src),
-                        (DNNL_ARG_DIFF_DST, dnnl_query_diff_dst_md, dst),
+                        (DNNL_ARG_SRC, (dnnl_query_src_md, 0), &src[..]),
+                        (DNNL_ARG_DIFF_DST, (dnnl_query_diff_dst_md, 0), &dst[..]),
                     ],
-                    vec![(DNNL_ARG_DIFF_WEIGHTS, dnnl_query_diff_weights_md, wei)],
+                    outs,
                 )
             }
         };
@@ -399,10 +459,10 @@ impl Op {
         };
         let mut args = Vec::new();
         for (input, list) in [(true, ins), (false, outs)] {
-            for (arg, query, d) in list {
+            for (arg, (query, index), d) in list {
                 let user = plain(d)?;
                 // SAFETY: the pd is live; the query returns a pointer into it, copied at once.
-                let internal = unsafe { *api.dnnl_primitive_desc_query_md(pd.0, query, 0) };
+                let internal = unsafe { *api.dnnl_primitive_desc_query_md(pd.0, query, index) };
                 // SAFETY: both descriptors are initialised.
                 let same = unsafe { api.dnnl_memory_desc_equal(&user, &internal) } != 0;
                 let reorder = if same {
@@ -444,17 +504,17 @@ impl Op {
     }
 }
 
-/// A plain or "any" descriptor of 4-D dims (NCHW / OIHW share the tag).
+/// A plain or "any" descriptor (NCHW / OIHW share a tag; a bias is 1-D, `x`).
 fn md(
     api: &Dnnl,
-    d: [i64; 4],
+    d: &[i64],
     t: dnnl_data_type_t,
     tag: dnnl_format_tag_t,
 ) -> Result<dnnl_memory_desc_t, String> {
     let mut m = unsafe { std::mem::zeroed::<dnnl_memory_desc_t>() };
-    // SAFETY: out-pointer to a local; dims has 4 entries.
+    // SAFETY: out-pointer to a local; `d` has `d.len()` entries.
     check(
-        unsafe { api.dnnl_memory_desc_init_by_tag(&mut m, 4, d.as_ptr(), t, tag) },
+        unsafe { api.dnnl_memory_desc_init_by_tag(&mut m, d.len() as c_int, d.as_ptr(), t, tag) },
         "memory descriptor",
     )?;
     Ok(m)

@@ -73,6 +73,7 @@ fn three_passes_match_direct_convolution() {
             stride: [1, 1],
             padding: [1, 1],
             precision: Precision::F32,
+            bias: false,
         },
         Conv2dShape {
             n: 1,
@@ -83,6 +84,7 @@ fn three_passes_match_direct_convolution() {
             stride: [2, 2],
             padding: [3, 3],
             precision: Precision::F32,
+            bias: true,
         },
         Conv2dShape {
             n: 3,
@@ -93,6 +95,7 @@ fn three_passes_match_direct_convolution() {
             stride: [2, 2],
             padding: [0, 0],
             precision: Precision::F32,
+            bias: false,
         },
     ] {
         assert!(lib.supports(&s), "{s:?}");
@@ -100,9 +103,12 @@ fn three_passes_match_direct_convolution() {
         let x = values(s.n * s.cin * s.hw[0] * s.hw[1], 1);
         let w = values(s.cout * s.cin * s.kernel[0] * s.kernel[1], 2);
         let mut y = vec![0.0; s.n * s.cout * ho * wo];
-        lib.conv2d_forward(&s, &x, &w, &mut y);
+        let bias = s.bias.then(|| values(s.cout, 4));
+        lib.conv2d_forward(&s, &x, &w, bias.as_deref(), &mut y);
         let want = naive_forward(&s, &x, &w);
-        for (a, b) in y.iter().zip(&want) {
+        let plane = ho * wo;
+        for (i, (a, b)) in y.iter().zip(&want).enumerate() {
+            let b = b + bias.as_ref().map_or(0.0, |v| v[(i / plane) % s.cout]);
             assert!((a - b).abs() < 1e-4, "{s:?}: {a} vs {b}");
         }
         // Adjoint identities: <dy, conv(x, w)> = <conv_x^T(dy), x> = <conv_w^T(dy), w>.
@@ -110,7 +116,20 @@ fn three_passes_match_direct_convolution() {
         let mut dx = vec![0.0; x.len()];
         lib.conv2d_backward_data(&s, &dy, &w, &mut dx);
         let mut dw = vec![0.0; w.len()];
-        lib.conv2d_backward_weights(&s, &x, &dy, &mut dw);
+        let mut db = s.bias.then(|| vec![0.0; s.cout]);
+        lib.conv2d_backward_weights(&s, &x, &dy, &mut dw, db.as_deref_mut());
+        if let Some(db) = &db {
+            // d<dy, y>/db_c = sum of dy over channel c.
+            for (c, &g) in db.iter().enumerate() {
+                let want: f32 = (0..s.n)
+                    .flat_map(|n| dy[(n * s.cout + c) * plane..(n * s.cout + c + 1) * plane].iter())
+                    .sum();
+                assert!(
+                    (g - want).abs() < 1e-3 * (1.0 + want.abs()),
+                    "{s:?} db[{c}]: {g} vs {want}"
+                );
+            }
+        }
         let lhs = dot(&dy, &want);
         assert!(
             (dot(&dx, &x) - lhs).abs() < 1e-3 * lhs.abs().max(1.0),
@@ -135,13 +154,14 @@ fn bf16_passes_stay_within_bf16_rounding() {
         stride: [1, 1],
         padding: [1, 1],
         precision: Precision::Bf16,
+        bias: false,
     };
     assert!(lib.supports(&s), "no bf16 convolution on this CPU");
     let [ho, wo] = s.out_hw();
     let x = values(s.n * s.cin * s.hw[0] * s.hw[1], 5);
     let w = values(s.cout * s.cin * 9, 6);
     let mut y = vec![0.0; s.n * s.cout * ho * wo];
-    lib.conv2d_forward(&s, &x, &w, &mut y);
+    lib.conv2d_forward(&s, &x, &w, None, &mut y);
     let want = naive_forward(&s, &x, &w);
     // 144 products of values in [-1, 1], each input rounded to 8 mantissa bits.
     let (mut worst, mut exact) = (0.0f32, true);
@@ -157,7 +177,7 @@ fn bf16_passes_stay_within_bf16_rounding() {
     let dy = values(y.len(), 7);
     let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
     lib.conv2d_backward_data(&s, &dy, &w, &mut dx);
-    lib.conv2d_backward_weights(&s, &x, &dy, &mut dw);
+    lib.conv2d_backward_weights(&s, &x, &dy, &mut dw, None);
     let lhs = dot(&dy, &want);
     for (name, got) in [("dx", dot(&dx, &x)), ("dw", dot(&dw, &w))] {
         assert!(

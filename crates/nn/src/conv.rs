@@ -4,8 +4,8 @@
 //! PyTorch's oneDNN path. This module routes a convolution on the `flex` device (with or without
 //! autodiff) to oneDNN (`manirep-dnnl`) through a burn backend extension with a handwritten
 //! backward pass (oneDNN's backward-data and backward-weights primitives); other devices, shapes
-//! oneDNN rejects, and `MANIREP_CONV=burn` take burn's own `conv2d`. The bias is added as a
-//! tensor op so that its gradient comes from autodiff on both paths.
+//! oneDNN rejects, and `MANIREP_CONV=burn` take burn's own `conv2d`. The bias is the
+//! primitive's own (added in the forward pass, its gradient from the weight pass).
 
 use burn::module::{Module, Param};
 use burn::nn::PaddingConfig2d;
@@ -74,17 +74,8 @@ pub fn conv2d(
         stride,
         padding,
     });
-    match fast::plan(&x, &w, [stride; 2], [padding; 2]) {
-        Some(geometry) => {
-            let y = fast::conv2d(x, w, geometry);
-            match bias {
-                Some(b) => {
-                    let c = b.dims()[0];
-                    y + b.reshape([1, c, 1, 1])
-                }
-                None => y,
-            }
-        }
+    match fast::plan(&x, &w, bias.is_some(), [stride; 2], [padding; 2]) {
+        Some(geometry) => fast::conv2d(x, w, bias, geometry),
         None => burn::tensor::module::conv2d(
             x,
             w,
@@ -127,6 +118,7 @@ const MIN_POSITIONS_PER_WEIGHT: usize = 64;
 pub fn conv1d_onednn(
     x: &Tensor<3>,
     w: &Tensor<3>,
+    bias: Option<Tensor<1>>,
     stride: usize,
     padding: usize,
 ) -> Option<Tensor<3>> {
@@ -141,8 +133,8 @@ pub fn conv1d_onednn(
     }
     let x4 = x.clone().reshape([b, cin, 1, t]);
     let w4 = w.clone().reshape([cout, wcin, 1, k]);
-    let g = fast::plan(&x4, &w4, [1, stride], [0, padding])?;
-    let y = fast::conv2d(x4, w4, g);
+    let g = fast::plan(&x4, &w4, bias.is_some(), [1, stride], [0, padding])?;
+    let y = fast::conv2d(x4, w4, bias, g);
     let [_, _, _, to] = y.dims();
     Some(y.reshape([b, cout, to]))
 }
@@ -192,11 +184,12 @@ mod fast {
     use burn::tensor::Tensor;
     use manirep_dnnl::{Conv2dShape, Precision, library};
 
-    /// Stride, padding and precision of one convolution (shapes come from the tensors).
+    /// Stride, padding, bias and precision of one convolution (shapes come from the tensors).
     #[derive(Clone, Copy, Debug)]
     pub struct Geometry {
         stride: [usize; 2],
         padding: [usize; 2],
+        bias: bool,
         precision: Precision,
     }
 
@@ -210,6 +203,7 @@ mod fast {
                 kernel: [w[2], w[3]],
                 stride: self.stride,
                 padding: self.padding,
+                bias: self.bias,
                 precision: self.precision,
             }
         }
@@ -219,6 +213,7 @@ mod fast {
     pub fn plan(
         x: &Tensor<4>,
         w: &Tensor<4>,
+        bias: bool,
         stride: [usize; 2],
         padding: [usize; 2],
     ) -> Option<Geometry> {
@@ -237,6 +232,7 @@ mod fast {
         let g = Geometry {
             stride,
             padding,
+            bias,
             precision: match super::conv_precision() {
                 ConvPrecision::F32 => Precision::F32,
                 ConvPrecision::Bf16 => Precision::Bf16,
@@ -245,10 +241,14 @@ mod fast {
         lib.supports(&g.shape(&x.dims(), &w.dims())).then_some(g)
     }
 
-    pub fn conv2d(x: Tensor<4>, w: Tensor<4>, g: Geometry) -> Tensor<4> {
+    /// `conv(x, w) + b`; without a bias a constant zero vector stands in (the extension takes
+    /// tensors only) and the primitive has no bias argument.
+    pub fn conv2d(x: Tensor<4>, w: Tensor<4>, b: Option<Tensor<1>>, g: Geometry) -> Tensor<4> {
+        let b = b.unwrap_or_else(|| Tensor::zeros([w.dims()[0]], &x.device()));
         Tensor::from_dispatch(Dispatch::dnnl_conv2d(
             x.into_dispatch(),
             w.into_dispatch(),
+            b.into_dispatch(),
             g,
         ))
     }
@@ -260,6 +260,7 @@ mod fast {
         fn dnnl_conv2d(
             x: FloatTensor<Self>,
             w: FloatTensor<Self>,
+            b: FloatTensor<Self>,
             g: Geometry,
         ) -> FloatTensor<Self>;
     }
@@ -272,12 +273,13 @@ mod fast {
             x_shape: [usize; 4],
             g: Geometry,
         ) -> FloatTensor<Self>;
+        /// dw, and db when the convolution has a bias.
         fn dnnl_conv2d_dw(
             x: FloatTensor<Self>,
             dy: FloatTensor<Self>,
             w_shape: [usize; 4],
             g: Geometry,
-        ) -> FloatTensor<Self>;
+        ) -> (FloatTensor<Self>, Option<FloatTensor<Self>>);
     }
 
     fn dims4(t: &FlexTensor) -> [usize; 4] {
@@ -286,12 +288,14 @@ mod fast {
     }
 
     impl DnnlConv for Flex {
-        fn dnnl_conv2d(x: FlexTensor, w: FlexTensor, g: Geometry) -> FlexTensor {
+        fn dnnl_conv2d(x: FlexTensor, w: FlexTensor, b: FlexTensor, g: Geometry) -> FlexTensor {
             let s = g.shape(&dims4(&x), &dims4(&w));
             let [ho, wo] = s.out_hw();
             let mut y = vec![0.0; s.n * s.cout * ho * wo];
             let lib = library().expect("planned on oneDNN");
-            lib.conv2d_forward(&s, &values(&x), &values(&w), &mut y);
+            let b = values(&b);
+            let bias = g.bias.then_some(&b[..]);
+            lib.conv2d_forward(&s, &values(&x), &values(&w), bias, &mut y);
             tensor(y, vec![s.n, s.cout, ho, wo])
         }
     }
@@ -314,28 +318,32 @@ mod fast {
             dy: FlexTensor,
             w_shape: [usize; 4],
             g: Geometry,
-        ) -> FlexTensor {
+        ) -> (FlexTensor, Option<FlexTensor>) {
             let s = g.shape(&dims4(&x), &w_shape);
             let mut dw = vec![0.0; w_shape.iter().product()];
+            let mut db = g.bias.then(|| vec![0.0; s.cout]);
             let lib = library().expect("planned on oneDNN");
-            lib.conv2d_backward_weights(&s, &values(&x), &values(&dy), &mut dw);
-            tensor(dw, w_shape.to_vec())
+            lib.conv2d_backward_weights(&s, &values(&x), &values(&dy), &mut dw, db.as_deref_mut());
+            (
+                tensor(dw, w_shape.to_vec()),
+                db.map(|db| tensor(db, vec![s.cout])),
+            )
         }
     }
 
     #[derive(Debug)]
     struct Conv2dBackward;
 
-    impl<B: DnnlConvGrad> Backward<B, 2> for Conv2dBackward {
+    impl<B: DnnlConvGrad> Backward<B, 3> for Conv2dBackward {
         type State = (NodeId, NodeId, [usize; 4], [usize; 4], Geometry);
 
         fn backward(
             self,
-            ops: Ops<Self::State, 2>,
+            ops: Ops<Self::State, 3>,
             grads: &mut Gradients,
             checkpointer: &mut Checkpointer,
         ) {
-            let [node_x, node_w] = ops.parents;
+            let [node_x, node_w, node_b] = ops.parents;
             let dy = grads.consume::<B>(&ops.node);
             let (x_id, w_id, x_shape, w_shape, g) = ops.state;
             let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
@@ -343,8 +351,16 @@ mod fast {
             if let Some(node) = node_x {
                 grads.register::<B>(node.id, B::dnnl_conv2d_dx(dy.clone(), w, x_shape, g));
             }
-            if let Some(node) = node_w {
-                grads.register::<B>(node.id, B::dnnl_conv2d_dw(x, dy, w_shape, g));
+            // The bias gradient comes out of the weight pass.
+            let node_b = node_b.filter(|_| g.bias);
+            if node_w.is_some() || node_b.is_some() {
+                let (dw, db) = B::dnnl_conv2d_dw(x, dy, w_shape, g);
+                if let Some(node) = node_w {
+                    grads.register::<B>(node.id, dw);
+                }
+                if let (Some(node), Some(db)) = (node_b, db) {
+                    grads.register::<B>(node.id, db);
+                }
             }
         }
     }
@@ -353,11 +369,12 @@ mod fast {
         fn dnnl_conv2d(
             x: FloatTensor<Self>,
             w: FloatTensor<Self>,
+            b: FloatTensor<Self>,
             g: Geometry,
         ) -> FloatTensor<Self> {
             use burn::backend::TensorMetadata;
             match Conv2dBackward
-                .prepare::<C>([x.node(), w.node()])
+                .prepare::<C>([x.node(), w.node(), b.node()])
                 .compute_bound()
                 .stateful()
             {
@@ -365,14 +382,20 @@ mod fast {
                     let xs = x.primitive().shape().dims::<4>();
                     let ws = w.primitive().shape().dims::<4>();
                     let state = (prep.checkpoint(&x), prep.checkpoint(&w), xs, ws, g);
-                    prep.finish(
-                        state,
-                        B::dnnl_conv2d(x.into_primitive(), w.into_primitive(), g),
-                    )
+                    let y = B::dnnl_conv2d(
+                        x.into_primitive(),
+                        w.into_primitive(),
+                        b.into_primitive(),
+                        g,
+                    );
+                    prep.finish(state, y)
                 }
-                OpsKind::UnTracked(prep) => {
-                    prep.finish(B::dnnl_conv2d(x.into_primitive(), w.into_primitive(), g))
-                }
+                OpsKind::UnTracked(prep) => prep.finish(B::dnnl_conv2d(
+                    x.into_primitive(),
+                    w.into_primitive(),
+                    b.into_primitive(),
+                    g,
+                )),
             }
         }
     }
@@ -384,11 +407,17 @@ mod fast {
 
     pub enum Geometry {}
 
-    pub fn plan(_: &Tensor<4>, _: &Tensor<4>, _: [usize; 2], _: [usize; 2]) -> Option<Geometry> {
+    pub fn plan(
+        _: &Tensor<4>,
+        _: &Tensor<4>,
+        _: bool,
+        _: [usize; 2],
+        _: [usize; 2],
+    ) -> Option<Geometry> {
         None
     }
 
-    pub fn conv2d(_: Tensor<4>, _: Tensor<4>, g: Geometry) -> Tensor<4> {
+    pub fn conv2d(_: Tensor<4>, _: Tensor<4>, _: Option<Tensor<1>>, g: Geometry) -> Tensor<4> {
         match g {}
     }
 }

@@ -55,11 +55,9 @@ impl TemporalConv {
             stride: self.stride,
             padding: p,
         });
-        if let Some(y) = crate::conv::conv1d_onednn(&x, &w, self.stride, p) {
-            return match &self.bias {
-                Some(bias) => y + bias.val().reshape([1, cout, 1]),
-                None => y,
-            };
+        let bias = self.bias.as_ref().map(|b| b.val());
+        if let Some(y) = crate::conv::conv1d_onednn(&x, &w, bias, self.stride, p) {
+            return y;
         }
         let x = if p > 0 {
             let z = Tensor::<3>::zeros([b, cin, p], &x.device());
