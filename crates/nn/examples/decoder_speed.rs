@@ -81,6 +81,7 @@ fn main() {
                 min_channels: 16,
                 grid: [2, 2],
                 upsample: UpsampleKind::Bilinear,
+                group_norm: true,
             },
             [40, 40],
         ));
@@ -94,6 +95,7 @@ fn main() {
         for up in [UpsampleKind::Bilinear, UpsampleKind::Nearest] {
             let cfg = MapDecoderConfig {
                 upsample: up,
+                group_norm: true,
                 ..cfg.clone()
             };
             let (train, infer) = time(&cfg, 64, hw, repeats);

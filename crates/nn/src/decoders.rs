@@ -76,6 +76,13 @@ pub struct MapDecoderConfig {
     /// Resolution doubling of each stage (default nearest; see [`UpsampleKind`]).
     #[serde(default)]
     pub upsample: UpsampleKind,
+    /// GroupNorm after each stage's convolution (the seed's); off for an ablation.
+    #[serde(default = "yes")]
+    pub group_norm: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl MapDecoderConfig {
@@ -88,6 +95,7 @@ impl MapDecoderConfig {
             min_channels: 16,
             grid,
             upsample: UpsampleKind::default(),
+            group_norm: true,
         }
     }
 
@@ -101,6 +109,7 @@ impl MapDecoderConfig {
             min_channels: 16,
             grid,
             upsample: UpsampleKind::default(),
+            group_norm: true,
         }
     }
 
@@ -140,7 +149,9 @@ impl MapDecoderConfig {
         for cout in self.stage_channels() {
             stages.push(UpStage {
                 conv: conv3x3(cin, cout, device),
-                norm: GroupNormConfig::new(group_count(cout), cout).init(device),
+                norm: self
+                    .group_norm
+                    .then(|| GroupNormConfig::new(group_count(cout), cout).init(device)),
             });
             cin = cout;
         }
@@ -186,7 +197,7 @@ fn resize(x: Tensor<4>, hw: [usize; 2], mode: InterpolateMode) -> Tensor<4> {
 #[derive(Module, Debug)]
 pub struct UpStage {
     conv: Conv2d,
-    norm: GroupNorm,
+    norm: Option<GroupNorm>,
 }
 
 /// DCGAN-style decoder from a latent vector to a dense map; see the module docs.
@@ -214,7 +225,11 @@ impl MapDecoder {
         for s in &self.stages {
             let [_, _, h, w] = x.dims();
             x = resize(x, [2 * h, 2 * w], mode.clone());
-            x = relu(group_norm(&s.norm, s.conv.forward(x)));
+            let y = s.conv.forward(x);
+            x = relu(match &s.norm {
+                Some(norm) => group_norm(norm, y),
+                None => y,
+            });
         }
         let y = self.head.forward(x);
         let [_, _, h, w] = y.dims();

@@ -63,6 +63,7 @@ fn map_decoder_output_shapes() {
         min_channels: 16,
         grid,
         upsample: UpsampleKind::Bilinear,
+        group_norm: true,
     };
     // (config, out channels, batch, target)
     let cases = [
@@ -73,6 +74,7 @@ fn map_decoder_output_shapes() {
         (
             MapDecoderConfig {
                 upsample: UpsampleKind::Nearest,
+                group_norm: true,
                 ..small(3, [2, 3])
             },
             2,
@@ -170,6 +172,7 @@ fn paper_decoder_parameter_counts() {
             min_channels: 8,
             grid: [3, 2],
             upsample: UpsampleKind::Nearest,
+            group_norm: true,
         },
     ] {
         assert_eq!(
@@ -435,6 +438,7 @@ fn small_cfg(stages: usize, grid: [usize; 2]) -> MapDecoderConfig {
         min_channels: 16,
         grid,
         upsample: UpsampleKind::default(),
+        group_norm: true,
     }
 }
 
@@ -514,6 +518,7 @@ fn mask_decoder_overfits_with_bce() {
     // Bilinear stages here, the default (nearest) in the other tests.
     let cfg = MapDecoderConfig {
         upsample: UpsampleKind::Bilinear,
+        group_norm: true,
         ..small_cfg(3, [2, 2])
     };
     let dec = cfg.init(1, &d);

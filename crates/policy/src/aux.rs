@@ -57,6 +57,7 @@ impl AuxHeads {
             min_channels: cfg.decoder_min_channels,
             grid: decoder_grid(crop),
             upsample: Default::default(),
+            group_norm: cfg.decoder_group_norm,
         };
         let has = |t| cfg.tasks.contains(&t);
         let per_camera = |on: bool, f: &dyn Fn() -> MapDecoder| {

@@ -218,6 +218,9 @@ pub struct AuxConfig {
     /// Narrowest decoder stage (the seed: 16).
     #[serde(default = "d_dec_min")]
     pub decoder_min_channels: usize,
+    /// GroupNorm after each map-decoder stage (the seed's); `false` for an ablation.
+    #[serde(default = "d_true")]
+    pub decoder_group_norm: bool,
     /// Log the cosine between the action and auxiliary gradients on the encoders every this
     /// many steps (0 = never); costs one extra forward and backward pass each time.
     #[serde(default = "d_interference")]
@@ -237,6 +240,7 @@ impl Default for AuxConfig {
             decoder_channels: d_dec_channels(),
             decoder_stages: d_dec_stages(),
             decoder_min_channels: d_dec_min(),
+            decoder_group_norm: true,
             interference_every: d_interference(),
             pictures: true,
         }
