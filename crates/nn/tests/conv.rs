@@ -5,33 +5,10 @@
 use manirep_nn::burn::tensor::module::conv2d as burn_conv2d;
 use manirep_nn::burn::tensor::ops::ConvOptions;
 use manirep_nn::conv::{conv_path, conv2d};
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::{Device, Tensor};
 
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .as_slice::<f32>()
-        .unwrap()
-        .to_vec()
-}
-
-fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], d: &Device) -> Tensor<D> {
-    Tensor::from_data(TensorData::new(v, shape), d)
-}
-
-/// Deterministic numbers in [-1, 1) (SplitMix64).
-fn numbers(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = s;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-        })
-        .collect()
-}
+mod common;
+use common::{close, numbers, tensor, values};
 
 /// (batch, cin, h, w, cout, k, stride, padding)
 type Shape = (usize, usize, usize, usize, usize, usize, usize, usize);
@@ -61,10 +38,10 @@ impl Case {
         let wo = (w + 2 * padding - k) / stride + 1;
         let seed = 10 * i as u64;
         Self {
-            x: numbers(n * cin * h * w, seed),
-            w: numbers(cout * cin * k * k, seed + 1),
-            b: numbers(cout, seed + 2),
-            r: numbers(n * cout * ho * wo, seed + 3),
+            x: numbers(n * cin * h * w, seed, 1.0, 0.0),
+            w: numbers(cout * cin * k * k, seed + 1, 1.0, 0.0),
+            b: numbers(cout, seed + 2, 1.0, 0.0),
+            r: numbers(n * cout * ho * wo, seed + 3, 1.0, 0.0),
             dims: ([n, cin, h, w], [cout, cin, k, k]),
             stride,
             padding,
@@ -113,16 +90,6 @@ impl Case {
             .zip(&self.r)
             .map(|(a, b)| *a as f64 * *b as f64)
             .sum()
-    }
-}
-
-fn close(a: &[f32], b: &[f32], tol: f32, what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}: length");
-    for (i, (x, y)) in a.iter().zip(b).enumerate() {
-        assert!(
-            (x - y).abs() <= tol * (1.0 + y.abs()),
-            "{what}[{i}]: {x} vs {y}"
-        );
     }
 }
 

@@ -9,44 +9,14 @@ use manirep_nn::decoders::{
     group_count, masked_mse, mse,
 };
 use manirep_nn::params;
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::{Device, Tensor};
 use std::collections::HashMap;
+
+mod common;
+use common::{Rng, tensor, values};
 
 fn scalar(t: Tensor<1>) -> f32 {
     t.into_scalar::<f32>()
-}
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .as_slice::<f32>()
-        .unwrap()
-        .to_vec()
-}
-
-fn tensor<const D: usize>(v: Vec<f32>, shape: [usize; D], d: &Device) -> Tensor<D> {
-    Tensor::from_data(TensorData::new(v, shape), d)
-}
-
-/// Deterministic uniform numbers in [0, 1) (SplitMix64), so targets do not depend on the
-/// global tensor RNG that parallel tests share.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
-    }
-    fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.next()
-    }
-    fn normal(&mut self) -> f32 {
-        let (u, v) = (self.next().max(1e-7), self.next());
-        (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
-    }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -8,29 +8,11 @@ use manirep_nn::norm::{force_burn_group_norm, group_norm};
 use manirep_nn::{Device, Tensor, TensorData};
 use std::sync::Mutex;
 
+mod common;
+use common::{close, numbers, values};
+
 /// The burn/fused switch is process-wide; tests that flip it take turns.
 static SWITCH: Mutex<()> = Mutex::new(());
-
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .as_slice::<f32>()
-        .unwrap()
-        .to_vec()
-}
-
-fn numbers(n: usize, seed: u64, scale: f32, offset: f32) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = s;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            (((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale + offset
-        })
-        .collect()
-}
 
 fn norm(c: usize, groups: usize, seed: u64, d: &Device) -> GroupNorm {
     let mut m = GroupNormConfig::new(groups, c).init(d);
@@ -58,16 +40,6 @@ fn run<const D: usize>(dims: [usize; D], groups: usize, burn: bool) -> [Vec<f32>
     let gg = values(m.gamma.as_ref().unwrap().val().grad(&grads).unwrap());
     let gb = values(m.beta.as_ref().unwrap().val().grad(&grads).unwrap());
     [out, gx, gg, gb, numbers(n, 9, 1.0, 0.0)]
-}
-
-fn close(a: &[f32], b: &[f32], tol: f32, what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}");
-    for (i, (x, y)) in a.iter().zip(b).enumerate() {
-        assert!(
-            (x - y).abs() <= tol * (1.0 + y.abs()),
-            "{what}[{i}]: {x} vs {y}"
-        );
-    }
 }
 
 fn compare<const D: usize>(dims: [usize; D], groups: usize) {
