@@ -13,9 +13,7 @@ use burn::tensor::Tensor;
 
 /// Mish(x) = x tanh(ln(1 + e^x)), fused on the flex device.
 pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    if !FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed)
-        && crate::flex::on_flex(&x.device(), x.dtype())
-    {
+    if !FORCE_BURN.is_on() && crate::flex::on_flex(&x.device(), x.dtype()) {
         use fused::FusedMish;
         Tensor::from_dispatch(fused::Dispatch::fused_mish(x.into_dispatch()))
     } else {
@@ -23,12 +21,12 @@ pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     }
 }
 
-static FORCE_BURN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+static FORCE_BURN: crate::flex::Switch = crate::flex::Switch::off();
 
 /// Route later Mish calls to burn's composition (`true`) or back to the fused kernel; for
 /// side-by-side measurements and tests in one process.
 pub fn force_burn_mish(on: bool) {
-    FORCE_BURN.store(on, std::sync::atomic::Ordering::Relaxed);
+    FORCE_BURN.set(on);
 }
 
 /// Above this, mish(x) = x and mish'(x) = 1 to f32 precision (and exp(2x) would overflow).

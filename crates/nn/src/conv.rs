@@ -85,17 +85,17 @@ pub fn conv2d(
     }
 }
 
-static FORCE_BURN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+static FORCE_BURN: crate::flex::Switch = crate::flex::Switch::off();
 
 /// Route every later convolution to burn's kernels (`true`) or back to oneDNN where it can run;
 /// for side-by-side measurements and tests in one process (`MANIREP_CONV=burn` does the same
 /// for a whole run).
 pub fn force_burn_kernels(on: bool) {
-    FORCE_BURN.store(on, std::sync::atomic::Ordering::Relaxed);
+    FORCE_BURN.set(on);
 }
 
 fn burn_forced() -> bool {
-    FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed)
+    FORCE_BURN.is_on()
 }
 
 /// Which path convolutions take now: "onednn X.Y.Z" or "burn".
@@ -150,19 +150,16 @@ pub enum ConvPrecision {
     Bf16,
 }
 
-static BF16: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+static BF16: crate::flex::Switch = crate::flex::Switch::off();
 
 /// Set the arithmetic of every later convolution in this process (a run-wide choice).
 pub fn set_conv_precision(p: ConvPrecision) {
-    BF16.store(
-        p == ConvPrecision::Bf16,
-        std::sync::atomic::Ordering::Relaxed,
-    );
+    BF16.set(p == ConvPrecision::Bf16);
 }
 
 /// The arithmetic set by [`set_conv_precision`].
 pub fn conv_precision() -> ConvPrecision {
-    if BF16.load(std::sync::atomic::Ordering::Relaxed) {
+    if BF16.is_on() {
         ConvPrecision::Bf16
     } else {
         ConvPrecision::F32

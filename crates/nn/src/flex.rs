@@ -4,6 +4,7 @@
 use burn::backend::flex::FlexTensor;
 use burn::tensor::{DType, Device, TensorData};
 use std::borrow::Cow;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// True for f32 tensors on the flex CPU device, with or without autodiff.
 pub(crate) fn on_flex(device: &Device, dtype: DType) -> bool {
@@ -36,4 +37,20 @@ pub(crate) fn owned(t: FlexTensor) -> FlexTensor {
 /// A flex tensor over `v` (no copy).
 pub(crate) fn tensor(v: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(v, shape))
+}
+
+/// A process-wide on/off setting that kernels read on every call (which kernels to use, which
+/// arithmetic); off until set.
+pub(crate) struct Switch(AtomicBool);
+
+impl Switch {
+    pub(crate) const fn off() -> Self {
+        Self(AtomicBool::new(false))
+    }
+    pub(crate) fn set(&self, on: bool) {
+        self.0.store(on, Ordering::Relaxed);
+    }
+    pub(crate) fn is_on(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
 }

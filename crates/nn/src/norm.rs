@@ -32,16 +32,16 @@ pub fn group_norm<const D: usize>(norm: &GroupNorm, x: Tensor<D>) -> Tensor<D> {
     }
 }
 
-static FORCE_BURN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+static FORCE_BURN: crate::flex::Switch = crate::flex::Switch::off();
 
 /// Route later GroupNorms to burn's composed module (`true`) or back to the fused kernel; for
 /// side-by-side measurements and tests in one process.
 pub fn force_burn_group_norm(on: bool) {
-    FORCE_BURN.store(on, std::sync::atomic::Ordering::Relaxed);
+    FORCE_BURN.set(on);
 }
 
 fn fused_applies(device: &Device, dtype: DType) -> bool {
-    !FORCE_BURN.load(std::sync::atomic::Ordering::Relaxed) && crate::flex::on_flex(device, dtype)
+    !FORCE_BURN.is_on() && crate::flex::on_flex(device, dtype)
 }
 
 /// Tensors smaller than this run on the calling thread: waking the thread pool costs more
