@@ -6,12 +6,13 @@
 use anyhow::{Context, Result};
 use manirep_data::Observation;
 use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
-use manirep_policy::Policy;
-use manirep_sim::Env;
+use manirep_policy::runner::Runner;
+use manirep_policy::{DiffusionPolicy, Policy};
+use manirep_sim::{Env, FailureMode};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 
 /// The outcome of one evaluation episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -24,6 +25,9 @@ pub struct EpisodeResult {
     pub success: bool,
     /// Steps taken.
     pub length: usize,
+    /// Why the episode failed (None when it succeeded), from the task's classifier.
+    #[serde(default)]
+    pub failure: Option<FailureMode>,
     /// Privileged state after every step (the first entry is the initial state).
     pub trajectory: Vec<Vec<f32>>,
 }
@@ -37,6 +41,7 @@ pub fn rollout(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> Episode
         max_reward: 0.0,
         success: false,
         length: 0,
+        failure: None,
         trajectory: vec![env.state()],
     };
     for _ in 0..env.spec().max_steps {
@@ -50,6 +55,9 @@ pub fn rollout(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> Episode
         if step.done {
             break;
         }
+    }
+    if !result.success {
+        result.failure = Some(env.classify_failure(&result.trajectory));
     }
     result
 }
@@ -90,17 +98,49 @@ where
         .collect()
 }
 
-/// Write one JSON object per episode.
+/// Roll a trained Diffusion Policy out on native task `task` for every scenario seed,
+/// `threads` episodes at a time (each thread its own environment and action queue, all
+/// sharing the one network).
+pub fn evaluate_diffusion(
+    policy: Arc<DiffusionPolicy>,
+    task: &str,
+    seeds: &[u64],
+    threads: usize,
+) -> Result<Vec<EpisodeResult>> {
+    manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+    let make_env = || manirep_sim::make(task).expect("checked above");
+    let make_policy = || Box::new(Runner::new(policy.clone())) as Box<dyn Policy>;
+    Ok(evaluate(make_env, make_policy, seeds, threads))
+}
+
+/// Write one JSON object per episode, atomically: a reader (or a resumed study) sees all the
+/// episodes or none.
 pub fn write_results(path: &Path, results: &[EpisodeResult]) -> Result<()> {
     let mut text = String::new();
     for r in results {
         text.push_str(&serde_json::to_string(r)?);
         text.push('\n');
     }
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+    manirep_policy::checkpoint::write_atomic(path, text.as_bytes())
+}
+
+/// Read a `results.jsonl` written by [`write_results`].
+pub fn read_results(path: &Path) -> Result<Vec<EpisodeResult>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l).with_context(|| {
+                format!(
+                    "{}: line {} is not an episode result",
+                    path.display(),
+                    i + 1
+                )
+            })
+        })
+        .collect()
 }
 
 /// Summary over episodes: (success rate, mean max reward).

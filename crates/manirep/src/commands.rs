@@ -2,12 +2,11 @@
 
 use anyhow::{Context, Result, bail};
 use manirep_data::store::StoreWriter;
-use manirep_eval::{EpisodeResult, collect_demos, evaluate, summarize, write_results};
+use manirep_eval::{EpisodeResult, collect_demos, evaluate_diffusion, summarize, write_results};
 use manirep_nn::backend;
 use manirep_policy::checkpoint;
-use manirep_policy::runner::Runner;
 use manirep_policy::train::{TrainOptions, TrainSummary};
-use manirep_policy::{DiffusionPolicy, Policy, RunConfig};
+use manirep_policy::{DiffusionPolicy, RunConfig};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -147,11 +146,8 @@ fn evaluate_policy(
     threads: usize,
     out: &Path,
 ) -> Result<Vec<EpisodeResult>> {
-    manirep_sim::make(task).map_err(anyhow::Error::msg)?;
     let seeds: Vec<u64> = (seed..seed + episodes as u64).collect();
-    let make_env = || manirep_sim::make(task).expect("checked above");
-    let make_policy = || Box::new(Runner::new(policy.clone())) as Box<dyn Policy>;
-    let results = evaluate(make_env, make_policy, &seeds, threads);
+    let results = evaluate_diffusion(policy, task, &seeds, threads)?;
     write_results(&out.join("results.jsonl"), &results)?;
     let (success, reward) = summarize(&results);
     println!(
@@ -286,5 +282,69 @@ pub fn quickstart(out: &Path, task: &str, steps: Option<usize>) -> Result<()> {
     );
     std::fs::write(out.join("report.md"), &report)?;
     println!("report: {}", out.join("report.md").display());
+    Ok(())
+}
+
+/// `manirep study`.
+pub fn study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Result<()> {
+    let mut spec = manirep_lab::StudySpec::load(file)?;
+    if let Some(w) = workers {
+        spec.workers = w;
+        spec.validate()?;
+    }
+    let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&spec.name));
+    let threads = manirep_lab::schedule::threads_per_worker(spec.workers);
+    let backend = manirep_lab::ProcessBackend {
+        exe: std::env::current_exe().context("finding the manirep executable")?,
+        threads,
+        collect_threads: manirep_lab::schedule::threads_per_worker(1),
+    };
+    let started = std::time::Instant::now();
+    let progress = |line: &str| {
+        let t = manirep_lab::schedule::duration(started.elapsed().as_secs_f64());
+        eprintln!("[{t}] {line}");
+    };
+    let o = manirep_lab::run_study(&spec, &out, &backend, threads, &progress)?;
+    println!(
+        "{}: {} cells ({} finished before, {} now, {} failed) in {}",
+        o.report.display(),
+        o.cells,
+        o.skipped,
+        o.ran,
+        o.failed.len(),
+        manirep_lab::schedule::duration(o.seconds)
+    );
+    if let Some(f) = o.failed.first() {
+        bail!(
+            "{} of {} cells failed (first: {}: {}); rerun to retry them",
+            o.failed.len(),
+            o.cells,
+            f.cell,
+            f.error
+        );
+    }
+    Ok(())
+}
+
+/// `manirep report`: the outputs of a study directory, rebuilt from its cells.
+pub fn report(dir: &Path) -> Result<()> {
+    let path = dir.join("study.json");
+    let spec: manirep_lab::StudySpec = manirep_lab::cell::read_json_opt(&path)?
+        .with_context(|| format!("{}: not a study directory (no study.json)", dir.display()))?;
+    let threads = manirep_lab::schedule::threads_per_worker(spec.workers);
+    let plans = manirep_lab::schedule::plans(&spec, dir, threads);
+    let info = manirep_lab::cell::read_json_opt(&dir.join("last_run.json"))?.unwrap_or_default();
+    let report = manirep_lab::report::write(&spec, dir, &plans, &info)?;
+    println!("{}", report.display());
+    Ok(())
+}
+
+/// `manirep study-cell`: one cell, in this process.
+pub fn study_cell(dir: &Path) -> Result<()> {
+    let done = manirep_lab::cell::run(dir, &mut |line| println!("{line}"))?;
+    println!(
+        "done: {} steps ({:.0} ms median step), checkpoints {:?} evaluated",
+        done.steps, done.median_step_ms, done.evaluated
+    );
     Ok(())
 }

@@ -149,6 +149,29 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Run (or resume) a study: settings x methods x demonstration counts x seeds, each cell
+    /// trained, its last checkpoints evaluated; then results.jsonl, tables, plots and report.md.
+    Study {
+        /// Study file (see studies/).
+        study: PathBuf,
+        /// Study directory (default: runs/<study name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Cells run at once (overrides the file's workers).
+        #[arg(long)]
+        workers: Option<usize>,
+    },
+    /// Rewrite a study's results.jsonl, tables, plots and report.md from its cells.
+    Report {
+        /// Study directory.
+        dir: PathBuf,
+    },
+    /// Run one study cell in this process (the study runner starts these).
+    #[command(hide = true)]
+    StudyCell {
+        /// Cell directory holding plan.json.
+        dir: PathBuf,
+    },
     /// Benchmarks (median times, peak memory).
     Bench {
         #[command(subcommand)]
@@ -271,11 +294,38 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let overlays = film::Overlays::parse(&overlay)?;
             film::render(source, &camera, frames, overlays, &out)
         }
+        Command::Study {
+            study,
+            out,
+            workers,
+        } => commands::study(&study, out, workers),
+        Command::Report { dir } => commands::report(&dir),
+        Command::StudyCell { dir } => commands::study_cell(&dir),
         Command::Bench { what } => bench::run(what),
     }
 }
 
+/// Exit when the process that started this one is gone. The study runner sets
+/// `MANIREP_EXIT_WITH_PARENT` for its children, so a killed study leaves no orphan writing
+/// into its directory.
+fn exit_with_parent() {
+    #[cfg(unix)]
+    if std::env::var_os(manirep_lab::schedule::EXIT_WITH_PARENT).is_some() {
+        let parent = std::os::unix::process::parent_id();
+        std::thread::spawn(move || {
+            loop {
+                std::thread::sleep(std::time::Duration::from_millis(500));
+                if std::os::unix::process::parent_id() != parent {
+                    eprintln!("error: the study process that started this one is gone");
+                    std::process::exit(130);
+                }
+            }
+        });
+    }
+}
+
 fn main() {
+    exit_with_parent();
     let cli = Cli::parse();
     if let Err(e) = run(cli) {
         let msg = format!("{e:#}");

@@ -38,6 +38,60 @@ pub struct Step {
     pub done: bool,
 }
 
+/// Why an evaluation episode failed, judged from its privileged trajectory. The first five are
+/// seed 000's categories (its Table VI); the rest are PushT's own. A task names only the ones
+/// that apply to it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FailureMode {
+    /// The gripper is blocked by an object and cannot go on.
+    GripperStuck,
+    /// The policy stops producing motion: the robot freezes before the task is done.
+    ExecutionStalling,
+    /// The robot acts on the wrong place: the object ends away from its target.
+    OffTarget,
+    /// A later stage is started although an earlier one failed.
+    BlindExecution,
+    /// The object is dropped on the way.
+    ObjectDrop,
+    /// PushT: the block never moved.
+    NeverTouched,
+    /// PushT: the block ends on the goal position at the wrong angle.
+    WrongOrientation,
+    /// None of the task's categories fits.
+    Unclassified,
+}
+
+impl FailureMode {
+    /// The kebab-case name used in results and tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            FailureMode::GripperStuck => "gripper-stuck",
+            FailureMode::ExecutionStalling => "execution-stalling",
+            FailureMode::OffTarget => "off-target",
+            FailureMode::BlindExecution => "blind-execution",
+            FailureMode::ObjectDrop => "object-drop",
+            FailureMode::NeverTouched => "never-touched",
+            FailureMode::WrongOrientation => "wrong-orientation",
+            FailureMode::Unclassified => "unclassified",
+        }
+    }
+
+    /// A row label for tables.
+    pub fn label(self) -> &'static str {
+        match self {
+            FailureMode::GripperStuck => "Gripper Stuck",
+            FailureMode::ExecutionStalling => "Execution Stalling",
+            FailureMode::OffTarget => "Off-target Execution",
+            FailureMode::BlindExecution => "Blind Execution",
+            FailureMode::ObjectDrop => "Object Drop",
+            FailureMode::NeverTouched => "Block Never Touched",
+            FailureMode::WrongOrientation => "Wrong Orientation",
+            FailureMode::Unclassified => "Unclassified",
+        }
+    }
+}
+
 /// A seeded, steppable task.
 pub trait Env: Send {
     /// Static description.
@@ -59,6 +113,12 @@ pub trait Env: Send {
     /// it), one array per key without the time axis; recorded with the frame before the step.
     fn step_extras(&mut self) -> Vec<(String, ArrayData)> {
         Vec::new()
+    }
+    /// Why a failed episode failed, from its privileged states (the initial state, then the
+    /// state after every step, as [`Env::state`] returns them).
+    fn classify_failure(&self, trajectory: &[Vec<f32>]) -> FailureMode {
+        let _ = trajectory;
+        FailureMode::Unclassified
     }
     /// What a store should remember about the task: version, variant, camera models.
     fn describe(&self) -> serde_json::Value {

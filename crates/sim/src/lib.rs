@@ -11,7 +11,7 @@ pub mod env;
 pub mod pusht;
 pub mod reach;
 
-pub use env::{Env, EnvSpec, Step};
+pub use env::{Env, EnvSpec, FailureMode, Step};
 
 /// Build a native task by name: `reach`, or `reach:N` for N x N camera images.
 pub fn make(name: &str) -> Result<Box<dyn Env>, String> {

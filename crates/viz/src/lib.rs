@@ -1,5 +1,6 @@
 //! Pictures of manirep: turns camera frames, instance-id maps, binary masks and optical flow
-//! into RGB canvases and writes them as PNG files that a person can open.
+//! into RGB canvases and writes them as PNG files that a person can open; draws line charts
+//! (study curves) as PNG and SVG.
 //!
 //! Owns: the [`Canvas`] (an RGB raster with rectangles, nearest-neighbour blits and a built-in
 //! 5x7 bitmap font), the colour codes for flow ([`flow_color`]) and instance ids
@@ -8,6 +9,7 @@
 //! [`manirep_data::Image`]s and per-pixel slices; nothing here reads episodes or runs policies.
 
 mod canvas;
+mod chart;
 mod color;
 mod film;
 mod font;
@@ -15,6 +17,7 @@ mod grid;
 mod png_io;
 
 pub use canvas::Canvas;
+pub use chart::{Chart, Point, Series};
 pub use color::{flow_color, id_color};
 pub use film::{FilmFrame, FilmOptions, filmstrip};
 pub use font::{GLYPH_ADVANCE, GLYPH_HEIGHT, GLYPH_WIDTH, text_width};

@@ -1,6 +1,7 @@
 //! PushT: push a T-shaped block onto a goal pose with a disk agent (REFERENCE.md section 2).
 
 pub mod expert;
+pub mod failure;
 pub mod geometry;
 pub mod np_random;
 pub mod physics;
@@ -24,7 +25,7 @@ pub fn sample_scenario(seed: u64) -> (Vec2, Pose) {
 
 pub use variant::Variant;
 
-use crate::env::{Env, EnvSpec, Step};
+use crate::env::{Env, EnvSpec, FailureMode, Step};
 use expert::{Expert, ExpertView};
 use geometry::{GOAL, T_PARTS, coverage, reward};
 use manirep_data::Observation;
@@ -379,6 +380,10 @@ impl Env for PushT {
         let b = self.physics.block_pose();
         let angle = b.angle.rem_euclid(std::f64::consts::TAU);
         [a[0], a[1], b.x, b.y, angle].map(|x| x as f32).to_vec()
+    }
+
+    fn classify_failure(&self, trajectory: &[Vec<f32>]) -> FailureMode {
+        failure::classify(trajectory)
     }
 
     fn expert_action(&mut self) -> Vec<f32> {

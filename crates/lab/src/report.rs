@@ -1,0 +1,778 @@
+//! A study's outputs: `results.jsonl`, the tables in the paper's format (Table IV, the
+//! per-setting Tables VII-IX, the failure modes of Table VI) and Diffusion Policy's, the
+//! sample-efficiency, loss-weight and gradient-interference plots (PNG and SVG), and
+//! `report.md` that ties them together.
+
+use crate::aggregate::{self, CheckpointRow, ConventionKey, Estimate, Metric, Summary, cell_dir};
+use crate::cell::{CellDir, CellPlan};
+use crate::schedule::{CellFailure, duration};
+use crate::spec::{IntervalKind, StudySpec};
+use anyhow::Result;
+use manirep_policy::checkpoint::write_atomic;
+use manirep_viz::{Chart, Point, Series};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// What the report needs to know about the run that wrote it.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct RunInfo {
+    /// Wall seconds of the last `manirep study` run.
+    pub seconds: f64,
+}
+
+/// Cells whose last attempt failed and that have not finished since.
+fn failures(out: &Path, plans: &[CellPlan]) -> Result<Vec<CellFailure>> {
+    let mut v = Vec::new();
+    for p in plans {
+        let cell = CellDir(cell_dir(out, p));
+        if cell.read_done()?.is_none()
+            && let Some(f) = crate::cell::read_json_opt::<CellFailure>(&cell.failed())?
+        {
+            v.push(f);
+        }
+    }
+    Ok(v)
+}
+
+/// Write every output of the study into `out`; returns the report's path.
+pub fn write(
+    spec: &StudySpec,
+    out: &Path,
+    plans: &[CellPlan],
+    info: &RunInfo,
+) -> Result<std::path::PathBuf> {
+    let rows = aggregate::collect(out, plans)?;
+    let mut jsonl = String::new();
+    for r in &rows {
+        jsonl.push_str(&serde_json::to_string(r)?);
+        jsonl.push('\n');
+    }
+    write_atomic(&out.join("results.jsonl"), jsonl.as_bytes())?;
+    let summaries = aggregate::summarize(spec, &rows)?;
+    let labels = labels(spec);
+    let plots = out.join("plots");
+    std::fs::create_dir_all(&plots)?;
+    let mut md = String::new();
+    let failed = failures(out, plans)?;
+    header(&mut md, spec, out, plans, info, failed.len())?;
+    let _ = writeln!(md, "## Success rates (seed 000's convention)\n");
+    let _ = writeln!(
+        md,
+        "Each entry: the mean over training seeds of the mean success rate of the last {} checkpoints, each evaluated on {} scenarios. **Bold**: best in its column. ▲ / ▼: better / worse than the baseline by more than the noise (the {:.0} % paired-bootstrap interval of the difference excludes zero); unmarked differences are inside it.\n",
+        spec.eval.last_checkpoints,
+        spec.eval.scenarios,
+        100.0 * spec.stats.confidence
+    );
+    if spec.settings.len() > 1 {
+        let _ = writeln!(
+            md,
+            "### Averaged over the {} settings (Table IV)\n",
+            spec.settings.len()
+        );
+        md.push_str(&average_table(spec, &summaries, &labels));
+    }
+    for s in &spec.settings {
+        let caption = if s.label.is_empty() {
+            &s.name
+        } else {
+            &s.label
+        };
+        let _ = writeln!(md, "### {caption} (w = 0.2 unless otherwise specified)\n");
+        md.push_str(&table(
+            spec,
+            &summaries,
+            &labels,
+            &s.name,
+            Metric::Success,
+            ConventionKey::Mean,
+            false,
+        ));
+        let _ = writeln!(
+            md,
+            "\nWith {:.0} % intervals ({}):\n",
+            100.0 * spec.stats.confidence,
+            interval_name(spec)
+        );
+        md.push_str(&table(
+            spec,
+            &summaries,
+            &labels,
+            &s.name,
+            Metric::Success,
+            ConventionKey::Mean,
+            true,
+        ));
+        let stem = plots.join(format!("sample_efficiency_{}", s.name));
+        curves(
+            spec,
+            &summaries,
+            &labels,
+            &s.name,
+            Metric::Success,
+            &format!("{caption}: success vs demonstrations"),
+            "success rate",
+        )
+        .write(&stem)?;
+        let _ = writeln!(
+            md,
+            "\n![sample efficiency, {caption}](plots/sample_efficiency_{}.png) ([SVG](plots/sample_efficiency_{}.svg))\n",
+            s.name, s.name
+        );
+    }
+    let _ = writeln!(md, "## Mean max reward\n");
+    let _ = writeln!(
+        md,
+        "The reward of the task (PushT: goal coverage / 0.95, capped at 1), the highest reached in each episode, averaged like the success rates; it separates policies that all fail the success threshold.\n"
+    );
+    for s in &spec.settings {
+        let caption = if s.label.is_empty() {
+            &s.name
+        } else {
+            &s.label
+        };
+        let _ = writeln!(md, "### {caption}\n");
+        md.push_str(&table(
+            spec,
+            &summaries,
+            &labels,
+            &s.name,
+            Metric::Reward,
+            ConventionKey::Mean,
+            true,
+        ));
+        let stem = plots.join(format!("reward_{}", s.name));
+        curves(
+            spec,
+            &summaries,
+            &labels,
+            &s.name,
+            Metric::Reward,
+            &format!("{caption}: mean max reward vs demonstrations"),
+            "mean max reward",
+        )
+        .write(&stem)?;
+        let _ = writeln!(
+            md,
+            "\n![reward, {caption}](plots/reward_{}.png) ([SVG](plots/reward_{}.svg))\n",
+            s.name, s.name
+        );
+    }
+    let _ = writeln!(md, "## Diffusion Policy's convention\n");
+    let _ = writeln!(
+        md,
+        "max / average of the success rate over the last {} checkpoints, each the mean over training seeds.\n",
+        spec.eval.last_checkpoints
+    );
+    for s in &spec.settings {
+        let caption = if s.label.is_empty() {
+            &s.name
+        } else {
+            &s.label
+        };
+        let _ = writeln!(md, "### {caption}\n");
+        md.push_str(&dp_table(spec, &summaries, &labels, &s.name));
+        md.push('\n');
+    }
+    weights_section(&mut md, spec, &summaries, &labels, &plots)?;
+    failures_section(&mut md, spec, &summaries, &labels);
+    interference_section(&mut md, spec, out, plans, &labels, &plots)?;
+    cells_section(&mut md, out, plans, &failed)?;
+    let path = out.join("report.md");
+    write_atomic(&path, md.as_bytes())?;
+    Ok(path)
+}
+
+fn interval_name(spec: &StudySpec) -> String {
+    match spec.stats.interval {
+        IntervalKind::Bootstrap => format!(
+            "percentile bootstrap, {} resamples of training seeds and scenarios",
+            spec.stats.resamples
+        ),
+        IntervalKind::Wilson => "Wilson score, n = seeds x scenarios".into(),
+    }
+}
+
+/// Row labels by method name.
+fn labels(spec: &StudySpec) -> BTreeMap<String, String> {
+    spec.methods
+        .iter()
+        .map(|m| {
+            let label = spec
+                .run_config(&spec.settings[0], m, spec.demos[0], spec.seeds[0])
+                .map(|c| spec.method_label(m, &c))
+                .unwrap_or_else(|_| m.name.clone());
+            (m.name.clone(), label)
+        })
+        .collect()
+}
+
+fn machine() -> String {
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|s| s.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    format!("{model}, {cores} cores available")
+}
+
+fn header(
+    md: &mut String,
+    spec: &StudySpec,
+    out: &Path,
+    plans: &[CellPlan],
+    info: &RunInfo,
+    failed: usize,
+) -> Result<()> {
+    let _ = writeln!(md, "# Study `{}`\n", spec.name);
+    if !spec.description.is_empty() {
+        let _ = writeln!(md, "{}\n", spec.description.trim());
+    }
+    let (mut cell_s, mut done) = (0.0, 0);
+    for p in plans {
+        if let Some(d) = CellDir(cell_dir(out, p)).read_done()? {
+            cell_s += d.train_seconds + d.eval_seconds;
+            done += 1;
+        }
+    }
+    let settings: Vec<String> = spec
+        .settings
+        .iter()
+        .map(|s| format!("`{}` ({})", s.name, s.task))
+        .collect();
+    let _ = writeln!(
+        md,
+        "- grid: {} settings x {} methods x demonstrations {:?} x training seeds {:?} = {} cells, {done} finished",
+        spec.settings.len(),
+        spec.methods.len(),
+        spec.demos,
+        spec.seeds,
+        plans.len()
+    );
+    let _ = writeln!(md, "- settings: {}", settings.join(", "));
+    let _ = writeln!(
+        md,
+        "- training: config `{}` plus overrides {:?}; each cell trains on the first k demonstrations of its setting's store",
+        spec.config, spec.set
+    );
+    let _ = writeln!(
+        md,
+        "- evaluation: the last {} checkpoints (every {} steps) of each cell, {} scenarios each (seeds {}..{}), EMA weights{}",
+        spec.eval.last_checkpoints,
+        spec.eval.checkpoint_every,
+        spec.eval.scenarios,
+        spec.eval.first_seed,
+        spec.eval.first_seed + spec.eval.scenarios as u64 - 1,
+        spec.eval
+            .sampler
+            .as_ref()
+            .map_or(String::new(), |s| format!(", sampler {s}"))
+    );
+    let _ = writeln!(
+        md,
+        "- intervals: {:.0} % {}",
+        100.0 * spec.stats.confidence,
+        interval_name(spec)
+    );
+    let _ = writeln!(md, "- machine: {}", machine());
+    let _ = writeln!(
+        md,
+        "- time: {} of cell work (training and evaluation, summed over finished cells); the last `manirep study` run took {} wall time, {} worker(s)",
+        duration(cell_s),
+        duration(info.seconds),
+        spec.workers
+    );
+    let _ = writeln!(
+        md,
+        "- raw results: `results.jsonl` (one row per evaluated checkpoint, with per-scenario outcomes)\n"
+    );
+    if failed > 0 {
+        let _ = writeln!(
+            md,
+            "**{failed} cells failed** (listed at the end with their errors); the tables leave them out. Rerunning `manirep study` retries them.\n"
+        );
+    }
+    Ok(())
+}
+
+fn find<'a>(s: &'a [Summary], setting: &str, method: &str, demos: usize) -> Option<&'a Summary> {
+    s.iter()
+        .find(|x| x.setting == setting && x.method == method && x.demos == demos)
+}
+
+fn marker(e: &Estimate) -> &'static str {
+    match e.vs_baseline {
+        Some(d) if d.significant && d.delta > 0.0 => " ▲",
+        Some(d) if d.significant && d.delta < 0.0 => " ▼",
+        _ => "",
+    }
+}
+
+/// Column maxima, for bold.
+fn best(values: &[Vec<Option<f64>>], col: usize) -> Option<f64> {
+    values
+        .iter()
+        .filter_map(|r| r[col])
+        .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+}
+
+fn bold_if(text: String, v: f64, best: Option<f64>) -> String {
+    if best.is_some_and(|b| (v - b).abs() < 1e-9) {
+        format!("**{text}**")
+    } else {
+        text
+    }
+}
+
+fn table_header(spec: &StudySpec) -> String {
+    let mut t = String::from("| Demo Quantity |");
+    for k in &spec.demos {
+        let _ = write!(t, " {k} |");
+    }
+    t.push_str("\n|---|");
+    t.push_str(&"---|".repeat(spec.demos.len()));
+    t.push('\n');
+    t
+}
+
+fn table(
+    spec: &StudySpec,
+    s: &[Summary],
+    labels: &BTreeMap<String, String>,
+    setting: &str,
+    metric: Metric,
+    ck: ConventionKey,
+    intervals: bool,
+) -> String {
+    let ests: Vec<Vec<Option<Estimate>>> = spec
+        .methods
+        .iter()
+        .map(|m| {
+            spec.demos
+                .iter()
+                .map(|&k| {
+                    find(s, setting, &m.name, k).and_then(|x| x.values.get(&(metric, ck)).copied())
+                })
+                .collect()
+        })
+        .collect();
+    let values: Vec<Vec<Option<f64>>> = ests
+        .iter()
+        .map(|r| r.iter().map(|e| e.map(|e| e.value)).collect())
+        .collect();
+    let mut t = table_header(spec);
+    for (m, row) in spec.methods.iter().zip(&ests) {
+        let _ = write!(t, "| {} |", labels[&m.name]);
+        for (c, e) in row.iter().enumerate() {
+            let cell = match e {
+                None => "-".to_string(),
+                Some(e) => {
+                    let mut x = bold_if(format!("{:.3}", e.value), e.value, best(&values, c));
+                    if intervals {
+                        let _ = write!(x, " [{:.3}, {:.3}]", e.lo, e.hi);
+                    }
+                    x.push_str(marker(e));
+                    x
+                }
+            };
+            let _ = write!(t, " {cell} |");
+        }
+        t.push('\n');
+    }
+    t
+}
+
+fn dp_table(
+    spec: &StudySpec,
+    s: &[Summary],
+    labels: &BTreeMap<String, String>,
+    setting: &str,
+) -> String {
+    let mut t = table_header(spec);
+    for m in &spec.methods {
+        let _ = write!(t, "| {} |", labels[&m.name]);
+        for &k in &spec.demos {
+            let cell = find(s, setting, &m.name, k).map_or("-".to_string(), |x| {
+                let v = |ck| x.values[&(Metric::Success, ck)].value;
+                format!(
+                    "{:.3} / {:.3}",
+                    v(ConventionKey::Max),
+                    v(ConventionKey::Mean)
+                )
+            });
+            let _ = write!(t, " {cell} |");
+        }
+        t.push('\n');
+    }
+    t
+}
+
+fn average_table(spec: &StudySpec, s: &[Summary], labels: &BTreeMap<String, String>) -> String {
+    let values: Vec<Vec<Option<f64>>> = spec
+        .methods
+        .iter()
+        .map(|m| {
+            spec.demos
+                .iter()
+                .map(|&k| {
+                    let v: Vec<f64> = spec
+                        .settings
+                        .iter()
+                        .filter_map(|st| find(s, &st.name, &m.name, k))
+                        .map(|x| x.values[&(Metric::Success, ConventionKey::Mean)].value)
+                        .collect();
+                    (v.len() == spec.settings.len()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+                })
+                .collect()
+        })
+        .collect();
+    let mut t = table_header(spec);
+    for (m, row) in spec.methods.iter().zip(&values) {
+        let _ = write!(t, "| {} |", labels[&m.name]);
+        for (c, v) in row.iter().enumerate() {
+            let cell = v.map_or("-".into(), |v| {
+                bold_if(format!("{v:.3}"), v, best(&values, c))
+            });
+            let _ = write!(t, " {cell} |");
+        }
+        t.push('\n');
+    }
+    t.push('\n');
+    t
+}
+
+fn curves(
+    spec: &StudySpec,
+    s: &[Summary],
+    labels: &BTreeMap<String, String>,
+    setting: &str,
+    metric: Metric,
+    title: &str,
+    y_label: &str,
+) -> Chart {
+    let series = spec
+        .methods
+        .iter()
+        .map(|m| series_of(spec, s, setting, &m.name, &labels[&m.name], metric))
+        .collect();
+    Chart {
+        title: title.into(),
+        x_label: "demonstrations".into(),
+        y_label: y_label.into(),
+        series,
+        y_range: Some((0.0, 1.0)),
+        x_ticks: Some(spec.demos.iter().map(|&k| k as f64).collect()),
+    }
+}
+
+fn series_of(
+    spec: &StudySpec,
+    s: &[Summary],
+    setting: &str,
+    method: &str,
+    label: &str,
+    metric: Metric,
+) -> Series {
+    Series {
+        label: label.to_string(),
+        points: spec
+            .demos
+            .iter()
+            .filter_map(|&k| {
+                let e = find(s, setting, method, k)?
+                    .values
+                    .get(&(metric, ConventionKey::Mean))?;
+                Some(Point {
+                    x: k as f64,
+                    y: e.value,
+                    interval: Some((e.lo, e.hi)),
+                })
+            })
+            .collect(),
+    }
+}
+
+/// Fig. 21: methods that share their auxiliary tasks but not their weight.
+fn weights_section(
+    md: &mut String,
+    spec: &StudySpec,
+    s: &[Summary],
+    labels: &BTreeMap<String, String>,
+    plots: &Path,
+) -> Result<()> {
+    let mut groups: BTreeMap<String, Vec<(f64, String)>> = BTreeMap::new();
+    for m in &spec.methods {
+        if let Ok(c) = spec.run_config(&spec.settings[0], m, spec.demos[0], spec.seeds[0])
+            && !c.aux.tasks.is_empty()
+        {
+            let key: Vec<&str> = c.aux.tasks.iter().map(|t| t.name()).collect();
+            groups
+                .entry(key.join("+"))
+                .or_default()
+                .push((c.aux.weight, m.name.clone()));
+        }
+    }
+    groups.retain(|_, v| {
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        v.windows(2).any(|w| w[0].0 != w[1].0)
+    });
+    if groups.is_empty() {
+        return Ok(());
+    }
+    let _ = writeln!(md, "## Auxiliary loss weight (Fig. 21)\n");
+    let base = aggregate::baseline(spec);
+    for st in &spec.settings {
+        for (tasks, members) in &groups {
+            let mut series = vec![series_of(
+                spec,
+                s,
+                &st.name,
+                &base,
+                &labels[&base],
+                Metric::Success,
+            )];
+            for (w, name) in members {
+                series.push(series_of(
+                    spec,
+                    s,
+                    &st.name,
+                    name,
+                    &format!("w = {w}"),
+                    Metric::Success,
+                ));
+            }
+            let name = format!("loss_weight_{}_{}", st.name, tasks.replace('+', "-"));
+            Chart {
+                title: format!("{}: +{tasks} by loss weight", st.name),
+                x_label: "demonstrations".into(),
+                y_label: "success rate".into(),
+                series,
+                y_range: Some((0.0, 1.0)),
+                x_ticks: Some(spec.demos.iter().map(|&k| k as f64).collect()),
+            }
+            .write(&plots.join(&name))?;
+            let _ = writeln!(
+                md,
+                "![{name}](plots/{name}.png) ([SVG](plots/{name}.svg))\n"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Table VI: failure modes per method and demonstration count.
+fn failures_section(
+    md: &mut String,
+    spec: &StudySpec,
+    s: &[Summary],
+    labels: &BTreeMap<String, String>,
+) {
+    let _ = writeln!(md, "## Failure modes (Table VI)\n");
+    for st in &spec.settings {
+        let cols: Vec<&Summary> = spec
+            .methods
+            .iter()
+            .flat_map(|m| {
+                spec.demos
+                    .iter()
+                    .filter_map(|&k| find(s, &st.name, &m.name, k))
+            })
+            .collect();
+        if cols.is_empty() {
+            continue;
+        }
+        let mut modes: Vec<String> = cols
+            .iter()
+            .flat_map(|c| c.failures.keys().cloned())
+            .collect();
+        modes.sort();
+        modes.dedup();
+        let _ = writeln!(md, "### {}\n", st.name);
+        let _ = writeln!(
+            md,
+            "Failed episodes by cause, counted over every evaluated checkpoint and seed (episodes per column in the last row); the categories and their thresholds are in the task's classifier (PushT: `crates/sim/src/pusht/failure.rs`).\n"
+        );
+        let mut t = String::from("| failure mode |");
+        for c in &cols {
+            let _ = write!(t, " {} ({}) |", labels[&c.method], c.demos);
+        }
+        t.push_str("\n|---|");
+        t.push_str(&"---|".repeat(cols.len()));
+        t.push('\n');
+        for mode in &modes {
+            let _ = write!(t, "| {} |", mode_label(mode));
+            for c in &cols {
+                let _ = write!(t, " {} |", c.failures.get(mode).copied().unwrap_or(0));
+            }
+            t.push('\n');
+        }
+        t.push_str("| episodes |");
+        for c in &cols {
+            let _ = write!(t, " {} |", c.episodes);
+        }
+        t.push('\n');
+        md.push_str(&t);
+        md.push('\n');
+    }
+}
+
+fn mode_label(name: &str) -> String {
+    use manirep_sim::FailureMode as F;
+    [
+        F::GripperStuck,
+        F::ExecutionStalling,
+        F::OffTarget,
+        F::BlindExecution,
+        F::ObjectDrop,
+        F::NeverTouched,
+        F::WrongOrientation,
+        F::Unclassified,
+    ]
+    .iter()
+    .find(|f| f.name() == name)
+    .map_or(name.to_string(), |f| f.label().to_string())
+}
+
+/// Gradient interference: cosine between the action and auxiliary gradients on the encoders
+/// over training, per method (mean over seeds), at the largest demonstration count.
+fn interference_section(
+    md: &mut String,
+    spec: &StudySpec,
+    out: &Path,
+    plans: &[CellPlan],
+    labels: &BTreeMap<String, String>,
+    plots: &Path,
+) -> Result<()> {
+    let k = spec.demos_needed();
+    let mut wrote = false;
+    for st in &spec.settings {
+        let mut series = Vec::new();
+        let mut rows_md = String::new();
+        for m in &spec.methods {
+            let mut by_step: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+            for p in plans
+                .iter()
+                .filter(|p| p.setting == st.name && p.method == m.name && p.demos == k)
+            {
+                let run = CellDir(cell_dir(out, p)).run();
+                if !run.join("metrics.jsonl").exists() {
+                    continue;
+                }
+                for r in manirep_policy::train::metrics(&run)? {
+                    if let Some(c) = r.grad_cos {
+                        by_step.entry(r.step).or_default().push(c);
+                    }
+                }
+            }
+            if by_step.is_empty() {
+                continue;
+            }
+            let points: Vec<Point> = by_step
+                .iter()
+                .map(|(&step, v)| Point {
+                    x: step as f64,
+                    y: v.iter().sum::<f64>() / v.len() as f64,
+                    interval: None,
+                })
+                .collect();
+            let all: Vec<f64> = by_step.values().flatten().copied().collect();
+            let neg = all.iter().filter(|c| **c < 0.0).count();
+            let _ = writeln!(
+                rows_md,
+                "| {} | {} | {:.3} | {:.0} % |",
+                labels[&m.name],
+                all.len(),
+                all.iter().sum::<f64>() / all.len() as f64,
+                100.0 * neg as f64 / all.len() as f64
+            );
+            series.push(Series {
+                label: labels[&m.name].clone(),
+                points,
+            });
+        }
+        if series.is_empty() {
+            continue;
+        }
+        if !wrote {
+            let _ = writeln!(md, "## Gradient interference\n");
+            let _ = writeln!(
+                md,
+                "Cosine between the gradients of L_action and of w * L_aux on the shared encoders, logged during training (`aux.interference_every`), mean over seeds, {k} demonstrations. Negative: the auxiliary task pulls the encoder against the policy.\n"
+            );
+            wrote = true;
+        }
+        let name = format!("interference_{}", st.name);
+        Chart {
+            title: format!("{}: gradient cosine (action vs auxiliary)", st.name),
+            x_label: "training step".into(),
+            y_label: "cosine".into(),
+            series,
+            y_range: None,
+            x_ticks: None,
+        }
+        .write(&plots.join(&name))?;
+        let _ = writeln!(
+            md,
+            "| method | measurements | mean cosine | negative |\n|---|---|---|---|\n{rows_md}"
+        );
+        let _ = writeln!(
+            md,
+            "![{name}](plots/{name}.png) ([SVG](plots/{name}.svg))\n"
+        );
+    }
+    Ok(())
+}
+
+fn cells_section(
+    md: &mut String,
+    out: &Path,
+    plans: &[CellPlan],
+    failed: &[CellFailure],
+) -> Result<()> {
+    let _ = writeln!(md, "## Cells\n");
+    let _ = writeln!(
+        md,
+        "| cell | status | training | evaluation | median step | checkpoints evaluated |\n|---|---|---|---|---|---|"
+    );
+    for p in plans {
+        let cell = CellDir(cell_dir(out, p));
+        match (cell.read_done()?, failed.iter().find(|f| f.cell == p.id())) {
+            (Some(d), _) => {
+                let _ = writeln!(
+                    md,
+                    "| {} | done | {} | {} | {:.0} ms | {:?} |",
+                    p.id(),
+                    duration(d.train_seconds),
+                    duration(d.eval_seconds),
+                    d.median_step_ms,
+                    d.evaluated
+                );
+            }
+            (None, Some(f)) => {
+                let _ = writeln!(
+                    md,
+                    "| {} | **failed**: {} | | | | |",
+                    p.id(),
+                    f.error.replace('|', "\\|")
+                );
+            }
+            (None, None) => {
+                let _ = writeln!(md, "| {} | not finished | | | | |", p.id());
+            }
+        }
+    }
+    md.push('\n');
+    Ok(())
+}
+
+/// Rows of `results.jsonl` (for tools and tests).
+pub fn read_rows(out: &Path) -> Result<Vec<CheckpointRow>> {
+    let path = out.join("results.jsonl");
+    let text = std::fs::read_to_string(&path)?;
+    text.lines().map(|l| Ok(serde_json::from_str(l)?)).collect()
+}

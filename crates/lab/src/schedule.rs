@@ -1,0 +1,415 @@
+//! Running a study: prepare each setting's demonstration store, run the cells that are not
+//! finished (in parallel up to `workers`), record failures and go on, then aggregate.
+//!
+//! Resumption rests on files only: a cell with `done.json` and the same plan is skipped; a
+//! cell killed halfway resumes its training from the latest checkpoint and skips the
+//! checkpoints already evaluated. `results.jsonl` is rebuilt from the cells every time.
+
+use crate::aggregate::cell_dir;
+use crate::cell::{CellDir, CellPlan, write_json};
+use crate::spec::StudySpec;
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+/// Where a study's work is done.
+pub trait Backend: Sync {
+    /// Make `store` hold at least `episodes` demonstrations of `task` from scenario `seed` on
+    /// (collect or finish collecting), with keypoint ground truth when `keypoints`.
+    fn prepare_store(
+        &self,
+        task: &str,
+        seed: u64,
+        episodes: usize,
+        store: &Path,
+        keypoints: bool,
+    ) -> Result<()>;
+    /// Run one cell to completion in `dir` (its `plan.json` written): `done.json` on success.
+    fn run_cell(&self, dir: &Path, plan: &CellPlan) -> Result<()>;
+}
+
+/// The error of a failed cell (`failed.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CellFailure {
+    /// Cell id.
+    pub cell: String,
+    /// One-line error.
+    pub error: String,
+}
+
+/// How a study run went.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StudyOutcome {
+    /// Cells in the grid.
+    pub cells: usize,
+    /// Cells finished before this run.
+    pub skipped: usize,
+    /// Cells finished by this run.
+    pub ran: usize,
+    /// Cells that failed (this run).
+    pub failed: Vec<CellFailure>,
+    /// Wall time of this run.
+    pub seconds: f64,
+    /// `report.md`.
+    pub report: PathBuf,
+}
+
+/// Every cell of the grid, in table order (setting, method, demonstrations, seed).
+pub fn plans(spec: &StudySpec, out: &Path, threads: usize) -> Vec<CellPlan> {
+    let mut v = Vec::new();
+    for s in &spec.settings {
+        let store = spec.store_path(s, out);
+        for m in &spec.methods {
+            for &k in &spec.demos {
+                for &seed in &spec.seeds {
+                    v.push(CellPlan {
+                        setting: s.name.clone(),
+                        method: m.name.clone(),
+                        demos: k,
+                        seed,
+                        config: spec.method_config(m).to_string(),
+                        set: spec.cell_overrides(s, m, k, seed),
+                        store: store.clone(),
+                        task: s.task.clone(),
+                        eval: spec.eval.clone(),
+                        threads,
+                    });
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Threads per cell: the machine's cores shared by the workers.
+pub fn threads_per_worker(workers: usize) -> usize {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    (cores / workers.max(1)).max(1)
+}
+
+/// One-line error text.
+pub fn one_line(e: &anyhow::Error) -> String {
+    format!("{e:#}")
+        .split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// A lock on the study directory so that two runs never share it.
+struct Lock(PathBuf);
+
+impl Lock {
+    fn take(out: &Path) -> Result<Self> {
+        let path = out.join("study.lock");
+        if let Ok(text) = std::fs::read_to_string(&path)
+            && let Ok(pid) = text.trim().parse::<u32>()
+            && pid != std::process::id()
+            && Path::new(&format!("/proc/{pid}")).exists()
+        {
+            bail!(
+                "{}: another study run (pid {pid}) is using this directory; wait for it or stop it",
+                out.display()
+            );
+        }
+        std::fs::write(&path, std::process::id().to_string())
+            .with_context(|| format!("writing {}", path.display()))?;
+        Ok(Lock(path))
+    }
+}
+
+impl Drop for Lock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// Run (or resume) the study into `out`, then write its results, tables, plots and report
+/// (also when cells failed). Progress goes to `progress`, one line per event.
+pub fn run_study(
+    spec: &StudySpec,
+    out: &Path,
+    backend: &dyn Backend,
+    threads: usize,
+    progress: &(dyn Fn(&str) + Sync),
+) -> Result<StudyOutcome> {
+    let started = Instant::now();
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let _lock = Lock::take(out)?;
+    write_json(&out.join("study.json"), spec)?;
+    let all = plans(spec, out, threads);
+    // A cell directory written under another plan would mix two experiments in one table.
+    let mut pending = Vec::new();
+    let mut skipped = 0;
+    for plan in &all {
+        let cell = CellDir(cell_dir(out, plan));
+        match cell.read_plan()? {
+            Some(p) if p != *plan => bail!(
+                "cell {}: {} was written by a different plan (config, overrides, store or protocol changed); use another study directory or delete that cell",
+                plan.id(),
+                cell.plan().display()
+            ),
+            Some(_) if cell.read_done()?.is_some() => skipped += 1,
+            _ => pending.push(plan.clone()),
+        }
+    }
+    progress(&format!(
+        "study {}: {} cells, {skipped} already finished, {} to run ({} at a time, {threads} threads each)",
+        spec.name,
+        all.len(),
+        pending.len(),
+        spec.workers
+    ));
+    if !pending.is_empty() {
+        prepare_stores(spec, out, backend, &pending, progress)?;
+    }
+    let failed = run_cells(spec, out, backend, &pending, skipped, all.len(), progress);
+    let seconds = started.elapsed().as_secs_f64();
+    let info = crate::report::RunInfo { seconds };
+    write_json(&out.join("last_run.json"), &info)?;
+    let report = crate::report::write(spec, out, &all, &info)?;
+    Ok(StudyOutcome {
+        cells: all.len(),
+        skipped,
+        ran: pending.len() - failed.len(),
+        failed,
+        seconds,
+        report,
+    })
+}
+
+fn prepare_stores(
+    spec: &StudySpec,
+    out: &Path,
+    backend: &dyn Backend,
+    pending: &[CellPlan],
+    progress: &(dyn Fn(&str) + Sync),
+) -> Result<()> {
+    for s in &spec.settings {
+        let mine: Vec<&CellPlan> = pending.iter().filter(|p| p.setting == s.name).collect();
+        if mine.is_empty() {
+            continue;
+        }
+        let mut keypoints = false;
+        for p in &mine {
+            let cfg = p.run_config()?;
+            keypoints |= cfg
+                .aux
+                .tasks
+                .contains(&manirep_policy::config::AuxTask::Keypoints);
+        }
+        let store = spec.store_path(s, out);
+        progress(&format!(
+            "setting {}: store {} ({} demonstrations of {})",
+            s.name,
+            store.display(),
+            spec.demos_needed(),
+            s.task
+        ));
+        backend
+            .prepare_store(&s.task, s.demo_seed, spec.demos_needed(), &store, keypoints)
+            .with_context(|| format!("setting '{}': preparing {}", s.name, store.display()))?;
+    }
+    Ok(())
+}
+
+fn run_cells(
+    spec: &StudySpec,
+    out: &Path,
+    backend: &dyn Backend,
+    pending: &[CellPlan],
+    skipped: usize,
+    total: usize,
+    progress: &(dyn Fn(&str) + Sync),
+) -> Vec<CellFailure> {
+    let next = AtomicUsize::new(0);
+    let failed = Mutex::new(Vec::new());
+    let finished = Mutex::new(Vec::<Duration>::new());
+    std::thread::scope(|scope| {
+        for _ in 0..spec.workers.clamp(1, pending.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(plan) = pending.get(i) else { break };
+                    let t = Instant::now();
+                    let result = run_one(out, backend, plan);
+                    let took = t.elapsed();
+                    let mut f = failed.lock().expect("no panics while holding");
+                    let mut d = finished.lock().expect("no panics while holding");
+                    d.push(took);
+                    let status = match result {
+                        Ok(()) => "done".to_string(),
+                        Err(e) => {
+                            let failure = CellFailure {
+                                cell: plan.id(),
+                                error: one_line(&e),
+                            };
+                            let _ = write_json(&CellDir(cell_dir(out, plan)).failed(), &failure);
+                            let msg = format!("FAILED: {}", failure.error);
+                            f.push(failure);
+                            msg
+                        }
+                    };
+                    let mean = d.iter().sum::<Duration>().as_secs_f64() / d.len() as f64;
+                    let left = pending.len() - d.len();
+                    let eta = mean * left as f64 / spec.workers.min(left.max(1)) as f64;
+                    progress(&format!(
+                        "[{}/{total} cells, {} failed] {} {status} in {}; ETA {}",
+                        skipped + d.len() - f.len(),
+                        f.len(),
+                        plan.id(),
+                        duration(took.as_secs_f64()),
+                        duration(eta)
+                    ));
+                }
+            });
+        }
+    });
+    failed.into_inner().expect("threads joined")
+}
+
+fn run_one(out: &Path, backend: &dyn Backend, plan: &CellPlan) -> Result<()> {
+    let cell = CellDir(cell_dir(out, plan));
+    std::fs::create_dir_all(&cell.0).with_context(|| format!("creating {}", cell.0.display()))?;
+    let _ = std::fs::remove_file(cell.failed());
+    write_json(&cell.plan(), plan)?;
+    // A panicking backend is one failed cell, not a stopped study.
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        backend.run_cell(&cell.0, plan)
+    }))
+    .unwrap_or_else(|p| {
+        let msg = p
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "panic".into());
+        Err(anyhow::anyhow!("panicked: {msg}"))
+    });
+    r?;
+    if cell.read_done()?.is_none() {
+        bail!("the cell ended without writing {}", cell.done().display());
+    }
+    Ok(())
+}
+
+/// `1h02m`, `3m10s`, `12s`.
+pub fn duration(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    match s {
+        0..60 => format!("{s}s"),
+        60..3600 => format!("{}m{:02}s", s / 60, s % 60),
+        _ => format!("{}h{:02}m", s / 3600, (s % 3600) / 60),
+    }
+}
+
+/// Set in the environment of every child: the child exits when its parent is gone.
+pub const EXIT_WITH_PARENT: &str = "MANIREP_EXIT_WITH_PARENT";
+
+/// Runs cells and collections as child processes of the `manirep` executable: each cell in
+/// its own process (`manirep study-cell DIR`, output to the cell's `log.txt`), so a crash or
+/// an out-of-memory kill fails one cell, and cells never share a random-number generator or
+/// a thread pool.
+pub struct ProcessBackend {
+    /// The manirep executable.
+    pub exe: PathBuf,
+    /// Threads per cell.
+    pub threads: usize,
+    /// Threads for collecting demonstrations (which runs alone, before the cells).
+    pub collect_threads: usize,
+}
+
+impl ProcessBackend {
+    fn command(&self, threads: usize) -> Command {
+        let mut c = Command::new(&self.exe);
+        let t = threads.to_string();
+        c.env("RAYON_NUM_THREADS", &t)
+            .env("OMP_NUM_THREADS", &t)
+            .env(EXIT_WITH_PARENT, "1");
+        c
+    }
+
+    fn run(&self, mut c: Command, log: &Path, what: &str) -> Result<()> {
+        if let Some(d) = log.parent() {
+            std::fs::create_dir_all(d)?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .with_context(|| format!("opening {}", log.display()))?;
+        let status = c
+            .stdin(Stdio::null())
+            .stdout(file.try_clone()?)
+            .stderr(file)
+            .status()
+            .with_context(|| format!("starting {}", self.exe.display()))?;
+        if status.success() {
+            return Ok(());
+        }
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        let reason = text
+            .lines()
+            .rev()
+            .find(|l| l.starts_with("error:"))
+            .map(|l| l.trim_start_matches("error:").trim().to_string())
+            .unwrap_or_else(|| format!("exited with {status} (see {})", log.display()));
+        bail!("{what}: {reason}")
+    }
+}
+
+impl Backend for ProcessBackend {
+    fn prepare_store(
+        &self,
+        task: &str,
+        seed: u64,
+        episodes: usize,
+        store: &Path,
+        keypoints: bool,
+    ) -> Result<()> {
+        let log = store.with_extension("log");
+        let have = manirep_data::store::EpisodeStore::open(store)
+            .map(|s| s.num_episodes())
+            .unwrap_or(0);
+        if have < episodes {
+            let mut c = self.command(self.collect_threads);
+            c.args(["demos", "--task", task, "--episodes"])
+                .arg(episodes.to_string())
+                .arg("--seed")
+                .arg(seed.to_string())
+                .arg("--out")
+                .arg(store)
+                .args(["--threads", &self.collect_threads.to_string(), "--quiet"]);
+            self.run(c, &log, "collecting demonstrations")?;
+        }
+        let s = manirep_data::store::EpisodeStore::open(store)?;
+        if s.num_episodes() < episodes {
+            bail!(
+                "{} holds {} demonstrations; the study needs {episodes}",
+                store.display(),
+                s.num_episodes()
+            );
+        }
+        if keypoints && !s.keys().iter().any(|k| k.name.starts_with("keypoints_")) {
+            let mut c = self.command(self.collect_threads);
+            c.arg("annotate").arg(store).args(["--aux", "keypoints"]);
+            self.run(c, &log, "annotating keypoints")?;
+        }
+        Ok(())
+    }
+
+    fn run_cell(&self, dir: &Path, _plan: &CellPlan) -> Result<()> {
+        let mut c = self.command(self.threads);
+        c.arg("study-cell").arg(dir);
+        let log = CellDir(dir.to_path_buf()).log();
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log)?;
+        writeln!(f, "--- {} ---", std::process::id())?;
+        self.run(c, &log, "cell")
+    }
+}

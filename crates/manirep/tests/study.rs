@@ -1,0 +1,143 @@
+//! `manirep study` end to end on the smoke study: killed mid-study and rerun, it loses no
+//! finished cell, duplicates no row, and writes every table and plot.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant, SystemTime};
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_manirep")
+}
+
+fn done_files(out: &Path) -> Vec<(PathBuf, SystemTime)> {
+    fn walk(dir: &Path, acc: &mut Vec<(PathBuf, SystemTime)>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, acc);
+            } else if p.file_name().is_some_and(|n| n == "done.json") {
+                acc.push((p.clone(), e.metadata().unwrap().modified().unwrap()));
+            }
+        }
+    }
+    let mut acc = Vec::new();
+    walk(&out.join("cells"), &mut acc);
+    acc.sort();
+    acc
+}
+
+#[test]
+fn smoke_study_survives_a_kill_and_writes_every_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../studies/pusht-smoke.toml");
+    let out = dir.path().join("smoke");
+    let mut child = Command::new(exe())
+        .arg("study")
+        .arg(&study)
+        .arg("--out")
+        .arg(&out)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once two cells have finished (and others are under way).
+    let t = Instant::now();
+    while done_files(&out).len() < 2 {
+        assert!(
+            t.elapsed() < Duration::from_secs(600),
+            "no cell finished in 10 minutes"
+        );
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the study ended before it was killed: {status}");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let before = done_files(&out);
+    assert!(
+        before.len() >= 2 && before.len() < 8,
+        "{} cells done at the kill",
+        before.len()
+    );
+    // The cells it had started notice and stop (they poll their parent twice a second).
+    std::thread::sleep(Duration::from_millis(1500));
+
+    let status = Command::new(exe())
+        .arg("study")
+        .arg(&study)
+        .arg("--out")
+        .arg(&out)
+        .stderr(std::process::Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let after = done_files(&out);
+    assert_eq!(after.len(), 8);
+    for (path, mtime) in &before {
+        let again = after.iter().find(|(p, _)| p == path).unwrap();
+        assert_eq!(again.1, *mtime, "{} was redone", path.display());
+    }
+
+    let results = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
+    let rows: Vec<serde_json::Value> = results
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 8 * 2, "8 cells x 2 evaluated checkpoints");
+    let mut keys: Vec<String> = rows
+        .iter()
+        .map(|r| format!("{}/{}/{}/{}", r["method"], r["demos"], r["seed"], r["step"]))
+        .collect();
+    keys.sort();
+    keys.dedup();
+    assert_eq!(keys.len(), rows.len(), "duplicate rows");
+    assert!(
+        rows.iter()
+            .all(|r| r["episodes"] == 3 && r["cell_done"] == true)
+    );
+
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for heading in [
+        "8 cells, 8 finished",
+        "## Success rates (seed 000's convention)",
+        "## Mean max reward",
+        "## Diffusion Policy's convention",
+        "## Auxiliary loss weight (Fig. 21)",
+        "## Failure modes (Table VI)",
+        "## Gradient interference",
+        "| + Mask Extraction (w = 0.5) |",
+        "| + Keypoint Prediction |",
+    ] {
+        assert!(report.contains(heading), "report.md lacks {heading:?}");
+    }
+    for plot in [
+        "sample_efficiency_pusht",
+        "reward_pusht",
+        "loss_weight_pusht_mask",
+        "interference_pusht",
+    ] {
+        for ext in ["png", "svg"] {
+            let p = out.join("plots").join(format!("{plot}.{ext}"));
+            assert!(
+                std::fs::metadata(&p).is_ok_and(|m| m.len() > 500),
+                "{}",
+                p.display()
+            );
+        }
+    }
+    // The report is rebuilt from the cells alone, identically.
+    std::fs::remove_file(out.join("results.jsonl")).unwrap();
+    let st = Command::new(exe())
+        .arg("report")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(st.status.success());
+    assert_eq!(
+        std::fs::read_to_string(out.join("results.jsonl")).unwrap(),
+        results
+    );
+}
