@@ -78,7 +78,12 @@ pub fn write(
         } else {
             &s.label
         };
-        let _ = writeln!(md, "### {caption} (w = 0.2 unless otherwise specified)\n");
+        let weights = if labels.values().any(|l| l.starts_with('+')) {
+            " (w = 0.2 unless otherwise specified)"
+        } else {
+            ""
+        };
+        let _ = writeln!(md, "### {caption}{weights}\n");
         md.push_str(&table(
             spec,
             &summaries,

@@ -167,6 +167,9 @@ pub fn run_study(
     if !pending.is_empty() {
         prepare_stores(spec, out, backend, &pending, progress)?;
     }
+    // Longest first, so that parallel workers finish together instead of one running the
+    // most expensive cell alone at the end.
+    pending.sort_by_cached_key(|p| std::cmp::Reverse(relative_cost(p)));
     let failed = run_cells(spec, out, backend, &pending, skipped, all.len(), progress);
     let seconds = started.elapsed().as_secs_f64();
     let info = crate::report::RunInfo { seconds };
@@ -179,6 +182,21 @@ pub fn run_study(
         failed,
         seconds,
         report,
+    })
+}
+
+/// A cell's training cost in baseline steps: each map decoder (image, mask, flow) about
+/// doubles a cpu-small step (`manirep bench aux`), the keypoint MLP costs nothing.
+fn relative_cost(p: &CellPlan) -> usize {
+    use manirep_policy::config::AuxTask;
+    p.run_config().map_or(0, |c| {
+        let maps = c
+            .aux
+            .tasks
+            .iter()
+            .filter(|t| **t != AuxTask::Keypoints)
+            .count();
+        c.train.steps * (1 + 2 * maps)
     })
 }
 

@@ -188,3 +188,26 @@ fn a_cell_written_by_another_plan_is_an_error_naming_it() {
         "{e}"
     );
 }
+
+/// Every study shipped in `studies/` loads; `paper.toml` waits for the robosuite worker.
+#[test]
+fn shipped_studies_load() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../studies");
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let p = entry.unwrap().path();
+        if p.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        seen += 1;
+        let r = StudySpec::load(&p);
+        if p.file_name().unwrap() == "paper.toml" {
+            let e = format!("{:#}", r.unwrap_err());
+            assert!(e.contains("unknown task 'robosuite:square'"), "{e}");
+        } else {
+            let s = r.unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+            assert!(!s.description.is_empty(), "{}: no description", p.display());
+        }
+    }
+    assert!(seen >= 6, "{seen} study files");
+}

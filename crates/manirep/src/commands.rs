@@ -205,84 +205,44 @@ pub fn policy_info(ckpt: &Path) -> Result<()> {
     Ok(())
 }
 
-/// What `manirep quickstart` runs for one of its tasks.
-struct QuickPlan {
-    /// Task name as environments know it.
-    env_task: &'static str,
-    /// Training preset.
-    preset: &'static str,
-    demos: usize,
-    default_steps: usize,
-    eval_episodes: usize,
-    description: &'static str,
-}
-
-fn quick_plan(task: &str) -> Result<QuickPlan> {
+/// The study `manirep quickstart` runs for a task.
+fn quick_study(task: &str) -> Result<(&'static str, &'static str)> {
     Ok(match task {
-        "pusht" => QuickPlan {
-            // cpu-small crops 40 x 40 from 48 x 48 renders.
-            env_task: "pusht:48",
-            preset: "cpu-small",
-            demos: 100,
-            default_steps: 1000,
-            eval_episodes: 50,
-            description: "PushT (push the T block onto the goal; reward = goal coverage / 0.95, success above 95 % coverage), 48 x 48 top and wrist cameras",
-        },
-        "reach" => QuickPlan {
-            env_task: "reach",
-            preset: "reach",
-            demos: 60,
-            default_steps: 600,
-            eval_episodes: 50,
-            description: "synthetic reach (a point must move onto a dot that only the images show)",
-        },
+        "pusht" => (
+            "quickstart.toml",
+            include_str!("../../../studies/quickstart.toml"),
+        ),
+        "reach" => (
+            "quickstart-reach.toml",
+            include_str!("../../../studies/quickstart-reach.toml"),
+        ),
         other => bail!("quickstart: unknown task '{other}' (pusht or reach)"),
     })
 }
 
-/// `manirep quickstart`: demonstrations, a short training run, evaluation of the trained
-/// policy against the same network untrained, and `report.md`. Rerunning resumes.
+/// `manirep quickstart`: a small study (demonstrations, training of each method, evaluation
+/// of the last checkpoints, tables, plots, `report.md`) in `out`. Rerunning resumes.
+/// `steps` replaces the study's training length (checkpoints at its halves).
 pub fn quickstart(out: &Path, task: &str, steps: Option<usize>) -> Result<()> {
-    let plan = quick_plan(task)?;
-    let steps = steps.unwrap_or(plan.default_steps);
-    let store = out.join(format!("{task}.zarr"));
-    demos(plan.env_task, plan.demos, 0, &store, 2, true)?;
-    let run = out.join("run");
-    let resume = checkpoint::latest(&run.join("checkpoints"))?.is_some();
-    let set = vec![format!("train.steps={steps}")];
-    train(plan.preset, Some(store.clone()), &run, &set, resume, true).context("training")?;
-    let (n, first) = (plan.eval_episodes, 100_000);
-    let trained = eval(&run, plan.env_task, n, first, 2, None, &out.join("eval"))?;
-    // The same network untrained (same normalisers), so the report shows what training bought.
-    let side = checkpoint::read_sidecar(&checkpoint::resolve(&run)?)?;
-    let device = cpu()?;
-    device.seed(side.config.train.seed + 1);
-    let fresh = manirep_policy::model::DiffusionModel::new(&side.config.policy, side.dims, &device);
-    let untrained = Arc::new(DiffusionPolicy::from_parts(fresh, &side, device));
-    let untrained = evaluate_policy(
-        untrained,
-        plan.env_task,
-        n,
-        first,
-        2,
-        &out.join("eval-untrained"),
-    )?;
-    let ((s, r), (s0, r0)) = (summarize(&trained), summarize(&untrained));
-    let report = format!(
-        "# manirep quickstart\n\nTask: {}.\n\n\
-         - demonstrations: `{}` ({} scripted-expert episodes)\n- run: `{}` ({steps} steps, preset `{}`)\n\
-         - evaluation: {n} scenarios (seeds {first}..{}), results in `eval/results.jsonl`\n\n\
-         | metric | trained (EMA weights) | untrained |\n|---|---|---|\n| success rate | {s:.3} | {s0:.3} |\n| mean max reward | {r:.3} | {r0:.3} |\n",
-        plan.description,
-        store.display(),
-        plan.demos,
-        run.display(),
-        plan.preset,
-        first + n as u64 - 1,
-    );
-    std::fs::write(out.join("report.md"), &report)?;
-    println!("report: {}", out.join("report.md").display());
-    Ok(())
+    let (name, text) = quick_study(task)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let file = out.join(name);
+    let mut spec: toml::Table = toml::from_str(text).context("embedded quickstart study")?;
+    if let Some(n) = steps {
+        if n < 2 {
+            bail!("--steps must be at least 2 (two checkpoints are evaluated)");
+        }
+        let set = spec.entry("set").or_insert(toml::Value::Array(Vec::new()));
+        if let toml::Value::Array(a) = set {
+            a.push(format!("train.steps={n}").into());
+        }
+        if let Some(toml::Value::Table(e)) = spec.get_mut("eval") {
+            e.insert("checkpoint_every".into(), ((n / 2) as i64).into());
+        }
+    }
+    std::fs::write(&file, toml::to_string(&spec)?)
+        .with_context(|| format!("writing {}", file.display()))?;
+    study(&file, Some(out.to_path_buf()), None)
 }
 
 /// `manirep study`.

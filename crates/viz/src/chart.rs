@@ -61,7 +61,7 @@ const PALETTE: [[u8; 3]; 8] = [
 const WIDTH: usize = 800;
 const HEIGHT: usize = 480;
 const LEFT: usize = 80;
-const TOP: usize = 44;
+const TOP: usize = 60;
 const BOTTOM: usize = 56;
 const LEGEND: usize = 230;
 const SCALE: usize = 2;
@@ -184,7 +184,7 @@ impl Chart {
         let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
         let _ = writeln!(
             s,
-            r#"<text x="{}" y="24" font-size="16" text-anchor="middle">{}</text>"#,
+            r#"<text x="{}" y="26" font-size="16" text-anchor="middle">{}</text>"#,
             LEFT as f64 + Layout::plot_w() / 2.0,
             esc(&self.title)
         );
@@ -282,7 +282,7 @@ impl Chart {
         let title_x = (LEFT as f64 + Layout::plot_w() / 2.0) as usize;
         c.text(
             title_x.saturating_sub(text_width(&self.title, SCALE) / 2),
-            12,
+            10,
             &self.title,
             black,
             SCALE,
