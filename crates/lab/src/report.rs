@@ -35,6 +35,14 @@ fn failures(out: &Path, plans: &[CellPlan]) -> Result<Vec<CellFailure>> {
     Ok(v)
 }
 
+/// What the tables and plots of one report share.
+struct Ctx<'a> {
+    spec: &'a StudySpec,
+    summaries: &'a [Summary],
+    labels: &'a BTreeMap<String, String>,
+    plots: &'a Path,
+}
+
 /// Write every output of the study into `out`; returns the report's path.
 pub fn write(
     spec: &StudySpec,
@@ -72,58 +80,31 @@ pub fn write(
         );
         md.push_str(&average_table(spec, &summaries, &labels));
     }
+    let ctx = Ctx {
+        spec,
+        summaries: &summaries,
+        labels: &labels,
+        plots: &plots,
+    };
+    let weights = if labels.values().any(|l| l.starts_with('+')) {
+        " (w = 0.2 unless otherwise specified)"
+    } else {
+        ""
+    };
     for s in &spec.settings {
-        let caption = if s.label.is_empty() {
-            &s.name
-        } else {
-            &s.label
-        };
-        let weights = if labels.values().any(|l| l.starts_with('+')) {
-            " (w = 0.2 unless otherwise specified)"
-        } else {
-            ""
-        };
+        let caption = s.caption();
         let _ = writeln!(md, "### {caption}{weights}\n");
-        md.push_str(&table(
-            spec,
-            &summaries,
-            &labels,
-            &s.name,
-            Metric::Success,
-            ConventionKey::Mean,
-            false,
-        ));
+        md.push_str(&ctx.table(&s.name, Metric::Success, false));
         let _ = writeln!(
             md,
             "\nWith {:.0} % intervals ({}):\n",
             100.0 * spec.stats.confidence,
             interval_name(spec)
         );
-        md.push_str(&table(
-            spec,
-            &summaries,
-            &labels,
-            &s.name,
-            Metric::Success,
-            ConventionKey::Mean,
-            true,
-        ));
-        let stem = plots.join(format!("sample_efficiency_{}", s.name));
-        curves(
-            spec,
-            &summaries,
-            &labels,
-            &s.name,
-            Metric::Success,
-            &format!("{caption}: success vs demonstrations"),
-            "success rate",
-        )
-        .write(&stem)?;
-        let _ = writeln!(
-            md,
-            "\n![sample efficiency, {caption}](plots/sample_efficiency_{}.png) ([SVG](plots/sample_efficiency_{}.svg))\n",
-            s.name, s.name
-        );
+        md.push_str(&ctx.table(&s.name, Metric::Success, true));
+        let title = format!("{caption}: success vs demonstrations");
+        let chart = ctx.curves(&s.name, Metric::Success, &title, "success rate");
+        ctx.plot(&mut md, &chart, &format!("sample_efficiency_{}", s.name))?;
     }
     let _ = writeln!(md, "## Mean max reward\n");
     let _ = writeln!(
@@ -131,37 +112,12 @@ pub fn write(
         "The reward of the task (PushT: goal coverage / 0.95, capped at 1), the highest reached in each episode, averaged like the success rates; it separates policies that all fail the success threshold.\n"
     );
     for s in &spec.settings {
-        let caption = if s.label.is_empty() {
-            &s.name
-        } else {
-            &s.label
-        };
+        let caption = s.caption();
         let _ = writeln!(md, "### {caption}\n");
-        md.push_str(&table(
-            spec,
-            &summaries,
-            &labels,
-            &s.name,
-            Metric::Reward,
-            ConventionKey::Mean,
-            true,
-        ));
-        let stem = plots.join(format!("reward_{}", s.name));
-        curves(
-            spec,
-            &summaries,
-            &labels,
-            &s.name,
-            Metric::Reward,
-            &format!("{caption}: mean max reward vs demonstrations"),
-            "mean max reward",
-        )
-        .write(&stem)?;
-        let _ = writeln!(
-            md,
-            "\n![reward, {caption}](plots/reward_{}.png) ([SVG](plots/reward_{}.svg))\n",
-            s.name, s.name
-        );
+        md.push_str(&ctx.table(&s.name, Metric::Reward, true));
+        let title = format!("{caption}: mean max reward vs demonstrations");
+        let chart = ctx.curves(&s.name, Metric::Reward, &title, "mean max reward");
+        ctx.plot(&mut md, &chart, &format!("reward_{}", s.name))?;
     }
     let _ = writeln!(md, "## Diffusion Policy's convention\n");
     let _ = writeln!(
@@ -170,18 +126,13 @@ pub fn write(
         spec.eval.last_checkpoints
     );
     for s in &spec.settings {
-        let caption = if s.label.is_empty() {
-            &s.name
-        } else {
-            &s.label
-        };
-        let _ = writeln!(md, "### {caption}\n");
+        let _ = writeln!(md, "### {}\n", s.caption());
         md.push_str(&dp_table(spec, &summaries, &labels, &s.name));
         md.push('\n');
     }
-    weights_section(&mut md, spec, &summaries, &labels, &plots)?;
+    weights_section(&mut md, &ctx)?;
     failures_section(&mut md, spec, &summaries, &labels);
-    interference_section(&mut md, spec, out, plans, &labels, &plots)?;
+    interference_section(&mut md, &ctx, out, plans)?;
     cells_section(&mut md, out, plans, &failed)?;
     let path = out.join("report.md");
     write_atomic(&path, md.as_bytes())?;
@@ -345,51 +296,101 @@ fn table_header(spec: &StudySpec) -> String {
     t
 }
 
-fn table(
-    spec: &StudySpec,
-    s: &[Summary],
-    labels: &BTreeMap<String, String>,
-    setting: &str,
-    metric: Metric,
-    ck: ConventionKey,
-    intervals: bool,
-) -> String {
-    let ests: Vec<Vec<Option<Estimate>>> = spec
-        .methods
-        .iter()
-        .map(|m| {
-            spec.demos
-                .iter()
-                .map(|&k| {
-                    find(s, setting, &m.name, k).and_then(|x| x.values.get(&(metric, ck)).copied())
-                })
-                .collect()
-        })
-        .collect();
-    let values: Vec<Vec<Option<f64>>> = ests
-        .iter()
-        .map(|r| r.iter().map(|e| e.map(|e| e.value)).collect())
-        .collect();
-    let mut t = table_header(spec);
-    for (m, row) in spec.methods.iter().zip(&ests) {
-        let _ = write!(t, "| {} |", labels[&m.name]);
-        for (c, e) in row.iter().enumerate() {
-            let cell = match e {
-                None => "-".to_string(),
-                Some(e) => {
-                    let mut x = bold_if(format!("{:.3}", e.value), e.value, best(&values, c));
-                    if intervals {
-                        let _ = write!(x, " [{:.3}, {:.3}]", e.lo, e.hi);
+impl Ctx<'_> {
+    /// A per-setting table of `metric` in seed 000's convention.
+    fn table(&self, setting: &str, metric: Metric, intervals: bool) -> String {
+        let (spec, s, labels, ck) = (self.spec, self.summaries, self.labels, ConventionKey::Mean);
+        let ests: Vec<Vec<Option<Estimate>>> = spec
+            .methods
+            .iter()
+            .map(|m| {
+                spec.demos
+                    .iter()
+                    .map(|&k| {
+                        find(s, setting, &m.name, k)
+                            .and_then(|x| x.values.get(&(metric, ck)).copied())
+                    })
+                    .collect()
+            })
+            .collect();
+        let values: Vec<Vec<Option<f64>>> = ests
+            .iter()
+            .map(|r| r.iter().map(|e| e.map(|e| e.value)).collect())
+            .collect();
+        let mut t = table_header(spec);
+        for (m, row) in spec.methods.iter().zip(&ests) {
+            let _ = write!(t, "| {} |", labels[&m.name]);
+            for (c, e) in row.iter().enumerate() {
+                let cell = match e {
+                    None => "-".to_string(),
+                    Some(e) => {
+                        let mut x = bold_if(format!("{:.3}", e.value), e.value, best(&values, c));
+                        if intervals {
+                            let _ = write!(x, " [{:.3}, {:.3}]", e.lo, e.hi);
+                        }
+                        x.push_str(marker(e));
+                        x
                     }
-                    x.push_str(marker(e));
-                    x
-                }
-            };
-            let _ = write!(t, " {cell} |");
+                };
+                let _ = write!(t, " {cell} |");
+            }
+            t.push('\n');
         }
-        t.push('\n');
+        t
     }
-    t
+
+    /// A curve per method of `metric` against the demonstration count.
+    fn curves(&self, setting: &str, metric: Metric, title: &str, y_label: &str) -> Chart {
+        let series = self
+            .spec
+            .methods
+            .iter()
+            .map(|m| self.series(setting, &m.name, &self.labels[&m.name], metric))
+            .collect();
+        self.demo_chart(title, y_label, series)
+    }
+
+    fn demo_chart(&self, title: &str, y_label: &str, series: Vec<Series>) -> Chart {
+        Chart {
+            title: title.into(),
+            x_label: "demonstrations".into(),
+            y_label: y_label.into(),
+            series,
+            y_range: Some((0.0, 1.0)),
+            x_ticks: Some(self.spec.demos.iter().map(|&k| k as f64).collect()),
+        }
+    }
+
+    fn series(&self, setting: &str, method: &str, label: &str, metric: Metric) -> Series {
+        Series {
+            label: label.to_string(),
+            points: self
+                .spec
+                .demos
+                .iter()
+                .filter_map(|&k| {
+                    let e = find(self.summaries, setting, method, k)?
+                        .values
+                        .get(&(metric, ConventionKey::Mean))?;
+                    Some(Point {
+                        x: k as f64,
+                        y: e.value,
+                        interval: Some((e.lo, e.hi)),
+                    })
+                })
+                .collect(),
+        }
+    }
+
+    /// Write `plots/<name>.{png,svg}` and link them from the report.
+    fn plot(&self, md: &mut String, chart: &Chart, name: &str) -> Result<()> {
+        chart.write(&self.plots.join(name))?;
+        let _ = writeln!(
+            md,
+            "\n![{name}](plots/{name}.png) ([SVG](plots/{name}.svg))\n"
+        );
+        Ok(())
+    }
 }
 
 fn dp_table(
@@ -451,65 +452,9 @@ fn average_table(spec: &StudySpec, s: &[Summary], labels: &BTreeMap<String, Stri
     t
 }
 
-fn curves(
-    spec: &StudySpec,
-    s: &[Summary],
-    labels: &BTreeMap<String, String>,
-    setting: &str,
-    metric: Metric,
-    title: &str,
-    y_label: &str,
-) -> Chart {
-    let series = spec
-        .methods
-        .iter()
-        .map(|m| series_of(spec, s, setting, &m.name, &labels[&m.name], metric))
-        .collect();
-    Chart {
-        title: title.into(),
-        x_label: "demonstrations".into(),
-        y_label: y_label.into(),
-        series,
-        y_range: Some((0.0, 1.0)),
-        x_ticks: Some(spec.demos.iter().map(|&k| k as f64).collect()),
-    }
-}
-
-fn series_of(
-    spec: &StudySpec,
-    s: &[Summary],
-    setting: &str,
-    method: &str,
-    label: &str,
-    metric: Metric,
-) -> Series {
-    Series {
-        label: label.to_string(),
-        points: spec
-            .demos
-            .iter()
-            .filter_map(|&k| {
-                let e = find(s, setting, method, k)?
-                    .values
-                    .get(&(metric, ConventionKey::Mean))?;
-                Some(Point {
-                    x: k as f64,
-                    y: e.value,
-                    interval: Some((e.lo, e.hi)),
-                })
-            })
-            .collect(),
-    }
-}
-
 /// Fig. 21: methods that share their auxiliary tasks but not their weight.
-fn weights_section(
-    md: &mut String,
-    spec: &StudySpec,
-    s: &[Summary],
-    labels: &BTreeMap<String, String>,
-    plots: &Path,
-) -> Result<()> {
+fn weights_section(md: &mut String, ctx: &Ctx) -> Result<()> {
+    let spec = ctx.spec;
     let mut groups: BTreeMap<String, Vec<(f64, String)>> = BTreeMap::new();
     for m in &spec.methods {
         if let Ok(c) = spec.run_config(&spec.settings[0], m, spec.demos[0], spec.seeds[0])
@@ -533,38 +478,13 @@ fn weights_section(
     let base = aggregate::baseline(spec);
     for st in &spec.settings {
         for (tasks, members) in &groups {
-            let mut series = vec![series_of(
-                spec,
-                s,
-                &st.name,
-                &base,
-                &labels[&base],
-                Metric::Success,
-            )];
+            let mut series = vec![ctx.series(&st.name, &base, &ctx.labels[&base], Metric::Success)];
             for (w, name) in members {
-                series.push(series_of(
-                    spec,
-                    s,
-                    &st.name,
-                    name,
-                    &format!("w = {w}"),
-                    Metric::Success,
-                ));
+                series.push(ctx.series(&st.name, name, &format!("w = {w}"), Metric::Success));
             }
             let name = format!("loss_weight_{}_{}", st.name, tasks.replace('+', "-"));
-            Chart {
-                title: format!("{}: +{tasks} by loss weight", st.name),
-                x_label: "demonstrations".into(),
-                y_label: "success rate".into(),
-                series,
-                y_range: Some((0.0, 1.0)),
-                x_ticks: Some(spec.demos.iter().map(|&k| k as f64).collect()),
-            }
-            .write(&plots.join(&name))?;
-            let _ = writeln!(
-                md,
-                "![{name}](plots/{name}.png) ([SVG](plots/{name}.svg))\n"
-            );
+            let title = format!("{}: +{tasks} by loss weight", st.name);
+            ctx.plot(md, &ctx.demo_chart(&title, "success rate", series), &name)?;
         }
     }
     Ok(())
@@ -645,14 +565,8 @@ fn mode_label(name: &str) -> String {
 
 /// Gradient interference: cosine between the action and auxiliary gradients on the encoders
 /// over training, per method (mean over seeds), at the largest demonstration count.
-fn interference_section(
-    md: &mut String,
-    spec: &StudySpec,
-    out: &Path,
-    plans: &[CellPlan],
-    labels: &BTreeMap<String, String>,
-    plots: &Path,
-) -> Result<()> {
+fn interference_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPlan]) -> Result<()> {
+    let (spec, labels) = (ctx.spec, ctx.labels);
     let k = spec.demos_needed();
     let mut wrote = false;
     for st in &spec.settings {
@@ -712,23 +626,19 @@ fn interference_section(
             wrote = true;
         }
         let name = format!("interference_{}", st.name);
-        Chart {
+        let _ = writeln!(
+            md,
+            "| method | measurements | mean cosine | negative |\n|---|---|---|---|\n{rows_md}"
+        );
+        let chart = Chart {
             title: format!("{}: gradient cosine (action vs auxiliary)", st.name),
             x_label: "training step".into(),
             y_label: "cosine".into(),
             series,
             y_range: None,
             x_ticks: None,
-        }
-        .write(&plots.join(&name))?;
-        let _ = writeln!(
-            md,
-            "| method | measurements | mean cosine | negative |\n|---|---|---|---|\n{rows_md}"
-        );
-        let _ = writeln!(
-            md,
-            "![{name}](plots/{name}.png) ([SVG](plots/{name}.svg))\n"
-        );
+        };
+        ctx.plot(md, &chart, &name)?;
     }
     Ok(())
 }

@@ -68,6 +68,17 @@ pub struct Setting {
     pub set: Vec<String>,
 }
 
+impl Setting {
+    /// The table caption: the label, else the name.
+    pub fn caption(&self) -> &str {
+        if self.label.is_empty() {
+            &self.name
+        } else {
+            &self.label
+        }
+    }
+}
+
 /// One method (a row of the tables).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
