@@ -76,7 +76,7 @@ impl CellPlan {
 pub struct CellDone {
     /// Training steps.
     pub steps: usize,
-    /// Median training step (ms) in the last process that trained.
+    /// Median over the run's metrics rows of their mean step time (ms), across resumptions.
     pub median_step_ms: f64,
     /// Wall seconds spent training and evaluating in the process that finished the cell.
     pub train_seconds: f64,
@@ -242,9 +242,14 @@ pub fn run(dir: &Path, log: &mut dyn FnMut(&str)) -> Result<CellDone> {
         ));
         write_results(&path, &results)?;
     }
+    let mut step_ms: Vec<f64> = manirep_policy::train::metrics(&run_dir)?
+        .iter()
+        .map(|r| r.step_ms)
+        .collect();
+    step_ms.sort_by(f64::total_cmp);
     let done = CellDone {
         steps: summary.steps,
-        median_step_ms: summary.median_step_ms,
+        median_step_ms: step_ms.get(step_ms.len() / 2).copied().unwrap_or(0.0),
         train_seconds,
         eval_seconds: started.elapsed().as_secs_f64(),
         evaluated: steps,

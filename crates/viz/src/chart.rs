@@ -58,12 +58,13 @@ const PALETTE: [[u8; 3]; 8] = [
     [240, 228, 66],
 ];
 
-const WIDTH: usize = 800;
+/// Width of the plot area (the legend to its right grows with the longest label).
+const PLOT_W: usize = 490;
 const HEIGHT: usize = 480;
 const LEFT: usize = 80;
 const TOP: usize = 60;
 const BOTTOM: usize = 56;
-const LEGEND: usize = 230;
+const MIN_LEGEND: usize = 230;
 const SCALE: usize = 2;
 
 /// Where things go: the plot rectangle and the data-to-pixel maps.
@@ -78,7 +79,7 @@ struct Layout {
 
 impl Layout {
     fn plot_w() -> f64 {
-        (WIDTH - LEFT - LEGEND) as f64
+        PLOT_W as f64
     }
     fn plot_h() -> f64 {
         (HEIGHT - TOP - BOTTOM) as f64
@@ -120,6 +121,17 @@ fn tick_label(v: f64) -> String {
 }
 
 impl Chart {
+    /// Canvas width: the plot plus a legend wide enough for every label.
+    fn width(&self) -> usize {
+        let longest = self
+            .series
+            .iter()
+            .map(|s| text_width(&s.label, SCALE))
+            .max()
+            .unwrap_or(0);
+        LEFT + PLOT_W + MIN_LEGEND.max(longest + 60)
+    }
+
     fn layout(&self) -> Layout {
         let pts = self.series.iter().flat_map(|s| s.points.iter());
         let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -163,6 +175,13 @@ impl Chart {
         }
     }
 
+    /// Horizontal offset (pixels) of series `i`, so that equal values and their interval
+    /// bars stay visible side by side.
+    fn dodge(&self, i: usize) -> f64 {
+        const STEP: f64 = 4.0;
+        (i as f64 - (self.series.len() as f64 - 1.0) / 2.0) * STEP
+    }
+
     fn color(i: usize) -> [u8; 3] {
         PALETTE[i % PALETTE.len()]
     }
@@ -177,9 +196,10 @@ impl Chart {
                 .replace('>', "&gt;")
         };
         let rgb = |c: [u8; 3]| format!("rgb({},{},{})", c[0], c[1], c[2]);
+        let width = self.width();
         let _ = writeln!(
             s,
-            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" viewBox="0 0 {WIDTH} {HEIGHT}" font-family="sans-serif" font-size="13">"#
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{HEIGHT}" viewBox="0 0 {width} {HEIGHT}" font-family="sans-serif" font-size="13">"#
         );
         let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
         let _ = writeln!(
@@ -235,7 +255,7 @@ impl Chart {
             let pts: Vec<String> = series
                 .points
                 .iter()
-                .map(|p| format!("{:.1},{:.1}", l.px(p.x), l.py(p.y)))
+                .map(|p| format!("{:.1},{:.1}", l.px(p.x) + self.dodge(i), l.py(p.y)))
                 .collect();
             let _ = writeln!(
                 s,
@@ -243,7 +263,7 @@ impl Chart {
                 pts.join(" ")
             );
             for p in &series.points {
-                let (x, y) = (l.px(p.x), l.py(p.y));
+                let (x, y) = (l.px(p.x) + self.dodge(i), l.py(p.y));
                 if let Some((lo, hi)) = p.interval {
                     let (a, b) = (l.py(lo), l.py(hi));
                     let _ = writeln!(
@@ -273,7 +293,7 @@ impl Chart {
     /// The chart drawn on a canvas (built-in bitmap font).
     pub fn canvas(&self) -> Canvas {
         let l = self.layout();
-        let mut c = Canvas::new(WIDTH, HEIGHT, [255, 255, 255]);
+        let mut c = Canvas::new(self.width(), HEIGHT, [255, 255, 255]);
         let black = [0, 0, 0];
         let grey = [224, 224, 224];
         let (top, bottom) = (TOP as f64, TOP as f64 + Layout::plot_h());
@@ -336,7 +356,7 @@ impl Chart {
             let pts: Vec<(f64, f64)> = series
                 .points
                 .iter()
-                .map(|p| (l.px(p.x), l.py(p.y)))
+                .map(|p| (l.px(p.x) + self.dodge(i), l.py(p.y)))
                 .collect();
             for w in pts.windows(2) {
                 line(&mut c, w[0], w[1], col, 2);
@@ -470,13 +490,26 @@ mod tests {
         let ch = chart();
         let c = ch.canvas();
         let l = ch.layout();
-        let (x, y) = (l.px(100.0).round() as usize, l.py(0.8).round() as usize);
-        assert_eq!(c.pixel(x, y), Some(PALETTE[0]));
-        let (x, y) = (l.px(25.0).round() as usize, l.py(0.4).round() as usize);
-        assert_eq!(c.pixel(x, y), Some(PALETTE[1]));
+        let at = |x: f64, y: f64, i: usize| {
+            let px = (l.px(x) + ch.dodge(i)).round() as usize;
+            c.pixel(px, l.py(y).round() as usize)
+        };
+        assert_eq!(at(100.0, 0.8, 0), Some(PALETTE[0]));
+        assert_eq!(at(25.0, 0.4, 1), Some(PALETTE[1]));
+        assert_eq!(ch.dodge(0), -ch.dodge(1));
         // Far from any line, in the plot: background or grid only.
         let p = c.pixel(l.px(60.0) as usize, l.py(0.05) as usize).unwrap();
         assert!(p == [255, 255, 255] || p == [224, 224, 224], "{p:?}");
+    }
+
+    #[test]
+    fn the_legend_grows_to_fit_long_labels() {
+        let mut ch = chart();
+        assert_eq!(ch.canvas().width, LEFT + PLOT_W + MIN_LEGEND);
+        ch.series[0].label = "+ Optical Flow Estimation (w = 0.5)".into();
+        let c = ch.canvas();
+        assert!(c.width >= LEFT + PLOT_W + text_width(&ch.series[0].label, SCALE) + 44);
+        assert!(ch.svg().contains(&format!("width=\"{}\"", c.width)));
     }
 
     #[test]
