@@ -97,19 +97,23 @@ pub enum DType {
     I32,
     #[serde(rename = "int64")]
     I64,
+    /// Simulator states that must restore exactly (robosuite's MuJoCo state).
+    #[serde(rename = "float64")]
+    F64,
 }
 
 impl DType {
     /// All dtypes, in declaration order.
-    pub const ALL: [DType; 4] = [DType::U8, DType::F32, DType::I32, DType::I64];
+    pub const ALL: [DType; 5] = [DType::U8, DType::F32, DType::I32, DType::I64, DType::F64];
 
-    /// The numpy / Zarr name: "uint8", "float32", "int32", "int64".
+    /// The numpy / Zarr name: "uint8", "float32", "int32", "int64", "float64".
     pub fn name(self) -> &'static str {
         match self {
             DType::U8 => "uint8",
             DType::F32 => "float32",
             DType::I32 => "int32",
             DType::I64 => "int64",
+            DType::F64 => "float64",
         }
     }
 
@@ -118,12 +122,12 @@ impl DType {
         match self {
             DType::U8 => 1,
             DType::F32 | DType::I32 => 4,
-            DType::I64 => 8,
+            DType::I64 | DType::F64 => 8,
         }
     }
 
     pub fn is_float(self) -> bool {
-        self == DType::F32
+        matches!(self, DType::F32 | DType::F64)
     }
 
     fn to_zarr(self) -> DataType {
@@ -132,6 +136,7 @@ impl DType {
             DType::F32 => zdt::float32(),
             DType::I32 => zdt::int32(),
             DType::I64 => zdt::int64(),
+            DType::F64 => zdt::float64(),
         }
     }
 
@@ -144,6 +149,8 @@ impl DType {
             Some(DType::I32)
         } else if dt.is::<Int64DataType>() {
             Some(DType::I64)
+        } else if dt.is::<Float64DataType>() {
+            Some(DType::F64)
         } else {
             None
         }
@@ -162,7 +169,9 @@ impl FromStr for DType {
         DType::ALL
             .into_iter()
             .find(|d| d.name() == s)
-            .ok_or_else(|| format!("unknown dtype '{s}' (expected uint8, float32, int32 or int64)"))
+            .ok_or_else(|| {
+                format!("unknown dtype '{s}' (expected uint8, float32, int32, int64 or float64)")
+            })
     }
 }
 
@@ -173,6 +182,7 @@ pub enum Values {
     F32(Vec<f32>),
     I32(Vec<i32>),
     I64(Vec<i64>),
+    F64(Vec<f64>),
 }
 
 impl Values {
@@ -182,6 +192,7 @@ impl Values {
             Values::F32(_) => DType::F32,
             Values::I32(_) => DType::I32,
             Values::I64(_) => DType::I64,
+            Values::F64(_) => DType::F64,
         }
     }
 
@@ -191,6 +202,7 @@ impl Values {
             Values::F32(v) => v.len(),
             Values::I32(v) => v.len(),
             Values::I64(v) => v.len(),
+            Values::F64(v) => v.len(),
         }
     }
 
@@ -198,13 +210,14 @@ impl Values {
         self.len() == 0
     }
 
-    /// The values converted to `f32` (`i32`/`i64` beyond 2^24 lose precision).
+    /// The values converted to `f32` (`i32`/`i64` beyond 2^24 lose precision, `f64` rounds).
     pub fn to_f32(&self) -> Vec<f32> {
         match self {
             Values::U8(v) => v.iter().map(|&x| f32::from(x)).collect(),
             Values::F32(v) => v.clone(),
             Values::I32(v) => v.iter().map(|&x| x as f32).collect(),
             Values::I64(v) => v.iter().map(|&x| x as f32).collect(),
+            Values::F64(v) => v.iter().map(|&x| x as f32).collect(),
         }
     }
 
@@ -223,6 +236,7 @@ impl Values {
             DType::F32 => Values::F32(Vec::new()),
             DType::I32 => Values::I32(Vec::new()),
             DType::I64 => Values::I64(Vec::new()),
+            DType::F64 => Values::F64(Vec::new()),
         }
     }
 
@@ -233,6 +247,7 @@ impl Values {
             (Values::F32(a), Values::F32(b)) => a.extend_from_slice(b),
             (Values::I32(a), Values::I32(b)) => a.extend_from_slice(b),
             (Values::I64(a), Values::I64(b)) => a.extend_from_slice(b),
+            (Values::F64(a), Values::F64(b)) => a.extend_from_slice(b),
             _ => return false,
         }
         true
@@ -249,6 +264,7 @@ impl Values {
             Values::F32(v) => Values::F32(take(v, n)),
             Values::I32(v) => Values::I32(take(v, n)),
             Values::I64(v) => Values::I64(take(v, n)),
+            Values::F64(v) => Values::F64(take(v, n)),
         }
     }
 }
@@ -309,6 +325,7 @@ impl ArrayData {
             Values::F32(_) => gather!(F32),
             Values::I32(_) => gather!(I32),
             Values::I64(_) => gather!(I64),
+            Values::F64(_) => gather!(F64),
         };
         Ok(ArrayData::new(shape, values))
     }
@@ -596,6 +613,7 @@ fn store_values(
         Values::F32(v) => array.store_array_subset(sub, v.as_slice()),
         Values::I32(v) => array.store_array_subset(sub, v.as_slice()),
         Values::I64(v) => array.store_array_subset(sub, v.as_slice()),
+        Values::F64(v) => array.store_array_subset(sub, v.as_slice()),
     }
 }
 
@@ -658,6 +676,7 @@ fn read_values<S: ?Sized + ReadableStorageTraits + 'static>(
         DType::F32 => Values::F32(array.retrieve_array_subset::<Vec<f32>>(sub)?),
         DType::I32 => Values::I32(array.retrieve_array_subset::<Vec<i32>>(sub)?),
         DType::I64 => Values::I64(array.retrieve_array_subset::<Vec<i64>>(sub)?),
+        DType::F64 => Values::F64(array.retrieve_array_subset::<Vec<f64>>(sub)?),
     })
 }
 
@@ -685,7 +704,7 @@ fn read_ends_raw(path: &Path, array: &ReadArray) -> Result<Vec<i64>, StoreError>
         Values::U8(v) => v.into_iter().map(i64::from).collect(),
         Values::I32(v) => v.into_iter().map(i64::from).collect(),
         Values::I64(v) => v,
-        Values::F32(_) => unreachable!("filtered above"),
+        Values::F32(_) | Values::F64(_) => unreachable!("filtered above"),
     })
 }
 
@@ -900,8 +919,20 @@ impl EpisodeStore {
             })?;
             // float64 (found in some imported stores) is read as float32.
             let from_f64 = !ours && array.data_type().is::<Float64DataType>();
-            let dtype = DType::from_zarr(array.data_type()).or(from_f64.then_some(DType::F32)).ok_or_else(|| {
-                key_err(path, &key, format!("unsupported dtype {} (supported: uint8, float32, int32, int64; float64 in imported stores)", array.data_type()))
+            let dtype = if from_f64 {
+                Some(DType::F32)
+            } else {
+                DType::from_zarr(array.data_type())
+            };
+            let dtype = dtype.ok_or_else(|| {
+                key_err(
+                    path,
+                    &key,
+                    format!(
+                        "unsupported dtype {} (supported: uint8, float32, int32, int64, float64)",
+                        array.data_type()
+                    ),
+                )
             })?;
             let shape: Vec<usize> = array.shape().iter().map(|&d| d as usize).collect();
             if shape.is_empty() {
@@ -1066,6 +1097,7 @@ impl EpisodeStore {
                 DType::F32 => Values::F32(Vec::new()),
                 DType::I32 => Values::I32(Vec::new()),
                 DType::I64 => Values::I64(Vec::new()),
+                DType::F64 => Values::F64(Vec::new()),
             };
             return Ok(ArrayData { shape, values });
         }
@@ -1110,6 +1142,11 @@ impl EpisodeStore {
             DType::I64 => Values::I64(
                 k.cache
                     .retrieve_array_subset::<Vec<i64>>(&sub, &opts)
+                    .map_err(err)?,
+            ),
+            DType::F64 => Values::F64(
+                k.cache
+                    .retrieve_array_subset::<Vec<f64>>(&sub, &opts)
                     .map_err(err)?,
             ),
         };
@@ -2124,10 +2161,15 @@ pub fn check(path: &Path) -> Result<CheckReport, StoreError> {
                     format!("cannot read frames {start}..{end}: {}", one_line(e)),
                 )
             })?;
-            if let Values::F32(v) = &values
-                && let Some(i) = v.iter().position(|x| !x.is_finite())
-            {
-                let x = v[i];
+            let first_non_finite = match &values {
+                Values::F32(v) => v
+                    .iter()
+                    .position(|x| !x.is_finite())
+                    .map(|i| (i, f64::from(v[i]))),
+                Values::F64(v) => v.iter().position(|x| !x.is_finite()).map(|i| (i, v[i])),
+                _ => None,
+            };
+            if let Some((i, x)) = first_non_finite {
                 let what = if x.is_nan() {
                     "NaN"
                 } else if x > 0.0 {

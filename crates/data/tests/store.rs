@@ -74,6 +74,11 @@ fn episode(first: usize, t: usize) -> Episode {
             ]
         })
         .collect();
+    // float64 with values f32 cannot hold exactly (simulator states restore bit for bit).
+    let state: Vec<f64> = frames
+        .clone()
+        .flat_map(|f| [f as f64 + 1e-12, -(h(5, f, 0) as f64) / 3.0, 1.0 / 3.0])
+        .collect();
     // 1 MiB per frame: 2 frames a chunk, so the odd episode lengths straddle chunk boundaries.
     let big: Vec<f32> = frames
         .clone()
@@ -84,6 +89,7 @@ fn episode(first: usize, t: usize) -> Episode {
         .with("pos", ArrayData::new(vec![t, 2], Values::F32(pos)))
         .with("count", ArrayData::new(vec![t], Values::I32(count)))
         .with("stamp", ArrayData::new(vec![t, 2], Values::I64(stamp)))
+        .with("state", ArrayData::new(vec![t, 3], Values::F64(state)))
         .with("big", ArrayData::new(vec![t, 256, 1024], Values::F32(big)))
 }
 
@@ -167,6 +173,7 @@ fn round_trip_every_dtype_bit_exact() {
             ("img", DType::U8, &[15, 4, 5, 3][..]),
             ("pos", DType::F32, &[15, 2][..]),
             ("stamp", DType::I64, &[15, 2][..]),
+            ("state", DType::F64, &[15, 3][..]),
         ]
     );
     for (i, ep) in eps.iter().enumerate() {
@@ -245,7 +252,7 @@ fn reopen_and_append() {
     let report = store::check(&path).unwrap();
     assert_eq!(
         (report.episodes, report.frames, report.keys.len()),
-        (3, 17, 5)
+        (3, 17, 6)
     );
 }
 
@@ -836,7 +843,7 @@ fn python_zarr3_reads_our_store() {
     let eps = write_three(&path);
     // What Python must see: the sums of every key and a few exact values.
     let mut want = Map::new();
-    for key in ["img", "pos", "count", "stamp", "big"] {
+    for key in ["img", "pos", "count", "stamp", "big", "state"] {
         let all: Vec<f64> = eps
             .iter()
             .flat_map(|e| match &e.arrays[key].values {
@@ -844,6 +851,7 @@ fn python_zarr3_reads_our_store() {
                 Values::F32(v) => v.iter().map(|&x| x as f64).collect(),
                 Values::I32(v) => v.iter().map(|&x| x as f64).collect(),
                 Values::I64(v) => v.iter().map(|&x| x as f64).collect(),
+                Values::F64(v) => v.clone(),
             })
             .collect();
         want.insert(
@@ -858,7 +866,7 @@ root = zarr.open_group(path, mode="r")
 assert root.attrs["manirep_store"] == 1 and root.attrs["env"] == "test", dict(root.attrs)
 ends = root["meta/episode_ends"][:]
 assert ends.dtype == np.int64 and ends.tolist() == [3, 10, 15], ends
-dtypes = {"img": "uint8", "pos": "float32", "count": "int32", "stamp": "int64", "big": "float32"}
+dtypes = {"img": "uint8", "pos": "float32", "count": "int32", "stamp": "int64", "big": "float32", "state": "float64"}
 for key, w in want.items():
     a = root["data/" + key]
     assert str(a.dtype) == dtypes[key], (key, a.dtype)

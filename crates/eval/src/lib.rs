@@ -98,7 +98,7 @@ where
         .collect()
 }
 
-/// Roll a trained Diffusion Policy out on native task `task` for every scenario seed,
+/// Roll a trained Diffusion Policy out on task `task` (native or in workers) for every scenario seed,
 /// `threads` episodes at a time (each thread its own environment and action queue, all
 /// sharing the one network).
 pub fn evaluate_diffusion(
@@ -107,8 +107,8 @@ pub fn evaluate_diffusion(
     seeds: &[u64],
     threads: usize,
 ) -> Result<Vec<EpisodeResult>> {
-    manirep_sim::make(task).map_err(anyhow::Error::msg)?;
-    let make_env = || manirep_sim::make(task).expect("checked above");
+    manirep_bridge::check_task(task).map_err(anyhow::Error::msg)?;
+    let make_env = || manirep_bridge::make(task).unwrap_or_else(|e| panic!("{e}"));
     let make_policy = || Box::new(Runner::new(policy.clone())) as Box<dyn Policy>;
     Ok(evaluate(make_env, make_policy, seeds, threads))
 }

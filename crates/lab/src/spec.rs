@@ -265,7 +265,8 @@ impl StudySpec {
             bail!("workers must be at least 1");
         }
         for s in &self.settings {
-            manirep_sim::make(&s.task).map_err(|e| anyhow::anyhow!("setting '{}': {e}", s.name))?;
+            manirep_bridge::check_task(&s.task)
+                .map_err(|e| anyhow::anyhow!("setting '{}': {e}", s.name))?;
         }
         // Every method's configuration must resolve (a typo fails now, not an hour in).
         for m in &self.methods {

@@ -65,6 +65,22 @@ pub enum BenchCmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The scripted expert's success rate over seeded scenarios (cameras not rendered for
+    /// worker tasks), with steps and wall time per episode.
+    Expert {
+        /// Task name.
+        #[arg(long)]
+        task: String,
+        /// Scenarios (seeds 0..N).
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// Episodes run at a time.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Write the results as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Median ms per training step of the PushT baseline and of each auxiliary task
     /// (pusht-* presets, one run), with the overhead relative to the baseline.
     Aux {
@@ -408,13 +424,16 @@ fn infer_bench(preset: &str, repeats: usize) -> Result<serde_json::Value> {
 }
 
 /// Steps per second of `threads` environments stepping `steps` random actions each (`task`
-/// must be a valid task name).
+/// must be a valid task name). Making the environments (for worker tasks: starting Python
+/// and building the model) is not timed.
 fn env_rate(task: &str, steps: usize, threads: usize) -> f64 {
-    let start = Instant::now();
+    let ready = std::sync::Barrier::new(threads + 1);
+    let (ready, start) = (&ready, std::cell::Cell::new(Instant::now()));
     std::thread::scope(|s| {
         for t in 0..threads {
             s.spawn(move || {
-                let mut env = manirep_sim::make(task).expect("checked by the caller");
+                let mut env = manirep_bridge::make(task).unwrap_or_else(|e| panic!("{e}"));
+                ready.wait();
                 let mut rng = ChaCha8Rng::seed_from_u64(t as u64);
                 let (lo, hi) = (
                     env.spec().action_low.clone(),
@@ -435,8 +454,89 @@ fn env_rate(task: &str, steps: usize, threads: usize) -> f64 {
                 }
             });
         }
+        ready.wait();
+        start.set(Instant::now());
     });
-    (steps * threads) as f64 / start.elapsed().as_secs_f64()
+    (steps * threads) as f64 / start.get().elapsed().as_secs_f64()
+}
+
+/// The expert's success rate on seeds 0..episodes, `threads` workers or environments at once.
+fn expert_bench(task: &str, episodes: usize, threads: usize) -> Result<serde_json::Value> {
+    manirep_bridge::check_task(task).map_err(anyhow::Error::msg)?;
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(Vec::new());
+    let start = Instant::now();
+    std::thread::scope(|s| {
+        for _ in 0..threads.min(episodes) {
+            s.spawn(|| {
+                let remote = manirep_bridge::is_remote(task);
+                let mut worker = remote.then(|| {
+                    let config = manirep_bridge::remote_config(task).expect("checked above");
+                    manirep_bridge::RemoteEnv::start(config)
+                        .unwrap_or_else(|e| panic!("{task}: {e}"))
+                });
+                let mut native = (!remote).then(|| manirep_sim::make(task).expect("checked above"));
+                loop {
+                    let seed = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if seed >= episodes {
+                        break;
+                    }
+                    let t0 = Instant::now();
+                    let (success, steps) = match (&mut worker, &mut native) {
+                        (Some(w), _) => remote_expert_episode(w, seed as u64),
+                        (_, Some(env)) => native_expert_episode(env.as_mut(), seed as u64),
+                        _ => unreachable!("one of the two"),
+                    };
+                    let secs = t0.elapsed().as_secs_f64();
+                    results
+                        .lock()
+                        .expect("results")
+                        .push((seed, success, steps, secs));
+                }
+            });
+        }
+    });
+    let mut rows = results.into_inner().expect("results");
+    rows.sort_by_key(|r| r.0);
+    let solved = rows.iter().filter(|r| r.1).count();
+    let failed: Vec<usize> = rows.iter().filter(|r| !r.1).map(|r| r.0).collect();
+    let steps: Vec<f64> = rows.iter().filter(|r| r.1).map(|r| r.2 as f64).collect();
+    let secs: Vec<f64> = rows.iter().map(|r| r.3).collect();
+    Ok(json!({
+        "task": task, "episodes": episodes, "threads": threads,
+        "success_rate": solved as f64 / episodes.max(1) as f64, "solved": solved,
+        "failed_seeds": failed,
+        "median_steps_when_solved": if steps.is_empty() { f64::NAN } else { median(steps) },
+        "median_s_per_episode": median(secs),
+        "wall_s": start.elapsed().as_secs_f64(),
+    }))
+}
+
+fn remote_expert_episode(env: &mut manirep_bridge::RemoteEnv, seed: u64) -> (bool, usize) {
+    let fail = |e: manirep_bridge::WorkerError| -> ! { panic!("seed {seed}: {e}") };
+    env.try_reset(seed).unwrap_or_else(|e| fail(e));
+    let limit = manirep_sim::Env::spec(env).max_steps;
+    for t in 1..=limit {
+        let a = env.try_expert_action().unwrap_or_else(|e| fail(e));
+        let step = env.try_step(&a, false).unwrap_or_else(|e| fail(e));
+        if step.done {
+            return (step.success, t);
+        }
+    }
+    (false, limit)
+}
+
+fn native_expert_episode(env: &mut dyn manirep_sim::Env, seed: u64) -> (bool, usize) {
+    env.reset(seed);
+    let limit = env.spec().max_steps;
+    for t in 1..=limit {
+        let a = env.expert_action();
+        let step = env.step(&a);
+        if step.done {
+            return (step.success, t);
+        }
+    }
+    (false, limit)
 }
 
 /// PushT physics and coverage alone (no rendering), steps per second on one thread.
@@ -467,11 +567,12 @@ fn env_bench(
     repeats: usize,
     reference: Option<&std::path::Path>,
 ) -> Result<serde_json::Value> {
-    let cameras = manirep_sim::make(task)
+    let cameras = manirep_bridge::make(task)
         .map_err(anyhow::Error::msg)?
         .spec()
         .cameras
         .clone();
+    let pusht = task.starts_with("pusht");
     // The reference first, so neither measurement runs while the other's threads are busy.
     let reference = match reference {
         Some(py) => {
@@ -503,12 +604,18 @@ fn env_bench(
     for _ in 0..repeats {
         single.push(env_rate(task, steps, 1));
         parallel.push(env_rate(task, steps, threads));
-        physics.push(physics_rate(steps));
+        if pusht {
+            physics.push(physics_rate(steps));
+        }
     }
     let (s, p, ph) = (
         median(single.clone()),
         median(parallel.clone()),
-        median(physics.clone()),
+        if pusht {
+            median(physics.clone())
+        } else {
+            f64::NAN
+        },
     );
     let mut v = json!({
         "task": task, "steps": steps, "threads": threads, "repeats": repeats,
@@ -752,6 +859,12 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             )?;
             (v, out)
         }
+        BenchCmd::Expert {
+            task,
+            episodes,
+            threads,
+            out,
+        } => (expert_bench(&task, episodes.max(1), threads.max(1))?, out),
         BenchCmd::Env {
             task,
             steps,

@@ -21,7 +21,7 @@ pub fn demos(
     threads: usize,
     progress: bool,
 ) -> Result<()> {
-    let env = manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+    let env = manirep_bridge::make(task).map_err(anyhow::Error::msg)?;
     let (mut writer, have, from) = if out.join("zarr.json").exists() {
         let w = StoreWriter::open_append(out)?;
         let same = |k: &str, v: serde_json::Value| w.attrs().get(k) == Some(&v);
@@ -55,7 +55,7 @@ pub fn demos(
     drop(env);
     let want = episodes.saturating_sub(have);
     let bar = manirep_policy::train::progress_bar(progress, episodes, have, "demonstrations");
-    let make_env = || manirep_sim::make(task).expect("made above");
+    let make_env = || manirep_bridge::make(task).unwrap_or_else(|e| panic!("{e}"));
     let max_tries = (want * 10).max(10);
     let done = collect_demos(make_env, &mut writer, want, from, max_tries, threads, |c| {
         if let Some(b) = &bar {

@@ -65,7 +65,7 @@ fn names_and_active(info: &serde_json::Value) -> (Vec<(u8, String)>, Vec<u8>) {
 
 /// Run the task's expert on `seed` and keep camera `camera`'s frames.
 fn live_reel(task: &str, seed: u64, camera: &str) -> Result<Reel> {
-    let mut env = manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+    let mut env = manirep_bridge::make(task).map_err(anyhow::Error::msg)?;
     let cameras = &env.spec().cameras;
     if !cameras.iter().any(|c| c == camera) {
         bail!(

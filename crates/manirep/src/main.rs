@@ -172,10 +172,29 @@ enum Command {
         /// Cell directory holding plan.json.
         dir: PathBuf,
     },
+    /// Prepare a simulator's Python environment (robosuite) and check it.
+    Setup {
+        #[command(subcommand)]
+        what: SetupCmd,
+    },
     /// Benchmarks (median times, peak memory).
     Bench {
         #[command(subcommand)]
         what: bench::BenchCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum SetupCmd {
+    /// Create a virtual environment with robosuite 1.5.2 and mujoco 3.3.0 (about 1.3 GB),
+    /// make every robosuite task in a worker, and record the interpreter for later commands.
+    Robosuite {
+        /// Use this existing interpreter (with robosuite installed) instead of creating one.
+        #[arg(long)]
+        python: Option<PathBuf>,
+        /// Where to create the environment (default: ~/.local/share/manirep/venv-robosuite).
+        #[arg(long, conflicts_with = "python")]
+        venv: Option<PathBuf>,
     },
 }
 
@@ -301,6 +320,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         } => commands::study(&study, out, workers),
         Command::Report { dir } => commands::report(&dir),
         Command::StudyCell { dir } => commands::study_cell(&dir),
+        Command::Setup {
+            what: SetupCmd::Robosuite { python, venv },
+        } => {
+            let py = manirep_bridge::setup::robosuite(python.as_deref(), venv.as_deref())
+                .map_err(anyhow::Error::msg)?;
+            println!("robosuite worker Python: {}", py.display());
+            Ok(())
+        }
         Command::Bench { what } => bench::run(what),
     }
 }

@@ -1,0 +1,1 @@
+"""manirep's simulator worker: one environment per process, driven by manirep over a pipe."""

@@ -1,0 +1,272 @@
+"""robosuite's tasks for seed 000, rendered the way manirep needs them.
+
+Physics and control are robosuite's (Panda, OSC_POSE, 20 Hz). Cameras are rendered here rather
+than through robosuite's observables, so that a step renders only what was asked for: RGB for
+the policy, instance segmentation and depth only when ground truth is wanted. Render settings
+for speed on CPU: no multisampling, an 84 x 84 offscreen buffer. Images are flipped to
+top-down rows; camera matrices follow OpenCV's axes (x right, y down, z forward), so that
+K @ inv(extrinsic) maps a world point to (column, row) of the top-down image.
+"""
+
+import numpy as np
+
+from .protocol import Array
+
+CAMERAS = ["agentview", "robot0_eye_in_hand"]
+SIZE = 84
+
+TASKS = {
+    "robosuite:square": {"env": "NutAssemblySquare", "shadows": False, "clutter": False},
+    "robosuite:square:shadow": {"env": "NutAssemblySquare", "shadows": True, "clutter": False},
+    # PickPlace with every object on the table; only the can counts (PickPlaceCan removes the rest).
+    "robosuite:can:clutter-shadow": {"env": "PickPlace", "shadows": True, "clutter": True},
+}
+
+# Layout of the privileged vector (manirep's failure classification reads it by position).
+PRIVILEGED = [
+    "eef_x", "eef_y", "eef_z", "gripper_opening",
+    "object_x", "object_y", "object_z",
+    "target_x", "target_y", "target_z",
+    "grasped",
+]
+
+
+class RobosuiteEnv:
+    def __init__(self, task, options):
+        import mujoco  # noqa: F401  (before any OpenGL module, as robosuite asks)
+        import robosuite
+
+        if task not in TASKS:
+            raise ValueError(f"unknown robosuite task '{task}' (tasks: {', '.join(TASKS)})")
+        self.task = task
+        self.conf = TASKS[task]
+        self.max_steps = int(options.get("max_steps", 400))
+        kwargs = dict(
+            robots="Panda",
+            has_renderer=False,
+            has_offscreen_renderer=True,
+            use_camera_obs=False,
+            use_object_obs=True,
+            control_freq=20,
+            horizon=self.max_steps,
+            ignore_done=True,
+            hard_reset=False,  # keeps the shadow setting and costs 0.13 s instead of 1-2 s
+            reward_shaping=False,
+        )
+        if self.conf["clutter"]:
+            kwargs["single_object_mode"] = 0
+        self.env = robosuite.make(self.conf["env"], **kwargs)
+        self.sim = self.env.sim
+        self.model = self.sim.model
+        self.env.reset()
+        self._tune_renderer()
+        self.model._model.light_castshadow[:] = 1 if self.conf["shadows"] else 0
+        names = list(self.env.model.instances_to_ids.keys())
+        self.instance_names = names
+        # geom id -> instance index + 1 (0 background), robosuite's "instance" convention.
+        lut = np.zeros(self.model.ngeom + 1, dtype=np.int32)
+        for gid, inst in self.env.model.geom_ids_to_instances.items():
+            lut[gid + 1] = names.index(inst) + 1
+        self.geom_to_instance = lut
+        from .robosuite_expert import make_expert
+
+        self.expert = make_expert(self)
+        self.t = 0
+
+    def _tune_renderer(self):
+        ctx = self.sim._render_context_offscreen
+        self.model.vis.quality.offsamples = 0
+        self.model.vis.global_.offwidth = SIZE
+        self.model.vis.global_.offheight = SIZE
+        ctx.con.free()
+        ctx._set_mujoco_context_and_buffers()
+
+    # --- objects and targets -------------------------------------------------------------
+
+    def object_name(self):
+        return "Can" if self.conf["env"] == "PickPlace" else "SquareNut"
+
+    def object_pos(self):
+        env = self.env
+        if self.conf["env"] == "PickPlace":
+            return np.array(self.sim.data.body_xpos[env.obj_body_id["Can"]])
+        sid = self.model.site_name2id("SquareNut_center_site")
+        return np.array(self.sim.data.site_xpos[sid])
+
+    def target_pos(self):
+        env = self.env
+        if self.conf["env"] == "PickPlace":
+            return np.array(env.target_bin_placements[env.object_to_id["can"]])
+        return np.array(self.sim.data.body_xpos[env.peg1_body_id])
+
+    def active_instances(self):
+        """Instance names of seed 000's active objects: the object and its target."""
+        if self.conf["env"] == "PickPlace":
+            return ["Can", "VisualCan"] if "VisualCan" in self.instance_names else ["Can"]
+        return ["SquareNut", "peg1"]
+
+    def grasped(self):
+        env = self.env
+        obj = env.objects[env.object_to_id["can"]] if self.conf["env"] == "PickPlace" else env.nuts[env.nut_to_id["square"]]
+        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=obj.contact_geoms))
+
+    def success(self):
+        env = self.env
+        if self.conf["env"] == "PickPlace":
+            env._check_success()
+            return bool(env.objects_in_bins[env.object_to_id["can"]])
+        return bool(env._check_success())
+
+    # --- observation ---------------------------------------------------------------------
+
+    def _render_rgb(self, cam):
+        img = self.sim.render(camera_name=cam, width=SIZE, height=SIZE)
+        return np.ascontiguousarray(img[::-1])
+
+    def low_dim(self):
+        obs = self.env._get_observations(force_update=True)
+        return np.concatenate(
+            [obs["robot0_eef_pos"], obs["robot0_eef_quat"], obs["robot0_gripper_qpos"]]
+        ).astype(np.float32), obs
+
+    def privileged(self, obs):
+        q = obs["robot0_gripper_qpos"]
+        return np.concatenate(
+            [
+                obs["robot0_eef_pos"],
+                [q[0] - q[1]],
+                self.object_pos(),
+                self.target_pos(),
+                [1.0 if self.grasped() else 0.0],
+            ]
+        ).astype(np.float32)
+
+    def observation(self, render=True):
+        low, obs = self.low_dim()
+        # The full state rides along, so that a recorded frame can be re-rendered by replay.
+        out = {"low_dim": low, "privileged": self.privileged(obs), "extra/sim_state": self.get_state()}
+        if render:
+            for cam in CAMERAS:
+                out[f"image/{cam}"] = self._render_rgb(cam)
+        return out
+
+    def spec(self):
+        low = -np.ones(7)
+        return {
+            "task": self.task,
+            "cameras": CAMERAS,
+            "image_size": [SIZE, SIZE],
+            "low_dim": 9,
+            "action_dim": 7,
+            "action_low": low.tolist(),
+            "action_high": (-low).tolist(),
+            "max_steps": self.max_steps,
+            "describe": {
+                "family": "robosuite",
+                "env": self.conf["env"],
+                "shadows": self.conf["shadows"],
+                "clutter": self.conf["clutter"],
+                "robot": "Panda",
+                "controller": "OSC_POSE",
+                "control_freq": 20,
+                "low_dim": ["eef_pos(3)", "eef_quat_xyzw(4)", "gripper_qpos(2)"],
+                "privileged": PRIVILEGED,
+                "privileged_width": len(PRIVILEGED),
+                "instances": self.instance_names,
+                "active_instances": self.active_instances(),
+                "versions": _versions(),
+            },
+        }
+
+    # --- commands ------------------------------------------------------------------------
+
+    def reset(self, seed):
+        # Re-seed in place: robosuite's placement samplers hold this same generator.
+        self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        self.env.reset()
+        self.expert.reset()
+        self.t = 0
+        return self.observation()
+
+    def step(self, action, render):
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.env.step(a)
+        # mj_step leaves positions computed before its last integration; recompute them so the
+        # observation (and a later set_state of this state) shows exactly the current state.
+        self.sim.forward()
+        self.t += 1
+        success = self.success()
+        done = success or self.t >= self.max_steps
+        return self.observation(render), 1.0 if success else 0.0, success, done
+
+    def get_state(self):
+        return np.concatenate([self.sim.get_state().flatten(), [float(self.t)]])
+
+    def set_state(self, state, render):
+        s = state.numpy() if hasattr(state, "numpy") else np.asarray(state)
+        self.sim.set_state_from_flattened(np.asarray(s[:-1], dtype=np.float64))
+        self.sim.forward()
+        self.t = int(s[-1])
+        return self.observation(render)
+
+    def render(self, cameras, segmentation, depth):
+        from robosuite.utils import camera_utils
+
+        out = {}
+        for cam in cameras or CAMERAS:
+            if segmentation or depth:
+                rgb, dep = self.sim.render(camera_name=cam, width=SIZE, height=SIZE, depth=True)
+                out[f"image/{cam}"] = np.ascontiguousarray(rgb[::-1])
+                if depth:
+                    real = camera_utils.get_real_depth_map(self.sim, dep)
+                    out[f"depth/{cam}"] = np.ascontiguousarray(real[::-1]).astype(np.float32)
+            else:
+                out[f"image/{cam}"] = self._render_rgb(cam)
+            if segmentation:
+                seg = self.sim.render(camera_name=cam, width=SIZE, height=SIZE, segmentation=True)
+                geoms = seg[::-1, :, 1].astype(np.int64)
+                inst = self.geom_to_instance[np.clip(geoms + 1, 0, len(self.geom_to_instance) - 1)]
+                out[f"segmentation/{cam}"] = np.ascontiguousarray(inst, dtype=np.int32)
+                out[f"geoms/{cam}"] = np.ascontiguousarray(geoms, dtype=np.int32)
+        return out
+
+    def camera_matrices(self, cameras):
+        from robosuite.utils import camera_utils
+
+        out = {}
+        for cam in cameras or CAMERAS:
+            out[f"intrinsics/{cam}"] = camera_utils.get_camera_intrinsic_matrix(self.sim, cam, SIZE, SIZE)
+            out[f"extrinsics/{cam}"] = camera_utils.get_camera_extrinsic_matrix(self.sim, cam)
+        return out
+
+    def expert_action(self):
+        return np.asarray(self.expert.act(), dtype=np.float32)
+
+    def call(self, name, args, arrays):
+        if name == "active_ids":
+            ids = [self.instance_names.index(n) + 1 for n in self.active_instances()]
+            return {"ids": ids, "names": self.active_instances()}, {}
+        if name == "poses":
+            # Every body's world pose (for exact rigid flow between two states).
+            d = self.sim.data
+            return {"bodies": [self.model.body_id2name(i) for i in range(self.model.nbody)]}, {
+                "xpos": np.array(d.xpos),
+                "xquat": np.array(d.xquat),
+                "geom_body": np.array(self.model.geom_bodyid, dtype=np.int32),
+            }
+        raise ValueError(f"robosuite: unknown call '{name}'")
+
+    def close(self):
+        self.env.close()
+
+
+def _versions():
+    import importlib.metadata as md
+
+    out = {}
+    for pkg in ("robosuite", "mujoco", "numpy"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out

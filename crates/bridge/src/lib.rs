@@ -1,0 +1,99 @@
+//! Environments in Python worker processes: robosuite's tasks (and a pure-Python test task)
+//! behind the same [`Env`] trait as the native ones.
+//!
+//! Owns: the worker protocol ([`protocol`], `docs/WORKER.md`), worker processes with timeouts,
+//! stderr tails and restarts ([`worker`]), [`RemoteEnv`], the embedded Python package and the
+//! interpreters it runs in ([`python`]), robosuite failure modes ([`failure`]), and [`make`],
+//! which builds any task by name.
+//!
+//! Must not know: policies, training or stores. A worker only steps a simulator.
+
+pub mod failure;
+pub mod protocol;
+pub mod python;
+pub mod remote;
+pub mod setup;
+pub mod worker;
+
+pub use remote::{Camera, RemoteConfig, RemoteEnv};
+pub use worker::{Worker, WorkerError, WorkerSpec};
+
+use manirep_sim::Env;
+use serde_json::json;
+use std::time::Duration;
+
+/// The robosuite tasks of seed 000: name, robosuite environment, shadows, clutter.
+pub const ROBOSUITE_TASKS: [&str; 3] = [
+    "robosuite:square",
+    "robosuite:square:shadow",
+    "robosuite:can:clutter-shadow",
+];
+
+/// Whether `task` runs in a worker.
+pub fn is_remote(task: &str) -> bool {
+    task.starts_with("robosuite:") || task == "toy" || task.starts_with("toy:")
+}
+
+/// The worker configuration for a remote task name, with default timeouts, on the
+/// interpreter its family uses (`python3` for the toy task, the robosuite environment else).
+pub fn remote_config(task: &str) -> Result<RemoteConfig, String> {
+    if task == "toy" || task.starts_with("toy:") {
+        return Ok(remote_config_on(task, python::plain_python()));
+    }
+    if !ROBOSUITE_TASKS.contains(&task) {
+        return Err(format!(
+            "unknown task '{task}' (robosuite tasks: {})",
+            ROBOSUITE_TASKS.join(", ")
+        ));
+    }
+    Ok(remote_config_on(task, python::robosuite_python()?))
+}
+
+/// [`remote_config`] on a given interpreter.
+pub fn remote_config_on(task: &str, python: std::path::PathBuf) -> RemoteConfig {
+    // Software EGL (Mesa) renders headless; one thread per worker, as workers run side by side.
+    let env = [
+        ("MUJOCO_GL", "egl"),
+        ("PYOPENGL_PLATFORM", "egl"),
+        ("OMP_NUM_THREADS", "1"),
+    ]
+    .map(|(k, v)| {
+        (
+            k.to_string(),
+            std::env::var(k).unwrap_or_else(|_| v.to_string()),
+        )
+    })
+    .to_vec();
+    RemoteConfig {
+        task: task.to_string(),
+        options: json!({}),
+        worker: WorkerSpec {
+            python,
+            env,
+            start_timeout: Duration::from_secs(60),
+        },
+        make_timeout: Duration::from_secs(300),
+        step_timeout: Duration::from_secs(120),
+        max_restarts: 3,
+    }
+}
+
+/// Builds any task by name: native ones in-process, robosuite ones in a worker.
+pub fn make(task: &str) -> Result<Box<dyn Env>, String> {
+    if !is_remote(task) {
+        return manirep_sim::make(task);
+    }
+    let config = remote_config(task)?;
+    let env = RemoteEnv::start(config).map_err(|e| format!("task '{task}': {e}"))?;
+    Ok(Box::new(env))
+}
+
+/// Checks a task name without starting anything slow: native tasks are made, remote ones need
+/// a known name and an interpreter.
+pub fn check_task(task: &str) -> Result<(), String> {
+    if is_remote(task) {
+        remote_config(task).map(drop)
+    } else {
+        manirep_sim::make(task).map(drop)
+    }
+}
