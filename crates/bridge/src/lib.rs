@@ -12,6 +12,7 @@ pub mod failure;
 pub mod protocol;
 pub mod python;
 pub mod remote;
+pub mod replay;
 pub mod setup;
 pub mod worker;
 

@@ -179,9 +179,10 @@ impl RemoteEnv {
         state.ok_or_else(|| missing("get_state", "f64 array 'state'"))
     }
 
-    /// Restores a state from [`RemoteEnv::get_state`] and observes it.
-    pub fn set_state(&mut self, state: &[f64]) -> Result<Observation, WorkerError> {
-        let msg = Message::command("set_state", json!({"render": true}))
+    /// Restores a state from [`RemoteEnv::get_state`] and observes it (`render: false` skips
+    /// the cameras).
+    pub fn set_state(&mut self, state: &[f64], render: bool) -> Result<Observation, WorkerError> {
+        let msg = Message::command("set_state", json!({"render": render}))
             .with_array("state", Array::from_f64(vec![state.len()], state));
         let reply = self.request(&msg)?;
         self.history.push(Event::SetState(state.to_vec()));

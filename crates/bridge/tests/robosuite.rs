@@ -62,7 +62,7 @@ fn exercise(task: &str, active: [&str; 2]) {
     }
     // Restoring a state reproduces its image exactly.
     let (state, obs_then) = saved.unwrap();
-    let obs_again = env.set_state(&state).unwrap();
+    let obs_again = env.set_state(&state, true).unwrap();
     let differing: usize = obs_again
         .images
         .iter()

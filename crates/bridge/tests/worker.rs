@@ -132,7 +132,7 @@ fn remote_env_steps_like_an_env() {
     // State save and restore reproduce the observation.
     let state = env.get_state().unwrap();
     let here = env.try_step(&[0.05, 0.0], true).unwrap().obs;
-    env.set_state(&state).unwrap();
+    env.set_state(&state, true).unwrap();
     let again = env.try_step(&[0.05, 0.0], true).unwrap().obs;
     assert_eq!(here, again);
     // A wrong action width is refused before it reaches the worker.

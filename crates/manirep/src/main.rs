@@ -291,6 +291,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .filter(|t| !t.is_empty())
                 .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e}")))
                 .collect::<anyhow::Result<Vec<manirep_data::annotate::AuxGt>>>()?;
+            // Worker tasks: instance ids come from replaying the recorded simulator states.
+            let opened = manirep_data::store::EpisodeStore::open(&store)?;
+            if tasks.contains(&manirep_data::annotate::AuxGt::Mask)
+                && manirep_bridge::replay::replayable(&opened).is_some()
+            {
+                drop(opened);
+                let written =
+                    manirep_bridge::replay::instance_ids(&store, replace, &mut |key, done, all| {
+                        if done == all || done % 10 == 0 {
+                            eprintln!("replay {key}: {done}/{all} episodes");
+                        }
+                    })
+                    .map_err(anyhow::Error::msg)?;
+                if !written.is_empty() {
+                    println!(
+                        "replayed the simulator states: wrote {}",
+                        written.join(", ")
+                    );
+                }
+            }
             let report = manirep_data::annotate::annotate_store(&store, &tasks, epsilon, replace)?;
             println!("{report}");
             Ok(())

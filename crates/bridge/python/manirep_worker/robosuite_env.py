@@ -174,6 +174,11 @@ class RobosuiteEnv:
                 "privileged_width": len(PRIVILEGED),
                 "instances": self.instance_names,
                 "active_instances": self.active_instances(),
+                # What `manirep annotate` reads: Algorithm 1's ids, and the cameras (pinhole,
+                # moving with the robot for the wrist camera: matrices come per state from
+                # the worker's camera_matrices, not as a fixed model here).
+                "active_ids": [self.instance_names.index(n) + 1 for n in self.active_instances()],
+                "cameras": {cam: {"model": "pinhole", "size": [SIZE, SIZE]} for cam in CAMERAS},
                 "versions": _versions(),
             },
         }
