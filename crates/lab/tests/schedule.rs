@@ -189,7 +189,8 @@ fn a_cell_written_by_another_plan_is_an_error_naming_it() {
     );
 }
 
-/// Every study shipped in `studies/` loads; `paper.toml` waits for the robosuite worker.
+/// Every study shipped in `studies/` loads (`paper.toml`'s robosuite tasks need the robosuite
+/// interpreter: the README's test command names it).
 #[test]
 fn shipped_studies_load() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../studies");
@@ -200,14 +201,8 @@ fn shipped_studies_load() {
             continue;
         }
         seen += 1;
-        let r = StudySpec::load(&p);
-        if p.file_name().unwrap() == "paper.toml" {
-            let e = format!("{:#}", r.unwrap_err());
-            assert!(e.contains("unknown task 'robosuite:square'"), "{e}");
-        } else {
-            let s = r.unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
-            assert!(!s.description.is_empty(), "{}: no description", p.display());
-        }
+        let s = StudySpec::load(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+        assert!(!s.description.is_empty(), "{}: no description", p.display());
     }
     assert!(seen >= 6, "{seen} study files");
 }

@@ -166,7 +166,7 @@ class SquareExpert(_Waypoints):
         snap = round(nut / (math.pi / 2)) * (math.pi / 2)
         return self.eef_yaw() + _wrap(snap - nut)
 
-    def over_peg(self, center_z, gain=1.0, tol=0.004):
+    def over_peg(self, center_z, gain=1.0, tol=0.004, level=True):
         """Servo the nut's centre to (peg x, peg y, center_z), squaring its yaw."""
         peg = self.task.target_pos()
         offset = self.eef() - self.task.object_pos()
@@ -174,7 +174,9 @@ class SquareExpert(_Waypoints):
         # The nut hangs tilted from its handle; level it so its hole fits over the peg.
         body = self.task.env.obj_body_id["SquareNut"]
         up = np.array(self.task.sim.data.body_xmat[body]).reshape(3, 3)[:, 2]
-        return self.move(goal, CLOSE, yaw=self.squared_yaw(), gain=gain, tol=tol, xy_gain=2.0, level=up)
+        return self.move(
+            goal, CLOSE, yaw=self.squared_yaw(), gain=gain, tol=tol, xy_gain=2.0, level=up if level else None
+        )
 
     def stages(self):
         t = self.task
@@ -186,7 +188,8 @@ class SquareExpert(_Waypoints):
             (lambda: self.move(self.handle() + [0, 0, -0.01], OPEN, yaw=self.finger_yaw(), gain=0.6, tol=0.005), 40),
             self.hold(CLOSE, 15),
             (lambda: self.move([self.eef()[0], self.eef()[1], table + 0.25], CLOSE, gain=0.5, tol=0.02), 50),
-            (lambda: self.over_peg(peg_top + 0.07, tol=0.01), 100),
+            # Travel without levelling: rotating while carrying slows the arm to a crawl.
+            (lambda: self.over_peg(peg_top + 0.07, tol=0.01, level=False), 100),
             (lambda: self.over_peg(peg_top + 0.02, gain=0.5, tol=0.003), 60),
             (lambda: self.over_peg(table + 0.01, gain=0.25, tol=0.01), 80),
             self.hold(OPEN, 10),
