@@ -53,6 +53,13 @@ class ProtocolError(Exception):
     pass
 
 
+def _nbytes(dtype, shape):
+    count = 1
+    for d in shape:
+        count *= d
+    return count * DTYPES[dtype][1]
+
+
 class Array:
     """An n-dimensional array as raw little-endian bytes, usable without numpy."""
 
@@ -61,13 +68,8 @@ class Array:
     def __init__(self, dtype, shape, data):
         if dtype not in DTYPES:
             raise ProtocolError(f"unknown dtype '{dtype}'")
-        count = 1
-        for d in shape:
-            count *= d
-        if len(data) != count * DTYPES[dtype][1]:
-            raise ProtocolError(
-                f"array of {dtype} {list(shape)} needs {count * DTYPES[dtype][1]} bytes, has {len(data)}"
-            )
+        if len(data) != _nbytes(dtype, shape):
+            raise ProtocolError(f"array of {dtype} {list(shape)} needs {_nbytes(dtype, shape)} bytes, has {len(data)}")
         self.dtype, self.shape, self.data = dtype, tuple(shape), bytes(data)
 
     @classmethod
@@ -119,10 +121,7 @@ def read_message(stream):
         dtype, shape = spec["dtype"], spec["shape"]
         if dtype not in DTYPES:
             raise ProtocolError(f"array '{spec['name']}': unknown dtype '{dtype}'")
-        count = 1
-        for d in shape:
-            count *= d
-        arrays[spec["name"]] = Array(dtype, shape, _read_exact(stream, count * DTYPES[dtype][1]))
+        arrays[spec["name"]] = Array(dtype, shape, _read_exact(stream, _nbytes(dtype, shape)))
     return header, arrays
 
 

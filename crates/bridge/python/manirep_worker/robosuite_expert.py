@@ -137,14 +137,6 @@ class SquareExpert(_Waypoints):
 
     CARRY = range(3, 6)
 
-    def __init__(self, task):
-        super().__init__(task)
-        self.grasp_yaw = None
-
-    def reset(self):
-        super().reset()
-        self.grasp_yaw = None
-
     def handle(self):
         sid = self.task.model.site_name2id("SquareNut_handle_site")
         return np.array(self.task.sim.data.site_xpos[sid])
