@@ -5,12 +5,13 @@
 //! How the encoder sees the frames: exactly as the policy does. A training window holds To
 //! observations; every frame goes through the camera's encoder once, and the same latents feed
 //! the U-Net's condition and the decoders. Image, mask and keypoints are decoded from the
-//! current observation's latent (frame To - 1); optical flow from the previous and the current
-//! latents concatenated [z_{t-1}, z_t], predicting the flow at frame t - 1 towards frame t
-//! (so flow needs To >= 2, and costs no extra encoder pass).
+//! current observation's latent (frame To - 1); optical flow from the current latent and its
+//! change since the previous frame, [z_t, z_t - z_{t-1}] (or the pair [z_{t-1}, z_t] with
+//! `aux.flow_input = "pair"`), predicting the flow at frame t - 1 towards frame t (so flow
+//! needs To >= 2, and costs no extra encoder pass).
 
 use crate::RunConfig;
-use crate::config::{AuxConfig, AuxTask, AuxWeighting};
+use crate::config::{AuxConfig, AuxTask, AuxWeighting, FlowInput};
 use crate::model::{DiffusionModel, Dims, action_loss, batch_inputs, step_rng};
 use crate::scheduler::NoiseSchedule;
 use manirep_data::Image;
@@ -105,7 +106,7 @@ pub struct AuxLosses {
 pub struct AuxOutputs {
     /// Per camera, (B, 3, h, w) in [-1, 1] space.
     pub image: Vec<Tensor<4>>,
-    /// Per camera, (B, 1, h, w) mask probabilities.
+    /// Per camera, (B, 1, h, w) mask logits.
     pub mask: Vec<Tensor<4>>,
     /// Per camera, (B, 4, 2) keypoints in [-1, 1] crop coordinates.
     pub keypoints: Vec<Tensor<3>>,
@@ -147,6 +148,7 @@ fn target<'a>(field: &'a Option<Vec<f32>>, what: &str, c: usize) -> &'a [f32] {
 /// Run every decoder on the batch's latents.
 pub fn decode(
     heads: &AuxHeads,
+    flow_input: FlowInput,
     feats: &Tensor<2>,
     width: usize,
     b: usize,
@@ -178,8 +180,12 @@ pub fn decode(
             .iter()
             .enumerate()
             .map(|(c, d)| {
-                let pair = Tensor::cat(vec![latent(feats, c, width, b, to, 1), cur(c)], 1);
-                d.forward(pair, hw)
+                let (prev, now) = (latent(feats, c, width, b, to, 1), cur(c));
+                let input = match flow_input {
+                    FlowInput::Pair => Tensor::cat(vec![prev, now], 1),
+                    FlowInput::Delta => Tensor::cat(vec![now.clone(), now - prev], 1),
+                };
+                d.forward(input, hw)
             })
             .collect(),
     }
@@ -200,7 +206,7 @@ pub fn aux_losses(
 ) -> AuxLosses {
     let b = batch.size;
     let [_, _, h, w] = images[0].dims();
-    let mut out = decode(heads, feats, width, b, to, [h, w]);
+    let mut out = decode(heads, cfg.flow_input, feats, width, b, to, [h, w]);
     let targets: &[AuxBatch] = &batch.aux;
     let mean = |v: Vec<Tensor<1>>| {
         let k = v.len() as f32;
@@ -521,10 +527,12 @@ fn with_keypoints(mut img: Image, pts: &[f32], valid: &[f32], color: [u8; 3]) ->
     img
 }
 
-/// Ground truth versus prediction for each auxiliary task on `batch` (at most `count`
-/// windows), one PNG per task and camera in `dir`: `step_<step>_<task>_<camera>.png`.
+/// What a checkpoint shows of its auxiliary decoders on the held-out `batch`: ground truth
+/// versus prediction for each task on its first `count` windows, one PNG per task and camera
+/// in `dir` (`step_<step>_<task>_<camera>.png`), and every task's [`HeldOutScore`] over the
+/// whole batch in `step_<step>_scores.json` (also returned).
 #[allow(clippy::too_many_arguments)]
-pub fn write_pictures(
+pub fn write_checkpoint_report(
     model: &DiffusionModel,
     cfg: &RunConfig,
     batch: &Batch,
@@ -534,9 +542,9 @@ pub fn write_pictures(
     dir: &std::path::Path,
     step: usize,
     device: &Device,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Vec<HeldOutScore>> {
     let Some(heads) = model.aux.first() else {
-        return Ok(());
+        return Ok(Vec::new());
     };
     let (images, low_dim) = batch_inputs(batch, dims, device);
     let feats = model.features(images, low_dim);
@@ -544,6 +552,7 @@ pub fn write_pictures(
     let (h, w) = (batch.images[0].height, batch.images[0].width);
     let out = decode(
         heads,
+        cfg.aux.flow_input,
         &feats,
         cfg.policy.encoder.out_dim,
         batch.size,
@@ -555,6 +564,7 @@ pub fn write_pictures(
     let hw = h * w;
     let k = count.min(batch.size);
     std::fs::create_dir_all(dir)?;
+    let mut scores = Vec::new();
     for (c, cam) in cameras.iter().enumerate() {
         let frames = &batch.images[c].data;
         let frame =
@@ -642,7 +652,20 @@ pub fn write_pictures(
                     ]
                 }
             };
-            let title = format!("step {step}  {}  camera {cam}", task.name());
+            let (loss, constant) = task_score(task, c, &out, batch, to);
+            let skill = 1.0 - loss / constant.max(f64::MIN_POSITIVE);
+            let title = format!(
+                "step {step}  {}  camera {cam}  held-out skill {skill:+.2} ({} windows)",
+                task.name(),
+                batch.size
+            );
+            scores.push(HeldOutScore {
+                task: task.name().into(),
+                camera: cam.clone(),
+                loss,
+                constant,
+                skill,
+            });
             let canvas = manirep_viz::grid(&title, &rows, 3);
             let path = dir.join(format!(
                 "step_{step:08}_{}_{}.png",
@@ -652,9 +675,163 @@ pub fn write_pictures(
             manirep_viz::write_png(&path, &canvas)?;
         }
     }
-    Ok(())
+    let json = serde_json::to_string_pretty(&scores)?;
+    crate::checkpoint::write_atomic(
+        &dir.join(format!("step_{step:08}_scores.json")),
+        json.as_bytes(),
+    )?;
+    Ok(scores)
+}
+
+/// One auxiliary task's held-out score on one camera: the decoder's loss (Table III's, as in
+/// training) beside the loss of the best constant prediction on the same windows, the targets'
+/// per-position mean over the batch. `skill = 1 - loss / constant` is above 0 only where the
+/// decoder reads its input: one that has learned the dataset's prior alone (a mean image, the
+/// usual mask, keypoints on the average spot, zero flow) scores about 0.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct HeldOutScore {
+    pub task: String,
+    pub camera: String,
+    pub loss: f64,
+    pub constant: f64,
+    pub skill: f64,
+}
+
+#[derive(Clone, Copy)]
+enum Loss {
+    L2,
+    /// Binary cross-entropy on logits.
+    Bce,
+}
+
+/// Weighted mean loss of `pred` against `target` (`weight` 0 leaves an element out); both hold
+/// `n` samples of equal length.
+fn mean_loss(pred: &[f32], target: &[f32], weight: &[f32], loss: Loss) -> f64 {
+    let (mut sum, mut count) = (0.0f64, 0.0f64);
+    for ((&p, &t), &w) in pred.iter().zip(target).zip(weight) {
+        if w > 0.0 {
+            let (p, t) = (p as f64, t as f64);
+            sum += match loss {
+                Loss::L2 => (p - t) * (p - t),
+                Loss::Bce => p.max(0.0) - p * t + (-p.abs()).exp().ln_1p(),
+            };
+            count += 1.0;
+        }
+    }
+    sum / count.max(1.0)
+}
+
+/// Score `pred` (in the loss's own space: logits for BCE) against the best constant prediction.
+fn held_out(pred: &[f32], target: &[f32], weight: &[f32], n: usize, loss: Loss) -> (f64, f64) {
+    let len = target.len() / n;
+    let mut mean = vec![0.0f64; len];
+    let mut count = vec![0.0f64; len];
+    for (i, (&t, &w)) in target.iter().zip(weight).enumerate() {
+        if w > 0.0 {
+            mean[i % len] += t as f64;
+            count[i % len] += 1.0;
+        }
+    }
+    let constant: Vec<f32> = mean
+        .iter()
+        .zip(&count)
+        .map(|(&m, &c)| {
+            let m = m / c.max(1.0);
+            match loss {
+                Loss::L2 => m as f32,
+                // The logit of the mean probability, kept finite where every target agrees.
+                Loss::Bce => {
+                    let q = m.clamp(1e-4, 1.0 - 1e-4);
+                    (q / (1.0 - q)).ln() as f32
+                }
+            }
+        })
+        .collect();
+    let constant: Vec<f32> = (0..n).flat_map(|_| constant.iter().copied()).collect();
+    (
+        mean_loss(pred, target, weight, loss),
+        mean_loss(&constant, target, weight, loss),
+    )
+}
+
+/// Held-out loss and constant-prediction loss of `task` on camera `c` over the whole batch.
+fn task_score(task: AuxTask, c: usize, out: &AuxOutputs, batch: &Batch, to: usize) -> (f64, f64) {
+    let values =
+        |t: Tensor<4>| params::to_vec(&t.clone().reshape([t.dims().iter().product::<usize>()]));
+    let n = batch.size;
+    let a = &batch.aux[c];
+    let ones = |len: usize| vec![1.0f32; len];
+    match task {
+        AuxTask::Image => {
+            let img = &batch.images[c];
+            let per = 3 * img.height * img.width;
+            // The current frame of each window, in the decoder's [-1, 1].
+            let t: Vec<f32> = (0..n)
+                .flat_map(|b| &img.data[(b * to + to - 1) * per..(b * to + to) * per])
+                .map(|&x| x * 2.0 - 1.0)
+                .collect();
+            let p = values(out.image[c].clone());
+            held_out(&p, &t, &ones(t.len()), n, Loss::L2)
+        }
+        AuxTask::Mask => {
+            let t = target(&a.mask, "mask", c);
+            held_out(
+                &values(out.mask[c].clone()),
+                t,
+                &ones(t.len()),
+                n,
+                Loss::Bce,
+            )
+        }
+        AuxTask::Keypoints => {
+            let t = target(&a.keypoints, "keypoint", c);
+            let valid = target(&a.keypoints_valid, "keypoint validity", c);
+            let w: Vec<f32> = valid.iter().flat_map(|&v| [v, v]).collect();
+            let k = &out.keypoints[c];
+            let p = params::to_vec(&k.clone().reshape([k.dims().iter().product::<usize>()]));
+            held_out(&p, t, &w, n, Loss::L2)
+        }
+        AuxTask::Flow => {
+            let t = target(&a.flow, "flow", c);
+            held_out(&values(out.flow[c].clone()), t, &ones(t.len()), n, Loss::L2)
+        }
+    }
 }
 
 fn camera_name(key: &str) -> &str {
     key.strip_prefix("image_").unwrap_or(key)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Loss, held_out};
+
+    #[test]
+    fn the_constant_prediction_scores_zero_skill_and_the_truth_scores_one() {
+        // Two samples of three positions; position 2 of sample 1 is left out.
+        let t = [1.0, 0.0, 2.0, 3.0, 0.0, 9.0];
+        let w = [1.0, 1.0, 1.0, 1.0, 1.0, 0.0];
+        let (loss, constant) = held_out(&t, &t, &w, 2, Loss::L2);
+        assert_eq!(loss, 0.0);
+        // Per-position means 2, 0, 2 (the left-out 9 ignored): errors 1, 0, 0, 1, 0.
+        assert!((constant - 2.0 / 5.0).abs() < 1e-12, "{constant}");
+        let mean = [2.0, 0.0, 2.0, 2.0, 0.0, 2.0];
+        let (loss, constant2) = held_out(&mean, &t, &w, 2, Loss::L2);
+        assert!((loss - constant2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn cross_entropy_against_the_mean_probability() {
+        // Position 0: targets 1 and 0 (mean 0.5); position 1: both 1 (constant kept finite).
+        let t = [1.0, 1.0, 0.0, 1.0];
+        let w = [1.0; 4];
+        let logits = [20.0, 20.0, -20.0, 20.0];
+        let (loss, constant) = held_out(&logits, &t, &w, 2, Loss::Bce);
+        assert!(loss < 1e-8, "{loss}");
+        let expected = (2.0 * 2f64.ln() + 2.0 * -(1.0f64 - 1e-4).ln()) / 4.0;
+        assert!(
+            (constant - expected).abs() < 1e-6,
+            "{constant} vs {expected}"
+        );
+    }
 }

@@ -179,6 +179,19 @@ pub enum AuxWeighting {
     Uncertainty,
 }
 
+/// What the flow decoder reads from the two frames' latents.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FlowInput {
+    /// [z_{t-1}, z_t]: the two latents side by side.
+    Pair,
+    /// [z_t, z_t - z_{t-1}]: the same information, with the change between the frames as
+    /// inputs of its own; from a pair the decoder's first layer must learn W_1 = -W_2 to see
+    /// it. In 1,500-step PushT runs (docs/AUX.md) only this one beat the constant prediction.
+    #[default]
+    Delta,
+}
+
 /// How the two objectives' gradients are combined.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -221,6 +234,9 @@ pub struct AuxConfig {
     /// GroupNorm after each map-decoder stage (the seed's); `false` for an ablation.
     #[serde(default = "d_true")]
     pub decoder_group_norm: bool,
+    /// What the flow decoder reads from the two frames' latents.
+    #[serde(default)]
+    pub flow_input: FlowInput,
     /// Log the cosine between the action and auxiliary gradients on the encoders every this
     /// many steps (0 = never); costs one extra forward and backward pass each time.
     #[serde(default = "d_interference")]
@@ -241,6 +257,7 @@ impl Default for AuxConfig {
             decoder_stages: d_dec_stages(),
             decoder_min_channels: d_dec_min(),
             decoder_group_norm: true,
+            flow_input: FlowInput::default(),
             interference_every: d_interference(),
             pictures: true,
         }

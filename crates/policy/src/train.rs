@@ -314,8 +314,12 @@ fn save_state(dir: &Path, cfg: &RunConfig, data: &LoadedData, st: &State) -> Res
     checkpoint::save(dir, &mut side, &tensors)
 }
 
+/// Windows of the held-out batch on which checkpoints score the auxiliary decoders (the
+/// pictures show the first 8).
+const HELD_OUT_WINDOWS: usize = 64;
+
 /// A fixed batch of centred crops (validation windows when there are any) on which every
-/// checkpoint draws its auxiliary predictions, so pictures of successive checkpoints compare.
+/// checkpoint draws and scores its auxiliary predictions, so successive checkpoints compare.
 fn picture_batch(cfg: &RunConfig, data: &LoadedData, spec: &BatchSpec) -> Option<Batch> {
     if cfg.aux.tasks.is_empty() || !cfg.aux.pictures {
         return None;
@@ -334,7 +338,7 @@ fn picture_batch(cfg: &RunConfig, data: &LoadedData, spec: &BatchSpec) -> Option
     if sampler.is_empty() {
         sampler = window(&data.train_episodes);
     }
-    let n = 8.min(sampler.len());
+    let n = HELD_OUT_WINDOWS.min(sampler.len());
     let mut order = BatchOrder::new(cfg.train.seed ^ 0x5ee_d1c7, sampler.len(), n);
     let spec = BatchSpec {
         batch_size: n,
@@ -631,7 +635,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
             checkpoint_path = Some(save_state(&ckpt_dir, cfg, &data, &st)?);
             if let Some(pb) = &picture_batch {
                 let inner = train_dev.clone().inner();
-                crate::aux::write_pictures(
+                crate::aux::write_checkpoint_report(
                     &st.model.valid(),
                     cfg,
                     pb,

@@ -211,6 +211,17 @@ fn joint_run_logs_losses_interference_and_pictures() {
         let png = out.join(format!("aux/step_00000006_{name}.png"));
         assert!(png.exists(), "{} missing", png.display());
     }
+    // Every task and camera scored against the constant prediction on the held-out windows.
+    let scores: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(out.join("aux/step_00000006_scores.json")).unwrap())
+            .unwrap();
+    assert_eq!(scores.len(), 4, "{scores:?}");
+    for s in &scores {
+        let (loss, constant) = (s["loss"].as_f64().unwrap(), s["constant"].as_f64().unwrap());
+        let skill = s["skill"].as_f64().unwrap();
+        assert!(loss > 0.0 && constant >= 0.0, "{s}");
+        assert!((skill - (1.0 - loss / constant)).abs() < 1e-9, "{s}");
+    }
     // Resuming a joint run is refused under a different auxiliary configuration.
     let cfg = config(&store, &["aux.tasks=[mask]", "aux.decoder_channels=16"]);
     let e = train(&cfg, &opts(&out, true)).unwrap_err().to_string();
