@@ -13,6 +13,7 @@ pub mod protocol;
 pub mod python;
 pub mod remote;
 pub mod replay;
+pub mod robomimic;
 pub mod setup;
 pub mod worker;
 

@@ -31,6 +31,10 @@ const PACKAGE: &[(&str, &str)] = &[
         "robosuite_expert.py",
         include_str!("../python/manirep_worker/robosuite_expert.py"),
     ),
+    (
+        "robomimic_file.py",
+        include_str!("../python/manirep_worker/robomimic_file.py"),
+    ),
 ];
 
 /// manirep's data directory: `$MANIREP_HOME`, else `$XDG_DATA_HOME/manirep`, else

@@ -83,6 +83,79 @@ pub fn demos(
     Ok(())
 }
 
+/// `manirep data import robomimic`: the file's demonstrations, in order, into a new store.
+/// The store is built beside `out` (`<out>.partial`) and renamed into place when complete, so
+/// `out` never holds half an import; a killed import resumes from the partial store.
+pub fn import_robomimic(file: &Path, out: &Path, flip: bool, progress: bool) -> Result<()> {
+    if out.exists() {
+        bail!("{}: exists; choose a new --out", out.display());
+    }
+    let mut source =
+        manirep_bridge::robomimic::RobomimicFile::open(file).map_err(anyhow::Error::msg)?;
+    let info = source.info.clone();
+    let partial = PathBuf::from(format!("{}.partial", out.display()));
+    let origin = serde_json::json!({
+        "format": "robomimic",
+        "file": std::fs::canonicalize(file)?.display().to_string(),
+        "env_args": info.env_args,
+        "task": info.task(),
+    });
+    let mut writer = if partial.join("zarr.json").exists() {
+        let w = StoreWriter::open_append(&partial)?;
+        if w.attrs().get("source") != Some(&origin) {
+            bail!(
+                "{}: a partial import of another file; remove it or choose a new --out",
+                partial.display()
+            );
+        }
+        w
+    } else {
+        let mut attrs = serde_json::Map::new();
+        attrs.insert("source".into(), origin);
+        attrs.insert("cameras".into(), serde_json::to_value(info.cameras())?);
+        attrs.insert("images_flipped".into(), flip.into());
+        attrs.insert(
+            "filters".into(),
+            serde_json::to_value(info.filter_episodes())?,
+        );
+        attrs.insert("demos".into(), serde_json::to_value(&info.demos)?);
+        attrs.insert(
+            "writer".into(),
+            format!("manirep {}", env!("CARGO_PKG_VERSION")).into(),
+        );
+        StoreWriter::create(&partial, attrs)?
+    };
+    let total = info.demos.len();
+    let bar = manirep_policy::train::progress_bar(
+        progress,
+        total,
+        writer.num_episodes(),
+        "demonstrations",
+    );
+    for i in writer.num_episodes()..total {
+        let ep = source.episode(i, flip).map_err(anyhow::Error::msg)?;
+        writer.append_episode(&ep)?;
+        if let Some(b) = &bar {
+            b.set_position(i as u64 + 1);
+        }
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    source.close();
+    drop(writer);
+    std::fs::rename(&partial, out)
+        .with_context(|| format!("moving {} to {}", partial.display(), out.display()))?;
+    let frames: usize = info.lengths.iter().sum();
+    println!(
+        "{}: {total} demonstrations, {frames} steps, cameras {:?} from {}",
+        out.display(),
+        info.cameras(),
+        file.display()
+    );
+    Ok(())
+}
+
 /// `manirep train`.
 pub fn train(
     config: &str,

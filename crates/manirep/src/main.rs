@@ -219,6 +219,30 @@ enum DataCmd {
         /// Store path.
         store: PathBuf,
     },
+    /// Convert a dataset from another tool into an episode store.
+    Import {
+        #[command(subcommand)]
+        what: ImportCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum ImportCmd {
+    /// A robomimic HDF5 dataset (image or low-dim): images, proprioception, actions, rewards,
+    /// MuJoCo states and filter masks, with the keys `manirep demos` writes for robosuite.
+    Robomimic {
+        /// The .hdf5 file.
+        file: PathBuf,
+        /// New store directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Keep image rows as stored (default: flip robosuite's bottom-up rows to top-down).
+        #[arg(long)]
+        keep_rows: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -267,6 +291,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", manirep_data::store::info(&store)?);
             Ok(())
         }
+        Command::Data {
+            what:
+                DataCmd::Import {
+                    what:
+                        ImportCmd::Robomimic {
+                            file,
+                            out,
+                            keep_rows,
+                            quiet,
+                        },
+                },
+        } => commands::import_robomimic(&file, &out, !keep_rows, !quiet),
         Command::Data {
             what: DataCmd::Check { store },
         } => {

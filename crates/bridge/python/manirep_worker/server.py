@@ -36,6 +36,17 @@ class Server:
     def __init__(self, out):
         self.out = out
         self.env = None
+        self.hdf5 = None
+
+    def robomimic(self, path):
+        """The robomimic file at `path`, kept open between requests."""
+        if self.hdf5 is None or self.hdf5.path != path:
+            from .robomimic_file import RobomimicFile
+
+            if self.hdf5 is not None:
+                self.hdf5.close()
+            self.hdf5 = RobomimicFile(path)
+        return self.hdf5
 
     def need_env(self):
         if self.env is None:
@@ -60,6 +71,10 @@ class Server:
                 self.env.close()
             self.env = _make(header["task"], header.get("options", {}))
             return {"ok": True, "spec": self.env.spec()}, {}
+        if cmd == "robomimic_info":
+            return {"ok": True, "info": self.robomimic(header["path"]).info()}, {}
+        if cmd == "robomimic_read":
+            return {"ok": True}, self.robomimic(header["path"]).read(header["demo"], header.get("obs", []))
         if cmd not in ENV_COMMANDS:
             raise ValueError(f"unknown command '{cmd}'")
         env = self.need_env()
