@@ -38,6 +38,16 @@ pub struct Camera {
     pub intrinsics: [[f64; 3]; 3],
 }
 
+impl Camera {
+    /// The 3 x 4 projection `K [R | t]`: world points to homogeneous pixel coordinates.
+    pub fn projection(&self) -> [[f64; 4]; 3] {
+        let k = &self.intrinsics;
+        std::array::from_fn(|i| {
+            std::array::from_fn(|j| (0..3).map(|m| k[i][m] * self.world_to_cam[m][j]).sum())
+        })
+    }
+}
+
 /// What happened since the episode began, to replay on a fresh worker.
 #[derive(Clone, Debug)]
 enum Event {

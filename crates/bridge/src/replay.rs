@@ -2,10 +2,11 @@
 //! state (`sim_state`, recorded by `manirep demos`) is restored in a worker and rendered with
 //! instance segmentation, giving `ids_<camera>` (uint8 instance ids) beside the images. The
 //! store's own annotation (`manirep annotate --aux mask`) then builds active-object masks from
-//! them and `task_info.active_ids`, as for native tasks.
+//! them and `task_info.active_ids`, as for native tasks. Keypoints (Algorithm 2) need each
+//! frame's camera matrices, `camera_<camera>`, replayed the same way.
 
 use crate::{RemoteEnv, remote_config};
-use manirep_data::store::{DType, EpisodeStore, StoreWriter, Values};
+use manirep_data::store::{ArrayData, DType, EpisodeStore, StoreWriter, Values};
 use std::path::Path;
 
 /// The key holding each frame's full simulator state.
@@ -17,6 +18,82 @@ pub fn replayable(store: &EpisodeStore) -> Option<String> {
     (crate::is_remote(&task) && store.key(STATE_KEY).is_some()).then_some(task)
 }
 
+/// The store at `path` and a worker of the task that recorded it.
+fn open_replay(path: &Path) -> Result<(EpisodeStore, RemoteEnv), String> {
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let store = EpisodeStore::open(path).map_err(|e| err(&e))?;
+    let task = replayable(&store).ok_or_else(|| {
+        err(&format!(
+            "has no '{STATE_KEY}' key of a worker task to replay (record it with `manirep demos --task robosuite:...`)"
+        ))
+    })?;
+    let env = RemoteEnv::start(remote_config(&task)?).map_err(|e| err(&e))?;
+    Ok((store, env))
+}
+
+/// Episode `e`'s simulator states, one row per frame.
+fn episode_states(store: &EpisodeStore, e: usize) -> Result<(Vec<f64>, usize), String> {
+    let states = store
+        .read(STATE_KEY, store.episode_range(e))
+        .map_err(|x| x.to_string())?;
+    let width = states.shape.get(1).copied().unwrap_or(0).max(1);
+    match states.values {
+        Values::F64(v) => Ok((v, width)),
+        other => Err(format!("'{STATE_KEY}' is {}, not float64", other.dtype())),
+    }
+}
+
+/// Writes `camera_<camera>` for every camera of the store's task: each frame's 3 x 4
+/// projection `K [R | t]` (float64) at its restored state, the per-frame camera model
+/// Algorithm 2 projects keypoints through (the eye-in-hand camera moves with the arm).
+/// Keys that exist are kept unless `replace`; returns the keys written.
+pub fn camera_projections(
+    path: &Path,
+    replace: bool,
+    progress: &mut dyn FnMut(&str, usize, usize),
+) -> Result<Vec<String>, String> {
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let (store, mut env) = open_replay(path)?;
+    let cameras = manirep_sim::Env::spec(&env).cameras.clone();
+    let wanted: Vec<String> = cameras
+        .iter()
+        .map(|c| format!("camera_{c}"))
+        .filter(|k| replace || store.key(k).is_none())
+        .collect();
+    if wanted.is_empty() {
+        return Ok(wanted);
+    }
+    // 96 bytes per frame and camera: all of it fits in memory, and each key is one add.
+    let mut values: Vec<Vec<f64>> = vec![Vec::new(); cameras.len()];
+    let episodes = store.num_episodes();
+    for e in 0..episodes {
+        let (states, width) = episode_states(&store, e).map_err(|x| err(&x))?;
+        for state in states.chunks_exact(width) {
+            env.set_state(state, false).map_err(|x| err(&x))?;
+            for (c, cam) in env.cameras().map_err(|x| err(&x))?.iter().enumerate() {
+                values[c].extend(cam.projection().iter().flatten());
+            }
+        }
+        progress("camera matrices", e + 1, episodes);
+    }
+    let mut writer = StoreWriter::open_append(path).map_err(|e| err(&e))?;
+    let n = store.num_frames();
+    for (cam, v) in cameras.iter().zip(values) {
+        let key = format!("camera_{cam}");
+        if !wanted.contains(&key) {
+            continue;
+        }
+        let data = ArrayData::new(vec![n, 3, 4], Values::F64(v));
+        if replace && store.key(&key).is_some() {
+            writer.replace_array(&key, &data)
+        } else {
+            writer.add_array(&key, &data)
+        }
+        .map_err(|x| err(&x))?;
+    }
+    Ok(wanted)
+}
+
 /// Writes `ids_<camera>` for every camera of the store's task by replaying its states; keys
 /// that exist are kept unless `replace`. Returns the keys written. `progress(key, episodes
 /// done, episodes)` reports as it goes.
@@ -26,13 +103,7 @@ pub fn instance_ids(
     progress: &mut dyn FnMut(&str, usize, usize),
 ) -> Result<Vec<String>, String> {
     let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
-    let store = EpisodeStore::open(path).map_err(|e| err(&e))?;
-    let task = replayable(&store).ok_or_else(|| {
-        err(&format!(
-            "has no '{STATE_KEY}' key of a worker task to replay (record it with `manirep demos --task robosuite:...`)"
-        ))
-    })?;
-    let mut env = RemoteEnv::start(remote_config(&task)?).map_err(|e| err(&e))?;
+    let (store, mut env) = open_replay(path)?;
     let cameras = manirep_sim::Env::spec(&env).cameras.clone();
     let (h, w) = manirep_sim::Env::spec(&env).image_size;
     let wanted: Vec<String> = cameras
@@ -53,16 +124,7 @@ pub fn instance_ids(
             .begin_array(key, DType::U8, &[h, w], replace)
             .map_err(|x| err(&x))?;
         for e in 0..episodes {
-            let states = store
-                .read(STATE_KEY, store.episode_range(e))
-                .map_err(|x| err(&x))?;
-            let Values::F64(values) = states.values else {
-                return Err(err(&format!(
-                    "'{STATE_KEY}' is {}, not float64",
-                    states.values.dtype()
-                )));
-            };
-            let width = states.shape.get(1).copied().unwrap_or(0).max(1);
+            let (values, width) = episode_states(&store, e).map_err(|x| err(&x))?;
             let mut buf = Vec::with_capacity(values.len() / width * h * w);
             for state in values.chunks_exact(width) {
                 env.set_state(state, false).map_err(|x| err(&x))?;

@@ -451,8 +451,9 @@ impl FromStr for AuxGt {
 /// Settings of [`annotate_store_with`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct AnnotateOptions {
-    /// Algorithm 2's threshold on the gripper trace.
-    pub epsilon: f64,
+    /// Algorithm 2's threshold on the gripper trace; `None` takes the store's
+    /// `task_info.keypoints.epsilon`, else [`CONTACT_EPSILON`].
+    pub epsilon: Option<f64>,
     /// Overwrite keys the store already has (exact simulator flow is never overwritten).
     pub replace: bool,
     /// [`patch_features`] radius for estimated flow.
@@ -466,7 +467,7 @@ pub struct AnnotateOptions {
 impl Default for AnnotateOptions {
     fn default() -> Self {
         Self {
-            epsilon: CONTACT_EPSILON,
+            epsilon: None,
             replace: false,
             flow_radius: DEFAULT_FLOW_RADIUS,
             flow_temperature: DEFAULT_FLOW_TEMPERATURE,
@@ -538,16 +539,84 @@ pub enum AnnotateError {
 /// Root attribute recording how each annotated key was made (a JSON object per key).
 pub const ANNOTATIONS_ATTR: &str = "annotations";
 
-/// The gripper trace Algorithm 2 runs on (PushT's contact flag, used as `(c, c)`).
-const TRACE_KEY: &str = "agent_contact";
-/// The gripper's position: PushT's agent, at height 0.
-const POSITION_KEY: &str = "agent_pos";
+/// Columns `from..to` of a store key's per-frame vector.
+#[derive(Clone, Debug, PartialEq)]
+struct Columns {
+    key: String,
+    from: usize,
+    to: usize,
+}
+
+impl Columns {
+    fn parse(v: &Value) -> Option<Columns> {
+        let key = v.get("key")?.as_str()?.to_string();
+        let cols = v.get("columns")?.as_array()?;
+        let col = |i: usize| cols.get(i)?.as_u64().map(|x| x as usize);
+        let (from, to) = (col(0)?, col(1)?);
+        (from < to).then_some(Columns { key, from, to })
+    }
+
+    fn describe(&self) -> String {
+        format!("{}[{}..{}]", self.key, self.from, self.to)
+    }
+
+    /// The columns of every frame in `range`, checked against the key's width.
+    fn read(
+        &self,
+        store: &EpisodeStore,
+        range: std::ops::Range<usize>,
+    ) -> Result<Vec<Vec<f64>>, StoreError> {
+        let (shape, v) = store.read_f32(&self.key, range)?;
+        let width = shape[1..].iter().product::<usize>().max(1);
+        Ok(v.chunks_exact(width)
+            .map(|row| {
+                row[self.from..self.to]
+                    .iter()
+                    .map(|&x| f64::from(x))
+                    .collect()
+            })
+            .collect())
+    }
+}
+
+/// Where Algorithm 2 reads the gripper: `task_info.keypoints` (`trace` and `position`, each
+/// `{"key", "columns": [from, to]}`, and `epsilon`), as the robosuite worker describes its
+/// tasks; without it PushT's: the contact flag `agent_contact` (used as `(c, c)`) and the
+/// agent's position `agent_pos` at height 0.
+#[derive(Clone, Debug, PartialEq)]
+struct GripperSource {
+    /// One column (used twice) or two (Algorithm 2's (q1, q2)).
+    trace: Columns,
+    /// Two columns (height 0) or three.
+    position: Columns,
+    epsilon: Option<f64>,
+}
+
+impl GripperSource {
+    fn from_task_info(info: &Value) -> GripperSource {
+        let k = info.get("keypoints");
+        let cols = |name: &str| k.and_then(|k| k.get(name)).and_then(Columns::parse);
+        let pusht = |key: &str, to| Columns {
+            key: key.into(),
+            from: 0,
+            to,
+        };
+        GripperSource {
+            trace: cols("trace").unwrap_or_else(|| pusht("agent_contact", 1)),
+            position: cols("position").unwrap_or_else(|| pusht("agent_pos", 2)),
+            epsilon: k.and_then(|k| k.get("epsilon")).and_then(Value::as_f64),
+        }
+    }
+}
 
 /// How a camera maps the floor to pixels.
 #[derive(Clone, Debug, PartialEq)]
 enum CameraModel {
     /// One world -> pixel matrix for every frame.
     Fixed([[f64; 3]; 3]),
+    /// A pinhole camera whose 3 x 4 projection `K [R | t]` is stored per frame in a key
+    /// (`camera_<cam>`, written by replaying the simulator states).
+    PerFrame { key: String },
     /// Centred on the agent in every frame.
     FollowsAgent {
         span: f64,
@@ -570,9 +639,14 @@ fn parse_matrix(v: &Value) -> Option<[[f64; 3]; 3]> {
     Some(m)
 }
 
-fn parse_camera(v: &Value) -> CameraModel {
+fn parse_camera(name: &str, v: &Value) -> CameraModel {
     if let Some(m) = v.get("world_to_pixel").and_then(parse_matrix) {
         return CameraModel::Fixed(m);
+    }
+    if v.get("model").and_then(Value::as_str) == Some("pinhole") {
+        return CameraModel::PerFrame {
+            key: format!("camera_{name}"),
+        };
     }
     let num = |k: &str| v.get(k).and_then(Value::as_f64);
     match (
@@ -620,7 +694,7 @@ pub fn annotate_store(
     replace: bool,
 ) -> Result<AnnotateReport, AnnotateError> {
     let opts = AnnotateOptions {
-        epsilon,
+        epsilon: Some(epsilon),
         replace,
         ..AnnotateOptions::default()
     };
@@ -631,13 +705,16 @@ pub fn annotate_store(
 /// `task_info.cameras` attribute (as `manirep demos` writes it):
 ///
 /// - [`AuxGt::Mask`]: `mask_<cam>` from `ids_<cam>` and `task_info.active_ids`.
-/// - [`AuxGt::Keypoints`]: per episode, [`transition_indices`] on `(agent_contact,
-///   agent_contact)`; the keypoints are the agent's positions `(x, y, 0)` at those frames,
+/// - [`AuxGt::Keypoints`]: per episode, [`transition_indices`] on the gripper trace (PushT:
+///   `(agent_contact, agent_contact)`; robosuite: `robot0_gripper_qpos`, columns 7..9 of
+///   `agent_pos`, as `task_info.keypoints` says); the keypoints are the gripper's positions
+///   at those frames (PushT: the agent's `(x, y, 0)`; robosuite: the end effector),
 ///   projected with [`project`] through the camera of each frame: the fixed
 ///   `world_to_pixel` camera (via [`orthographic`]) gives the same target for every frame
 ///   of the episode; an agent-following camera (`"follows": "agent"`, with its `span`) is
-///   rebuilt per frame by [`world_to_pixel`] around that frame's `agent_pos`. Cameras with
-///   neither are skipped.
+///   rebuilt per frame by [`world_to_pixel`] around that frame's position; a pinhole camera
+///   (`"model": "pinhole"`) uses the frame's 3 x 4 projection in `camera_<cam>` (written by
+///   replaying the simulator states). Cameras with none of these are skipped.
 /// - [`AuxGt::Flow`]: nothing where `flow_<cam>` exists and was not written by this function
 ///   (exact simulator flow); else [`global_matching_flow`] of [`patch_features`] of frames
 ///   `t` and `t + 1` of `image_<cam>`, zeros at each episode's last frame.
@@ -672,7 +749,7 @@ pub fn annotate_store_with(
     let cameras: Vec<(String, CameraModel)> = match info.get("cameras").and_then(Value::as_object) {
         Some(c) if !c.is_empty() => c
             .iter()
-            .map(|(name, v)| (name.clone(), parse_camera(v)))
+            .map(|(name, v)| (name.clone(), parse_camera(name, v)))
             .collect(),
         _ => {
             return Err(invalid(
@@ -687,6 +764,8 @@ pub fn annotate_store_with(
         .cloned()
         .unwrap_or_default();
     let tasks: BTreeSet<AuxGt> = tasks.iter().copied().collect();
+    let gripper = GripperSource::from_task_info(&info);
+    let epsilon = opts.epsilon.or(gripper.epsilon).unwrap_or(CONTACT_EPSILON);
 
     // Plan.
     let mut jobs = Vec::new();
@@ -733,40 +812,48 @@ pub fn annotate_store_with(
                 }
             }
             AuxGt::Keypoints => {
-                let trace = store.key(TRACE_KEY).ok_or_else(|| {
-                    invalid(format!(
-                        "has no gripper/contact key '{TRACE_KEY}' (the trace Algorithm 2 finds keypoints in)"
-                    ))
-                })?;
-                if trace.frame_shape().iter().product::<usize>() != 1 {
+                let width = |c: &Columns, what: &str| -> Result<usize, AnnotateError> {
+                    let k = store
+                        .key(&c.key)
+                        .ok_or_else(|| invalid(format!("has no key '{}' ({what})", c.key)))?;
+                    let w = k.frame_shape().iter().product::<usize>().max(1);
+                    if c.to > w {
+                        return Err(invalid(format!(
+                            "key '{}' has {w} values per frame; {what} reads columns {}..{}",
+                            c.key, c.from, c.to
+                        )));
+                    }
+                    Ok(c.to - c.from)
+                };
+                let t = width(
+                    &gripper.trace,
+                    "the gripper/contact trace Algorithm 2 finds keypoints in",
+                )?;
+                let p = width(
+                    &gripper.position,
+                    "the gripper position keypoints are taken at",
+                )?;
+                if t > 2 || !(2..=3).contains(&p) {
                     return Err(invalid(format!(
-                        "key '{TRACE_KEY}' has per-frame shape {:?}; one value per frame expected",
-                        trace.frame_shape()
-                    )));
-                }
-                let pos = store.key(POSITION_KEY).ok_or_else(|| {
-                    invalid(format!(
-                        "has no key '{POSITION_KEY}' (the gripper position keypoints are taken at)"
-                    ))
-                })?;
-                if pos.frame_shape() != [2] {
-                    return Err(invalid(format!(
-                        "key '{POSITION_KEY}' has per-frame shape {:?}; (2) expected",
-                        pos.frame_shape()
+                        "Algorithm 2 needs a trace of 1 or 2 values and a position of 2 or 3; task_info gives {} and {}",
+                        gripper.trace.describe(),
+                        gripper.position.describe()
                     )));
                 }
                 for (cam, model) in &cameras {
-                    if *model == CameraModel::Unknown {
-                        skip(
-                            &mut report,
-                            format!("keypoints_{cam}"),
-                            "no camera model in task_info (neither world_to_pixel nor follows agent with span)".into(),
-                        );
-                    } else {
-                        jobs.push(Job::Keypoints {
+                    let missing = match model {
+                        CameraModel::Unknown => Some("no camera model in task_info (neither world_to_pixel, pinhole nor follows agent with span)".to_string()),
+                        CameraModel::PerFrame { key } if store.key(key).is_none() => Some(format!(
+                            "no per-frame camera matrices '{key}' (replay the simulator states: `manirep annotate` does for worker tasks)"
+                        )),
+                        _ => None,
+                    };
+                    match missing {
+                        Some(reason) => skip(&mut report, format!("keypoints_{cam}"), reason),
+                        None => jobs.push(Job::Keypoints {
                             cam: cam.clone(),
                             model: model.clone(),
-                        });
+                        }),
                     }
                 }
             }
@@ -856,33 +943,53 @@ pub fn annotate_store_with(
                 let mut counts = Vec::with_capacity(episodes);
                 for e in 0..episodes {
                     let r = store.episode_range(e);
-                    let (_, c) = store.read_f32(TRACE_KEY, r.clone())?;
-                    let (_, pos) = store.read_f32(POSITION_KEY, r.clone())?;
-                    let trace: Vec<[f64; 2]> =
-                        c.iter().map(|&c| [f64::from(c), f64::from(c)]).collect();
-                    let idx = transition_indices(&trace, opts.epsilon);
+                    let trace: Vec<[f64; 2]> = gripper
+                        .trace
+                        .read(&store, r.clone())?
+                        .iter()
+                        .map(|q| [q[0], *q.last().expect("1 or 2 columns")])
+                        .collect();
+                    let pos = gripper.position.read(&store, r.clone())?;
+                    let idx = transition_indices(&trace, epsilon);
                     counts.push(idx.len());
                     let points: Vec<[f64; 3]> = idx
                         .iter()
                         .take(4)
-                        .map(|&k| [f64::from(pos[2 * k]), f64::from(pos[2 * k + 1]), 0.0])
+                        .map(|&k| [pos[k][0], pos[k][1], pos[k].get(2).copied().unwrap_or(0.0)])
                         .collect();
-                    for t in 0..r.len() {
-                        let m = match model {
-                            CameraModel::Fixed(m) => *m,
+                    let per_frame = match model {
+                        CameraModel::PerFrame { key } => match store.read(key, r.clone())?.values {
+                            Values::F64(v) if v.len() == r.len() * 12 => Some(v),
+                            _ => {
+                                return Err(invalid(format!(
+                                    "key '{key}' must hold one float64 3 x 4 projection per frame"
+                                )));
+                            }
+                        },
+                        _ => None,
+                    };
+                    for (t, here) in pos.iter().enumerate() {
+                        let (ext, k) = match model {
+                            CameraModel::Fixed(m) => orthographic(*m),
                             CameraModel::FollowsAgent {
                                 span,
                                 width,
                                 height,
-                            } => world_to_pixel(
-                                [f64::from(pos[2 * t]), f64::from(pos[2 * t + 1])],
+                            } => orthographic(world_to_pixel(
+                                [here[0], here[1]],
                                 *span,
                                 *width,
                                 *height,
-                            ),
+                            )),
+                            CameraModel::PerFrame { .. } => {
+                                let m =
+                                    &per_frame.as_ref().expect("read above")[t * 12..t * 12 + 12];
+                                let p: [[f64; 4]; 3] =
+                                    std::array::from_fn(|i| std::array::from_fn(|j| m[i * 4 + j]));
+                                (p, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+                            }
                             CameraModel::Unknown => unreachable!("not planned"),
                         };
-                        let (ext, k) = orthographic(m);
                         let (target, mask) = keypoint_target(&project(&points, &ext, &k));
                         kp.extend_from_slice(&target);
                         valid.extend_from_slice(&mask);
@@ -903,14 +1010,15 @@ pub fn annotate_store_with(
                 let camera = match model {
                     CameraModel::Fixed(m) => json!({"world_to_pixel": m}),
                     CameraModel::FollowsAgent { span, .. } => {
-                        json!({"follows": "agent", "span": span, "center": POSITION_KEY})
+                        json!({"follows": "agent", "span": span, "center": gripper.position.key})
                     }
+                    CameraModel::PerFrame { key } => json!({"projection_per_frame": key}),
                     CameraModel::Unknown => Value::Null,
                 };
                 let record = json!({
                     "task": "keypoints", "method": "gripper transitions (seed 000 Algorithm 2)",
-                    "trace": format!("({TRACE_KEY}, {TRACE_KEY})"), "epsilon": opts.epsilon,
-                    "points": format!("({POSITION_KEY} x, {POSITION_KEY} y, 0) at the transition frames, first 4"),
+                    "trace": gripper.trace.describe(), "epsilon": epsilon,
+                    "points": format!("{} at the transition frames (height 0 if 2-D), first 4", gripper.position.describe()),
                     "camera": camera, "valid": valid_key,
                 });
                 let valid_record = json!({"task": "keypoints", "validity_of": key});

@@ -522,7 +522,7 @@ fn annotate_store_says_what_is_missing() {
     assert_eq!(
         e,
         format!(
-            "store {}: has no gripper/contact key 'agent_contact' (the trace Algorithm 2 finds keypoints in)",
+            "store {}: has no key 'agent_contact' (the gripper/contact trace Algorithm 2 finds keypoints in)",
             path.display()
         )
     );

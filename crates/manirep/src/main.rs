@@ -115,9 +115,10 @@ enum Command {
         /// Comma-separated: mask, keypoints, flow.
         #[arg(long, default_value = "mask,keypoints,flow")]
         aux: String,
-        /// Algorithm 2's threshold on the gripper (PushT: contact) trace.
-        #[arg(long, default_value_t = manirep_data::annotate::CONTACT_EPSILON)]
-        epsilon: f64,
+        /// Algorithm 2's threshold on the gripper (PushT: contact) trace [default: the task's,
+        /// from the store's task_info; PushT 0.5].
+        #[arg(long)]
+        epsilon: Option<f64>,
         /// Overwrite keys the store already has (exact simulator flow is never overwritten).
         #[arg(long)]
         replace: bool,
@@ -327,27 +328,51 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .filter(|t| !t.is_empty())
                 .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e}")))
                 .collect::<anyhow::Result<Vec<manirep_data::annotate::AuxGt>>>()?;
-            // Worker tasks: instance ids come from replaying the recorded simulator states.
+            // Worker tasks: instance ids (masks) and camera matrices (keypoints) come from
+            // replaying the recorded simulator states.
             let opened = manirep_data::store::EpisodeStore::open(&store)?;
-            if tasks.contains(&manirep_data::annotate::AuxGt::Mask)
-                && manirep_bridge::replay::replayable(&opened).is_some()
-            {
+            if manirep_bridge::replay::replayable(&opened).is_some() {
                 drop(opened);
-                let written =
-                    manirep_bridge::replay::instance_ids(&store, replace, &mut |key, done, all| {
+                use manirep_bridge::replay::{camera_projections, instance_ids};
+                use manirep_data::annotate::AuxGt;
+                type Replay = fn(
+                    &std::path::Path,
+                    bool,
+                    &mut dyn FnMut(&str, usize, usize),
+                ) -> Result<Vec<String>, String>;
+                let passes: [(AuxGt, Replay); 2] = [
+                    (AuxGt::Mask, instance_ids),
+                    (AuxGt::Keypoints, camera_projections),
+                ];
+                for (task, pass) in passes {
+                    if !tasks.contains(&task) {
+                        continue;
+                    }
+                    let written = pass(&store, replace, &mut |key, done, all| {
                         if done == all || done % 10 == 0 {
                             eprintln!("replay {key}: {done}/{all} episodes");
                         }
                     })
                     .map_err(anyhow::Error::msg)?;
-                if !written.is_empty() {
-                    println!(
-                        "replayed the simulator states: wrote {}",
-                        written.join(", ")
-                    );
+                    if !written.is_empty() {
+                        println!(
+                            "replayed the simulator states: wrote {}",
+                            written.join(", ")
+                        );
+                    }
                 }
             }
-            let report = manirep_data::annotate::annotate_store(&store, &tasks, epsilon, replace)?;
+            let opts = manirep_data::annotate::AnnotateOptions {
+                epsilon,
+                replace,
+                ..Default::default()
+            };
+            let report = manirep_data::annotate::annotate_store_with(
+                &store,
+                &tasks,
+                &opts,
+                &mut |_, _, _| {},
+            )?;
             println!("{report}");
             Ok(())
         }

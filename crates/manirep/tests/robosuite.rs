@@ -1,6 +1,6 @@
 //! robosuite demonstrations end to end through the real binary: the scripted expert records
 //! episodes with their simulator states, and `annotate --aux mask` replays those states to
-//! get instance ids and active-object masks. Needs the robosuite environment (`.ci/run`
+//! get instance ids and active-object masks, and camera matrices for keypoints. Needs the robosuite environment (`.ci/run`
 //! makes it; the README's test command points MANIREP_ROBOSUITE_PYTHON at it).
 
 use manirep_bridge::{RemoteEnv, remote_config};
@@ -77,8 +77,10 @@ fn can_demos_record_states_that_replay_to_the_same_images_and_masks() {
     }
     drop(env);
 
-    let report = manirep(&["annotate", store_arg, "--aux", "mask"]);
+    let report = manirep(&["annotate", store_arg, "--aux", "mask,keypoints"]);
     assert!(report.contains("ids_agentview"), "{report}");
+    assert!(report.contains("camera_robot0_eye_in_hand"), "{report}");
+    check_keypoints(&store_path, &report);
     let store = EpisodeStore::open(&store_path).unwrap();
     for cam in ["agentview", "robot0_eye_in_hand"] {
         assert!(store.key(&format!("ids_{cam}")).is_some(), "no ids_{cam}");
@@ -92,4 +94,79 @@ fn can_demos_record_states_that_replay_to_the_same_images_and_masks() {
     };
     let on = mask.iter().filter(|&&m| m == 1).count();
     assert!(on > 20 && on < 84 * 84 / 4, "{on} mask pixels at frame 0");
+}
+
+/// Algorithm 2 on the replayed store: keypoints are the end effector at gripper transitions,
+/// projected through each frame's replayed camera matrices onto the gripper.
+fn check_keypoints(store_path: &std::path::Path, report: &str) {
+    let store = EpisodeStore::open(store_path).unwrap();
+    let n = store.num_frames();
+    let (_, kp) = store.read_f32("keypoints_agentview", 0..n).unwrap();
+    let (_, valid) = store.read_f32("keypoints_valid_agentview", 0..n).unwrap();
+    // The expert opens the gripper, closes it on the can and opens it over the bin: the
+    // first two transitions at least (the release may fall on the last frame).
+    let count = valid[0..4].iter().filter(|&&v| v > 0.5).count();
+    assert!((2..=4).contains(&count), "{count} keypoints: {report}");
+    // The agentview camera is fixed: every frame of the episode has the same targets.
+    assert_eq!(&kp[0..8], &kp[(n - 1) * 8..n * 8]);
+    // Each keypoint, projected at the frame where it was found, lands on the gripper in the
+    // replayed instance segmentation (within a pixel: the segmentation is 84 x 84).
+    let info = &store.attrs()["task_info"];
+    let gripper = 1 + info["instances"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .position(|v| v.as_str().unwrap().to_lowercase().contains("gripper"))
+        .expect("a gripper instance") as u8;
+    let (_, pos) = store.read_f32("agent_pos", 0..n).unwrap();
+    let (_, cams) = {
+        let a = store.read("camera_agentview", 0..n).unwrap();
+        let Values::F64(v) = a.values else {
+            panic!("camera matrices are f64")
+        };
+        (a.shape, v)
+    };
+    let Values::U8(ids) = store.read("ids_agentview", 0..n).unwrap().values else {
+        panic!("ids are u8")
+    };
+    // The end effector through each frame's projection: within the gripper's extent in the
+    // replayed segmentation (it lies between the fingers) in nearly every frame.
+    let project = |t: usize| {
+        let p = &cams[t * 12..t * 12 + 12];
+        let x = [0, 1, 2].map(|i| f64::from(pos[t * 9 + i]));
+        let h: Vec<f64> = (0..3)
+            .map(|i| p[i * 4 + 3] + (0..3).map(|j| p[i * 4 + j] * x[j]).sum::<f64>())
+            .collect();
+        [h[0] / h[2], h[1] / h[2]]
+    };
+    let on_gripper = |t: usize| {
+        let pixels: Vec<(f64, f64)> = (0..84 * 84)
+            .filter(|&i| ids[t * 84 * 84 + i] == gripper)
+            .map(|i| ((i % 84) as f64, (i / 84) as f64))
+            .collect();
+        let [u, v] = project(t);
+        let within = |c: f64, f: fn(&(f64, f64)) -> f64| {
+            let lo = pixels.iter().map(f).fold(f64::INFINITY, f64::min);
+            let hi = pixels.iter().map(f).fold(f64::NEG_INFINITY, f64::max);
+            (lo - 0.5..=hi + 0.5).contains(&c)
+        };
+        !pixels.is_empty() && within(u, |p| p.0) && within(v, |p| p.1)
+    };
+    let hits = (0..n).filter(|&t| on_gripper(t)).count();
+    assert!(
+        hits * 10 >= n * 9,
+        "end effector on the gripper in {hits} of {n} frames"
+    );
+    // Each keypoint is the end effector's pixel at one of the episode's frames.
+    for k in 0..count {
+        let target = [f64::from(kp[2 * k]), f64::from(kp[2 * k + 1])];
+        let found = (0..n).any(|t| {
+            let p = project(t);
+            (p[0] - target[0]).abs() < 1e-3 && (p[1] - target[1]).abs() < 1e-3
+        });
+        assert!(
+            found,
+            "keypoint {k} at {target:?} is no frame's end effector"
+        );
+    }
 }

@@ -179,6 +179,13 @@ class RobosuiteEnv:
                 # the worker's camera_matrices, not as a fixed model here).
                 "active_ids": [self.instance_names.index(n) + 1 for n in self.active_instances()],
                 "cameras": {cam: {"model": "pinhole", "size": [SIZE, SIZE]} for cam in CAMERAS},
+                # Algorithm 2 on robot0_gripper_qpos (agent_pos[7:9]) at the end effector
+                # (agent_pos[0:3]); the fingers move 0.002-0.004 per step and rest below 1e-4.
+                "keypoints": {
+                    "trace": {"key": "agent_pos", "columns": [7, 9]},
+                    "position": {"key": "agent_pos", "columns": [0, 3]},
+                    "epsilon": 0.001,
+                },
                 "versions": _versions(),
             },
         }
