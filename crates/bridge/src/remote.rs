@@ -271,6 +271,32 @@ impl RemoteEnv {
         ))
     }
 
+    /// Exact optical flow of `camera` from simulator state `from` to `to` (the next frame):
+    /// (H, W, 2) pixels, top-down. Each pixel's surface point moves with the geom under it
+    /// (depth and element segmentation at `from`, geom poses at both); pixels on no geom are
+    /// static points. Leaves the simulator at `to`.
+    pub fn rigid_flow(
+        &mut self,
+        from: &[f64],
+        to: &[f64],
+        camera: &str,
+    ) -> Result<Vec<f32>, WorkerError> {
+        let msg = Message::command(
+            "call",
+            json!({"name": "flow", "args": {"cameras": [camera]}}),
+        )
+        .with_array("from", Array::from_f64(vec![from.len()], from))
+        .with_array("to", Array::from_f64(vec![to.len()], to));
+        let reply = self.request(&msg)?;
+        self.history.push(Event::SetState(to.to_vec()));
+        let (h, w) = self.spec.image_size;
+        reply
+            .array(&format!("flow/{camera}"))
+            .and_then(Array::to_f32)
+            .filter(|v| v.len() == h * w * 2)
+            .ok_or_else(|| missing("call flow", &format!("f32 flow/{camera} of {h} x {w} x 2")))
+    }
+
     /// The scripted expert's next action.
     pub fn try_expert_action(&mut self) -> Result<Vec<f32>, WorkerError> {
         let reply = self.request(&Message::command("expert", json!({})))?;

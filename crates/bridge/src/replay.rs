@@ -94,6 +94,47 @@ pub fn camera_projections(
     Ok(wanted)
 }
 
+/// Writes `flow_<camera>` for every camera: exact rigid flow from each frame's state to the
+/// next one's ([`RemoteEnv::rigid_flow`]), zeros at each episode's last frame, as the native
+/// tasks store it. Keys that exist are kept unless `replace`; returns the keys written.
+pub fn exact_flow(
+    path: &Path,
+    replace: bool,
+    progress: &mut dyn FnMut(&str, usize, usize),
+) -> Result<Vec<String>, String> {
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let (store, mut env) = open_replay(path)?;
+    let cameras = manirep_sim::Env::spec(&env).cameras.clone();
+    let (h, w) = manirep_sim::Env::spec(&env).image_size;
+    let wanted: Vec<String> = cameras
+        .iter()
+        .map(|c| format!("flow_{c}"))
+        .filter(|k| replace || store.key(k).is_none())
+        .collect();
+    let mut writer = StoreWriter::open_append(path).map_err(|e| err(&e))?;
+    let episodes = store.num_episodes();
+    // One camera per pass, streamed episode by episode (a frame's flow is 56 KB).
+    for key in &wanted {
+        let cam = key.strip_prefix("flow_").expect("flow_ prefix");
+        let mut new = writer
+            .begin_array(key, DType::F32, &[h, w, 2], replace)
+            .map_err(|x| err(&x))?;
+        for e in 0..episodes {
+            let (states, width) = episode_states(&store, e).map_err(|x| err(&x))?;
+            let rows: Vec<&[f64]> = states.chunks_exact(width).collect();
+            let mut buf = Vec::with_capacity(rows.len() * h * w * 2);
+            for pair in rows.windows(2) {
+                buf.extend(env.rigid_flow(pair[0], pair[1], cam).map_err(|x| err(&x))?);
+            }
+            buf.resize(rows.len() * h * w * 2, 0.0);
+            new.write(&Values::F32(buf)).map_err(|x| err(&x))?;
+            progress(key, e + 1, episodes);
+        }
+        new.finish().map_err(|x| err(&x))?;
+    }
+    Ok(wanted)
+}
+
 /// Writes `ids_<camera>` for every camera of the store's task by replaying its states; keys
 /// that exist are kept unless `replace`. Returns the keys written. `progress(key, episodes
 /// done, episodes)` reports as it goes.

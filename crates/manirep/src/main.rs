@@ -328,21 +328,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .filter(|t| !t.is_empty())
                 .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e}")))
                 .collect::<anyhow::Result<Vec<manirep_data::annotate::AuxGt>>>()?;
-            // Worker tasks: instance ids (masks) and camera matrices (keypoints) come from
-            // replaying the recorded simulator states.
+            // Worker tasks: instance ids (masks), camera matrices (keypoints) and exact flow
+            // come from replaying the recorded simulator states.
             let opened = manirep_data::store::EpisodeStore::open(&store)?;
             if manirep_bridge::replay::replayable(&opened).is_some() {
                 drop(opened);
-                use manirep_bridge::replay::{camera_projections, instance_ids};
+                use manirep_bridge::replay::{camera_projections, exact_flow, instance_ids};
                 use manirep_data::annotate::AuxGt;
                 type Replay = fn(
                     &std::path::Path,
                     bool,
                     &mut dyn FnMut(&str, usize, usize),
                 ) -> Result<Vec<String>, String>;
-                let passes: [(AuxGt, Replay); 2] = [
+                let passes: [(AuxGt, Replay); 3] = [
                     (AuxGt::Mask, instance_ids),
                     (AuxGt::Keypoints, camera_projections),
+                    (AuxGt::Flow, exact_flow),
                 ];
                 for (task, pass) in passes {
                     if !tasks.contains(&task) {

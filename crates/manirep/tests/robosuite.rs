@@ -77,10 +77,12 @@ fn can_demos_record_states_that_replay_to_the_same_images_and_masks() {
     }
     drop(env);
 
-    let report = manirep(&["annotate", store_arg, "--aux", "mask,keypoints"]);
+    let report = manirep(&["annotate", store_arg, "--aux", "mask,keypoints,flow"]);
     assert!(report.contains("ids_agentview"), "{report}");
     assert!(report.contains("camera_robot0_eye_in_hand"), "{report}");
+    assert!(report.contains("flow_robot0_eye_in_hand"), "{report}");
     check_keypoints(&store_path, &report);
+    check_flow(&store_path);
     let store = EpisodeStore::open(&store_path).unwrap();
     for cam in ["agentview", "robot0_eye_in_hand"] {
         assert!(store.key(&format!("ids_{cam}")).is_some(), "no ids_{cam}");
@@ -169,4 +171,70 @@ fn check_keypoints(store_path: &std::path::Path, report: &str) {
             "keypoint {k} at {target:?} is no frame's end effector"
         );
     }
+}
+
+/// Exact flow by replay on the fixed agentview camera: still objects do not move, the
+/// gripper's pixels move as the end effector's projection does, the last frame is zero.
+fn check_flow(store_path: &std::path::Path) {
+    let store = EpisodeStore::open(store_path).unwrap();
+    let n = store.num_frames();
+    let (_, flow) = store.read_f32("flow_agentview", 0..n).unwrap();
+    let (_, pos) = store.read_f32("agent_pos", 0..n).unwrap();
+    let Values::F64(cams) = store.read("camera_agentview", 0..n).unwrap().values else {
+        panic!("camera matrices are f64")
+    };
+    let Values::U8(ids) = store.read("ids_agentview", 0..n).unwrap().values else {
+        panic!("ids are u8")
+    };
+    let names: Vec<String> = store.attrs()["task_info"]["instances"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    let id = |name: &str| 1 + names.iter().position(|x| x == name).unwrap() as u8;
+    let (bin, gripper) = (id("bin2"), id("PandaGripper0_right"));
+    let px = 84 * 84;
+    let project = |t: usize| {
+        let p = &cams[t * 12..t * 12 + 12];
+        let x = [0, 1, 2].map(|i| f64::from(pos[t * 9 + i]));
+        let h: Vec<f64> = (0..3)
+            .map(|i| p[i * 4 + 3] + (0..3).map(|j| p[i * 4 + j] * x[j]).sum::<f64>())
+            .collect();
+        [h[0] / h[2], h[1] / h[2]]
+    };
+    let (mut checked, mut worst) = (0, 0.0f64);
+    for t in 0..n - 1 {
+        let f = &flow[t * px * 2..(t + 1) * px * 2];
+        for i in 0..px {
+            if ids[t * px + i] == bin || ids[t * px + i] == 0 {
+                assert!(
+                    f[2 * i].abs() < 1e-3 && f[2 * i + 1].abs() < 1e-3,
+                    "frame {t}: still pixel {i} moves"
+                );
+            }
+        }
+        let [a, b] = [project(t), project(t + 1)];
+        let motion = [b[0] - a[0], b[1] - a[1]];
+        let on: Vec<usize> = (0..px).filter(|&i| ids[t * px + i] == gripper).collect();
+        if motion[0].hypot(motion[1]) > 0.5 && on.len() > 20 {
+            let mean = |c: usize| {
+                on.iter().map(|&i| f64::from(f[2 * i + c])).sum::<f64>() / on.len() as f64
+            };
+            let err = (mean(0) - motion[0]).hypot(mean(1) - motion[1]);
+            worst = worst.max(err / motion[0].hypot(motion[1]));
+            checked += 1;
+        }
+    }
+    assert!(
+        checked >= 10,
+        "only {checked} frames with the gripper visibly moving"
+    );
+    // The gripper turns a little as it moves: its mean flow follows the end effector's
+    // projected motion to within 30 %.
+    assert!(
+        worst < 0.3,
+        "gripper flow off the end effector's motion by {worst:.2} of it"
+    );
+    assert!(flow[(n - 1) * px * 2..].iter().all(|&x| x == 0.0));
 }

@@ -266,7 +266,61 @@ class RobosuiteEnv:
                 "xquat": np.array(d.xquat),
                 "geom_body": np.array(self.model.geom_bodyid, dtype=np.int32),
             }
+        if name == "flow":
+            return {}, self.rigid_flow(arrays["from"], arrays["to"], args.get("cameras"))
         raise ValueError(f"robosuite: unknown call '{name}'")
+
+    def rigid_flow(self, state_from, state_to, cameras):
+        """Exact optical flow of every pixel from state `from` to state `to` (the next frame):
+        each pixel's surface point (depth, back-projected through the camera) moves with the
+        geom the element segmentation puts there; pixels on no geom are static world points.
+        The camera may move too (eye-in-hand). (du, dv) in top-down pixel coordinates."""
+        from robosuite.utils import camera_utils
+        import mujoco
+
+        cams = cameras or CAMERAS
+        self.set_state(state_from, False)
+        seen = {}
+        # Shadows change no depth or geom id and double the render cost: off while measuring.
+        shadows = self.model._model.light_castshadow.copy()
+        self.model._model.light_castshadow[:] = 0
+        for cam in cams:
+            rgb, dep = self.sim.render(camera_name=cam, width=SIZE, height=SIZE, depth=True)
+            depth = camera_utils.get_real_depth_map(self.sim, dep)[::-1].astype(np.float64)
+            seg = self.sim.render(camera_name=cam, width=SIZE, height=SIZE, segmentation=True)[::-1]
+            geom = np.where(seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 1], -1)
+            seen[cam] = (depth, geom, self._camera(cam))
+        self.model._model.light_castshadow[:] = shadows
+        d = self.sim.data
+        pos_a, rot_a = np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3)
+        self.set_state(state_to, False)
+        pos_b, rot_b = np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3)
+        out = {}
+        v, u = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+        for cam in cams:
+            depth, geom, (k, pose_a) = seen[cam]
+            k_b, pose_b = self._camera(cam)
+            rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(k).T
+            x_cam = rays * depth[..., None]
+            x = x_cam @ pose_a[:3, :3].T + pose_a[:3, 3]
+            g = geom.clip(0)
+            local = np.einsum("hwji,hwj->hwi", rot_a[g], x - pos_a[g])
+            moved = np.einsum("hwij,hwj->hwi", rot_b[g], local) + pos_b[g]
+            x_b = np.where((geom >= 0)[..., None], moved, x)
+            c = (x_b - pose_b[:3, 3]) @ pose_b[:3, :3]
+            p = c @ k_b.T
+            flow = np.stack([p[..., 0] / p[..., 2] - u, p[..., 1] / p[..., 2] - v], -1)
+            out[f"flow/{cam}"] = np.ascontiguousarray(flow, dtype=np.float32)
+        return out
+
+    def _camera(self, cam):
+        """(intrinsics, camera pose in the world with OpenCV axes) as camera_matrices sends."""
+        from robosuite.utils import camera_utils
+
+        return (
+            camera_utils.get_camera_intrinsic_matrix(self.sim, cam, SIZE, SIZE),
+            camera_utils.get_camera_extrinsic_matrix(self.sim, cam),
+        )
 
     def close(self):
         self.env.close()
