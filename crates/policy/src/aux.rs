@@ -759,7 +759,8 @@ fn task_score(task: AuxTask, c: usize, out: &AuxOutputs, batch: &Batch, to: usiz
     let values =
         |t: Tensor<4>| params::to_vec(&t.clone().reshape([t.dims().iter().product::<usize>()]));
     let n = batch.size;
-    let a = &batch.aux[c];
+    // Image reconstruction has no auxiliary targets of its own (the batch may hold none).
+    let a = || &batch.aux[c];
     let ones = |len: usize| vec![1.0f32; len];
     match task {
         AuxTask::Image => {
@@ -774,7 +775,7 @@ fn task_score(task: AuxTask, c: usize, out: &AuxOutputs, batch: &Batch, to: usiz
             held_out(&p, &t, &ones(t.len()), n, Loss::L2)
         }
         AuxTask::Mask => {
-            let t = target(&a.mask, "mask", c);
+            let t = target(&a().mask, "mask", c);
             held_out(
                 &values(out.mask[c].clone()),
                 t,
@@ -784,15 +785,15 @@ fn task_score(task: AuxTask, c: usize, out: &AuxOutputs, batch: &Batch, to: usiz
             )
         }
         AuxTask::Keypoints => {
-            let t = target(&a.keypoints, "keypoint", c);
-            let valid = target(&a.keypoints_valid, "keypoint validity", c);
+            let t = target(&a().keypoints, "keypoint", c);
+            let valid = target(&a().keypoints_valid, "keypoint validity", c);
             let w: Vec<f32> = valid.iter().flat_map(|&v| [v, v]).collect();
             let k = &out.keypoints[c];
             let p = params::to_vec(&k.clone().reshape([k.dims().iter().product::<usize>()]));
             held_out(&p, t, &w, n, Loss::L2)
         }
         AuxTask::Flow => {
-            let t = target(&a.flow, "flow", c);
+            let t = target(&a().flow, "flow", c);
             held_out(&values(out.flow[c].clone()), t, &ones(t.len()), n, Loss::L2)
         }
     }

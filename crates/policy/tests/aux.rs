@@ -331,3 +331,21 @@ fn pcgrad_trains_and_measures_every_interference_step() {
         "a conflicting step was not projected"
     );
 }
+
+#[test]
+fn an_image_only_run_scores_its_reconstructions() {
+    // Image reconstruction needs no auxiliary targets: its batches carry none.
+    let dir = tempfile::tempdir().unwrap();
+    let store = aux_store(dir.path(), false);
+    let cfg = config(&store, &["aux.tasks=[image]", "aux.decoder_channels=16"]);
+    let out = run(&cfg, &dir.path().join("image"));
+    let scores: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(out.join("aux/step_00000006_scores.json")).unwrap())
+            .unwrap();
+    assert_eq!(scores.len(), 2, "{scores:?}");
+    assert!(
+        scores
+            .iter()
+            .all(|s| s["task"] == "image" && s["constant"].as_f64().unwrap() > 0.0)
+    );
+}
