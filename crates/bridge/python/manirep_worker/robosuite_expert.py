@@ -11,6 +11,9 @@ import numpy as np
 POS_SCALE = 0.05
 ROT_SCALE = 0.5
 OPEN, CLOSE = -1.0, 1.0
+# Levelling a held object turns at most this fraction of full rate (0.075 rad per step): faster
+# turns shake the square nut out of the fingers (Square seeds 2, 39, 45, 46 at full rate).
+LEVEL_RATE = 0.15
 
 
 def _yaw_of_matrix(m):
@@ -53,7 +56,7 @@ class _Waypoints:
         if level is not None:
             # Rotate about the horizontal axis that turns `level` (a body's z axis) upright.
             err = np.cross(level, [0.0, 0.0, 1.0])
-            rot[:2] = np.clip(err[:2] / ROT_SCALE * 1.5, -1.0, 1.0)
+            rot[:2] = np.clip(err[:2] / ROT_SCALE * 1.5, -LEVEL_RATE, LEVEL_RATE)
         reached = np.linalg.norm(delta) < tol and abs(yaw_err) < 0.05
         return np.concatenate([pos, rot, [grip]]), reached
 
@@ -137,9 +140,18 @@ class SquareExpert(_Waypoints):
 
     CARRY = range(3, 6)
 
+    # Grasp this far beyond the handle's site, away from the nut: the hand's palm then clears
+    # the peg's top (at the site it lands on the top in some seeds and the nut stops 5 cm down).
+    OUTWARD = 0.015
+
     def handle(self):
         sid = self.task.model.site_name2id("SquareNut_handle_site")
         return np.array(self.task.sim.data.site_xpos[sid])
+
+    def grasp_point(self):
+        h, c = self.handle(), self.task.object_pos()
+        out = (h - c) * np.array([1.0, 1.0, 0.0])
+        return h + self.OUTWARD * out / max(np.linalg.norm(out), 1e-9)
 
     def nut_yaw(self):
         c, h = self.task.object_pos(), self.handle()
@@ -176,8 +188,8 @@ class SquareExpert(_Waypoints):
         # The peg's top, from its box geom (half-height above its body).
         peg_top = t.target_pos()[2] + 0.1
         return [
-            (lambda: self.move(self.handle() + [0, 0, 0.08], OPEN, yaw=self.finger_yaw()), 80),
-            (lambda: self.move(self.handle() + [0, 0, -0.01], OPEN, yaw=self.finger_yaw(), gain=0.6, tol=0.005), 40),
+            (lambda: self.move(self.grasp_point() + [0, 0, 0.08], OPEN, yaw=self.finger_yaw()), 80),
+            (lambda: self.move(self.grasp_point() + [0, 0, -0.01], OPEN, yaw=self.finger_yaw(), gain=0.6, tol=0.005), 40),
             self.hold(CLOSE, 15),
             (lambda: self.move([self.eef()[0], self.eef()[1], table + 0.25], CLOSE, gain=0.5, tol=0.02), 50),
             # Travel without levelling: rotating while carrying slows the arm to a crawl.
