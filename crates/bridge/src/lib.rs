@@ -42,13 +42,23 @@ pub fn remote_config(task: &str) -> Result<RemoteConfig, String> {
     if task == "toy" || task.starts_with("toy:") {
         return Ok(remote_config_on(task, python::plain_python()));
     }
-    if !ROBOSUITE_TASKS.contains(&task) {
+    if !is_robosuite_task(task) {
         return Err(format!(
-            "unknown task '{task}' (robosuite tasks: {})",
+            "unknown task '{task}' (robosuite tasks: {}, each optionally :SIZE for SIZE x SIZE renders, 16-512)",
             ROBOSUITE_TASKS.join(", ")
         ));
     }
     Ok(remote_config_on(task, python::robosuite_python()?))
+}
+
+/// One of [`ROBOSUITE_TASKS`], optionally with a render size (`robosuite:square:48`: both
+/// cameras rendered at 48 x 48 instead of seed 000's 84 x 84).
+pub fn is_robosuite_task(task: &str) -> bool {
+    let sized = task.rsplit_once(':').and_then(|(base, size)| {
+        let size: usize = size.parse().ok()?;
+        (16..=512).contains(&size).then_some(base)
+    });
+    ROBOSUITE_TASKS.contains(&task) || sized.is_some_and(|b| ROBOSUITE_TASKS.contains(&b))
 }
 
 /// [`remote_config`] on a given interpreter.
@@ -97,5 +107,30 @@ pub fn check_task(task: &str) -> Result<(), String> {
         remote_config(task).map(drop)
     } else {
         manirep_sim::make(task).map(drop)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::is_robosuite_task;
+
+    #[test]
+    fn robosuite_task_names_take_an_optional_render_size() {
+        for ok in [
+            "robosuite:square",
+            "robosuite:square:shadow:48",
+            "robosuite:can:clutter-shadow:84",
+        ] {
+            assert!(is_robosuite_task(ok), "{ok}");
+        }
+        for bad in [
+            "robosuite:square:8",
+            "robosuite:square:1000",
+            "robosuite:can",
+            "robosuite:square:x",
+            "robosuite:48",
+        ] {
+            assert!(!is_robosuite_task(bad), "{bad}");
+        }
     }
 }

@@ -9,6 +9,8 @@ use crate::aggregate::cell_dir;
 use crate::cell::{CellDir, CellPlan, write_json};
 use crate::spec::StudySpec;
 use anyhow::{Context, Result, bail};
+use manirep_data::store::EpisodeStore;
+use manirep_policy::config::AuxTask;
 use serde::{Deserialize, Serialize};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -20,14 +22,14 @@ use std::time::{Duration, Instant};
 /// Where a study's work is done.
 pub trait Backend: Sync {
     /// Make `store` hold at least `episodes` demonstrations of `task` from scenario `seed` on
-    /// (collect or finish collecting), with keypoint ground truth when `keypoints`.
+    /// (collect or finish collecting), with the ground truth the auxiliary tasks `aux` train on.
     fn prepare_store(
         &self,
         task: &str,
         seed: u64,
         episodes: usize,
         store: &Path,
-        keypoints: bool,
+        aux: &[AuxTask],
     ) -> Result<()>;
     /// Run one cell to completion in `dir` (its `plan.json` written): `done.json` on success.
     fn run_cell(&self, dir: &Path, plan: &CellPlan) -> Result<()>;
@@ -212,13 +214,13 @@ fn prepare_stores(
         if mine.is_empty() {
             continue;
         }
-        let mut keypoints = false;
+        let mut aux: Vec<AuxTask> = Vec::new();
         for p in &mine {
-            let cfg = p.run_config()?;
-            keypoints |= cfg
-                .aux
-                .tasks
-                .contains(&manirep_policy::config::AuxTask::Keypoints);
+            for t in p.run_config()?.aux.tasks {
+                if !aux.contains(&t) {
+                    aux.push(t);
+                }
+            }
         }
         let store = spec.store_path(s, out);
         progress(&format!(
@@ -229,10 +231,31 @@ fn prepare_stores(
             s.task
         ));
         backend
-            .prepare_store(&s.task, s.demo_seed, spec.demos_needed(), &store, keypoints)
+            .prepare_store(&s.task, s.demo_seed, spec.demos_needed(), &store, &aux)
             .with_context(|| format!("setting '{}': preparing {}", s.name, store.display()))?;
     }
     Ok(())
+}
+
+/// The ground truth `manirep annotate` must add to `store` for the auxiliary tasks `aux`:
+/// keypoints unless present; masks unless there are masks or the instance ids training
+/// derives them from (PushT records ids, worker stores get them by replay); flow unless
+/// present (PushT records it, worker stores get it by replay). Image reconstruction needs none.
+fn missing_ground_truth(store: &EpisodeStore, aux: &[AuxTask]) -> Vec<&'static str> {
+    let has = |prefix: &str| store.keys().iter().any(|k| k.name.starts_with(prefix));
+    let mut out = Vec::new();
+    for t in aux {
+        let needed = match t {
+            AuxTask::Image => false,
+            AuxTask::Mask => !has("mask_") && !has("ids_"),
+            AuxTask::Keypoints => !has("keypoints_"),
+            AuxTask::Flow => !has("flow_"),
+        };
+        if needed {
+            out.push(t.name());
+        }
+    }
+    out
 }
 
 fn run_cells(
@@ -386,10 +409,10 @@ impl Backend for ProcessBackend {
         seed: u64,
         episodes: usize,
         store: &Path,
-        keypoints: bool,
+        aux: &[AuxTask],
     ) -> Result<()> {
         let log = store.with_extension("log");
-        let have = manirep_data::store::EpisodeStore::open(store)
+        let have = EpisodeStore::open(store)
             .map(|s| s.num_episodes())
             .unwrap_or(0);
         if have < episodes {
@@ -403,7 +426,7 @@ impl Backend for ProcessBackend {
                 .args(["--threads", &self.collect_threads.to_string(), "--quiet"]);
             self.run(c, &log, "collecting demonstrations")?;
         }
-        let s = manirep_data::store::EpisodeStore::open(store)?;
+        let s = EpisodeStore::open(store)?;
         if s.num_episodes() < episodes {
             bail!(
                 "{} holds {} demonstrations; the study needs {episodes}",
@@ -411,10 +434,13 @@ impl Backend for ProcessBackend {
                 s.num_episodes()
             );
         }
-        if keypoints && !s.keys().iter().any(|k| k.name.starts_with("keypoints_")) {
+        let missing = missing_ground_truth(&s, aux);
+        if !missing.is_empty() {
             let mut c = self.command(self.collect_threads);
-            c.arg("annotate").arg(store).args(["--aux", "keypoints"]);
-            self.run(c, &log, "annotating keypoints")?;
+            c.arg("annotate")
+                .arg(store)
+                .args(["--aux", &missing.join(",")]);
+            self.run(c, &log, "annotating ground truth")?;
         }
         Ok(())
     }

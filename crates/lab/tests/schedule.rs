@@ -19,7 +19,14 @@ struct Fake {
 }
 
 impl Backend for Fake {
-    fn prepare_store(&self, _: &str, _: u64, _: usize, _: &Path, _: bool) -> Result<()> {
+    fn prepare_store(
+        &self,
+        _: &str,
+        _: u64,
+        _: usize,
+        _: &Path,
+        _: &[manirep_policy::config::AuxTask],
+    ) -> Result<()> {
         *self.stores.lock().unwrap() += 1;
         Ok(())
     }
@@ -204,5 +211,5 @@ fn shipped_studies_load() {
         let s = StudySpec::load(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
         assert!(!s.description.is_empty(), "{}: no description", p.display());
     }
-    assert!(seen >= 6, "{seen} study files");
+    assert!(seen >= 7, "{seen} study files");
 }

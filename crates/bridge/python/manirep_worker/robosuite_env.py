@@ -13,6 +13,8 @@ import numpy as np
 from .protocol import Array
 
 CAMERAS = ["agentview", "robot0_eye_in_hand"]
+# Seed 000's render size; a task name may end in another (`robosuite:square:48`), rendered
+# natively at that size (cheaper than 84 x 84 and resizing).
 SIZE = 84
 
 TASKS = {
@@ -36,10 +38,16 @@ class RobosuiteEnv:
         import mujoco  # noqa: F401  (before any OpenGL module, as robosuite asks)
         import robosuite
 
-        if task not in TASKS:
-            raise ValueError(f"unknown robosuite task '{task}' (tasks: {', '.join(TASKS)})")
+        base, _, last = task.rpartition(":")
+        self.size = SIZE
+        if last.isdigit() and base in TASKS:
+            task_key, self.size = base, int(last)
+        else:
+            task_key = task
+        if task_key not in TASKS or not 16 <= self.size <= 512:
+            raise ValueError(f"unknown robosuite task '{task}' (tasks: {', '.join(TASKS)}, each optionally :SIZE, 16-512)")
         self.task = task
-        self.conf = TASKS[task]
+        self.conf = TASKS[task_key]
         self.max_steps = int(options.get("max_steps", 400))
         kwargs = dict(
             robots="Panda",
@@ -76,8 +84,8 @@ class RobosuiteEnv:
     def _tune_renderer(self):
         ctx = self.sim._render_context_offscreen
         self.model.vis.quality.offsamples = 0
-        self.model.vis.global_.offwidth = SIZE
-        self.model.vis.global_.offheight = SIZE
+        self.model.vis.global_.offwidth = self.size
+        self.model.vis.global_.offheight = self.size
         ctx.con.free()
         ctx._set_mujoco_context_and_buffers()
 
@@ -120,7 +128,7 @@ class RobosuiteEnv:
     # --- observation ---------------------------------------------------------------------
 
     def _render_rgb(self, cam):
-        img = self.sim.render(camera_name=cam, width=SIZE, height=SIZE)
+        img = self.sim.render(camera_name=cam, width=self.size, height=self.size)
         return np.ascontiguousarray(img[::-1])
 
     def low_dim(self):
@@ -155,7 +163,7 @@ class RobosuiteEnv:
         return {
             "task": self.task,
             "cameras": CAMERAS,
-            "image_size": [SIZE, SIZE],
+            "image_size": [self.size, self.size],
             "low_dim": 9,
             "action_dim": 7,
             "action_low": low.tolist(),
@@ -178,7 +186,7 @@ class RobosuiteEnv:
                 # moving with the robot for the wrist camera: matrices come per state from
                 # the worker's camera_matrices, not as a fixed model here).
                 "active_ids": [self.instance_names.index(n) + 1 for n in self.active_instances()],
-                "cameras": {cam: {"model": "pinhole", "size": [SIZE, SIZE]} for cam in CAMERAS},
+                "cameras": {cam: {"model": "pinhole", "size": [self.size, self.size]} for cam in CAMERAS},
                 # Algorithm 2 on robot0_gripper_qpos (agent_pos[7:9]) at the end effector
                 # (agent_pos[0:3]); the fingers move 0.002-0.004 per step and rest below 1e-4.
                 "keypoints": {
@@ -227,7 +235,7 @@ class RobosuiteEnv:
         out = {}
         for cam in cameras or CAMERAS:
             if segmentation or depth:
-                rgb, dep = self.sim.render(camera_name=cam, width=SIZE, height=SIZE, depth=True)
+                rgb, dep = self.sim.render(camera_name=cam, width=self.size, height=self.size, depth=True)
                 out[f"image/{cam}"] = np.ascontiguousarray(rgb[::-1])
                 if depth:
                     real = camera_utils.get_real_depth_map(self.sim, dep)
@@ -235,7 +243,7 @@ class RobosuiteEnv:
             else:
                 out[f"image/{cam}"] = self._render_rgb(cam)
             if segmentation:
-                seg = self.sim.render(camera_name=cam, width=SIZE, height=SIZE, segmentation=True)
+                seg = self.sim.render(camera_name=cam, width=self.size, height=self.size, segmentation=True)
                 geoms = seg[::-1, :, 1].astype(np.int64)
                 inst = self.geom_to_instance[np.clip(geoms + 1, 0, len(self.geom_to_instance) - 1)]
                 out[f"segmentation/{cam}"] = np.ascontiguousarray(inst, dtype=np.int32)
@@ -247,7 +255,7 @@ class RobosuiteEnv:
 
         out = {}
         for cam in cameras or CAMERAS:
-            out[f"intrinsics/{cam}"] = camera_utils.get_camera_intrinsic_matrix(self.sim, cam, SIZE, SIZE)
+            out[f"intrinsics/{cam}"] = camera_utils.get_camera_intrinsic_matrix(self.sim, cam, self.size, self.size)
             out[f"extrinsics/{cam}"] = camera_utils.get_camera_extrinsic_matrix(self.sim, cam)
         return out
 
@@ -285,9 +293,9 @@ class RobosuiteEnv:
         shadows = self.model._model.light_castshadow.copy()
         self.model._model.light_castshadow[:] = 0
         for cam in cams:
-            rgb, dep = self.sim.render(camera_name=cam, width=SIZE, height=SIZE, depth=True)
+            rgb, dep = self.sim.render(camera_name=cam, width=self.size, height=self.size, depth=True)
             depth = camera_utils.get_real_depth_map(self.sim, dep)[::-1].astype(np.float64)
-            seg = self.sim.render(camera_name=cam, width=SIZE, height=SIZE, segmentation=True)[::-1]
+            seg = self.sim.render(camera_name=cam, width=self.size, height=self.size, segmentation=True)[::-1]
             geom = np.where(seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 1], -1)
             seen[cam] = (depth, geom, self._camera(cam))
         self.model._model.light_castshadow[:] = shadows
@@ -296,7 +304,7 @@ class RobosuiteEnv:
         self.set_state(state_to, False)
         pos_b, rot_b = np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3)
         out = {}
-        v, u = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+        v, u = np.mgrid[0:self.size, 0:self.size].astype(np.float64)
         for cam in cams:
             depth, geom, (k, pose_a) = seen[cam]
             k_b, pose_b = self._camera(cam)
@@ -318,7 +326,7 @@ class RobosuiteEnv:
         from robosuite.utils import camera_utils
 
         return (
-            camera_utils.get_camera_intrinsic_matrix(self.sim, cam, SIZE, SIZE),
+            camera_utils.get_camera_intrinsic_matrix(self.sim, cam, self.size, self.size),
             camera_utils.get_camera_extrinsic_matrix(self.sim, cam),
         )
 
