@@ -42,7 +42,15 @@ pub fn library() -> Option<&'static Library> {
             return None;
         }
         let path = std::env::var("MANIREP_DNNL_LIB").unwrap_or_else(|_| "libdnnl.so.2".into());
-        Library::load(&path).ok()
+        Library::load(&path)
+            .map_err(|e| {
+                // Once per process: without it every convolution silently takes burn's kernels,
+                // 2-3x slower, which looks like a slow machine rather than a missing package.
+                eprintln!(
+                    "manirep: oneDNN not loaded ({e}); convolutions use burn's slower kernels (install libdnnl-dev, or set MANIREP_CONV=burn to silence this)"
+                );
+            })
+            .ok()
     })
     .as_ref()
 }
