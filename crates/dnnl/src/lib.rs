@@ -583,7 +583,16 @@ impl Drop for PrimitiveDesc<'_> {
 }
 
 /// A reorder between two layouts of the same tensor (cached with its op, never destroyed).
-struct Primitive(dnnl_primitive_t);
+/// Like the convolutions it takes a scratchpad per call: oneDNN's default (library) mode may
+/// share one scratchpad between primitives and is not safe to execute concurrently. With
+/// default attributes, joint-training tests running in parallel threads of one process
+/// diverged from their first step about one time in six (2 of 7 runs of
+/// `cargo test -p manirep-policy --test aux`); with user scratchpads, 0 of 25.
+struct Primitive {
+    prim: dnnl_primitive_t,
+    scratch: dnnl_memory_desc_t,
+    scratch_bytes: usize,
+}
 
 unsafe impl Send for Primitive {}
 unsafe impl Sync for Primitive {}
@@ -595,32 +604,38 @@ impl Primitive {
         to: &dnnl_memory_desc_t,
     ) -> Result<Self, String> {
         let api = &lib.api;
+        let attr = Attr::new(api)?;
         let mut pd = null_mut();
-        // SAFETY: initialised descriptors, live engine, default attributes.
+        // SAFETY: initialised descriptors, live engine, live attributes.
         check(
             unsafe {
                 api.dnnl_reorder_primitive_desc_create(
-                    &mut pd,
-                    from,
-                    lib.engine,
-                    to,
-                    lib.engine,
-                    null(),
+                    &mut pd, from, lib.engine, to, lib.engine, attr.0,
                 )
             },
             "reorder descriptor",
         )?;
         let pd = PrimitiveDesc(pd, api);
+        // SAFETY: live pd.
+        let scratch =
+            unsafe { *api.dnnl_primitive_desc_query_md(pd.0, dnnl_query_scratchpad_md, 0) };
         let mut prim = null_mut();
         // SAFETY: live pd.
         check(
             unsafe { api.dnnl_primitive_create(&mut prim, pd.0) },
             "reorder",
         )?;
-        Ok(Self(prim))
+        Ok(Self {
+            prim,
+            scratch,
+            // SAFETY: initialised descriptor.
+            scratch_bytes: unsafe { api.dnnl_memory_desc_get_size(&scratch) },
+        })
     }
 
-    fn execute(&self, lib: &Library, stream: dnnl_stream_t, from: &Memory, to: &Memory) {
+    fn execute(&self, lib: &'static Library, stream: dnnl_stream_t, from: &Memory, to: &Memory) {
+        let mut scratch = vec![0u8; self.scratch_bytes];
+        let scratch_mem = Memory::new(lib, &self.scratch, scratch.as_mut_ptr().cast());
         let args = [
             dnnl_exec_arg_t {
                 arg: DNNL_ARG_FROM as c_int,
@@ -630,16 +645,23 @@ impl Primitive {
                 arg: DNNL_ARG_TO as c_int,
                 memory: to.0,
             },
+            dnnl_exec_arg_t {
+                arg: DNNL_ARG_SCRATCHPAD as c_int,
+                memory: scratch_mem.0,
+            },
         ];
-        // SAFETY: both memories wrap live buffers of their descriptors' sizes.
+        // SAFETY: every memory wraps a live buffer of its descriptor's size.
         check(
             unsafe {
                 lib.api
-                    .dnnl_primitive_execute(self.0, stream, 2, args.as_ptr())
+                    .dnnl_primitive_execute(self.prim, stream, 3, args.as_ptr())
             },
             "reorder",
         )
         .unwrap();
+        // The scratchpad is freed on return: let the reorder finish with it first.
+        // SAFETY: stream from this thread's cache.
+        check(unsafe { lib.api.dnnl_stream_wait(stream) }, "wait").unwrap();
     }
 }
 

@@ -186,3 +186,72 @@ fn bf16_passes_stay_within_bf16_rounding() {
         );
     }
 }
+
+#[test]
+fn concurrent_calls_of_several_shapes_give_the_single_threaded_results() {
+    // Threads convolving at once (evaluation workers, concurrent runs in one process) must
+    // not share any buffer: every reorder and primitive takes its own scratchpad. (This test
+    // did not catch the shared reorder scratchpad that made parallel training tests diverge;
+    // it guards the per-call buffers of all three passes.)
+    let lib = library().expect("libdnnl.so.2 not found: apt-get install libdnnl-dev");
+    let shape = |cin: usize, cout: usize, hw: usize| Conv2dShape {
+        n: 4,
+        cin,
+        hw: [hw, hw],
+        cout,
+        kernel: [3, 3],
+        stride: [1, 1],
+        padding: [1, 1],
+        precision: Precision::F32,
+        bias: false,
+    };
+    let shapes = [
+        shape(16, 32, 20),
+        shape(32, 64, 10),
+        shape(64, 16, 12),
+        shape(3, 16, 24),
+    ];
+    let inputs: Vec<(Vec<f32>, Vec<f32>)> = shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let x = values(s.n * s.cin * s.hw[0] * s.hw[1], 10 + i as u32);
+            let w = values(s.cout * s.cin * 9, 20 + i as u32);
+            (x, w)
+        })
+        .collect();
+    // All three passes of shape i: the output, the input gradient and the weight gradient
+    // (with the output standing in for the incoming gradient).
+    let forward = |i: usize| {
+        let s = &shapes[i];
+        let [ho, wo] = s.out_hw();
+        let (x, w) = &inputs[i];
+        let mut y = vec![0.0; s.n * s.cout * ho * wo];
+        lib.conv2d_forward(s, x, w, None, &mut y);
+        let mut dx = vec![0.0; x.len()];
+        lib.conv2d_backward_data(s, &y, w, &mut dx);
+        let mut dw = vec![0.0; w.len()];
+        lib.conv2d_backward_weights(s, x, &y, &mut dw, None);
+        [y, dx, dw].concat()
+    };
+    let alone: Vec<Vec<f32>> = (0..shapes.len()).map(forward).collect();
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..8)
+            .map(|t| {
+                let (alone, forward) = (&alone, &forward);
+                scope.spawn(move || {
+                    for k in 0..100 {
+                        let i = (t + k) % shapes.len();
+                        assert!(
+                            forward(i) == alone[i],
+                            "thread {t}, call {k}: shape {i} differs"
+                        );
+                    }
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join().unwrap();
+        }
+    });
+}
