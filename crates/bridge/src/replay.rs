@@ -94,6 +94,53 @@ pub fn camera_projections(
     Ok(wanted)
 }
 
+/// What one camera's replayed episode gives, from its frames' states (one row each).
+type EpisodePass<'a> = dyn FnMut(&mut RemoteEnv, &str, &[&[f64]]) -> Result<Values, String> + 'a;
+
+/// Writes `<prefix><camera>` for every camera of the store's task, `dtype` and `frame` shape
+/// per frame, from `episode` run on each episode's states; keys that exist are kept unless
+/// `replace`. One camera per pass, streamed episode by episode: each key is one crash-safe
+/// add and memory stays at one episode. Returns the keys written.
+fn per_camera_pass(
+    path: &Path,
+    prefix: &str,
+    dtype: DType,
+    frame: &dyn Fn(usize, usize) -> Vec<usize>,
+    replace: bool,
+    progress: &mut dyn FnMut(&str, usize, usize),
+    episode: &mut EpisodePass,
+) -> Result<Vec<String>, String> {
+    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
+    let (store, mut env) = open_replay(path)?;
+    let cameras = manirep_sim::Env::spec(&env).cameras.clone();
+    let (h, w) = manirep_sim::Env::spec(&env).image_size;
+    let wanted: Vec<String> = cameras
+        .iter()
+        .map(|c| format!("{prefix}{c}"))
+        .filter(|k| replace || store.key(k).is_none())
+        .collect();
+    if wanted.is_empty() {
+        return Ok(wanted);
+    }
+    let mut writer = StoreWriter::open_append(path).map_err(|e| err(&e))?;
+    let episodes = store.num_episodes();
+    for key in &wanted {
+        let cam = key.strip_prefix(prefix).expect("prefixed");
+        let mut new = writer
+            .begin_array(key, dtype, &frame(h, w), replace)
+            .map_err(|x| err(&x))?;
+        for e in 0..episodes {
+            let (states, width) = episode_states(&store, e).map_err(|x| err(&x))?;
+            let rows: Vec<&[f64]> = states.chunks_exact(width).collect();
+            let values = episode(&mut env, cam, &rows).map_err(|x| err(&x))?;
+            new.write(&values).map_err(|x| err(&x))?;
+            progress(key, e + 1, episodes);
+        }
+        new.finish().map_err(|x| err(&x))?;
+    }
+    Ok(wanted)
+}
+
 /// Writes `flow_<camera>` for every camera: exact rigid flow from each frame's state to the
 /// next one's ([`RemoteEnv::rigid_flow`]), zeros at each episode's last frame, as the native
 /// tasks store it. Keys that exist are kept unless `replace`; returns the keys written.
@@ -102,37 +149,27 @@ pub fn exact_flow(
     replace: bool,
     progress: &mut dyn FnMut(&str, usize, usize),
 ) -> Result<Vec<String>, String> {
-    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
-    let (store, mut env) = open_replay(path)?;
-    let cameras = manirep_sim::Env::spec(&env).cameras.clone();
-    let (h, w) = manirep_sim::Env::spec(&env).image_size;
-    let wanted: Vec<String> = cameras
-        .iter()
-        .map(|c| format!("flow_{c}"))
-        .filter(|k| replace || store.key(k).is_none())
-        .collect();
-    let mut writer = StoreWriter::open_append(path).map_err(|e| err(&e))?;
-    let episodes = store.num_episodes();
-    // One camera per pass, streamed episode by episode (a frame's flow is 56 KB).
-    for key in &wanted {
-        let cam = key.strip_prefix("flow_").expect("flow_ prefix");
-        let mut new = writer
-            .begin_array(key, DType::F32, &[h, w, 2], replace)
-            .map_err(|x| err(&x))?;
-        for e in 0..episodes {
-            let (states, width) = episode_states(&store, e).map_err(|x| err(&x))?;
-            let rows: Vec<&[f64]> = states.chunks_exact(width).collect();
+    let frame = |h, w| vec![h, w, 2];
+    per_camera_pass(
+        path,
+        "flow_",
+        DType::F32,
+        &frame,
+        replace,
+        progress,
+        &mut |env, cam, rows| {
+            let (h, w) = manirep_sim::Env::spec(env).image_size;
             let mut buf = Vec::with_capacity(rows.len() * h * w * 2);
             for pair in rows.windows(2) {
-                buf.extend(env.rigid_flow(pair[0], pair[1], cam).map_err(|x| err(&x))?);
+                buf.extend(
+                    env.rigid_flow(pair[0], pair[1], cam)
+                        .map_err(|e| e.to_string())?,
+                );
             }
             buf.resize(rows.len() * h * w * 2, 0.0);
-            new.write(&Values::F32(buf)).map_err(|x| err(&x))?;
-            progress(key, e + 1, episodes);
-        }
-        new.finish().map_err(|x| err(&x))?;
-    }
-    Ok(wanted)
+            Ok(Values::F32(buf))
+        },
+    )
 }
 
 /// Writes `ids_<camera>` for every camera of the store's task by replaying its states; keys
@@ -143,48 +180,30 @@ pub fn instance_ids(
     replace: bool,
     progress: &mut dyn FnMut(&str, usize, usize),
 ) -> Result<Vec<String>, String> {
-    let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
-    let (store, mut env) = open_replay(path)?;
-    let cameras = manirep_sim::Env::spec(&env).cameras.clone();
-    let (h, w) = manirep_sim::Env::spec(&env).image_size;
-    let wanted: Vec<String> = cameras
-        .iter()
-        .map(|c| format!("ids_{c}"))
-        .filter(|k| replace || store.key(k).is_none())
-        .collect();
-    if wanted.is_empty() {
-        return Ok(wanted);
-    }
-    let mut writer = StoreWriter::open_append(path).map_err(|e| err(&e))?;
-    let episodes = store.num_episodes();
-    // One camera per pass, streamed episode by episode: each key is one crash-safe add and
-    // memory stays at one episode.
-    for key in &wanted {
-        let cam = key.strip_prefix("ids_").expect("ids_ prefix");
-        let mut new = writer
-            .begin_array(key, DType::U8, &[h, w], replace)
-            .map_err(|x| err(&x))?;
-        for e in 0..episodes {
-            let (values, width) = episode_states(&store, e).map_err(|x| err(&x))?;
-            let mut buf = Vec::with_capacity(values.len() / width * h * w);
-            for state in values.chunks_exact(width) {
-                env.set_state(state, false).map_err(|x| err(&x))?;
-                let reply = env.render(&[cam], true, false).map_err(|x| err(&x))?;
+    let frame = |h, w| vec![h, w];
+    per_camera_pass(
+        path,
+        "ids_",
+        DType::U8,
+        &frame,
+        replace,
+        progress,
+        &mut |env, cam, rows| {
+            let (h, w) = manirep_sim::Env::spec(env).image_size;
+            let mut buf = Vec::with_capacity(rows.len() * h * w);
+            for state in rows {
+                env.set_state(state, false).map_err(|e| e.to_string())?;
+                let reply = env.render(&[cam], true, false).map_err(|e| e.to_string())?;
                 let ids = reply
                     .array(&format!("segmentation/{cam}"))
                     .and_then(|a| a.to_i32())
                     .filter(|v| v.len() == h * w)
                     .ok_or_else(|| {
-                        err(&format!(
-                            "the worker sent no {h} x {w} segmentation for {cam}"
-                        ))
+                        format!("the worker sent no {h} x {w} segmentation for {cam}")
                     })?;
                 buf.extend(ids.iter().map(|&id| u8::try_from(id).unwrap_or(u8::MAX)));
             }
-            new.write(&Values::U8(buf)).map_err(|x| err(&x))?;
-            progress(key, e + 1, episodes);
-        }
-        new.finish().map_err(|x| err(&x))?;
-    }
-    Ok(wanted)
+            Ok(Values::U8(buf))
+        },
+    )
 }
