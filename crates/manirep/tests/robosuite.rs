@@ -133,14 +133,7 @@ fn check_keypoints(store_path: &std::path::Path, report: &str) {
     };
     // The end effector through each frame's projection: within the gripper's extent in the
     // replayed segmentation (it lies between the fingers) in nearly every frame.
-    let project = |t: usize| {
-        let p = &cams[t * 12..t * 12 + 12];
-        let x = [0, 1, 2].map(|i| f64::from(pos[t * 9 + i]));
-        let h: Vec<f64> = (0..3)
-            .map(|i| p[i * 4 + 3] + (0..3).map(|j| p[i * 4 + j] * x[j]).sum::<f64>())
-            .collect();
-        [h[0] / h[2], h[1] / h[2]]
-    };
+    let project = |t: usize| project_eef(&cams, &pos, t);
     let on_gripper = |t: usize| {
         let pixels: Vec<(f64, f64)> = (0..84 * 84)
             .filter(|&i| ids[t * 84 * 84 + i] == gripper)
@@ -195,14 +188,7 @@ fn check_flow(store_path: &std::path::Path) {
     let id = |name: &str| 1 + names.iter().position(|x| x == name).unwrap() as u8;
     let (bin, gripper) = (id("bin2"), id("PandaGripper0_right"));
     let px = 84 * 84;
-    let project = |t: usize| {
-        let p = &cams[t * 12..t * 12 + 12];
-        let x = [0, 1, 2].map(|i| f64::from(pos[t * 9 + i]));
-        let h: Vec<f64> = (0..3)
-            .map(|i| p[i * 4 + 3] + (0..3).map(|j| p[i * 4 + j] * x[j]).sum::<f64>())
-            .collect();
-        [h[0] / h[2], h[1] / h[2]]
-    };
+    let project = |t: usize| project_eef(&cams, &pos, t);
     let (mut checked, mut worst) = (0, 0.0f64);
     for t in 0..n - 1 {
         let f = &flow[t * px * 2..(t + 1) * px * 2];
@@ -237,4 +223,15 @@ fn check_flow(store_path: &std::path::Path) {
         "gripper flow off the end effector's motion by {worst:.2} of it"
     );
     assert!(flow[(n - 1) * px * 2..].iter().all(|&x| x == 0.0));
+}
+
+/// Frame `t`'s end effector (`agent_pos[0:3]`, 9 values a frame) through its 3 x 4 camera
+/// projection (`cams`, 12 values a frame): (column, row) pixels.
+fn project_eef(cams: &[f64], pos: &[f32], t: usize) -> [f64; 2] {
+    let p = &cams[t * 12..t * 12 + 12];
+    let x = [0, 1, 2].map(|i| f64::from(pos[t * 9 + i]));
+    let h: Vec<f64> = (0..3)
+        .map(|i| p[i * 4 + 3] + (0..3).map(|j| p[i * 4 + j] * x[j]).sum::<f64>())
+        .collect();
+    [h[0] / h[2], h[1] / h[2]]
 }
