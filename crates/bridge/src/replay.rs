@@ -43,6 +43,20 @@ fn episode_states(store: &EpisodeStore, e: usize) -> Result<(Vec<f64>, usize), S
     }
 }
 
+/// `<prefix><camera>` for each camera, less the keys the store has unless `replace`.
+fn keys_to_write(
+    store: &EpisodeStore,
+    cameras: &[String],
+    prefix: &str,
+    replace: bool,
+) -> Vec<String> {
+    cameras
+        .iter()
+        .map(|c| format!("{prefix}{c}"))
+        .filter(|k| replace || store.key(k).is_none())
+        .collect()
+}
+
 /// Writes `camera_<camera>` for every camera of the store's task: each frame's 3 x 4
 /// projection `K [R | t]` (float64) at its restored state, the per-frame camera model
 /// Algorithm 2 projects keypoints through (the eye-in-hand camera moves with the arm).
@@ -55,11 +69,7 @@ pub fn camera_projections(
     let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
     let (store, mut env) = open_replay(path)?;
     let cameras = manirep_sim::Env::spec(&env).cameras.clone();
-    let wanted: Vec<String> = cameras
-        .iter()
-        .map(|c| format!("camera_{c}"))
-        .filter(|k| replace || store.key(k).is_none())
-        .collect();
+    let wanted = keys_to_write(&store, &cameras, "camera_", replace);
     if wanted.is_empty() {
         return Ok(wanted);
     }
@@ -114,11 +124,7 @@ fn per_camera_pass(
     let (store, mut env) = open_replay(path)?;
     let cameras = manirep_sim::Env::spec(&env).cameras.clone();
     let (h, w) = manirep_sim::Env::spec(&env).image_size;
-    let wanted: Vec<String> = cameras
-        .iter()
-        .map(|c| format!("{prefix}{c}"))
-        .filter(|k| replace || store.key(k).is_none())
-        .collect();
+    let wanted = keys_to_write(&store, &cameras, prefix, replace);
     if wanted.is_empty() {
         return Ok(wanted);
     }
