@@ -77,7 +77,7 @@ struct Replace<F> {
     f: F,
 }
 
-impl<F: FnMut(&str, Tensor<1>) -> Option<Tensor<1>>> ModuleMapper for Replace<F> {
+impl<F: FnMut(&str, Tensor<1>) -> Tensor<1>> ModuleMapper for Replace<F> {
     fn enter_module(&mut self, name: &str, _container: &str) {
         self.path.push(name.to_string());
     }
@@ -90,28 +90,26 @@ impl<F: FnMut(&str, Tensor<1>) -> Option<Tensor<1>>> ModuleMapper for Replace<F>
         let n = dims.iter().product::<usize>();
         let autodiff = tensor.is_autodiff();
         let require_grad = tensor.is_require_grad();
-        let flat = tensor.clone().inner().reshape([n]);
-        let updated = match (self.f)(&self.path.join("."), flat) {
-            None => tensor,
-            Some(new) => {
-                assert_eq!(
-                    new.dims()[0],
-                    n,
-                    "replacement for {} has the wrong size",
-                    self.path.join(".")
-                );
-                let t: Tensor<D> = new.reshape(dims);
-                let t = if autodiff { Tensor::from_inner(t) } else { t };
-                if require_grad { t.require_grad() } else { t }
-            }
-        };
-        Param::from_mapped_value(id, updated, mapper)
+        // The parameter's buffer moves into `f` without a second reference, so that a kernel
+        // holding the only handle may update it in place (the optimiser and the EMA over the
+        // paper model's 1 GB of weights would otherwise allocate and fault in 1 GB per step).
+        let new = (self.f)(&self.path.join("."), tensor.inner().reshape([n]));
+        assert_eq!(
+            new.dims()[0],
+            n,
+            "replacement for {} has the wrong size",
+            self.path.join(".")
+        );
+        let t: Tensor<D> = new.reshape(dims);
+        let t = if autodiff { Tensor::from_inner(t) } else { t };
+        let t = if require_grad { t.require_grad() } else { t };
+        Param::from_mapped_value(id, t, mapper)
     }
 }
 
-/// Replace parameters: `f(path, current_flat_value)` returns the new flat value, or `None` to
-/// keep the parameter. Autodiff association and `require_grad` are preserved.
-pub fn replace<M: Module>(module: M, f: impl FnMut(&str, Tensor<1>) -> Option<Tensor<1>>) -> M {
+/// Replace parameters: `f(path, current_flat_value)` returns the new flat value (the current
+/// one to keep it). Autodiff association and `require_grad` are preserved.
+pub fn replace<M: Module>(module: M, f: impl FnMut(&str, Tensor<1>) -> Tensor<1>) -> M {
     module.map(&mut Replace {
         path: Vec::new(),
         f,

@@ -291,9 +291,7 @@ fn uncertainty_weights_value_and_gradient() {
     let w = UncertaintyWeights::new(3, &d);
     assert_eq!(values(w.weights()), vec![1.0, 1.0, 1.0]);
     // Replacements are plain (inner) tensors; `replace` restores the autodiff association.
-    let w = params::replace(w, |_, _| {
-        Some(params::from_vec(s.to_vec(), &Device::flex()))
-    });
+    let w = params::replace(w, |_, _| params::from_vec(s.to_vec(), &Device::flex()));
     let losses: Vec<Tensor<1>> = l
         .iter()
         .map(|&v| Tensor::<1>::from_floats([v], &d).require_grad())
@@ -350,7 +348,9 @@ impl Adam {
         let bc2 = 1.0 - b2.powi(self.t);
         let (lr, m, v) = (self.lr, &mut self.m, &mut self.v);
         params::replace(module, |path, p| {
-            let g = g.remove(path)?;
+            let Some(g) = g.remove(path) else {
+                return p;
+            };
             let mi = match m.remove(path) {
                 Some(x) => x.mul_scalar(b1) + g.clone().mul_scalar(1.0 - b1),
                 None => g.clone().mul_scalar(1.0 - b1),
@@ -364,7 +364,7 @@ impl Adam {
             let new = p - (mi.clone().div_scalar(bc1) / denom).mul_scalar(lr);
             m.insert(path.to_string(), mi);
             v.insert(path.to_string(), vi);
-            Some(new)
+            new
         })
     }
 }

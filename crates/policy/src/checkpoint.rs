@@ -148,12 +148,10 @@ pub fn load_module<M: Module>(
     let module = params::replace(module, |path, current| {
         let key = format!("{prefix}/{path}");
         match tensors.get(&key) {
-            Some((_, v)) if v.len() == current.dims()[0] => {
-                Some(params::from_vec(v.clone(), device))
-            }
+            Some((_, v)) if v.len() == current.dims()[0] => params::from_vec(v.clone(), device),
             _ => {
                 missing.get_or_insert(key);
-                None
+                current
             }
         }
     });

@@ -110,15 +110,23 @@ pub fn global_norm(grads: &[Named]) -> f64 {
     if grads.is_empty() {
         return 0.0;
     }
-    let sq: Vec<Tensor<1>> = grads
+    // Per-parameter sums added on the host in a fixed order: parameters whose gradient is
+    // exactly zero (auxiliary decoders at w = 0) must not change the norm. On the CPU each sum
+    // is one pass without a squared copy; elsewhere one device sum per parameter, read back
+    // together.
+    let fused: Option<Vec<f64>> = grads
         .iter()
-        .map(|g| g.value.clone().powi_scalar(2).sum())
+        .map(|g| optim_kernels::sum_squares(&g.value))
         .collect();
-    // Per-parameter sums added on the host in a fixed order: a device-side sum's rounding
-    // depends on how many parameters there are, and parameters whose gradient is exactly zero
-    // (auxiliary decoders at w = 0) must not change the norm.
-    let per_param = params::to_vec(&Tensor::cat(sq, 0));
-    per_param.iter().map(|&x| x as f64).sum::<f64>().sqrt()
+    let per_param = fused.unwrap_or_else(|| {
+        let sq: Vec<Tensor<1>> = grads
+            .iter()
+            .map(|g| g.value.clone().powi_scalar(2).sum())
+            .collect();
+        let sums = params::to_vec(&Tensor::cat(sq, 0));
+        sums.iter().map(|&x| x as f64).collect()
+    });
+    per_param.iter().sum::<f64>().sqrt()
 }
 
 /// Apply one AdamW step with learning rate `lr` to `module`, given its gradients. Returns the
@@ -155,18 +163,20 @@ pub fn adamw_step<M: Module>(
         clip,
     };
     let module = params::replace(module, |path, p| {
-        let g = by_path.remove(path)?;
+        let Some(g) = by_path.remove(path) else {
+            return p;
+        };
         let zeros = || Tensor::<1>::zeros(g.dims(), &g.device());
         let m = state.m.remove(path).unwrap_or_else(zeros);
         let v = state.v.remove(path).unwrap_or_else(zeros);
         // One pass per parameter on the CPU, composed tensor ops elsewhere.
-        let (p, m, v) = match optim_kernels::adamw(&p, &g, m, v, scalars) {
+        let (p, m, v) = match optim_kernels::adamw(p, &g, m, v, scalars) {
             Ok(updated) => updated,
-            Err((m, v)) => adamw_composed(p, g, m, v, scalars),
+            Err((p, m, v)) => adamw_composed(p, g, m, v, scalars),
         };
         state.m.insert(path.to_string(), m);
         state.v.insert(path.to_string(), v);
-        Some(p)
+        p
     });
     (module, norm)
 }
@@ -198,13 +208,11 @@ pub fn ema_update<M: Module, E: Module>(ema: E, model: &M, cfg: &OptimConfig, st
         .into_iter()
         .map(|p| (p.path, p.value))
         .collect();
-    params::replace(ema, |path, e| {
-        let p = current.remove(path)?;
-        Some(if decay == 0.0 {
-            p
-        } else {
-            e.mul_scalar(decay) + p.mul_scalar(1.0 - decay)
-        })
+    params::replace(ema, |path, e| match current.remove(path) {
+        None => e,
+        Some(p) if decay == 0.0 => p,
+        Some(p) => optim_kernels::ema(e, &p, decay)
+            .unwrap_or_else(|e| e.mul_scalar(decay) + p.mul_scalar(1.0 - decay)),
     })
 }
 
@@ -248,7 +256,7 @@ mod tests {
             clip: 0.5,
         };
         let composed = adamw_composed(p.clone(), g.clone(), m.clone(), v.clone(), s);
-        let fused = optim_kernels::adamw(&p, &g, m, v, s).expect("flex takes the fused path");
+        let fused = optim_kernels::adamw(p, &g, m, v, s).expect("flex takes the fused path");
         for (a, b) in [
             (fused.0, composed.0),
             (fused.1, composed.1),
@@ -259,6 +267,29 @@ mod tests {
                 assert!((x - y).abs() <= 1e-6 * (1.0 + y.abs()), "{x} vs {y}");
             }
         }
+    }
+
+    #[test]
+    fn fused_ema_equals_the_composed_blend_and_runs_in_place() {
+        let d = manirep_nn::Device::flex();
+        let n = 100_003;
+        let e: Tensor<1> = params::from_vec((0..n).map(|i| (i as f32 * 0.3).cos()).collect(), &d);
+        let p: Tensor<1> = params::from_vec((0..n).map(|i| (i as f32 * 0.7).sin()).collect(), &d);
+        let decay = 0.9f32;
+        let want = e.clone().mul_scalar(decay) + p.clone().mul_scalar(1.0 - decay);
+        let want = params::to_vec(&want);
+        let got = optim_kernels::ema(e, &p, decay).expect("flex takes the fused path");
+        // Same arithmetic in the same order: checkpoints of earlier runs stay reproducible.
+        let first_diff = params::to_vec(&got)
+            .iter()
+            .zip(&want)
+            .position(|(a, b)| a != b);
+        assert_eq!(first_diff, None);
+        // A shared EMA buffer is copied, not overwritten under its other owner.
+        let shared = params::from_vec(vec![1.0; 8], &d);
+        let blended = optim_kernels::ema(shared.clone(), &params::from_vec(vec![0.0; 8], &d), 0.5);
+        assert_eq!(params::to_vec(&blended.unwrap()), vec![0.5; 8]);
+        assert_eq!(params::to_vec(&shared), vec![1.0; 8]);
     }
 
     #[test]
