@@ -180,7 +180,7 @@ impl Library {
         for (a, &ptr) in op.args.iter().zip(&user) {
             let user_mem = Memory::new(self, &a.user, ptr.cast());
             let internal = a.reorder.as_ref().map(|reorder| {
-                temps.push(vec![0u8; a.internal_bytes]);
+                temps.push(scratch::take(a.internal_bytes));
                 let buf = temps.last_mut().unwrap().as_mut_ptr().cast();
                 let internal = Memory::new(self, &a.internal, buf);
                 if a.input {
@@ -190,7 +190,7 @@ impl Library {
             });
             mems.push((user_mem, internal));
         }
-        let mut scratch = vec![0u8; op.scratch_bytes];
+        let mut scratch = scratch::take(op.scratch_bytes);
         let scratch_mem = Memory::new(self, &op.scratch, scratch.as_mut_ptr().cast());
         let exec: Vec<dnnl_exec_arg_t> = op
             .args
@@ -222,6 +222,49 @@ impl Library {
         }
         // SAFETY: stream from this thread's cache.
         check(unsafe { self.api.dnnl_stream_wait(stream) }, "wait").unwrap();
+        drop((mems, scratch_mem));
+        temps.push(scratch);
+        scratch::give_back(temps);
+    }
+}
+
+/// The temporaries of a call (arguments in the primitive's layout, its scratchpad), reused
+/// from call to call on each thread. A fresh buffer of the paper U-Net's 84 MB weight is
+/// faulted in page by page at every pass; a reused one is not. Contents are never read before
+/// oneDNN writes them, so reused buffers are not cleared.
+mod scratch {
+    use std::cell::RefCell;
+
+    /// Buffers kept per thread: a call needs at most one per argument plus the scratchpad.
+    const KEEP: usize = 6;
+
+    thread_local! {
+        static FREE: RefCell<Vec<Vec<u8>>> = const { RefCell::new(Vec::new()) };
+    }
+
+    /// A buffer of exactly `bytes` bytes: the smallest free one that is large enough, else the
+    /// largest grown, else a new one.
+    pub fn take(bytes: usize) -> Vec<u8> {
+        let mut buf = FREE.with(|f| {
+            let mut free = f.borrow_mut();
+            let fit = (0..free.len())
+                .filter(|&i| free[i].capacity() >= bytes)
+                .min_by_key(|&i| free[i].capacity());
+            let pick = fit.or_else(|| (0..free.len()).max_by_key(|&i| free[i].capacity()));
+            pick.map(|i| free.swap_remove(i)).unwrap_or_default()
+        });
+        buf.resize(bytes, 0);
+        buf
+    }
+
+    /// Return buffers for later calls on this thread (the largest `KEEP` are kept).
+    pub fn give_back(bufs: Vec<Vec<u8>>) {
+        FREE.with(|f| {
+            let mut free = f.borrow_mut();
+            free.extend(bufs.into_iter().filter(|b| b.capacity() > 0));
+            free.sort_by_key(|b| std::cmp::Reverse(b.capacity()));
+            free.truncate(KEEP);
+        });
     }
 }
 

@@ -112,9 +112,30 @@ pub fn conv_path() -> String {
 
 /// Output positions (batch x time) below which a temporal convolution keeps its GEMM kernel.
 const MIN_POSITIONS_PER_WEIGHT: usize = 64;
+/// Weights of at least this many elements (8 MB)...
+const LARGE_WEIGHT: usize = 1 << 21;
+/// ...with at most this many output positions also keep the GEMM kernel (stride 1 only).
+const MAX_POSITIONS_LARGE_WEIGHT: usize = 512;
+
+/// Whether a temporal convolution runs on oneDNN rather than the caller's GEMM kernel.
+///
+/// oneDNN reorders the weight into its blocked layout at every call and its kernels for a few
+/// time steps over thousands of channels are slow, above all the weight gradient; the GEMM
+/// reads the weight in place. With few output positions per weight the GEMM wins: batch-1
+/// inference of the paper U-Net streams 1 GB of weights per denoising step (oneDNN made DDPM-100
+/// 15.5 -> 28.5 s), and at training batch 64 the paper U-Net's 4- and 8-step layers with 8-84 MB
+/// weights ran 1.5-4x faster as GEMMs (`bench ops --preset paper`, 2026-12-14 22:20 UTC:
+/// 2048 x 4 steps, k 5: 100 / 159 / 493 ms forward / input / weight gradient on oneDNN, 78 /
+/// 100 / 127 as a GEMM). Small weights (cpu-small's U-Net) are 2-5x faster on oneDNN at every
+/// length, and strided layers would compute every stride-1 output as a GEMM.
+fn temporal_on_onednn(positions: usize, weight: usize, stride: usize) -> bool {
+    let large_and_short =
+        weight >= LARGE_WEIGHT && positions <= MAX_POSITIONS_LARGE_WEIGHT && stride == 1;
+    positions >= MIN_POSITIONS_PER_WEIGHT && !large_and_short
+}
 
 /// The U-Net's temporal convolution (B, Cin, T) * (Cout, Cin, K) on oneDNN, as a 2-D one of
-/// height 1; `None` where oneDNN cannot run it (the caller keeps its own kernel).
+/// height 1; `None` where the caller's GEMM kernel is the faster one or oneDNN cannot run it.
 pub fn conv1d_onednn(
     x: &Tensor<3>,
     w: &Tensor<3>,
@@ -124,11 +145,8 @@ pub fn conv1d_onednn(
 ) -> Option<Tensor<3>> {
     let [b, cin, t] = x.dims();
     let [cout, wcin, k] = w.dims();
-    // oneDNN reorders the weight into its blocked layout at every call; with few output
-    // positions per weight (batch-1 inference of the paper U-Net streams 1 GB of weights per
-    // denoising step) that copy costs more than the product, and the caller's GEMM, which
-    // reads the weight in place, wins.
-    if b * t < MIN_POSITIONS_PER_WEIGHT {
+    let t_out = (t + 2 * padding).saturating_sub(k) / stride + 1;
+    if !temporal_on_onednn(b * t_out, cout * wcin * k, stride) {
         return None;
     }
     let x4 = x.clone().reshape([b, cin, 1, t]);
