@@ -8,7 +8,8 @@
 //! created once per shape with oneDNN's preferred ("any") layouts and cached; where a preferred
 //! layout differs from the plain one, the call reorders into a temporary and back, which costs
 //! far less than the convolution it enables (blocked layouts are what its AVX-512/AMX kernels
-//! run on). Scratchpads are per call (user scratchpad mode), so one primitive may run on several
+//! run on); the two gradient passes of a convolution share one reorder of the incoming
+//! gradient ([`Library::conv2d_backward`]). Scratchpads are per call (user scratchpad mode), so one primitive may run on several
 //! threads at once, as parallel evaluation does.
 
 #[allow(clippy::all, clippy::pedantic, unsafe_op_in_unsafe_fn)]
@@ -141,6 +142,44 @@ impl Library {
         self.run(&op, &[x.as_ptr(), dy.as_ptr()], &mut outputs, s);
     }
 
+    /// Both gradient passes of one convolution: dx (when asked) from dy and w, and dw (and db
+    /// exactly when `s.bias`) from x and dy. dy is reordered into oneDNN's layout once for
+    /// both passes where they read it in the same layout, as they usually do.
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d_backward(
+        &'static self,
+        s: &Conv2dShape,
+        x: &[f32],
+        dy: &[f32],
+        w: &[f32],
+        dx: Option<&mut [f32]>,
+        dw: &mut [f32],
+        db: Option<&mut [f32]>,
+    ) {
+        assert_eq!(
+            db.is_some(),
+            s.bias,
+            "{s:?}: bias gradient asked iff the shape has one"
+        );
+        let mut staged = Staged::default();
+        if let Some(dx) = dx {
+            let op = self.expect_op(s, Pass::BackwardData);
+            let ins = [dy.as_ptr(), w.as_ptr()];
+            self.run_staged(&op, &ins, &mut [dx.as_mut_ptr()], s, &mut staged);
+        }
+        let op = self.expect_op(s, Pass::BackwardWeights);
+        let mut outputs = vec![dw.as_mut_ptr()];
+        outputs.extend(db.map(|b| b.as_mut_ptr()));
+        self.run_staged(
+            &op,
+            &[x.as_ptr(), dy.as_ptr()],
+            &mut outputs,
+            s,
+            &mut staged,
+        );
+        scratch::give_back(staged.0.into_iter().map(|e| e.2).collect());
+    }
+
     fn expect_op(&'static self, s: &Conv2dShape, pass: Pass) -> Arc<Op> {
         self.op(s, pass).unwrap_or_else(|| {
             panic!("oneDNN has no {pass:?} primitive for {s:?}; ask supports() first")
@@ -162,6 +201,21 @@ impl Library {
         outputs: &mut [*mut f32],
         s: &Conv2dShape,
     ) {
+        let mut staged = Staged::default();
+        self.run_staged(op, inputs, outputs, s, &mut staged);
+        scratch::give_back(staged.0.into_iter().map(|e| e.2).collect());
+    }
+
+    /// [`Self::run`], reading inputs already in the primitive's layout from `staged` and
+    /// leaving the ones it reorders there for the next primitive of the same pass.
+    fn run_staged(
+        &'static self,
+        op: &Op,
+        inputs: &[*const f32],
+        outputs: &mut [*mut f32],
+        s: &Conv2dShape,
+        staged: &mut Staged,
+    ) {
         assert_eq!(
             inputs.len() + outputs.len(),
             op.args.len(),
@@ -174,18 +228,25 @@ impl Library {
             .chain(outputs.iter().copied())
             .collect();
         // Per argument: the caller's buffer and, where the layouts differ, a temporary in the
-        // primitive's layout (filled from the caller's buffer for inputs).
-        let mut temps: Vec<Vec<u8>> = Vec::new();
+        // primitive's layout (filled from the caller's buffer for inputs, unless staged).
+        let mut out_temps: Vec<Vec<u8>> = Vec::new();
+        let mut new_staged: Vec<(*const f32, dnnl_memory_desc_t, Vec<u8>)> = Vec::new();
         let mut mems: Vec<(Memory, Option<Memory>)> = Vec::with_capacity(op.args.len());
         for (a, &ptr) in op.args.iter().zip(&user) {
             let user_mem = Memory::new(self, &a.user, ptr.cast());
             let internal = a.reorder.as_ref().map(|reorder| {
-                temps.push(scratch::take(a.internal_bytes));
-                let buf = temps.last_mut().unwrap().as_mut_ptr().cast();
-                let internal = Memory::new(self, &a.internal, buf);
-                if a.input {
-                    reorder.execute(self, stream, &user_mem, &internal);
+                if !a.input {
+                    out_temps.push(scratch::take(a.internal_bytes));
+                    let buf = out_temps.last_mut().unwrap().as_mut_ptr();
+                    return Memory::new(self, &a.internal, buf.cast());
                 }
+                if let Some(buf) = staged.find(self, ptr, &a.internal) {
+                    return Memory::new(self, &a.internal, buf.cast());
+                }
+                let mut buf = scratch::take(a.internal_bytes);
+                let internal = Memory::new(self, &a.internal, buf.as_mut_ptr().cast());
+                reorder.execute(self, stream, &user_mem, &internal);
+                new_staged.push((ptr.cast_const(), a.internal, buf));
                 internal
             });
             mems.push((user_mem, internal));
@@ -223,8 +284,31 @@ impl Library {
         // SAFETY: stream from this thread's cache.
         check(unsafe { self.api.dnnl_stream_wait(stream) }, "wait").unwrap();
         drop((mems, scratch_mem));
-        temps.push(scratch);
-        scratch::give_back(temps);
+        out_temps.push(scratch);
+        scratch::give_back(out_temps);
+        staged.0.extend(new_staged);
+    }
+}
+
+/// Inputs reordered into a primitive's layout during one pass, by the caller's buffer and the
+/// layout: the next primitive that reads the same buffer in the same layout skips the reorder.
+#[derive(Default)]
+struct Staged(Vec<(*const f32, dnnl_memory_desc_t, Vec<u8>)>);
+
+impl Staged {
+    fn find(
+        &mut self,
+        lib: &Library,
+        user: *mut f32,
+        desc: &dnnl_memory_desc_t,
+    ) -> Option<*mut u8> {
+        self.0
+            .iter_mut()
+            .find(|(p, d, _)| {
+                // SAFETY: both descriptors are initialised.
+                *p == user.cast_const() && unsafe { lib.api.dnnl_memory_desc_equal(d, desc) } != 0
+            })
+            .map(|(_, _, buf)| buf.as_mut_ptr())
     }
 }
 

@@ -130,6 +130,19 @@ fn three_passes_match_direct_convolution() {
                 );
             }
         }
+        // Both passes in one call (dy reordered once) give the very same numbers.
+        let (mut dx2, mut dw2) = (vec![0.0; x.len()], vec![0.0; w.len()]);
+        let mut db2 = s.bias.then(|| vec![0.0; s.cout]);
+        lib.conv2d_backward(
+            &s,
+            &x,
+            &dy,
+            &w,
+            Some(&mut dx2),
+            &mut dw2,
+            db2.as_deref_mut(),
+        );
+        assert_eq!((&dx2, &dw2, &db2), (&dx, &dw, &db), "{s:?}: joint backward");
         let lhs = dot(&dy, &want);
         assert!(
             (dot(&dx, &x) - lhs).abs() < 1e-3 * lhs.abs().max(1.0),
@@ -220,18 +233,16 @@ fn concurrent_calls_of_several_shapes_give_the_single_threaded_results() {
             (x, w)
         })
         .collect();
-    // All three passes of shape i: the output, the input gradient and the weight gradient
-    // (with the output standing in for the incoming gradient).
+    // All three passes of shape i: the output, then the input and weight gradients as training
+    // runs them, in one call (with the output standing in for the incoming gradient).
     let forward = |i: usize| {
         let s = &shapes[i];
         let [ho, wo] = s.out_hw();
         let (x, w) = &inputs[i];
         let mut y = vec![0.0; s.n * s.cout * ho * wo];
         lib.conv2d_forward(s, x, w, None, &mut y);
-        let mut dx = vec![0.0; x.len()];
-        lib.conv2d_backward_data(s, &y, w, &mut dx);
-        let mut dw = vec![0.0; w.len()];
-        lib.conv2d_backward_weights(s, x, &y, &mut dw, None);
+        let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
+        lib.conv2d_backward(s, x, &y, w, Some(&mut dx), &mut dw, None);
         [y, dx, dw].concat()
     };
     let alone: Vec<Vec<f32>> = (0..shapes.len()).map(forward).collect();

@@ -433,7 +433,23 @@ fn exit_with_parent() {
     }
 }
 
+/// oneDNN runs its kernels on OpenMP threads, everything else on rayon's: two pools on the
+/// same cores. libgomp's threads spin for a while after each parallel region by default (14 %
+/// of an encdec step's samples under `perf`), taking the cores from the rayon work that
+/// follows. A short spin keeps back-to-back convolutions quick and hands the cores over soon
+/// after (`bench encdec`: about 1,065 ms against 1,125-1,140 with the default spin). Set before
+/// any thread exists and before oneDNN (and with it libgomp) is loaded; a user's own OpenMP
+/// settings win.
+fn short_openmp_spin() {
+    if std::env::var_os("OMP_WAIT_POLICY").is_none() && std::env::var_os("GOMP_SPINCOUNT").is_none()
+    {
+        // SAFETY: the first statement of `main`, while this is the only thread.
+        unsafe { std::env::set_var("GOMP_SPINCOUNT", "10000") };
+    }
+}
+
 fn main() {
+    short_openmp_spin();
     exit_with_parent();
     let cli = Cli::parse();
     if let Err(e) = run(cli) {

@@ -280,21 +280,21 @@ mod fast {
         ) -> FloatTensor<Self>;
     }
 
-    /// The two gradient passes, on the backend that runs them.
+    /// The gradient passes, on the backend that runs them.
     pub trait DnnlConvGrad: DnnlConv {
-        fn dnnl_conv2d_dx(
-            dy: FloatTensor<Self>,
-            w: FloatTensor<Self>,
-            x_shape: [usize; 4],
-            g: Geometry,
-        ) -> FloatTensor<Self>;
-        /// dw, and db when the convolution has a bias.
-        fn dnnl_conv2d_dw(
+        /// dx when `want[0]`; dw, and db when the convolution has a bias, when `want[1]`.
+        #[allow(clippy::type_complexity)]
+        fn dnnl_conv2d_backward(
             x: FloatTensor<Self>,
             dy: FloatTensor<Self>,
-            w_shape: [usize; 4],
+            w: FloatTensor<Self>,
+            want: [bool; 2],
             g: Geometry,
-        ) -> (FloatTensor<Self>, Option<FloatTensor<Self>>);
+        ) -> (
+            Option<FloatTensor<Self>>,
+            Option<FloatTensor<Self>>,
+            Option<FloatTensor<Self>>,
+        );
     }
 
     fn dims4(t: &FlexTensor) -> [usize; 4] {
@@ -316,33 +316,38 @@ mod fast {
     }
 
     impl DnnlConvGrad for Flex {
-        fn dnnl_conv2d_dx(
-            dy: FlexTensor,
-            w: FlexTensor,
-            x_shape: [usize; 4],
-            g: Geometry,
-        ) -> FlexTensor {
-            let s = g.shape(&x_shape, &dims4(&w));
-            let mut dx = vec![0.0; x_shape.iter().product()];
-            let lib = library().expect("planned on oneDNN");
-            lib.conv2d_backward_data(&s, &values(&dy), &values(&w), &mut dx);
-            tensor(dx, x_shape.to_vec())
-        }
-        fn dnnl_conv2d_dw(
+        fn dnnl_conv2d_backward(
             x: FlexTensor,
             dy: FlexTensor,
-            w_shape: [usize; 4],
+            w: FlexTensor,
+            [want_dx, want_dw]: [bool; 2],
             g: Geometry,
-        ) -> (FlexTensor, Option<FlexTensor>) {
-            let s = g.shape(&dims4(&x), &w_shape);
-            let mut dw = vec![0.0; w_shape.iter().product()];
-            let mut db = g.bias.then(|| vec![0.0; s.cout]);
+        ) -> (Option<FlexTensor>, Option<FlexTensor>, Option<FlexTensor>) {
+            let (x_shape, w_shape) = (dims4(&x), dims4(&w));
+            let s = g.shape(&x_shape, &w_shape);
             let lib = library().expect("planned on oneDNN");
-            lib.conv2d_backward_weights(&s, &values(&x), &values(&dy), &mut dw, db.as_deref_mut());
-            (
-                tensor(dw, w_shape.to_vec()),
-                db.map(|db| tensor(db, vec![s.cout])),
-            )
+            let (dyv, wv) = (values(&dy), values(&w));
+            let mut dx = want_dx.then(|| vec![0.0; x_shape.iter().product()]);
+            let (mut dw, mut db) = (None, None);
+            if want_dw {
+                let mut w_grad = vec![0.0; w_shape.iter().product()];
+                let mut b_grad = g.bias.then(|| vec![0.0; s.cout]);
+                let xv = values(&x);
+                lib.conv2d_backward(
+                    &s,
+                    &xv,
+                    &dyv,
+                    &wv,
+                    dx.as_deref_mut(),
+                    &mut w_grad,
+                    b_grad.as_deref_mut(),
+                );
+                dw = Some(tensor(w_grad, w_shape.to_vec()));
+                db = b_grad.map(|v| tensor(v, vec![s.cout]));
+            } else if let Some(dx) = dx.as_deref_mut() {
+                lib.conv2d_backward_data(&s, &dyv, &wv, dx);
+            }
+            (dx.map(|v| tensor(v, x_shape.to_vec())), dw, db)
         }
     }
 
@@ -350,7 +355,7 @@ mod fast {
     struct Conv2dBackward;
 
     impl<B: DnnlConvGrad> Backward<B, 3> for Conv2dBackward {
-        type State = (NodeId, NodeId, [usize; 4], [usize; 4], Geometry);
+        type State = (NodeId, NodeId, Geometry);
 
         fn backward(
             self,
@@ -360,21 +365,16 @@ mod fast {
         ) {
             let [node_x, node_w, node_b] = ops.parents;
             let dy = grads.consume::<B>(&ops.node);
-            let (x_id, w_id, x_shape, w_shape, g) = ops.state;
+            let (x_id, w_id, g) = ops.state;
             let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
             let w = checkpointer.retrieve_node_output::<FloatTensor<B>>(w_id);
-            if let Some(node) = node_x {
-                grads.register::<B>(node.id, B::dnnl_conv2d_dx(dy.clone(), w, x_shape, g));
-            }
             // The bias gradient comes out of the weight pass.
             let node_b = node_b.filter(|_| g.bias);
-            if node_w.is_some() || node_b.is_some() {
-                let (dw, db) = B::dnnl_conv2d_dw(x, dy, w_shape, g);
-                if let Some(node) = node_w {
-                    grads.register::<B>(node.id, dw);
-                }
-                if let (Some(node), Some(db)) = (node_b, db) {
-                    grads.register::<B>(node.id, db);
+            let want = [node_x.is_some(), node_w.is_some() || node_b.is_some()];
+            let (dx, dw, db) = B::dnnl_conv2d_backward(x, dy, w, want, g);
+            for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, db)] {
+                if let (Some(node), Some(grad)) = (node, grad) {
+                    grads.register::<B>(node.id, grad);
                 }
             }
         }
@@ -387,16 +387,13 @@ mod fast {
             b: FloatTensor<Self>,
             g: Geometry,
         ) -> FloatTensor<Self> {
-            use burn::backend::TensorMetadata;
             match Conv2dBackward
                 .prepare::<C>([x.node(), w.node(), b.node()])
                 .compute_bound()
                 .stateful()
             {
                 OpsKind::Tracked(mut prep) => {
-                    let xs = x.primitive().shape().dims::<4>();
-                    let ws = w.primitive().shape().dims::<4>();
-                    let state = (prep.checkpoint(&x), prep.checkpoint(&w), xs, ws, g);
+                    let state = (prep.checkpoint(&x), prep.checkpoint(&w), g);
                     let y = B::dnnl_conv2d(
                         x.into_primitive(),
                         w.into_primitive(),

@@ -136,7 +136,9 @@ mod fused {
                 m.storage_mut::<f32>(),
                 v.storage_mut::<f32>(),
             );
-            let chunk = |(((p, m), v), g): (((&mut [f32], &mut [f32]), &mut [f32]), &[f32])| {
+            // ((parameter, first moment), second moment), gradient: one chunk of each.
+            type Chunk<'a> = (((&'a mut [f32], &'a mut [f32]), &'a mut [f32]), &'a [f32]);
+            let chunk = |(((p, m), v), g): Chunk| {
                 for i in 0..p.len() {
                     let gi = g[i] * clip;
                     m[i] = m[i] * b1 + gi * (1.0 - b1);
