@@ -122,27 +122,7 @@ impl Library {
         self.run(&op, &[dy.as_ptr(), w.as_ptr()], &mut [dx.as_mut_ptr()], s);
     }
 
-    /// dw (and db exactly when `s.bias`) from x and dy.
-    pub fn conv2d_backward_weights(
-        &'static self,
-        s: &Conv2dShape,
-        x: &[f32],
-        dy: &[f32],
-        dw: &mut [f32],
-        db: Option<&mut [f32]>,
-    ) {
-        assert_eq!(
-            db.is_some(),
-            s.bias,
-            "{s:?}: bias gradient asked iff the shape has one"
-        );
-        let op = self.expect_op(s, Pass::BackwardWeights);
-        let mut outputs = vec![dw.as_mut_ptr()];
-        outputs.extend(db.map(|b| b.as_mut_ptr()));
-        self.run(&op, &[x.as_ptr(), dy.as_ptr()], &mut outputs, s);
-    }
-
-    /// Both gradient passes of one convolution: dx (when asked) from dy and w, and dw (and db
+    /// The gradient passes of one convolution: dx (when asked) from dy and w, and dw (and db
     /// exactly when `s.bias`) from x and dy. dy is reordered into oneDNN's layout once for
     /// both passes where they read it in the same layout, as they usually do.
     #[allow(clippy::too_many_arguments)]

@@ -117,7 +117,7 @@ fn three_passes_match_direct_convolution() {
         lib.conv2d_backward_data(&s, &dy, &w, &mut dx);
         let mut dw = vec![0.0; w.len()];
         let mut db = s.bias.then(|| vec![0.0; s.cout]);
-        lib.conv2d_backward_weights(&s, &x, &dy, &mut dw, db.as_deref_mut());
+        lib.conv2d_backward(&s, &x, &dy, &w, None, &mut dw, db.as_deref_mut());
         if let Some(db) = &db {
             // d<dy, y>/db_c = sum of dy over channel c.
             for (c, &g) in db.iter().enumerate() {
@@ -130,7 +130,7 @@ fn three_passes_match_direct_convolution() {
                 );
             }
         }
-        // Both passes in one call (dy reordered once) give the very same numbers.
+        // Both passes in one call (dy reordered once) give the same numbers as one at a time.
         let (mut dx2, mut dw2) = (vec![0.0; x.len()], vec![0.0; w.len()]);
         let mut db2 = s.bias.then(|| vec![0.0; s.cout]);
         lib.conv2d_backward(
@@ -190,7 +190,7 @@ fn bf16_passes_stay_within_bf16_rounding() {
     let dy = values(y.len(), 7);
     let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
     lib.conv2d_backward_data(&s, &dy, &w, &mut dx);
-    lib.conv2d_backward_weights(&s, &x, &dy, &mut dw, None);
+    lib.conv2d_backward(&s, &x, &dy, &w, None, &mut dw, None);
     let lhs = dot(&dy, &want);
     for (name, got) in [("dx", dot(&dx, &x)), ("dw", dot(&dw, &w))] {
         assert!(

@@ -21,6 +21,11 @@ pub enum TrunkKind {
     Resnet18,
     /// Four conv-GN-ReLU blocks (16, 32, 64, 64 channels; 8x downsampling) for CPU studies.
     SmallCnn,
+    /// The same blocks with 4x downsampling (strides 2, 2, 1, 1): a 10 x 10 map at a 40 x 40
+    /// crop instead of 5 x 5, so that the spatial softmax's expected coordinates move with a
+    /// shift of a pixel or two (what optical flow from two frames' latents needs, docs/AUX.md);
+    /// about 4x the last two blocks' cost.
+    SmallCnnFine,
 }
 
 /// How the trunk's feature map becomes a vector.
@@ -87,7 +92,7 @@ impl EncoderConfig {
     pub fn feature_channels(&self) -> usize {
         match self.trunk {
             TrunkKind::Resnet18 => 512,
-            TrunkKind::SmallCnn => 64,
+            TrunkKind::SmallCnn | TrunkKind::SmallCnnFine => 64,
         }
     }
 
@@ -95,7 +100,8 @@ impl EncoderConfig {
     pub fn init(&self, device: &Device) -> VisionEncoder {
         let trunk = match self.trunk {
             TrunkKind::Resnet18 => Trunk::Resnet18(Resnet18::new(device)),
-            TrunkKind::SmallCnn => Trunk::Small(SmallCnn::new(device)),
+            TrunkKind::SmallCnn => Trunk::Small(SmallCnn::new(2, device)),
+            TrunkKind::SmallCnnFine => Trunk::Small(SmallCnn::new(1, device)),
         };
         let c = self.feature_channels();
         let head = match self.pool {
@@ -209,8 +215,9 @@ pub struct SmallCnn {
 }
 
 impl SmallCnn {
-    fn new(device: &Device) -> Self {
-        let spec = [(3, 16, 2), (16, 32, 2), (32, 64, 2), (64, 64, 1)];
+    /// `third_stride` 2 for 8x downsampling, 1 for 4x.
+    fn new(third_stride: usize, device: &Device) -> Self {
+        let spec = [(3, 16, 2), (16, 32, 2), (32, 64, third_stride), (64, 64, 1)];
         Self {
             convs: spec
                 .iter()

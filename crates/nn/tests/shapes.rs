@@ -35,6 +35,16 @@ fn small_cnn_shapes() {
     let (latent, fmap) = enc.forward_with_features(images(3, 56, &d));
     assert_eq!(fmap.dims(), [3, 64, 7, 7]);
     assert_eq!(latent.dims(), [3, 64]);
+    // The fine variant: 4x downsampling, same widths and parameters.
+    let fine_cfg = EncoderConfig {
+        trunk: manirep_nn::vision::TrunkKind::SmallCnnFine,
+        ..EncoderConfig::cpu_small()
+    };
+    let fine = fine_cfg.init(&d);
+    let (latent, fmap) = fine.forward_with_features(images(3, 40, &d));
+    assert_eq!(fmap.dims(), [3, 64, 10, 10]);
+    assert_eq!(latent.dims(), [3, 64]);
+    assert_eq!(fine.num_params(), enc.num_params());
 }
 
 #[test]
