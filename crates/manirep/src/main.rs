@@ -321,62 +321,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             aux,
             epsilon,
             replace,
-        } => {
-            let tasks = aux
-                .split(',')
-                .map(str::trim)
-                .filter(|t| !t.is_empty())
-                .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e}")))
-                .collect::<anyhow::Result<Vec<manirep_data::annotate::AuxGt>>>()?;
-            // Worker tasks: instance ids (masks), camera matrices (keypoints) and exact flow
-            // come from replaying the recorded simulator states.
-            let opened = manirep_data::store::EpisodeStore::open(&store)?;
-            if manirep_bridge::replay::replayable(&opened).is_some() {
-                drop(opened);
-                use manirep_bridge::replay::{camera_projections, exact_flow, instance_ids};
-                use manirep_data::annotate::AuxGt;
-                type Replay = fn(
-                    &std::path::Path,
-                    bool,
-                    &mut dyn FnMut(&str, usize, usize),
-                ) -> Result<Vec<String>, String>;
-                let passes: [(AuxGt, Replay); 3] = [
-                    (AuxGt::Mask, instance_ids),
-                    (AuxGt::Keypoints, camera_projections),
-                    (AuxGt::Flow, exact_flow),
-                ];
-                for (task, pass) in passes {
-                    if !tasks.contains(&task) {
-                        continue;
-                    }
-                    let written = pass(&store, replace, &mut |key, done, all| {
-                        if done == all || done % 10 == 0 {
-                            eprintln!("replay {key}: {done}/{all} episodes");
-                        }
-                    })
-                    .map_err(anyhow::Error::msg)?;
-                    if !written.is_empty() {
-                        println!(
-                            "replayed the simulator states: wrote {}",
-                            written.join(", ")
-                        );
-                    }
-                }
-            }
-            let opts = manirep_data::annotate::AnnotateOptions {
-                epsilon,
-                replace,
-                ..Default::default()
-            };
-            let report = manirep_data::annotate::annotate_store_with(
-                &store,
-                &tasks,
-                &opts,
-                &mut |_, _, _| {},
-            )?;
-            println!("{report}");
-            Ok(())
-        }
+        } => commands::annotate(&store, &aux, epsilon, replace),
         Command::Render {
             task,
             seed,
