@@ -9,8 +9,8 @@
 //! layout differs from the plain one, the call reorders into a temporary and back, which costs
 //! far less than the convolution it enables (blocked layouts are what its AVX-512/AMX kernels
 //! run on); the two gradient passes of a convolution share one reorder of the incoming
-//! gradient ([`Library::conv2d_backward`]). Scratchpads are per call (user scratchpad mode), so one primitive may run on several
-//! threads at once, as parallel evaluation does.
+//! gradient ([`Library::conv2d_backward`]). Scratchpads are per call (user scratchpad mode), so
+//! one primitive may run on several threads at once, as parallel evaluation does.
 
 #[allow(clippy::all, clippy::pedantic, unsafe_op_in_unsafe_fn)]
 mod ffi;
@@ -157,7 +157,7 @@ impl Library {
             s,
             &mut staged,
         );
-        scratch::give_back(staged.0.into_iter().map(|e| e.2).collect());
+        staged.release();
     }
 
     fn expect_op(&'static self, s: &Conv2dShape, pass: Pass) -> Arc<Op> {
@@ -183,7 +183,7 @@ impl Library {
     ) {
         let mut staged = Staged::default();
         self.run_staged(op, inputs, outputs, s, &mut staged);
-        scratch::give_back(staged.0.into_iter().map(|e| e.2).collect());
+        staged.release();
     }
 
     /// [`Self::run`], reading inputs already in the primitive's layout from `staged` and
@@ -289,6 +289,11 @@ impl Staged {
                 *p == user.cast_const() && unsafe { lib.api.dnnl_memory_desc_equal(d, desc) } != 0
             })
             .map(|(_, _, buf)| buf.as_mut_ptr())
+    }
+
+    /// Hand the buffers back to this thread's pool once the pass is done.
+    fn release(self) {
+        scratch::give_back(self.0.into_iter().map(|(_, _, buf)| buf).collect());
     }
 }
 
