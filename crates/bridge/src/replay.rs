@@ -107,7 +107,7 @@ pub fn camera_projections(
 /// What one camera's replayed episode gives, from its frames' states (one row each).
 type EpisodePass<'a> = dyn FnMut(&mut RemoteEnv, &str, &[&[f64]]) -> Result<Values, String> + 'a;
 
-/// Writes `<prefix><camera>` for every camera of the store's task, `dtype` and `frame` shape
+/// Writes `<prefix><camera>` for every camera of the store's task, `dtype` and `[h, w, tail..]`
 /// per frame, from `episode` run on each episode's states; keys that exist are kept unless
 /// `replace`. One camera per pass, streamed episode by episode: each key is one crash-safe
 /// add and memory stays at one episode. Returns the keys written.
@@ -115,7 +115,7 @@ fn per_camera_pass(
     path: &Path,
     prefix: &str,
     dtype: DType,
-    frame: &dyn Fn(usize, usize) -> Vec<usize>,
+    tail: &[usize],
     replace: bool,
     progress: &mut dyn FnMut(&str, usize, usize),
     episode: &mut EpisodePass,
@@ -133,7 +133,7 @@ fn per_camera_pass(
     for key in &wanted {
         let cam = key.strip_prefix(prefix).expect("prefixed");
         let mut new = writer
-            .begin_array(key, dtype, &frame(h, w), replace)
+            .begin_array(key, dtype, &[&[h, w][..], tail].concat(), replace)
             .map_err(|x| err(&x))?;
         for e in 0..episodes {
             let (states, width) = episode_states(&store, e).map_err(|x| err(&x))?;
@@ -155,12 +155,11 @@ pub fn exact_flow(
     replace: bool,
     progress: &mut dyn FnMut(&str, usize, usize),
 ) -> Result<Vec<String>, String> {
-    let frame = |h, w| vec![h, w, 2];
     per_camera_pass(
         path,
         "flow_",
         DType::F32,
-        &frame,
+        &[2],
         replace,
         progress,
         &mut |env, cam, rows| {
@@ -186,12 +185,11 @@ pub fn instance_ids(
     replace: bool,
     progress: &mut dyn FnMut(&str, usize, usize),
 ) -> Result<Vec<String>, String> {
-    let frame = |h, w| vec![h, w];
     per_camera_pass(
         path,
         "ids_",
         DType::U8,
-        &frame,
+        &[],
         replace,
         progress,
         &mut |env, cam, rows| {
