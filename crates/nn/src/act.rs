@@ -32,12 +32,14 @@ pub fn force_burn_mish(on: bool) {
 /// Above this, mish(x) = x and mish'(x) = 1 to f32 precision (and exp(2x) would overflow).
 const LINEAR_ABOVE: f32 = 20.0;
 
+#[inline(always)]
 fn tanh_softplus(x: f32) -> f32 {
-    let e = x.exp();
+    let e = crate::simd::exp(x);
     let n = e * (e + 2.0);
     n / (n + 2.0)
 }
 
+#[inline(always)]
 fn forward_value(x: f32) -> f32 {
     if x > LINEAR_ABOVE {
         x
@@ -46,35 +48,41 @@ fn forward_value(x: f32) -> f32 {
     }
 }
 
+#[inline(always)]
 fn derivative(x: f32) -> f32 {
     if x > LINEAR_ABOVE {
         return 1.0;
     }
-    let e = x.exp();
+    let e = crate::simd::exp(x);
     let n = e * (e + 2.0);
     let t = n / (n + 2.0);
     t + x * (1.0 - t * t) * (e / (1.0 + e))
 }
 
-/// Element-wise map in parallel chunks.
-fn map(values: &[f32], f: impl Fn(usize, f32) -> f32 + Sync) -> Vec<f32> {
+/// `f(a[i], b[i])` for every i, in parallel chunks, each compiled for the CPU's vector width
+/// ([`crate::simd`]); `f` must inline (a small closure).
+#[inline(always)]
+fn map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     use rayon::prelude::*;
     const CHUNK: usize = 1 << 14;
-    let mut out = vec![0.0f32; values.len()];
-    let chunk = |(c, (o, v)): (usize, (&mut [f32], &[f32]))| {
-        for (i, (o, &x)) in o.iter_mut().zip(v).enumerate() {
-            *o = f(c * CHUNK + i, x);
-        }
+    assert_eq!(a.len(), b.len(), "mish: value and gradient lengths");
+    let mut out = vec![0.0f32; a.len()];
+    let chunk = |((o, a), b): ((&mut [f32], &[f32]), &[f32])| {
+        crate::simd::wide(
+            #[inline(always)]
+            || {
+                for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                    *o = f(a, b);
+                }
+            },
+        )
     };
-    if values.len() < crate::norm::PARALLEL_FROM {
-        out.chunks_mut(CHUNK)
-            .zip(values.chunks(CHUNK))
-            .enumerate()
-            .for_each(chunk);
+    if a.len() < crate::norm::PARALLEL_FROM {
+        chunk(((&mut out[..], a), b));
     } else {
         out.par_chunks_mut(CHUNK)
-            .zip(values.par_chunks(CHUNK))
-            .enumerate()
+            .zip(a.par_chunks(CHUNK))
+            .zip(b.par_chunks(CHUNK))
             .for_each(chunk);
     }
     out
@@ -106,15 +114,17 @@ mod fused {
 
     impl FusedMish for Flex {
         fn fused_mish(x: FlexTensor) -> FlexTensor {
-            let y = map(&values(&x), |_, v| forward_value(v));
-            tensor(y, x.layout().shape().to_vec())
+            let shape = x.layout().shape().to_vec();
+            let x = values(&x);
+            let y = map(&x, &x, |v, _| forward_value(v));
+            tensor(y, shape)
         }
     }
 
     impl FusedMishGrad for Flex {
         fn fused_mish_backward(x: FlexTensor, dy: FlexTensor) -> FlexTensor {
             let d = values(&dy);
-            let dx = map(&values(&x), |i, v| d[i] * derivative(v));
+            let dx = map(&values(&x), &d, |v, d| d * derivative(v));
             tensor(dx, x.layout().shape().to_vec())
         }
     }

@@ -19,6 +19,7 @@ pub mod obs;
 pub mod optim_kernels;
 pub mod params;
 pub mod profile;
+pub mod simd;
 pub mod temporal;
 pub mod unet;
 pub mod vision;

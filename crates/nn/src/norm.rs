@@ -8,6 +8,7 @@
 //! Other devices and non-affine norms take burn's module.
 
 use crate::profile::{OpShape, note};
+use crate::simd;
 use burn::nn::GroupNorm;
 use burn::tensor::{DType, Device, Tensor};
 
@@ -83,6 +84,8 @@ impl Blocks {
 
 /// Mean and 1 / sqrt(variance + eps) of one block (biased variance, as PyTorch and burn), in
 /// two passes (mean, then squared deviations) so that a large mean costs no precision.
+/// (This and the helpers below inline into [`simd::wide`]'s vector code.)
+#[inline(always)]
 fn stats(block: &[f32], eps: f64) -> (f32, f32) {
     let m = block.len() as f64;
     let mean = lane_sum(block, |v| v) / m;
@@ -93,6 +96,7 @@ fn stats(block: &[f32], eps: f64) -> (f32, f32) {
 
 /// Sum of `f(v)` over `v`: 16 f32 lanes (which the compiler vectorises) per run of 4096
 /// values, runs added in f64.
+#[inline(always)]
 fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f64 {
     let mut total = 0.0f64;
     for run in v.chunks(4096) {
@@ -110,6 +114,7 @@ fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f64 {
 }
 
 /// (sum of dy, sum of dy * xhat) over one channel's values.
+#[inline(always)]
 fn channel_sums(x: &[f32], dy: &[f32], mean: f32, rstd: f32) -> (f64, f64) {
     let (mut total_d, mut total_dx) = (0.0f64, 0.0f64);
     for (xr, dr) in x.chunks(4096).zip(dy.chunks(4096)) {
@@ -131,42 +136,57 @@ fn channel_sums(x: &[f32], dy: &[f32], mean: f32, rstd: f32) -> (f64, f64) {
     (total_d, total_dx)
 }
 
-fn forward(x: &[f32], gamma: &[f32], beta: &[f32], b: Blocks, eps: f64) -> Vec<f32> {
+/// Mean and 1 / sqrt(variance + eps) of every (sample, group) block, in block order: the
+/// forward pass keeps them for the backward pass, which then reads x twice instead of four times.
+type Stats = Vec<[f32; 2]>;
+
+fn forward(x: &[f32], gamma: &[f32], beta: &[f32], b: Blocks, eps: f64) -> (Vec<f32>, Stats) {
     use rayon::prelude::*;
     let mut y = vec![0.0f32; x.len()];
+    let mut st = vec![[0.0f32; 2]; b.n * b.groups];
     let cg = b.c / b.groups;
-    let block = |(i, (yb, xb)): (usize, (&mut [f32], &[f32]))| {
-        let (mean, rstd) = stats(xb, eps);
-        let c0 = (i % b.groups) * cg;
-        for (k, (yc, xc)) in yb.chunks_mut(b.s).zip(xb.chunks(b.s)).enumerate() {
-            let scale = rstd * gamma[c0 + k];
-            let shift = beta[c0 + k] - mean * scale;
-            for (o, &v) in yc.iter_mut().zip(xc) {
-                *o = v * scale + shift;
-            }
-        }
+    type Item<'a> = (usize, ((&'a mut [f32], &'a [f32]), &'a mut [f32; 2]));
+    let block = |(i, ((yb, xb), sb)): Item| {
+        simd::wide(
+            #[inline(always)]
+            || {
+                let (mean, rstd) = stats(xb, eps);
+                *sb = [mean, rstd];
+                let c0 = (i % b.groups) * cg;
+                for (k, (yc, xc)) in yb.chunks_mut(b.s).zip(xb.chunks(b.s)).enumerate() {
+                    let scale = rstd * gamma[c0 + k];
+                    let shift = beta[c0 + k] - mean * scale;
+                    for (o, &v) in yc.iter_mut().zip(xc) {
+                        *o = v * scale + shift;
+                    }
+                }
+            },
+        )
     };
     if x.len() < PARALLEL_FROM {
         y.chunks_mut(b.len())
             .zip(x.chunks(b.len()))
+            .zip(st.iter_mut())
             .enumerate()
             .for_each(block);
     } else {
         y.par_chunks_mut(b.len())
             .zip(x.par_chunks(b.len()))
+            .zip(st.par_iter_mut())
             .enumerate()
             .for_each(block);
     }
-    y
+    (y, st)
 }
 
-/// (dx, dgamma, dbeta) of y = GroupNorm(x) * gamma + beta for upstream gradient dy.
+/// (dx, dgamma, dbeta) of y = GroupNorm(x) * gamma + beta for upstream gradient dy, with the
+/// forward pass's statistics.
 fn backward(
     x: &[f32],
     gamma: &[f32],
     dy: &[f32],
+    st: &[[f32; 2]],
     b: Blocks,
-    eps: f64,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     use rayon::prelude::*;
     let cg = b.c / b.groups;
@@ -178,31 +198,36 @@ fn backward(
         (((&'a mut [f32], &'a [f32]), &'a [f32]), &'a mut [[f64; 2]]),
     );
     let block = |(i, (((dxb, xb), dyb), part)): Item| {
-        let (mean, rstd) = stats(xb, eps);
-        let c0 = (i % b.groups) * cg;
-        // With g = dy * gamma: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)).
-        let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
-        for (k, (xc, dyc)) in xb.chunks(b.s).zip(dyb.chunks(b.s)).enumerate() {
-            let (sd, sdx) = channel_sums(xc, dyc, mean, rstd);
-            part[k] = [sd, sdx];
-            let g = gamma[c0 + k] as f64;
-            sum_g += g * sd;
-            sum_gx += g * sdx;
-        }
-        let m = b.len() as f64;
-        let (mean_g, mean_gx) = ((sum_g / m) as f32, (sum_gx / m) as f32);
-        for (k, ((dxc, xc), dyc)) in dxb
-            .chunks_mut(b.s)
-            .zip(xb.chunks(b.s))
-            .zip(dyb.chunks(b.s))
-            .enumerate()
-        {
-            let g = gamma[c0 + k];
-            for ((o, &v), &d) in dxc.iter_mut().zip(xc).zip(dyc) {
-                let xhat = (v - mean) * rstd;
-                *o = rstd * (d * g - mean_g - xhat * mean_gx);
-            }
-        }
+        simd::wide(
+            #[inline(always)]
+            || {
+                let [mean, rstd] = st[i];
+                let c0 = (i % b.groups) * cg;
+                // With g = dy * gamma: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)).
+                let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
+                for (k, (xc, dyc)) in xb.chunks(b.s).zip(dyb.chunks(b.s)).enumerate() {
+                    let (sd, sdx) = channel_sums(xc, dyc, mean, rstd);
+                    part[k] = [sd, sdx];
+                    let g = gamma[c0 + k] as f64;
+                    sum_g += g * sd;
+                    sum_gx += g * sdx;
+                }
+                let m = b.len() as f64;
+                let (mean_g, mean_gx) = ((sum_g / m) as f32, (sum_gx / m) as f32);
+                for (k, ((dxc, xc), dyc)) in dxb
+                    .chunks_mut(b.s)
+                    .zip(xb.chunks(b.s))
+                    .zip(dyb.chunks(b.s))
+                    .enumerate()
+                {
+                    let g = gamma[c0 + k];
+                    for ((o, &v), &d) in dxc.iter_mut().zip(xc).zip(dyc) {
+                        let xhat = (v - mean) * rstd;
+                        *o = rstd * (d * g - mean_g - xhat * mean_gx);
+                    }
+                }
+            },
+        )
     };
     let len = b.len();
     if x.len() < PARALLEL_FROM {
@@ -230,7 +255,7 @@ fn backward(
 }
 
 mod fused {
-    use super::{Blocks, backward, forward};
+    use super::{Blocks, Stats, backward, forward};
     use crate::flex::{tensor, values};
     use burn::backend::autodiff::checkpoint::base::Checkpointer;
     use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -254,14 +279,22 @@ mod fused {
         ) -> FloatTensor<Self>;
     }
 
-    /// The backward pass, on the backend that runs it: (dx, dgamma, dbeta).
+    /// The passes autodiff runs on the backend underneath: the forward keeping its statistics,
+    /// and the backward from them, (dx, dgamma, dbeta).
     pub trait FusedGroupNormGrad: FusedGroupNorm {
+        fn fused_group_norm_with_stats(
+            x: FloatTensor<Self>,
+            gamma: FloatTensor<Self>,
+            beta: FloatTensor<Self>,
+            groups: usize,
+            eps: f64,
+        ) -> (FloatTensor<Self>, Stats);
         fn fused_group_norm_backward(
             x: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             dy: FloatTensor<Self>,
+            stats: &[[f32; 2]],
             groups: usize,
-            eps: f64,
         ) -> [FloatTensor<Self>; 3];
     }
 
@@ -273,24 +306,34 @@ mod fused {
             groups: usize,
             eps: f64,
         ) -> FlexTensor {
-            let dims = x.layout().shape().to_vec();
-            let b = Blocks::of(&dims, groups);
-            let y = forward(&values(&x), &values(&gamma), &values(&beta), b, eps);
-            tensor(y, dims)
+            Self::fused_group_norm_with_stats(x, gamma, beta, groups, eps).0
         }
     }
 
     impl FusedGroupNormGrad for Flex {
+        fn fused_group_norm_with_stats(
+            x: FlexTensor,
+            gamma: FlexTensor,
+            beta: FlexTensor,
+            groups: usize,
+            eps: f64,
+        ) -> (FlexTensor, Stats) {
+            let dims = x.layout().shape().to_vec();
+            let b = Blocks::of(&dims, groups);
+            let (y, st) = forward(&values(&x), &values(&gamma), &values(&beta), b, eps);
+            (tensor(y, dims), st)
+        }
+
         fn fused_group_norm_backward(
             x: FlexTensor,
             gamma: FlexTensor,
             dy: FlexTensor,
+            stats: &[[f32; 2]],
             groups: usize,
-            eps: f64,
         ) -> [FlexTensor; 3] {
             let dims = x.layout().shape().to_vec();
             let b = Blocks::of(&dims, groups);
-            let (dx, dg, db) = backward(&values(&x), &values(&gamma), &values(&dy), b, eps);
+            let (dx, dg, db) = backward(&values(&x), &values(&gamma), &values(&dy), stats, b);
             [
                 tensor(dx, dims),
                 tensor(dg, vec![b.c]),
@@ -303,7 +346,7 @@ mod fused {
     struct GroupNormBackward;
 
     impl<B: FusedGroupNormGrad> Backward<B, 3> for GroupNormBackward {
-        type State = (NodeId, NodeId, usize, f64);
+        type State = (NodeId, NodeId, usize, Stats);
 
         fn backward(
             self,
@@ -313,10 +356,10 @@ mod fused {
         ) {
             let [node_x, node_gamma, node_beta] = ops.parents;
             let dy = grads.consume::<B>(&ops.node);
-            let (x_id, gamma_id, groups, eps) = ops.state;
+            let (x_id, gamma_id, groups, stats) = ops.state;
             let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
             let gamma = checkpointer.retrieve_node_output::<FloatTensor<B>>(gamma_id);
-            let [dx, dgamma, dbeta] = B::fused_group_norm_backward(x, gamma, dy, groups, eps);
+            let [dx, dgamma, dbeta] = B::fused_group_norm_backward(x, gamma, dy, &stats, groups);
             for (node, g) in [(node_x, dx), (node_gamma, dgamma), (node_beta, dbeta)] {
                 if let Some(node) = node {
                     grads.register::<B>(node.id, g);
@@ -339,15 +382,15 @@ mod fused {
                 .stateful()
             {
                 OpsKind::Tracked(mut prep) => {
-                    let state = (prep.checkpoint(&x), prep.checkpoint(&gamma), groups, eps);
-                    let y = B::fused_group_norm(
+                    let (x_id, gamma_id) = (prep.checkpoint(&x), prep.checkpoint(&gamma));
+                    let (y, stats) = B::fused_group_norm_with_stats(
                         x.into_primitive(),
                         gamma.into_primitive(),
                         beta.into_primitive(),
                         groups,
                         eps,
                     );
-                    prep.finish(state, y)
+                    prep.finish((x_id, gamma_id, groups, stats), y)
                 }
                 OpsKind::UnTracked(prep) => prep.finish(B::fused_group_norm(
                     x.into_primitive(),

@@ -139,12 +139,18 @@ mod fused {
             // ((parameter, first moment), second moment), gradient: one chunk of each.
             type Chunk<'a> = (((&'a mut [f32], &'a mut [f32]), &'a mut [f32]), &'a [f32]);
             let chunk = |(((p, m), v), g): Chunk| {
-                for i in 0..p.len() {
-                    let gi = g[i] * clip;
-                    m[i] = m[i] * b1 + gi * (1.0 - b1);
-                    v[i] = v[i] * b2 + gi * gi * (1.0 - b2);
-                    p[i] = p[i] * decay - m[i] / (v[i].sqrt() / bc2_sqrt + eps) * step_size;
-                }
+                crate::simd::wide(
+                    #[inline(always)]
+                    || {
+                        let it = p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g);
+                        for (((p, m), v), &g) in it {
+                            let gi = g * clip;
+                            *m = *m * b1 + gi * (1.0 - b1);
+                            *v = *v * b2 + gi * gi * (1.0 - b2);
+                            *p = *p * decay - *m / (v.sqrt() / bc2_sqrt + eps) * step_size;
+                        }
+                    },
+                )
             };
             if ps.len() < CHUNK {
                 chunk((((ps, ms), vs), &gv[..]));
@@ -163,9 +169,14 @@ mod fused {
             let pv = values(&p);
             let es = e.storage_mut::<f32>();
             let chunk = |(e, p): (&mut [f32], &[f32])| {
-                for (e, &p) in e.iter_mut().zip(p) {
-                    *e = *e * decay + p * (1.0 - decay);
-                }
+                crate::simd::wide(
+                    #[inline(always)]
+                    || {
+                        for (e, &p) in e.iter_mut().zip(p) {
+                            *e = *e * decay + p * (1.0 - decay);
+                        }
+                    },
+                )
             };
             if es.len() < CHUNK {
                 chunk((es, &pv[..]));

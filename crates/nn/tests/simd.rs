@@ -1,0 +1,99 @@
+//! manirep's CPU kernels give the same bits at every vector width the CPU offers (baseline SSE2,
+//! AVX2, AVX-512): GroupNorm forward and gradients, Mish and its gradient, AdamW and the EMA.
+//! A width this CPU lacks is skipped by `limit_width` (it never goes wider than the CPU).
+//!
+//! The width is process-wide; since every width gives the same results, the other tests of
+//! this binary are unaffected by the switches here.
+
+use manirep_nn::burn::module::Param;
+use manirep_nn::burn::nn::GroupNormConfig;
+use manirep_nn::optim_kernels::{AdamScalars, adamw, ema};
+use manirep_nn::simd::{Width, limit_width, width};
+use manirep_nn::{Device, Tensor, act, norm};
+
+mod common;
+use common::{numbers, tensor, values};
+
+/// Outputs of every kernel at the current width, as bits.
+fn run_kernels() -> Vec<Vec<u32>> {
+    let d = Device::flex().autodiff();
+    let mut out = Vec::new();
+    // GroupNorm: an odd spatial size and two channels per group; large enough (> 2^15 values)
+    // to take the parallel path too.
+    for dims in [[3usize, 4, 5, 7], [5, 16, 23, 19]] {
+        let n: usize = dims.iter().product();
+        let mut m = GroupNormConfig::new(2, dims[1]).init(&d);
+        m.gamma = Some(Param::from_tensor(tensor(
+            numbers(dims[1], 1, 0.5, 1.0),
+            [dims[1]],
+            &d,
+        )));
+        let x = tensor(numbers(n, 2, 3.0, 1.0), dims, &d).require_grad();
+        let r = tensor(numbers(n, 3, 1.0, 0.0), dims, &d);
+        let y = norm::group_norm(&m, x.clone());
+        out.push(values(y.clone()));
+        let g = (y * r).sum().backward();
+        out.push(values(x.grad(&g).unwrap()));
+        out.push(values(m.gamma.as_ref().unwrap().val().grad(&g).unwrap()));
+    }
+    // Mish over its whole range, small and parallel.
+    for n in [301usize, 70_001] {
+        let x = tensor(numbers(n, 4, 30.0, 0.0), [n], &d).require_grad();
+        let y = act::mish(x.clone());
+        out.push(values(y.clone()));
+        let r = tensor(numbers(n, 5, 1.0, 0.0), [n], &d);
+        out.push(values(x.grad(&(y * r).sum().backward()).unwrap()));
+    }
+    // AdamW and EMA on a parameter longer than one parallel chunk.
+    let p = Device::flex();
+    let n = 100_003;
+    let t = |seed, scale, offset| tensor::<1>(numbers(n, seed, scale, offset), [n], &p);
+    let s = AdamScalars {
+        b1: 0.9,
+        b2: 0.999,
+        step_size: 1e-3,
+        bc2_sqrt: 0.3,
+        eps: 1e-8,
+        decay: 0.9999,
+        clip: 0.7,
+    };
+    let (np, nm, nv) = adamw(
+        t(6, 1.0, 0.0),
+        &t(7, 1.0, 0.0),
+        t(8, 0.1, 0.0),
+        t(9, 0.01, 0.02),
+        s,
+    )
+    .unwrap_or_else(|_| panic!("fused AdamW applies on flex"));
+    out.extend([np, nm, nv].map(values));
+    let e: Tensor<1> = ema(t(10, 1.0, 0.0), &t(11, 1.0, 0.0), 0.995)
+        .unwrap_or_else(|_| panic!("fused EMA applies on flex"));
+    out.push(values(e));
+    out.into_iter()
+        .map(|v| v.into_iter().map(f32::to_bits).collect())
+        .collect()
+}
+
+#[test]
+fn every_vector_width_gives_the_same_bits() {
+    let best = width();
+    limit_width(Width::Baseline);
+    assert_eq!(width(), Width::Baseline);
+    let reference = run_kernels();
+    for w in [Width::Avx2, Width::Avx512] {
+        limit_width(w);
+        let got = run_kernels();
+        for (k, (a, b)) in got.iter().zip(&reference).enumerate() {
+            if let Some(i) = (0..a.len()).find(|&i| a[i] != b[i]) {
+                panic!(
+                    "output {k} at {:?}, index {i}: {} vs baseline {}",
+                    width(),
+                    f32::from_bits(a[i]),
+                    f32::from_bits(b[i])
+                );
+            }
+        }
+    }
+    limit_width(best);
+    assert_eq!(width(), best);
+}
