@@ -157,6 +157,38 @@ pub fn conv1d_onednn(
     Some(y.reshape([b, cout, to]))
 }
 
+/// The U-Net's transposed temporal convolution (B, Cin, T) with weight (Cin, Cout, K), stride
+/// `stride`, padding `padding`, on oneDNN as the input gradient of the 2-D convolution (height 1)
+/// it transposes; `None` where the caller's GEMM kernel is the faster one (the rule of
+/// [`temporal_on_onednn`], over output positions) or oneDNN cannot run it.
+pub fn conv_transpose1d_onednn(
+    x: &Tensor<3>,
+    w: &Tensor<3>,
+    bias: Option<Tensor<1>>,
+    stride: usize,
+    padding: usize,
+) -> Option<Tensor<3>> {
+    let [b, _, t] = x.dims();
+    let [cin, cout, k] = w.dims();
+    let t_out = ((t - 1) * stride + k).checked_sub(2 * padding)?;
+    // The GEMM kernel reads the weight in place at any stride, so only its size counts.
+    if !temporal_on_onednn(b * t_out, cin * cout * k, 1) {
+        return None;
+    }
+    let x4 = x.clone().reshape([b, cin, 1, t]);
+    let w4 = w.clone().reshape([cin, cout, 1, k]);
+    let g = fast::plan_transposed(
+        &x4,
+        &w4,
+        [1, t_out],
+        bias.is_some(),
+        [1, stride],
+        [0, padding],
+    )?;
+    let y = fast::conv_transpose2d(x4, w4, bias, g);
+    Some(y.reshape([b, cout, t_out]))
+}
+
 /// Arithmetic of the oneDNN convolutions (burn's path is always f32).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -244,7 +276,13 @@ mod fast {
         if cin != wcin {
             return None; // burn's path reports the mismatch
         }
-        let g = Geometry {
+        let g = plan_geometry(stride, padding, bias);
+        lib.supports(&g.shape(&x.dims(), &w.dims())).then_some(g)
+    }
+
+    /// A geometry in the run's arithmetic.
+    fn plan_geometry(stride: [usize; 2], padding: [usize; 2], bias: bool) -> Geometry {
+        Geometry {
             stride,
             padding,
             bias,
@@ -252,8 +290,7 @@ mod fast {
                 ConvPrecision::F32 => Precision::F32,
                 ConvPrecision::Bf16 => Precision::Bf16,
             },
-        };
-        lib.supports(&g.shape(&x.dims(), &w.dims())).then_some(g)
+        }
     }
 
     /// `conv(x, w) + b`; without a bias a constant zero vector stands in (the extension takes
@@ -268,8 +305,66 @@ mod fast {
         ))
     }
 
-    /// The forward convolution as a backend operation, so that autodiff can carry its own
-    /// backward pass.
+    /// A transposed convolution as the bias-free convolution `conv` it transposes, which maps
+    /// the transposed convolution's output (N, Cout, `out_hw`) back to its input; `bias`: whether
+    /// the transposed convolution adds one.
+    #[derive(Clone, Copy, Debug)]
+    pub struct Transposed {
+        conv: Geometry,
+        out_hw: [usize; 2],
+        bias: bool,
+    }
+
+    impl Transposed {
+        /// The convolution's shape for input x (N, Cin, H, W) and weight w (Cin, Cout, Kh, Kw).
+        fn shape(&self, x: &[usize], w: &[usize]) -> Conv2dShape {
+            let src = [x[0], w[1], self.out_hw[0], self.out_hw[1]];
+            self.conv.shape(&src, w)
+        }
+    }
+
+    /// The plan of a transposed convolution when oneDNN can run it, `None` for the caller's path.
+    pub fn plan_transposed(
+        x: &Tensor<4>,
+        w: &Tensor<4>,
+        out_hw: [usize; 2],
+        bias: bool,
+        stride: [usize; 2],
+        padding: [usize; 2],
+    ) -> Option<Transposed> {
+        let lib = library()?;
+        if super::burn_forced() || !on_flex(&x.device(), x.dtype()) {
+            return None;
+        }
+        let [_, cin, h, wd] = x.dims();
+        if w.dims()[0] != cin {
+            return None;
+        }
+        let conv = plan_geometry(stride, padding, false);
+        let t = Transposed { conv, out_hw, bias };
+        let shape = t.shape(&x.dims(), &w.dims());
+        // The convolution must map the output size back onto the input's exactly.
+        (shape.out_hw() == [h, wd] && lib.supports(&shape)).then_some(t)
+    }
+
+    /// The transposed convolution of x by w, plus b; a zero vector stands in for no bias.
+    pub fn conv_transpose2d(
+        x: Tensor<4>,
+        w: Tensor<4>,
+        b: Option<Tensor<1>>,
+        t: Transposed,
+    ) -> Tensor<4> {
+        let b = b.unwrap_or_else(|| Tensor::zeros([w.dims()[1]], &x.device()));
+        Tensor::from_dispatch(Dispatch::dnnl_conv_transpose2d(
+            x.into_dispatch(),
+            w.into_dispatch(),
+            b.into_dispatch(),
+            t,
+        ))
+    }
+
+    /// The forward convolutions as backend operations, so that autodiff can carry their own
+    /// backward passes.
     #[backend_extension(Flex, Autodiff)]
     pub trait DnnlConv: burn::backend::Backend {
         fn dnnl_conv2d(
@@ -277,6 +372,12 @@ mod fast {
             w: FloatTensor<Self>,
             b: FloatTensor<Self>,
             g: Geometry,
+        ) -> FloatTensor<Self>;
+        fn dnnl_conv_transpose2d(
+            x: FloatTensor<Self>,
+            w: FloatTensor<Self>,
+            b: FloatTensor<Self>,
+            t: Transposed,
         ) -> FloatTensor<Self>;
     }
 
@@ -290,6 +391,19 @@ mod fast {
             w: FloatTensor<Self>,
             want: [bool; 2],
             g: Geometry,
+        ) -> (
+            Option<FloatTensor<Self>>,
+            Option<FloatTensor<Self>>,
+            Option<FloatTensor<Self>>,
+        );
+        /// The same for a transposed convolution.
+        #[allow(clippy::type_complexity)]
+        fn dnnl_conv_transpose2d_backward(
+            x: FloatTensor<Self>,
+            dy: FloatTensor<Self>,
+            w: FloatTensor<Self>,
+            want: [bool; 2],
+            t: Transposed,
         ) -> (
             Option<FloatTensor<Self>>,
             Option<FloatTensor<Self>>,
@@ -312,6 +426,28 @@ mod fast {
             let bias = g.bias.then_some(&b[..]);
             lib.conv2d_forward(&s, &values(&x), &values(&w), bias, &mut y);
             tensor(y, vec![s.n, s.cout, ho, wo])
+        }
+
+        fn dnnl_conv_transpose2d(
+            x: FlexTensor,
+            w: FlexTensor,
+            b: FlexTensor,
+            t: Transposed,
+        ) -> FlexTensor {
+            // The output is the convolution's input gradient for "output gradient" x.
+            let s = t.shape(&dims4(&x), &dims4(&w));
+            let mut y = vec![0.0; s.n * s.cin * s.hw[0] * s.hw[1]];
+            let lib = library().expect("planned on oneDNN");
+            lib.conv2d_backward_data(&s, &values(&x), &values(&w), &mut y);
+            if t.bias {
+                let b = values(&b);
+                let plane = s.hw[0] * s.hw[1];
+                for (i, row) in y.chunks_mut(plane).enumerate() {
+                    let bc = b[i % s.cin];
+                    row.iter_mut().for_each(|v| *v += bc);
+                }
+            }
+            tensor(y, vec![s.n, s.cin, s.hw[0], s.hw[1]])
         }
     }
 
@@ -349,6 +485,45 @@ mod fast {
             }
             (dx.map(|v| tensor(v, x_shape.to_vec())), dw, db)
         }
+
+        fn dnnl_conv_transpose2d_backward(
+            x: FlexTensor,
+            dy: FlexTensor,
+            w: FlexTensor,
+            [want_dx, want_dw]: [bool; 2],
+            t: Transposed,
+        ) -> (Option<FlexTensor>, Option<FlexTensor>, Option<FlexTensor>) {
+            let (x_shape, w_shape) = (dims4(&x), dims4(&w));
+            let s = t.shape(&x_shape, &w_shape);
+            let lib = library().expect("planned on oneDNN");
+            let (dyv, wv) = (values(&dy), values(&w));
+            // The transposed convolution's input gradient is the convolution itself applied to
+            // dy, its weight gradient the convolution's with dy as input and x as output gradient.
+            let dx = want_dx.then(|| {
+                let mut dx = vec![0.0; x_shape.iter().product()];
+                lib.conv2d_forward(&s, &dyv, &wv, None, &mut dx);
+                tensor(dx, x_shape.to_vec())
+            });
+            let (mut dw, mut db) = (None, None);
+            if want_dw {
+                let mut w_grad = vec![0.0; w_shape.iter().product()];
+                lib.conv2d_backward(&s, &dyv, &values(&x), &wv, None, &mut w_grad, None);
+                dw = Some(tensor(w_grad, w_shape.to_vec()));
+                db = t
+                    .bias
+                    .then(|| tensor(channel_sums(&dyv, s.cin, s.hw[0] * s.hw[1]), vec![s.cin]));
+            }
+            (dx, dw, db)
+        }
+    }
+
+    /// Per-channel sums of an (N, C, plane) tensor, in f64 and a fixed order.
+    fn channel_sums(v: &[f32], c: usize, plane: usize) -> Vec<f32> {
+        let mut sums = vec![0.0f64; c];
+        for (i, row) in v.chunks(plane).enumerate() {
+            sums[i % c] += row.iter().map(|&x| x as f64).sum::<f64>();
+        }
+        sums.into_iter().map(|x| x as f32).collect()
     }
 
     #[derive(Debug)]
@@ -372,6 +547,34 @@ mod fast {
             let node_b = node_b.filter(|_| g.bias);
             let want = [node_x.is_some(), node_w.is_some() || node_b.is_some()];
             let (dx, dw, db) = B::dnnl_conv2d_backward(x, dy, w, want, g);
+            for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, db)] {
+                if let (Some(node), Some(grad)) = (node, grad) {
+                    grads.register::<B>(node.id, grad);
+                }
+            }
+        }
+    }
+
+    #[derive(Debug)]
+    struct ConvTranspose2dBackward;
+
+    impl<B: DnnlConvGrad> Backward<B, 3> for ConvTranspose2dBackward {
+        type State = (NodeId, NodeId, Transposed);
+
+        fn backward(
+            self,
+            ops: Ops<Self::State, 3>,
+            grads: &mut Gradients,
+            checkpointer: &mut Checkpointer,
+        ) {
+            let [node_x, node_w, node_b] = ops.parents;
+            let dy = grads.consume::<B>(&ops.node);
+            let (x_id, w_id, t) = ops.state;
+            let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
+            let w = checkpointer.retrieve_node_output::<FloatTensor<B>>(w_id);
+            let node_b = node_b.filter(|_| t.bias);
+            let want = [node_x.is_some(), node_w.is_some() || node_b.is_some()];
+            let (dx, dw, db) = B::dnnl_conv_transpose2d_backward(x, dy, w, want, t);
             for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, db)] {
                 if let (Some(node), Some(grad)) = (node, grad) {
                     grads.register::<B>(node.id, grad);
@@ -410,6 +613,36 @@ mod fast {
                 )),
             }
         }
+
+        fn dnnl_conv_transpose2d(
+            x: FloatTensor<Self>,
+            w: FloatTensor<Self>,
+            b: FloatTensor<Self>,
+            t: Transposed,
+        ) -> FloatTensor<Self> {
+            match ConvTranspose2dBackward
+                .prepare::<C>([x.node(), w.node(), b.node()])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(mut prep) => {
+                    let state = (prep.checkpoint(&x), prep.checkpoint(&w), t);
+                    let y = B::dnnl_conv_transpose2d(
+                        x.into_primitive(),
+                        w.into_primitive(),
+                        b.into_primitive(),
+                        t,
+                    );
+                    prep.finish(state, y)
+                }
+                OpsKind::UnTracked(prep) => prep.finish(B::dnnl_conv_transpose2d(
+                    x.into_primitive(),
+                    w.into_primitive(),
+                    b.into_primitive(),
+                    t,
+                )),
+            }
+        }
     }
 }
 
@@ -431,5 +664,27 @@ mod fast {
 
     pub fn conv2d(_: Tensor<4>, _: Tensor<4>, _: Option<Tensor<1>>, g: Geometry) -> Tensor<4> {
         match g {}
+    }
+
+    pub enum Transposed {}
+
+    pub fn plan_transposed(
+        _: &Tensor<4>,
+        _: &Tensor<4>,
+        _: [usize; 2],
+        _: bool,
+        _: [usize; 2],
+        _: [usize; 2],
+    ) -> Option<Transposed> {
+        None
+    }
+
+    pub fn conv_transpose2d(
+        _: Tensor<4>,
+        _: Tensor<4>,
+        _: Option<Tensor<1>>,
+        t: Transposed,
+    ) -> Tensor<4> {
+        match t {}
     }
 }

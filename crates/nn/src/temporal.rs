@@ -130,6 +130,10 @@ impl Upsample1d {
             x: [b, cin, t],
             w: w.dims(),
         });
+        let bias = self.bias.as_ref().map(|b| b.val());
+        if let Some(y) = crate::conv::conv_transpose1d_onednn(&x, &w, bias, 2, 1) {
+            return y;
+        }
         // Every input step times every tap in one product, with the weight in its stored
         // layout (Cin, Cout * 4); the taps are then shifted into place.
         let z = x
@@ -219,6 +223,7 @@ mod tests {
 
     #[test]
     fn temporal_conv_matches_burn_conv1d() {
+        let _turn = SWITCH.lock().unwrap();
         // Both kernels: oneDNN's (where the library is present) and the batch-wide GEMM.
         for gemm in [false, true] {
             crate::conv::force_burn_kernels(gemm);
@@ -261,7 +266,24 @@ mod tests {
 
     #[test]
     fn upsample_matches_burn_conv_transpose1d() {
-        for (b, cin, cout, t) in [(2, 4, 4, 4), (1, 3, 5, 1), (3, 8, 8, 8)] {
+        let _turn = SWITCH.lock().unwrap();
+        // Both kernels: oneDNN's (where the library is present) and the batch-wide GEMM.
+        for gemm in [false, true] {
+            crate::conv::force_burn_kernels(gemm);
+            upsample_cases();
+        }
+        crate::conv::force_burn_kernels(false);
+    }
+
+    fn upsample_cases() {
+        // The last two have enough output positions for oneDNN (conv::MIN_POSITIONS_PER_WEIGHT).
+        for (b, cin, cout, t) in [
+            (2, 4, 4, 4),
+            (1, 3, 5, 1),
+            (3, 8, 8, 8),
+            (9, 5, 7, 4),
+            (5, 6, 6, 7),
+        ] {
             let ours = |x: Tensor<3>, w: Tensor<3>| {
                 Upsample1d {
                     weight: Param::from_tensor(w),
@@ -273,6 +295,122 @@ mod tests {
                 conv_transpose1d(x, w, None, ConvTransposeOptions::new([2], [1], [0], [1], 1))
             };
             compare(ours, reference, [b, cin, t], [cin, cout, 4]);
+        }
+    }
+
+    /// The kernel switch is process-wide: tests that flip it or need oneDNN take turns.
+    static SWITCH: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+    /// `n` numbers in [-scale, scale) from a fixed pattern (not the shared tensor RNG).
+    fn pattern(n: usize, seed: usize, scale: f32) -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i * 37 + seed * 101) % 97) as f32 / 48.5 - 1.0) * scale)
+            .collect()
+    }
+
+    fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    /// <r, upsample(x)> with a bias, and its gradients (x, w, b), by our layer or burn's op.
+    fn upsample_with_bias(reference: bool) -> [Vec<f32>; 4] {
+        let d = Device::flex().autodiff();
+        let t = |v: Vec<f32>, s: [usize; 3]| {
+            Tensor::<3>::from_data(burn::tensor::TensorData::new(v, s), &d)
+        };
+        let x = t(pattern(180, 1, 1.0), [9, 5, 4]).require_grad();
+        let w = t(pattern(140, 2, 0.3), [5, 7, 4]).require_grad();
+        let bias =
+            Tensor::<1>::from_data(burn::tensor::TensorData::new(pattern(7, 3, 1.0), [7]), &d)
+                .require_grad();
+        let y = if reference {
+            let o = ConvTransposeOptions::new([2], [1], [0], [1], 1);
+            conv_transpose1d(x.clone(), w.clone(), Some(bias.clone()), o)
+        } else {
+            Upsample1d {
+                weight: Param::from_tensor(w.clone()),
+                bias: Some(Param::from_tensor(bias.clone())),
+            }
+            .forward(x.clone())
+        };
+        let r = t(pattern(9 * 7 * 8, 4, 1.0), [9, 7, 8]);
+        let loss = (y * r).sum();
+        let v = host(loss.clone());
+        let g = loss.backward();
+        [
+            v,
+            host(x.grad(&g).unwrap()),
+            host(w.grad(&g).unwrap()),
+            host(bias.grad(&g).unwrap()),
+        ]
+    }
+
+    #[test]
+    fn upsample_bias_and_its_gradient_match_burn_on_onednn() {
+        let _turn = SWITCH.lock().unwrap();
+        assert!(crate::conv::conv_path().starts_with("onednn"));
+        let (ours, theirs) = (upsample_with_bias(false), upsample_with_bias(true));
+        for (k, name) in ["loss", "dx", "dw", "db"].iter().enumerate() {
+            for (a, b) in ours[k].iter().zip(&theirs[k]) {
+                assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "{name}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn upsample_gradients_on_onednn_match_finite_differences() {
+        // 9 x 8 output positions take oneDNN. The loss <r, y> is linear in x and in w
+        // separately, so a central difference with a large step is exact up to rounding.
+        let _turn = SWITCH.lock().unwrap();
+        assert!(crate::conv::conv_path().starts_with("onednn"));
+        let d = Device::flex();
+        let (xs, ws) = ([9, 5, 4], [5, 7, 4]);
+        let (x0, w0, r) = (
+            pattern(180, 5, 1.0),
+            pattern(140, 6, 0.5),
+            pattern(504, 7, 1.0),
+        );
+        let t = |v: &[f32], s: [usize; 3], d: &Device| {
+            Tensor::<3>::from_data(burn::tensor::TensorData::new(v.to_vec(), s), d)
+        };
+        let loss = |x: &[f32], w: &[f32]| -> f64 {
+            let layer = Upsample1d {
+                weight: Param::from_tensor(t(w, ws, &d)),
+                bias: None,
+            };
+            let y = host(layer.forward(t(x, xs, &d)));
+            y.iter().zip(&r).map(|(a, b)| *a as f64 * *b as f64).sum()
+        };
+        let da = Device::flex().autodiff();
+        let (x, w) = (
+            t(&x0, xs, &da).require_grad(),
+            t(&w0, ws, &da).require_grad(),
+        );
+        let layer = Upsample1d {
+            weight: Param::from_tensor(w.clone()),
+            bias: None,
+        };
+        let g = (layer.forward(x.clone()) * t(&r, [9, 7, 8], &da))
+            .sum()
+            .backward();
+        let (gx, gw) = (host(x.grad(&g).unwrap()), host(w.grad(&g).unwrap()));
+        let h = 0.5f32;
+        for (which, grad) in [(0, &gx), (1, &gw)] {
+            for j in [0, grad.len() / 3, grad.len() - 1] {
+                let (mut x, mut w) = (x0.clone(), w0.clone());
+                let v = if which == 0 { &mut x } else { &mut w };
+                v[j] += h;
+                let up = loss(&x, &w);
+                let v = if which == 0 { &mut x } else { &mut w };
+                v[j] -= 2.0 * h;
+                let fd = (up - loss(&x, &w)) / (2.0 * h as f64);
+                let e = (grad[j] as f64 - fd).abs();
+                assert!(
+                    e < 1e-3 * (1.0 + fd.abs()),
+                    "grad {which}[{j}]: {} vs {fd}",
+                    grad[j]
+                );
+            }
         }
     }
 
