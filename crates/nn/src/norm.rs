@@ -116,6 +116,15 @@ fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f64 {
 /// (sum of dy, sum of dy * xhat) over one channel's values.
 #[inline(always)]
 fn channel_sums(x: &[f32], dy: &[f32], mean: f32, rstd: f32) -> (f64, f64) {
+    if x.len() < 16 {
+        // The U-Net's shortest maps (4 or 8 steps): lanes would cost more than the sums.
+        let (mut d, mut dx) = (0.0f32, 0.0f32);
+        for (&a, &b) in x.iter().zip(dy) {
+            d += b;
+            dx += b * ((a - mean) * rstd);
+        }
+        return (d as f64, dx as f64);
+    }
     let (mut total_d, mut total_dx) = (0.0f64, 0.0f64);
     for (xr, dr) in x.chunks(4096).zip(dy.chunks(4096)) {
         let (mut ld, mut ldx) = ([0.0f32; 16], [0.0f32; 16]);
