@@ -401,11 +401,12 @@ const HUGE_PAGE_MALLOC: &str = "glibc.malloc.hugetlb=1";
 /// returns blocks above its mmap threshold (32 MB at most) to the kernel and maps them again,
 /// and each step faults them back in 4 KB at a time: 564,000 page faults in a 5-step `bench
 /// encdec`. glibc's `glibc.malloc.hugetlb=1` tunable asks for transparent huge pages instead
-/// (18,000 faults; median step 1,005-1,026 against 1,046-1,130 ms in three alternations,
-/// 2026-12-15 01:15 UTC). glibc reads tunables only as a process starts, so the program starts
-/// itself again once with the tunable added (same process id, arguments and streams), then
-/// gives its children (the Python workers) the caller's setting back. A caller's own
-/// `glibc.malloc.hugetlb` setting wins; if the exec fails the run goes on with small pages.
+/// (18,000 faults; median step 1,005-1,026 against 1,046-1,130 ms in three alternations with
+/// the tunable set by hand, 2026-12-15 00:59-01:01 UTC). glibc reads tunables only as a process
+/// starts, so the program starts itself again once with the tunable added (same process id,
+/// arguments and streams), then gives its children (the Python workers) the caller's setting
+/// back. A caller's own `glibc.malloc.hugetlb` setting wins; if the exec fails the run goes on
+/// with small pages.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn huge_page_malloc() {
     use std::os::unix::process::CommandExt;
