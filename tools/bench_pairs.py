@@ -34,19 +34,23 @@ def main():
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=7, help="timed steps per run (median)")
     ap.add_argument("--manirep", default="target/release/manirep")
+    ap.add_argument("--precision", choices=["f32", "bf16"], default="f32",
+                    help="manirep's convolution arithmetic (PyTorch's side is always f32)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     reps = str(a.repeats)
     if a.what == "train":
-        ours = [a.manirep, "bench", "train", "--preset", a.preset, "--repeats", reps]
+        ours = [a.manirep, "bench", "train", "--preset", a.preset, "--repeats", reps,
+                "--precision", a.precision]
         theirs = [sys.executable, str(HERE / "bench_torch.py"), "--preset", a.preset,
                   "--what", "train", "--repeats", reps]
         keys, name = ("train_step_ms", "train_step_ms"), f"{a.preset} train step, batch 64"
+        name += f", {a.precision}"
     else:
-        ours = [a.manirep, "bench", "encdec", "--repeats", reps]
+        ours = [a.manirep, "bench", "encdec", "--repeats", reps, "--precision", a.precision]
         theirs = [sys.executable, str(HERE / "bench_torch.py"), "--preset", "cpu-small",
                   "--what", "encdec", "--repeats", reps, "--batch", "32"]
-        keys, name = ("train_step_ms", "encdec_step_ms"), "encdec train step, batch 32"
+        keys, name = ("train_step_ms", "encdec_step_ms"), f"encdec train step, batch 32, {a.precision}"
     rounds = []
     for r in range(a.rounds):
         # Alternate which side goes first so that a drift within a round favours neither.

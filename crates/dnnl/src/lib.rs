@@ -311,8 +311,9 @@ mod scratch {
         static FREE: RefCell<Vec<Vec<u8>>> = const { RefCell::new(Vec::new()) };
     }
 
-    /// A buffer of exactly `bytes` bytes: the smallest free one that is large enough, else the
-    /// largest grown, else a new one.
+    /// A buffer of at least `bytes` bytes: the smallest free one that is large enough, else the
+    /// largest grown, else a new one. Its length only ever grows: cutting it to `bytes` would
+    /// make the next, larger use of the same buffer clear the difference again.
     pub fn take(bytes: usize) -> Vec<u8> {
         let mut buf = FREE.with(|f| {
             let mut free = f.borrow_mut();
@@ -322,7 +323,9 @@ mod scratch {
             let pick = fit.or_else(|| (0..free.len()).max_by_key(|&i| free[i].capacity()));
             pick.map(|i| free.swap_remove(i)).unwrap_or_default()
         });
-        buf.resize(bytes, 0);
+        if buf.len() < bytes {
+            buf.resize(bytes, 0);
+        }
         buf
     }
 
