@@ -384,31 +384,21 @@ mod fast {
     /// The gradient passes, on the backend that runs them.
     pub trait DnnlConvGrad: DnnlConv {
         /// dx when `want[0]`; dw, and db when the convolution has a bias, when `want[1]`.
-        #[allow(clippy::type_complexity)]
         fn dnnl_conv2d_backward(
             x: FloatTensor<Self>,
             dy: FloatTensor<Self>,
             w: FloatTensor<Self>,
             want: [bool; 2],
             g: Geometry,
-        ) -> (
-            Option<FloatTensor<Self>>,
-            Option<FloatTensor<Self>>,
-            Option<FloatTensor<Self>>,
-        );
+        ) -> Grads<Self>;
         /// The same for a transposed convolution.
-        #[allow(clippy::type_complexity)]
         fn dnnl_conv_transpose2d_backward(
             x: FloatTensor<Self>,
             dy: FloatTensor<Self>,
             w: FloatTensor<Self>,
             want: [bool; 2],
             t: Transposed,
-        ) -> (
-            Option<FloatTensor<Self>>,
-            Option<FloatTensor<Self>>,
-            Option<FloatTensor<Self>>,
-        );
+        ) -> Grads<Self>;
     }
 
     fn dims4(t: &FlexTensor) -> [usize; 4] {
@@ -526,11 +516,83 @@ mod fast {
         sums.into_iter().map(|x| x as f32).collect()
     }
 
-    #[derive(Debug)]
-    struct Conv2dBackward;
+    /// (dx, dw, db), each where asked for.
+    type Grads<B> = (
+        Option<FloatTensor<B>>,
+        Option<FloatTensor<B>>,
+        Option<FloatTensor<B>>,
+    );
 
-    impl<B: DnnlConvGrad> Backward<B, 3> for Conv2dBackward {
-        type State = (NodeId, NodeId, Geometry);
+    /// What the autodiff node of a oneDNN convolution needs of its plan: both passes on the
+    /// backend underneath, and whether there is a bias to differentiate.
+    trait ConvPlan: Copy + std::fmt::Debug + Send + Sync + 'static {
+        fn bias(&self) -> bool;
+        fn forward<B: DnnlConvGrad>(
+            self,
+            x: FloatTensor<B>,
+            w: FloatTensor<B>,
+            b: FloatTensor<B>,
+        ) -> FloatTensor<B>;
+        fn backward<B: DnnlConvGrad>(
+            self,
+            x: FloatTensor<B>,
+            dy: FloatTensor<B>,
+            w: FloatTensor<B>,
+            want: [bool; 2],
+        ) -> Grads<B>;
+    }
+
+    impl ConvPlan for Geometry {
+        fn bias(&self) -> bool {
+            self.bias
+        }
+        fn forward<B: DnnlConvGrad>(
+            self,
+            x: FloatTensor<B>,
+            w: FloatTensor<B>,
+            b: FloatTensor<B>,
+        ) -> FloatTensor<B> {
+            B::dnnl_conv2d(x, w, b, self)
+        }
+        fn backward<B: DnnlConvGrad>(
+            self,
+            x: FloatTensor<B>,
+            dy: FloatTensor<B>,
+            w: FloatTensor<B>,
+            want: [bool; 2],
+        ) -> Grads<B> {
+            B::dnnl_conv2d_backward(x, dy, w, want, self)
+        }
+    }
+
+    impl ConvPlan for Transposed {
+        fn bias(&self) -> bool {
+            self.bias
+        }
+        fn forward<B: DnnlConvGrad>(
+            self,
+            x: FloatTensor<B>,
+            w: FloatTensor<B>,
+            b: FloatTensor<B>,
+        ) -> FloatTensor<B> {
+            B::dnnl_conv_transpose2d(x, w, b, self)
+        }
+        fn backward<B: DnnlConvGrad>(
+            self,
+            x: FloatTensor<B>,
+            dy: FloatTensor<B>,
+            w: FloatTensor<B>,
+            want: [bool; 2],
+        ) -> Grads<B> {
+            B::dnnl_conv_transpose2d_backward(x, dy, w, want, self)
+        }
+    }
+
+    #[derive(Debug)]
+    struct ConvBackward<P>(std::marker::PhantomData<P>);
+
+    impl<B: DnnlConvGrad, P: ConvPlan> Backward<B, 3> for ConvBackward<P> {
+        type State = (NodeId, NodeId, P);
 
         fn backward(
             self,
@@ -540,13 +602,13 @@ mod fast {
         ) {
             let [node_x, node_w, node_b] = ops.parents;
             let dy = grads.consume::<B>(&ops.node);
-            let (x_id, w_id, g) = ops.state;
+            let (x_id, w_id, plan) = ops.state;
             let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
             let w = checkpointer.retrieve_node_output::<FloatTensor<B>>(w_id);
             // The bias gradient comes out of the weight pass.
-            let node_b = node_b.filter(|_| g.bias);
+            let node_b = node_b.filter(|_| plan.bias());
             let want = [node_x.is_some(), node_w.is_some() || node_b.is_some()];
-            let (dx, dw, db) = B::dnnl_conv2d_backward(x, dy, w, want, g);
+            let (dx, dw, db) = plan.backward::<B>(x, dy, w, want);
             for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, db)] {
                 if let (Some(node), Some(grad)) = (node, grad) {
                     grads.register::<B>(node.id, grad);
@@ -555,31 +617,29 @@ mod fast {
         }
     }
 
-    #[derive(Debug)]
-    struct ConvTranspose2dBackward;
-
-    impl<B: DnnlConvGrad> Backward<B, 3> for ConvTranspose2dBackward {
-        type State = (NodeId, NodeId, Transposed);
-
-        fn backward(
-            self,
-            ops: Ops<Self::State, 3>,
-            grads: &mut Gradients,
-            checkpointer: &mut Checkpointer,
-        ) {
-            let [node_x, node_w, node_b] = ops.parents;
-            let dy = grads.consume::<B>(&ops.node);
-            let (x_id, w_id, t) = ops.state;
-            let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
-            let w = checkpointer.retrieve_node_output::<FloatTensor<B>>(w_id);
-            let node_b = node_b.filter(|_| t.bias);
-            let want = [node_x.is_some(), node_w.is_some() || node_b.is_some()];
-            let (dx, dw, db) = B::dnnl_conv_transpose2d_backward(x, dy, w, want, t);
-            for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, db)] {
-                if let (Some(node), Some(grad)) = (node, grad) {
-                    grads.register::<B>(node.id, grad);
-                }
+    /// The convolution `plan` of x, w, b as an autodiff node with its own backward pass.
+    fn tracked<B: DnnlConvGrad, C: CheckpointStrategy, P: ConvPlan>(
+        x: FloatTensor<Autodiff<B, C>>,
+        w: FloatTensor<Autodiff<B, C>>,
+        b: FloatTensor<Autodiff<B, C>>,
+        plan: P,
+    ) -> FloatTensor<Autodiff<B, C>> {
+        match ConvBackward::<P>(std::marker::PhantomData)
+            .prepare::<C>([x.node(), w.node(), b.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let state = (prep.checkpoint(&x), prep.checkpoint(&w), plan);
+                let y =
+                    plan.forward::<B>(x.into_primitive(), w.into_primitive(), b.into_primitive());
+                prep.finish(state, y)
             }
+            OpsKind::UnTracked(prep) => prep.finish(plan.forward::<B>(
+                x.into_primitive(),
+                w.into_primitive(),
+                b.into_primitive(),
+            )),
         }
     }
 
@@ -590,28 +650,7 @@ mod fast {
             b: FloatTensor<Self>,
             g: Geometry,
         ) -> FloatTensor<Self> {
-            match Conv2dBackward
-                .prepare::<C>([x.node(), w.node(), b.node()])
-                .compute_bound()
-                .stateful()
-            {
-                OpsKind::Tracked(mut prep) => {
-                    let state = (prep.checkpoint(&x), prep.checkpoint(&w), g);
-                    let y = B::dnnl_conv2d(
-                        x.into_primitive(),
-                        w.into_primitive(),
-                        b.into_primitive(),
-                        g,
-                    );
-                    prep.finish(state, y)
-                }
-                OpsKind::UnTracked(prep) => prep.finish(B::dnnl_conv2d(
-                    x.into_primitive(),
-                    w.into_primitive(),
-                    b.into_primitive(),
-                    g,
-                )),
-            }
+            tracked::<B, C, _>(x, w, b, g)
         }
 
         fn dnnl_conv_transpose2d(
@@ -620,28 +659,7 @@ mod fast {
             b: FloatTensor<Self>,
             t: Transposed,
         ) -> FloatTensor<Self> {
-            match ConvTranspose2dBackward
-                .prepare::<C>([x.node(), w.node(), b.node()])
-                .compute_bound()
-                .stateful()
-            {
-                OpsKind::Tracked(mut prep) => {
-                    let state = (prep.checkpoint(&x), prep.checkpoint(&w), t);
-                    let y = B::dnnl_conv_transpose2d(
-                        x.into_primitive(),
-                        w.into_primitive(),
-                        b.into_primitive(),
-                        t,
-                    );
-                    prep.finish(state, y)
-                }
-                OpsKind::UnTracked(prep) => prep.finish(B::dnnl_conv_transpose2d(
-                    x.into_primitive(),
-                    w.into_primitive(),
-                    b.into_primitive(),
-                    t,
-                )),
-            }
+            tracked::<B, C, _>(x, w, b, t)
         }
     }
 }
