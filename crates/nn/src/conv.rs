@@ -293,16 +293,9 @@ mod fast {
         }
     }
 
-    /// `conv(x, w) + b`; without a bias a constant zero vector stands in (the extension takes
-    /// tensors only) and the primitive has no bias argument.
+    /// `conv(x, w) + b`.
     pub fn conv2d(x: Tensor<4>, w: Tensor<4>, b: Option<Tensor<1>>, g: Geometry) -> Tensor<4> {
-        let b = b.unwrap_or_else(|| Tensor::zeros([w.dims()[0]], &x.device()));
-        Tensor::from_dispatch(Dispatch::dnnl_conv2d(
-            x.into_dispatch(),
-            w.into_dispatch(),
-            b.into_dispatch(),
-            g,
-        ))
+        apply(x, w, b, Plan::Conv(g))
     }
 
     /// A transposed convolution as the bias-free convolution `conv` it transposes, which maps
@@ -347,57 +340,76 @@ mod fast {
         (shape.out_hw() == [h, wd] && lib.supports(&shape)).then_some(t)
     }
 
-    /// The transposed convolution of x by w, plus b; a zero vector stands in for no bias.
+    /// The transposed convolution of x by w, plus b.
     pub fn conv_transpose2d(
         x: Tensor<4>,
         w: Tensor<4>,
         b: Option<Tensor<1>>,
         t: Transposed,
     ) -> Tensor<4> {
-        let b = b.unwrap_or_else(|| Tensor::zeros([w.dims()[1]], &x.device()));
-        Tensor::from_dispatch(Dispatch::dnnl_conv_transpose2d(
+        apply(x, w, b, Plan::Transposed(t))
+    }
+
+    /// The backend operation of `plan`; without a bias a constant zero vector stands in (the
+    /// extension takes tensors only) and the primitive has no bias argument.
+    fn apply(x: Tensor<4>, w: Tensor<4>, b: Option<Tensor<1>>, plan: Plan) -> Tensor<4> {
+        let channels = match plan {
+            Plan::Conv(_) => w.dims()[0],
+            Plan::Transposed(_) => w.dims()[1],
+        };
+        let b = b.unwrap_or_else(|| Tensor::zeros([channels], &x.device()));
+        Tensor::from_dispatch(Dispatch::dnnl_conv(
             x.into_dispatch(),
             w.into_dispatch(),
             b.into_dispatch(),
-            t,
+            plan,
         ))
     }
 
-    /// The forward convolutions as backend operations, so that autodiff can carry their own
-    /// backward passes.
+    /// Which oneDNN convolution a backend operation runs.
+    #[derive(Clone, Copy, Debug)]
+    pub enum Plan {
+        Conv(Geometry),
+        Transposed(Transposed),
+    }
+
+    impl Plan {
+        fn bias(&self) -> bool {
+            match self {
+                Plan::Conv(g) => g.bias,
+                Plan::Transposed(t) => t.bias,
+            }
+        }
+    }
+
+    /// (dx, dw, db), each where asked for.
+    type Grads<B> = (
+        Option<FloatTensor<B>>,
+        Option<FloatTensor<B>>,
+        Option<FloatTensor<B>>,
+    );
+
+    /// The forward convolution as a backend operation, so that autodiff can carry its own
+    /// backward pass.
     #[backend_extension(Flex, Autodiff)]
     pub trait DnnlConv: burn::backend::Backend {
-        fn dnnl_conv2d(
+        fn dnnl_conv(
             x: FloatTensor<Self>,
             w: FloatTensor<Self>,
             b: FloatTensor<Self>,
-            g: Geometry,
-        ) -> FloatTensor<Self>;
-        fn dnnl_conv_transpose2d(
-            x: FloatTensor<Self>,
-            w: FloatTensor<Self>,
-            b: FloatTensor<Self>,
-            t: Transposed,
+            plan: Plan,
         ) -> FloatTensor<Self>;
     }
 
     /// The gradient passes, on the backend that runs them.
     pub trait DnnlConvGrad: DnnlConv {
         /// dx when `want[0]`; dw, and db when the convolution has a bias, when `want[1]`.
-        fn dnnl_conv2d_backward(
+        fn dnnl_conv_backward(
             x: FloatTensor<Self>,
             dy: FloatTensor<Self>,
             w: FloatTensor<Self>,
             want: [bool; 2],
-            g: Geometry,
-        ) -> Grads<Self>;
-        /// The same for a transposed convolution.
-        fn dnnl_conv_transpose2d_backward(
-            x: FloatTensor<Self>,
-            dy: FloatTensor<Self>,
-            w: FloatTensor<Self>,
-            want: [bool; 2],
-            t: Transposed,
+            plan: Plan,
         ) -> Grads<Self>;
     }
 
@@ -407,104 +419,125 @@ mod fast {
     }
 
     impl DnnlConv for Flex {
-        fn dnnl_conv2d(x: FlexTensor, w: FlexTensor, b: FlexTensor, g: Geometry) -> FlexTensor {
-            let s = g.shape(&dims4(&x), &dims4(&w));
-            let [ho, wo] = s.out_hw();
-            let mut y = vec![0.0; s.n * s.cout * ho * wo];
-            let lib = library().expect("planned on oneDNN");
-            let b = values(&b);
-            let bias = g.bias.then_some(&b[..]);
-            lib.conv2d_forward(&s, &values(&x), &values(&w), bias, &mut y);
-            tensor(y, vec![s.n, s.cout, ho, wo])
-        }
-
-        fn dnnl_conv_transpose2d(
-            x: FlexTensor,
-            w: FlexTensor,
-            b: FlexTensor,
-            t: Transposed,
-        ) -> FlexTensor {
-            // The output is the convolution's input gradient for "output gradient" x.
-            let s = t.shape(&dims4(&x), &dims4(&w));
-            let mut y = vec![0.0; s.n * s.cin * s.hw[0] * s.hw[1]];
-            let lib = library().expect("planned on oneDNN");
-            lib.conv2d_backward_data(&s, &values(&x), &values(&w), &mut y);
-            if t.bias {
-                let b = values(&b);
-                let plane = s.hw[0] * s.hw[1];
-                for (i, row) in y.chunks_mut(plane).enumerate() {
-                    let bc = b[i % s.cin];
-                    row.iter_mut().for_each(|v| *v += bc);
-                }
+        fn dnnl_conv(x: FlexTensor, w: FlexTensor, b: FlexTensor, plan: Plan) -> FlexTensor {
+            match plan {
+                Plan::Conv(g) => conv_forward(x, w, b, g),
+                Plan::Transposed(t) => transposed_forward(x, w, b, t),
             }
-            tensor(y, vec![s.n, s.cin, s.hw[0], s.hw[1]])
         }
     }
 
     impl DnnlConvGrad for Flex {
-        fn dnnl_conv2d_backward(
+        fn dnnl_conv_backward(
             x: FlexTensor,
             dy: FlexTensor,
             w: FlexTensor,
-            [want_dx, want_dw]: [bool; 2],
-            g: Geometry,
-        ) -> (Option<FlexTensor>, Option<FlexTensor>, Option<FlexTensor>) {
-            let (x_shape, w_shape) = (dims4(&x), dims4(&w));
-            let s = g.shape(&x_shape, &w_shape);
-            let lib = library().expect("planned on oneDNN");
-            let (dyv, wv) = (values(&dy), values(&w));
-            let mut dx = want_dx.then(|| vec![0.0; x_shape.iter().product()]);
-            let (mut dw, mut db) = (None, None);
-            if want_dw {
-                let mut w_grad = vec![0.0; w_shape.iter().product()];
-                let mut b_grad = g.bias.then(|| vec![0.0; s.cout]);
-                let xv = values(&x);
-                lib.conv2d_backward(
-                    &s,
-                    &xv,
-                    &dyv,
-                    &wv,
-                    dx.as_deref_mut(),
-                    &mut w_grad,
-                    b_grad.as_deref_mut(),
-                );
-                dw = Some(tensor(w_grad, w_shape.to_vec()));
-                db = b_grad.map(|v| tensor(v, vec![s.cout]));
-            } else if let Some(dx) = dx.as_deref_mut() {
-                lib.conv2d_backward_data(&s, &dyv, &wv, dx);
+            want: [bool; 2],
+            plan: Plan,
+        ) -> Grads<Flex> {
+            match plan {
+                Plan::Conv(g) => conv_backward(x, dy, w, want, g),
+                Plan::Transposed(t) => transposed_backward(x, dy, w, want, t),
             }
-            (dx.map(|v| tensor(v, x_shape.to_vec())), dw, db)
         }
+    }
 
-        fn dnnl_conv_transpose2d_backward(
-            x: FlexTensor,
-            dy: FlexTensor,
-            w: FlexTensor,
-            [want_dx, want_dw]: [bool; 2],
-            t: Transposed,
-        ) -> (Option<FlexTensor>, Option<FlexTensor>, Option<FlexTensor>) {
-            let (x_shape, w_shape) = (dims4(&x), dims4(&w));
-            let s = t.shape(&x_shape, &w_shape);
-            let lib = library().expect("planned on oneDNN");
-            let (dyv, wv) = (values(&dy), values(&w));
-            // The transposed convolution's input gradient is the convolution itself applied to
-            // dy, its weight gradient the convolution's with dy as input and x as output gradient.
-            let dx = want_dx.then(|| {
-                let mut dx = vec![0.0; x_shape.iter().product()];
-                lib.conv2d_forward(&s, &dyv, &wv, None, &mut dx);
-                tensor(dx, x_shape.to_vec())
-            });
-            let (mut dw, mut db) = (None, None);
-            if want_dw {
-                let mut w_grad = vec![0.0; w_shape.iter().product()];
-                lib.conv2d_backward(&s, &dyv, &values(&x), &wv, None, &mut w_grad, None);
-                dw = Some(tensor(w_grad, w_shape.to_vec()));
-                db = t
-                    .bias
-                    .then(|| tensor(channel_sums(&dyv, s.cin, s.hw[0] * s.hw[1]), vec![s.cin]));
+    fn conv_forward(x: FlexTensor, w: FlexTensor, b: FlexTensor, g: Geometry) -> FlexTensor {
+        let s = g.shape(&dims4(&x), &dims4(&w));
+        let [ho, wo] = s.out_hw();
+        let mut y = vec![0.0; s.n * s.cout * ho * wo];
+        let lib = library().expect("planned on oneDNN");
+        let b = values(&b);
+        let bias = g.bias.then_some(&b[..]);
+        lib.conv2d_forward(&s, &values(&x), &values(&w), bias, &mut y);
+        tensor(y, vec![s.n, s.cout, ho, wo])
+    }
+
+    fn transposed_forward(
+        x: FlexTensor,
+        w: FlexTensor,
+        b: FlexTensor,
+        t: Transposed,
+    ) -> FlexTensor {
+        // The output is the convolution's input gradient for "output gradient" x.
+        let s = t.shape(&dims4(&x), &dims4(&w));
+        let mut y = vec![0.0; s.n * s.cin * s.hw[0] * s.hw[1]];
+        let lib = library().expect("planned on oneDNN");
+        lib.conv2d_backward_data(&s, &values(&x), &values(&w), &mut y);
+        if t.bias {
+            let b = values(&b);
+            let plane = s.hw[0] * s.hw[1];
+            for (i, row) in y.chunks_mut(plane).enumerate() {
+                let bc = b[i % s.cin];
+                row.iter_mut().for_each(|v| *v += bc);
             }
-            (dx, dw, db)
         }
+        tensor(y, vec![s.n, s.cin, s.hw[0], s.hw[1]])
+    }
+
+    fn conv_backward(
+        x: FlexTensor,
+        dy: FlexTensor,
+        w: FlexTensor,
+        [want_dx, want_dw]: [bool; 2],
+        g: Geometry,
+    ) -> Grads<Flex> {
+        let (x_shape, w_shape) = (dims4(&x), dims4(&w));
+        let s = g.shape(&x_shape, &w_shape);
+        let lib = library().expect("planned on oneDNN");
+        let (dyv, wv) = (values(&dy), values(&w));
+        let mut dx = want_dx.then(|| vec![0.0; x_shape.iter().product()]);
+        let (mut dw, mut db) = (None, None);
+        if want_dw {
+            let mut w_grad = vec![0.0; w_shape.iter().product()];
+            let mut b_grad = g.bias.then(|| vec![0.0; s.cout]);
+            let xv = values(&x);
+            lib.conv2d_backward(
+                &s,
+                &xv,
+                &dyv,
+                &wv,
+                dx.as_deref_mut(),
+                &mut w_grad,
+                b_grad.as_deref_mut(),
+            );
+            dw = Some(tensor(w_grad, w_shape.to_vec()));
+            db = b_grad.map(|v| tensor(v, vec![s.cout]));
+        } else if let Some(dx) = dx.as_deref_mut() {
+            lib.conv2d_backward_data(&s, &dyv, &wv, dx);
+        }
+        (dx.map(|v| tensor(v, x_shape.to_vec())), dw, db)
+    }
+
+    fn transposed_backward(
+        x: FlexTensor,
+        dy: FlexTensor,
+        w: FlexTensor,
+        [want_dx, want_dw]: [bool; 2],
+        t: Transposed,
+    ) -> Grads<Flex> {
+        let (x_shape, w_shape) = (dims4(&x), dims4(&w));
+        let s = t.shape(&x_shape, &w_shape);
+        let lib = library().expect("planned on oneDNN");
+        let (dyv, wv) = (values(&dy), values(&w));
+        // The transposed convolution's input gradient is the convolution itself applied to
+        // dy, its weight gradient the convolution's with dy as input and x as output gradient.
+        let dx = want_dx.then(|| {
+            let mut dx = vec![0.0; x_shape.iter().product()];
+            lib.conv2d_forward(&s, &dyv, &wv, None, &mut dx);
+            tensor(dx, x_shape.to_vec())
+        });
+        let (mut dw, mut db) = (None, None);
+        if want_dw {
+            let mut w_grad = vec![0.0; w_shape.iter().product()];
+            lib.conv2d_backward(&s, &dyv, &values(&x), &wv, None, &mut w_grad, None);
+            dw = Some(tensor(w_grad, w_shape.to_vec()));
+            let plane = s.hw[0] * s.hw[1];
+            db = t
+                .bias
+                .then(|| tensor(channel_sums(&dyv, s.cin, plane), vec![s.cin]));
+        }
+        (dx, dw, db)
     }
 
     /// Per-channel sums of an (N, C, plane) tensor, in f64 and a fixed order.
@@ -516,83 +549,11 @@ mod fast {
         sums.into_iter().map(|x| x as f32).collect()
     }
 
-    /// (dx, dw, db), each where asked for.
-    type Grads<B> = (
-        Option<FloatTensor<B>>,
-        Option<FloatTensor<B>>,
-        Option<FloatTensor<B>>,
-    );
-
-    /// What the autodiff node of a oneDNN convolution needs of its plan: both passes on the
-    /// backend underneath, and whether there is a bias to differentiate.
-    trait ConvPlan: Copy + std::fmt::Debug + Send + Sync + 'static {
-        fn bias(&self) -> bool;
-        fn forward<B: DnnlConvGrad>(
-            self,
-            x: FloatTensor<B>,
-            w: FloatTensor<B>,
-            b: FloatTensor<B>,
-        ) -> FloatTensor<B>;
-        fn backward<B: DnnlConvGrad>(
-            self,
-            x: FloatTensor<B>,
-            dy: FloatTensor<B>,
-            w: FloatTensor<B>,
-            want: [bool; 2],
-        ) -> Grads<B>;
-    }
-
-    impl ConvPlan for Geometry {
-        fn bias(&self) -> bool {
-            self.bias
-        }
-        fn forward<B: DnnlConvGrad>(
-            self,
-            x: FloatTensor<B>,
-            w: FloatTensor<B>,
-            b: FloatTensor<B>,
-        ) -> FloatTensor<B> {
-            B::dnnl_conv2d(x, w, b, self)
-        }
-        fn backward<B: DnnlConvGrad>(
-            self,
-            x: FloatTensor<B>,
-            dy: FloatTensor<B>,
-            w: FloatTensor<B>,
-            want: [bool; 2],
-        ) -> Grads<B> {
-            B::dnnl_conv2d_backward(x, dy, w, want, self)
-        }
-    }
-
-    impl ConvPlan for Transposed {
-        fn bias(&self) -> bool {
-            self.bias
-        }
-        fn forward<B: DnnlConvGrad>(
-            self,
-            x: FloatTensor<B>,
-            w: FloatTensor<B>,
-            b: FloatTensor<B>,
-        ) -> FloatTensor<B> {
-            B::dnnl_conv_transpose2d(x, w, b, self)
-        }
-        fn backward<B: DnnlConvGrad>(
-            self,
-            x: FloatTensor<B>,
-            dy: FloatTensor<B>,
-            w: FloatTensor<B>,
-            want: [bool; 2],
-        ) -> Grads<B> {
-            B::dnnl_conv_transpose2d_backward(x, dy, w, want, self)
-        }
-    }
-
     #[derive(Debug)]
-    struct ConvBackward<P>(std::marker::PhantomData<P>);
+    struct ConvBackward;
 
-    impl<B: DnnlConvGrad, P: ConvPlan> Backward<B, 3> for ConvBackward<P> {
-        type State = (NodeId, NodeId, P);
+    impl<B: DnnlConvGrad> Backward<B, 3> for ConvBackward {
+        type State = (NodeId, NodeId, Plan);
 
         fn backward(
             self,
@@ -608,7 +569,7 @@ mod fast {
             // The bias gradient comes out of the weight pass.
             let node_b = node_b.filter(|_| plan.bias());
             let want = [node_x.is_some(), node_w.is_some() || node_b.is_some()];
-            let (dx, dw, db) = plan.backward::<B>(x, dy, w, want);
+            let (dx, dw, db) = B::dnnl_conv_backward(x, dy, w, want, plan);
             for (node, grad) in [(node_x, dx), (node_w, dw), (node_b, db)] {
                 if let (Some(node), Some(grad)) = (node, grad) {
                     grads.register::<B>(node.id, grad);
@@ -617,49 +578,35 @@ mod fast {
         }
     }
 
-    /// The convolution `plan` of x, w, b as an autodiff node with its own backward pass.
-    fn tracked<B: DnnlConvGrad, C: CheckpointStrategy, P: ConvPlan>(
-        x: FloatTensor<Autodiff<B, C>>,
-        w: FloatTensor<Autodiff<B, C>>,
-        b: FloatTensor<Autodiff<B, C>>,
-        plan: P,
-    ) -> FloatTensor<Autodiff<B, C>> {
-        match ConvBackward::<P>(std::marker::PhantomData)
-            .prepare::<C>([x.node(), w.node(), b.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(mut prep) => {
-                let state = (prep.checkpoint(&x), prep.checkpoint(&w), plan);
-                let y =
-                    plan.forward::<B>(x.into_primitive(), w.into_primitive(), b.into_primitive());
-                prep.finish(state, y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(plan.forward::<B>(
-                x.into_primitive(),
-                w.into_primitive(),
-                b.into_primitive(),
-            )),
-        }
-    }
-
     impl<B: DnnlConvGrad, C: CheckpointStrategy> DnnlConv for Autodiff<B, C> {
-        fn dnnl_conv2d(
+        fn dnnl_conv(
             x: FloatTensor<Self>,
             w: FloatTensor<Self>,
             b: FloatTensor<Self>,
-            g: Geometry,
+            plan: Plan,
         ) -> FloatTensor<Self> {
-            tracked::<B, C, _>(x, w, b, g)
-        }
-
-        fn dnnl_conv_transpose2d(
-            x: FloatTensor<Self>,
-            w: FloatTensor<Self>,
-            b: FloatTensor<Self>,
-            t: Transposed,
-        ) -> FloatTensor<Self> {
-            tracked::<B, C, _>(x, w, b, t)
+            match ConvBackward
+                .prepare::<C>([x.node(), w.node(), b.node()])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(mut prep) => {
+                    let state = (prep.checkpoint(&x), prep.checkpoint(&w), plan);
+                    let y = B::dnnl_conv(
+                        x.into_primitive(),
+                        w.into_primitive(),
+                        b.into_primitive(),
+                        plan,
+                    );
+                    prep.finish(state, y)
+                }
+                OpsKind::UnTracked(prep) => prep.finish(B::dnnl_conv(
+                    x.into_primitive(),
+                    w.into_primitive(),
+                    b.into_primitive(),
+                    plan,
+                )),
+            }
         }
     }
 }
