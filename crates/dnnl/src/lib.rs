@@ -97,8 +97,7 @@ impl Library {
         x: &[f32],
         w: &[f32],
         b: Option<&[f32]>,
-        y: &mut [f32],
-    ) {
+    ) -> Vec<f32> {
         assert_eq!(
             b.is_some(),
             s.bias,
@@ -107,49 +106,43 @@ impl Library {
         let op = self.expect_op(s, Pass::Forward);
         let mut inputs = vec![x.as_ptr(), w.as_ptr()];
         inputs.extend(b.map(|b| b.as_ptr()));
-        self.run(&op, &inputs, &mut [y.as_mut_ptr()], s);
+        let mut y = Output::new(s.dst());
+        self.run(&op, &inputs, &mut [y.ptr()], s);
+        y.written()
     }
 
-    /// dx from dy and w.
-    pub fn conv2d_backward_data(
-        &'static self,
-        s: &Conv2dShape,
-        dy: &[f32],
-        w: &[f32],
-        dx: &mut [f32],
-    ) {
+    /// dx (N, Cin, H, W) from dy and w.
+    pub fn conv2d_backward_data(&'static self, s: &Conv2dShape, dy: &[f32], w: &[f32]) -> Vec<f32> {
         let op = self.expect_op(s, Pass::BackwardData);
-        self.run(&op, &[dy.as_ptr(), w.as_ptr()], &mut [dx.as_mut_ptr()], s);
+        let mut dx = Output::new(s.src());
+        self.run(&op, &[dy.as_ptr(), w.as_ptr()], &mut [dx.ptr()], s);
+        dx.written()
     }
 
-    /// The gradient passes of one convolution: dx (when asked) from dy and w, and dw (and db
+    /// The gradient passes of one convolution: dx when `want_dx` from dy and w, and dw (and db
     /// exactly when `s.bias`) from x and dy. dy is reordered into oneDNN's layout once for
     /// both passes where they read it in the same layout, as they usually do.
-    #[allow(clippy::too_many_arguments)]
     pub fn conv2d_backward(
         &'static self,
         s: &Conv2dShape,
         x: &[f32],
         dy: &[f32],
         w: &[f32],
-        dx: Option<&mut [f32]>,
-        dw: &mut [f32],
-        db: Option<&mut [f32]>,
-    ) {
-        assert_eq!(
-            db.is_some(),
-            s.bias,
-            "{s:?}: bias gradient asked iff the shape has one"
-        );
+        want_dx: bool,
+    ) -> ConvGrads {
         let mut staged = Staged::default();
-        if let Some(dx) = dx {
+        let dx = want_dx.then(|| {
             let op = self.expect_op(s, Pass::BackwardData);
+            let mut dx = Output::new(s.src());
             let ins = [dy.as_ptr(), w.as_ptr()];
-            self.run_staged(&op, &ins, &mut [dx.as_mut_ptr()], s, &mut staged);
-        }
+            self.run_staged(&op, &ins, &mut [dx.ptr()], s, &mut staged);
+            dx.written()
+        });
         let op = self.expect_op(s, Pass::BackwardWeights);
-        let mut outputs = vec![dw.as_mut_ptr()];
-        outputs.extend(db.map(|b| b.as_mut_ptr()));
+        let mut dw = Output::new(s.weights());
+        let mut db = s.bias.then(|| Output::new([s.cout as i64, 1, 1, 1]));
+        let mut outputs = vec![dw.ptr()];
+        outputs.extend(db.as_mut().map(Output::ptr));
         self.run_staged(
             &op,
             &[x.as_ptr(), dy.as_ptr()],
@@ -158,6 +151,11 @@ impl Library {
             &mut staged,
         );
         staged.release();
+        ConvGrads {
+            dx,
+            dw: dw.written(),
+            db: db.map(Output::written),
+        }
     }
 
     fn expect_op(&'static self, s: &Conv2dShape, pass: Pass) -> Arc<Op> {
@@ -294,6 +292,38 @@ impl Staged {
     /// Hand the buffers back to this thread's pool once the pass is done.
     fn release(self) {
         scratch::give_back(self.0.into_iter().map(|(_, _, buf)| buf).collect());
+    }
+}
+
+/// The gradients of [`Library::conv2d_backward`].
+#[derive(Debug, PartialEq)]
+pub struct ConvGrads {
+    /// dx (N, Cin, H, W), when asked for.
+    pub dx: Option<Vec<f32>>,
+    /// dw (Cout, Cin, Kh, Kw).
+    pub dw: Vec<f32>,
+    /// db (Cout), exactly when the shape has a bias.
+    pub db: Option<Vec<f32>>,
+}
+
+/// An output buffer that a primitive (or the reorder after it) writes whole, so it is not
+/// zeroed first: a pass over every output that showed as 2-3 % of a training step.
+struct Output(Vec<f32>, usize);
+
+impl Output {
+    fn new(dims: [i64; 4]) -> Self {
+        let len = dims.iter().product::<i64>() as usize;
+        Self(Vec::with_capacity(len), len)
+    }
+    fn ptr(&mut self) -> *mut f32 {
+        self.0.as_mut_ptr()
+    }
+    /// The buffer, once the primitive that writes it has run.
+    fn written(mut self) -> Vec<f32> {
+        // SAFETY: capacity `len`; every primitive of this crate writes each of its outputs in
+        // full (no accumulating post-ops), directly or through the reorder out of its layout.
+        unsafe { self.0.set_len(self.1) };
+        self.0
     }
 }
 

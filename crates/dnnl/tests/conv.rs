@@ -102,9 +102,9 @@ fn three_passes_match_direct_convolution() {
         let [ho, wo] = s.out_hw();
         let x = values(s.n * s.cin * s.hw[0] * s.hw[1], 1);
         let w = values(s.cout * s.cin * s.kernel[0] * s.kernel[1], 2);
-        let mut y = vec![0.0; s.n * s.cout * ho * wo];
         let bias = s.bias.then(|| values(s.cout, 4));
-        lib.conv2d_forward(&s, &x, &w, bias.as_deref(), &mut y);
+        let y = lib.conv2d_forward(&s, &x, &w, bias.as_deref());
+        assert_eq!(y.len(), s.n * s.cout * ho * wo, "{s:?}: output length");
         let want = naive_forward(&s, &x, &w);
         let plane = ho * wo;
         for (i, (a, b)) in y.iter().zip(&want).enumerate() {
@@ -113,11 +113,16 @@ fn three_passes_match_direct_convolution() {
         }
         // Adjoint identities: <dy, conv(x, w)> = <conv_x^T(dy), x> = <conv_w^T(dy), w>.
         let dy = values(y.len(), 3);
-        let mut dx = vec![0.0; x.len()];
-        lib.conv2d_backward_data(&s, &dy, &w, &mut dx);
-        let mut dw = vec![0.0; w.len()];
-        let mut db = s.bias.then(|| vec![0.0; s.cout]);
-        lib.conv2d_backward(&s, &x, &dy, &w, None, &mut dw, db.as_deref_mut());
+        let dx = lib.conv2d_backward_data(&s, &dy, &w);
+        let weights = lib.conv2d_backward(&s, &x, &dy, &w, false);
+        assert_eq!(weights.dx, None, "{s:?}: dx not asked for");
+        assert_eq!(weights.db.is_some(), s.bias, "{s:?}: db iff bias");
+        let (dw, db) = (weights.dw, weights.db);
+        assert_eq!(
+            (dx.len(), dw.len()),
+            (x.len(), w.len()),
+            "{s:?}: gradient lengths"
+        );
         if let Some(db) = &db {
             // d<dy, y>/db_c = sum of dy over channel c.
             for (c, &g) in db.iter().enumerate() {
@@ -131,18 +136,12 @@ fn three_passes_match_direct_convolution() {
             }
         }
         // Both passes in one call (dy reordered once) give the same numbers as one at a time.
-        let (mut dx2, mut dw2) = (vec![0.0; x.len()], vec![0.0; w.len()]);
-        let mut db2 = s.bias.then(|| vec![0.0; s.cout]);
-        lib.conv2d_backward(
-            &s,
-            &x,
-            &dy,
-            &w,
-            Some(&mut dx2),
-            &mut dw2,
-            db2.as_deref_mut(),
+        let joint = lib.conv2d_backward(&s, &x, &dy, &w, true);
+        assert_eq!(
+            (joint.dx.as_ref(), &joint.dw, &joint.db),
+            (Some(&dx), &dw, &db),
+            "{s:?}: joint backward"
         );
-        assert_eq!((&dx2, &dw2, &db2), (&dx, &dw, &db), "{s:?}: joint backward");
         let lhs = dot(&dy, &want);
         assert!(
             (dot(&dx, &x) - lhs).abs() < 1e-3 * lhs.abs().max(1.0),
@@ -173,8 +172,8 @@ fn bf16_passes_stay_within_bf16_rounding() {
     let [ho, wo] = s.out_hw();
     let x = values(s.n * s.cin * s.hw[0] * s.hw[1], 5);
     let w = values(s.cout * s.cin * 9, 6);
-    let mut y = vec![0.0; s.n * s.cout * ho * wo];
-    lib.conv2d_forward(&s, &x, &w, None, &mut y);
+    let y = lib.conv2d_forward(&s, &x, &w, None);
+    assert_eq!(y.len(), s.n * s.cout * ho * wo);
     let want = naive_forward(&s, &x, &w);
     // 144 products of values in [-1, 1], each input rounded to 8 mantissa bits.
     let (mut worst, mut exact) = (0.0f32, true);
@@ -188,9 +187,8 @@ fn bf16_passes_stay_within_bf16_rounding() {
         "bf16 gave the f32 result bit for bit: inputs were not rounded"
     );
     let dy = values(y.len(), 7);
-    let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
-    lib.conv2d_backward_data(&s, &dy, &w, &mut dx);
-    lib.conv2d_backward(&s, &x, &dy, &w, None, &mut dw, None);
+    let dx = lib.conv2d_backward_data(&s, &dy, &w);
+    let dw = lib.conv2d_backward(&s, &x, &dy, &w, false).dw;
     let lhs = dot(&dy, &want);
     for (name, got) in [("dx", dot(&dx, &x)), ("dw", dot(&dw, &w))] {
         assert!(
@@ -237,13 +235,10 @@ fn concurrent_calls_of_several_shapes_give_the_single_threaded_results() {
     // runs them, in one call (with the output standing in for the incoming gradient).
     let forward = |i: usize| {
         let s = &shapes[i];
-        let [ho, wo] = s.out_hw();
         let (x, w) = &inputs[i];
-        let mut y = vec![0.0; s.n * s.cout * ho * wo];
-        lib.conv2d_forward(s, x, w, None, &mut y);
-        let (mut dx, mut dw) = (vec![0.0; x.len()], vec![0.0; w.len()]);
-        lib.conv2d_backward(s, x, &y, w, Some(&mut dx), &mut dw, None);
-        [y, dx, dw].concat()
+        let y = lib.conv2d_forward(s, x, w, None);
+        let g = lib.conv2d_backward(s, x, &y, w, true);
+        [y, g.dx.unwrap(), g.dw].concat()
     };
     let alone: Vec<Vec<f32>> = (0..shapes.len()).map(forward).collect();
     std::thread::scope(|scope| {

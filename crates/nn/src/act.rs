@@ -1,15 +1,21 @@
-//! Mish as one fused kernel per pass on the CPU.
+//! Activations as one fused, parallel kernel per pass on the CPU: Mish, and the ReLU of a
+//! residual sum.
 //!
 //! burn builds `x * tanh(softplus(x))` from four element-wise ops, each a pass over memory with
 //! its own allocation and autodiff node, and the U-Net applies it some 35 times per step on
 //! small tensors, where that overhead is most of the cost. Here the forward is one pass and the
 //! backward one pass, through a burn backend extension with a handwritten backward pass; other
-//! devices take burn's composition.
+//! devices take burn's composition. `relu(a + b)` closes every ResNet block; burn runs the sum,
+//! the ReLU and the ReLU's gradient as three single-threaded passes, here one parallel pass each
+//! way.
 //!
 //! With e = exp(x) and n = e^2 + 2e, tanh(softplus(x)) = n / (n + 2), so
 //! mish(x) = x n / (n + 2) and mish'(x) = t + x (1 - t^2) sigmoid(x) with t = n / (n + 2).
 
+use crate::flex::filled;
+use crate::norm::{relu_gate, relu_value};
 use burn::tensor::Tensor;
+use std::mem::MaybeUninit;
 
 /// Mish(x) = x tanh(ln(1 + e^x)), fused on the flex device.
 pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
@@ -21,11 +27,28 @@ pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     }
 }
 
+/// `relu(a + b)` (a residual block's output), fused on the flex device.
+pub fn add_relu<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> Tensor<D> {
+    let fused = !FORCE_BURN.is_on()
+        && a.dims() == b.dims()
+        && crate::flex::on_flex(&a.device(), a.dtype())
+        && crate::flex::on_flex(&b.device(), b.dtype());
+    if fused {
+        use fused::FusedAddRelu;
+        Tensor::from_dispatch(fused::Dispatch::fused_add_relu(
+            a.into_dispatch(),
+            b.into_dispatch(),
+        ))
+    } else {
+        burn::tensor::activation::relu(a + b)
+    }
+}
+
 static FORCE_BURN: crate::flex::Switch = crate::flex::Switch::off();
 
-/// Route later Mish calls to burn's composition (`true`) or back to the fused kernel; for
-/// side-by-side measurements and tests in one process.
-pub fn force_burn_mish(on: bool) {
+/// Route later Mish and [`add_relu`] calls to burn's composition (`true`) or back to the fused
+/// kernels; for side-by-side measurements and tests in one process.
+pub fn force_burn_activations(on: bool) {
     FORCE_BURN.set(on);
 }
 
@@ -65,31 +88,34 @@ fn derivative(x: f32) -> f32 {
 fn map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
     use rayon::prelude::*;
     const CHUNK: usize = 1 << 14;
-    assert_eq!(a.len(), b.len(), "mish: value and gradient lengths");
-    let mut out = vec![0.0f32; a.len()];
-    let chunk = |((o, a), b): ((&mut [f32], &[f32]), &[f32])| {
+    assert_eq!(a.len(), b.len(), "element-wise operands' lengths");
+    type Item<'a> = ((&'a mut [MaybeUninit<f32>], &'a [f32]), &'a [f32]);
+    let chunk = |((o, a), b): Item| {
         crate::simd::wide(
             #[inline(always)]
             || {
                 for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-                    *o = f(a, b);
+                    o.write(f(a, b));
                 }
             },
         )
     };
-    if a.len() < crate::norm::PARALLEL_FROM {
-        chunk(((&mut out[..], a), b));
-    } else {
-        out.par_chunks_mut(CHUNK)
-            .zip(a.par_chunks(CHUNK))
-            .zip(b.par_chunks(CHUNK))
-            .for_each(chunk);
-    }
-    out
+    let fill = |out: &mut [MaybeUninit<f32>]| {
+        if a.len() < crate::norm::PARALLEL_FROM {
+            chunk(((out, a), b));
+        } else {
+            out.par_chunks_mut(CHUNK)
+                .zip(a.par_chunks(CHUNK))
+                .zip(b.par_chunks(CHUNK))
+                .for_each(chunk);
+        }
+    };
+    // SAFETY: the chunks of `out`, as long as `a` and `b`, are each written in full.
+    unsafe { filled(a.len(), fill) }
 }
 
 mod fused {
-    use super::{derivative, forward_value, map};
+    use super::{derivative, forward_value, map, relu_gate, relu_value};
     use crate::flex::{tensor, values};
     use burn::backend::autodiff::checkpoint::base::Checkpointer;
     use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -165,6 +191,68 @@ mod fused {
             }
         }
     }
+
+    #[backend_extension(Flex, Autodiff)]
+    pub trait FusedAddRelu: burn::backend::Backend {
+        fn fused_add_relu(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self>;
+    }
+
+    /// The gradient of both summands: dy where the output is positive (or NaN), else 0.
+    pub trait FusedAddReluGrad: FusedAddRelu {
+        fn fused_add_relu_backward(
+            y: FloatTensor<Self>,
+            dy: FloatTensor<Self>,
+        ) -> FloatTensor<Self>;
+    }
+
+    impl FusedAddRelu for Flex {
+        fn fused_add_relu(a: FlexTensor, b: FlexTensor) -> FlexTensor {
+            let shape = a.layout().shape().to_vec();
+            let y = map(&values(&a), &values(&b), |a, b| relu_value(a + b));
+            tensor(y, shape)
+        }
+    }
+
+    impl FusedAddReluGrad for Flex {
+        fn fused_add_relu_backward(y: FlexTensor, dy: FlexTensor) -> FlexTensor {
+            let d = map(&values(&y), &values(&dy), relu_gate);
+            tensor(d, y.layout().shape().to_vec())
+        }
+    }
+
+    #[derive(Debug)]
+    struct AddReluBackward;
+
+    impl<B: FusedAddReluGrad> Backward<B, 2> for AddReluBackward {
+        /// The output (shared with the next layer, which keeps it anyway).
+        type State = FloatTensor<B>;
+
+        fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+            let dy = grads.consume::<B>(&ops.node);
+            let d = B::fused_add_relu_backward(ops.state, dy);
+            for node in ops.parents.into_iter().flatten() {
+                grads.register::<B>(node.id, d.clone());
+            }
+        }
+    }
+
+    impl<B: FusedAddReluGrad, C: CheckpointStrategy> FusedAddRelu for Autodiff<B, C> {
+        fn fused_add_relu(a: FloatTensor<Self>, b: FloatTensor<Self>) -> FloatTensor<Self> {
+            match AddReluBackward
+                .prepare::<C>([a.node(), b.node()])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(prep) => {
+                    let y = B::fused_add_relu(a.into_primitive(), b.into_primitive());
+                    prep.finish(y.clone(), y)
+                }
+                OpsKind::UnTracked(prep) => {
+                    prep.finish(B::fused_add_relu(a.into_primitive(), b.into_primitive()))
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -219,6 +307,53 @@ mod tests {
                 gx[i],
                 rgx[i]
             );
+        }
+    }
+
+    /// The fused residual ReLU against burn's `relu(a + b)`: output and both gradients, on sums
+    /// of either sign, exact zeros and a NaN (kept by both), at a length above the parallel
+    /// threshold so that the chunked path runs too.
+    #[test]
+    fn fused_add_relu_matches_burns_composition_and_its_gradient() {
+        let d = Device::flex().autodiff();
+        for n in [37, 3 * crate::norm::PARALLEL_FROM + 5] {
+            let a: Vec<f32> = (0..n)
+                .map(|i| ((i * 37) % 101) as f32 / 10.0 - 5.0)
+                .collect();
+            let mut b: Vec<f32> = (0..n)
+                .map(|i| ((i * 53) % 89) as f32 / 10.0 - 4.4)
+                .collect();
+            b[3] = -a[3]; // a sum of exactly zero: no gradient
+            b[5] = f32::NAN;
+            let r: Vec<f32> = (0..n).map(|i| (i % 7) as f32 - 3.0).collect();
+            let run = |burn: bool| {
+                let t = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [n]), &d);
+                let (ta, tb) = (t(&a).require_grad(), t(&b).require_grad());
+                let y = match burn {
+                    true => burn::tensor::activation::relu(ta.clone() + tb.clone()),
+                    false => add_relu(ta.clone(), tb.clone()),
+                };
+                let g = (y.clone() * t(&r)).sum().backward();
+                [
+                    values(y),
+                    values(ta.grad(&g).unwrap()),
+                    values(tb.grad(&g).unwrap()),
+                ]
+            };
+            let (fused, reference) = (run(false), run(true));
+            for (k, what) in ["y", "da", "db"].iter().enumerate() {
+                for i in 0..n {
+                    let (x, y) = (fused[k][i], reference[k][i]);
+                    assert!(
+                        x == y || (x.is_nan() && y.is_nan()),
+                        "n {n} {what}[{i}]: {x} vs {y}"
+                    );
+                }
+            }
+            assert_eq!(fused[0][3], 0.0);
+            assert_eq!(fused[1][3], 0.0);
+            assert!(fused[0][5].is_nan());
+            assert!(fused[0].iter().filter(|&&v| v == 0.0).count() > n / 4);
         }
     }
 

@@ -445,11 +445,10 @@ mod fast {
     fn conv_forward(x: FlexTensor, w: FlexTensor, b: FlexTensor, g: Geometry) -> FlexTensor {
         let s = g.shape(&dims4(&x), &dims4(&w));
         let [ho, wo] = s.out_hw();
-        let mut y = vec![0.0; s.n * s.cout * ho * wo];
         let lib = library().expect("planned on oneDNN");
         let b = values(&b);
         let bias = g.bias.then_some(&b[..]);
-        lib.conv2d_forward(&s, &values(&x), &values(&w), bias, &mut y);
+        let y = lib.conv2d_forward(&s, &values(&x), &values(&w), bias);
         tensor(y, vec![s.n, s.cout, ho, wo])
     }
 
@@ -461,9 +460,8 @@ mod fast {
     ) -> FlexTensor {
         // The output is the convolution's input gradient for "output gradient" x.
         let s = t.shape(&dims4(&x), &dims4(&w));
-        let mut y = vec![0.0; s.n * s.cin * s.hw[0] * s.hw[1]];
         let lib = library().expect("planned on oneDNN");
-        lib.conv2d_backward_data(&s, &values(&x), &values(&w), &mut y);
+        let mut y = lib.conv2d_backward_data(&s, &values(&x), &values(&w));
         if t.bias {
             let b = values(&b);
             let plane = s.hw[0] * s.hw[1];
@@ -486,27 +484,17 @@ mod fast {
         let s = g.shape(&x_shape, &w_shape);
         let lib = library().expect("planned on oneDNN");
         let (dyv, wv) = (values(&dy), values(&w));
-        let mut dx = want_dx.then(|| vec![0.0; x_shape.iter().product()]);
-        let (mut dw, mut db) = (None, None);
-        if want_dw {
-            let mut w_grad = vec![0.0; w_shape.iter().product()];
-            let mut b_grad = g.bias.then(|| vec![0.0; s.cout]);
-            let xv = values(&x);
-            lib.conv2d_backward(
-                &s,
-                &xv,
-                &dyv,
-                &wv,
-                dx.as_deref_mut(),
-                &mut w_grad,
-                b_grad.as_deref_mut(),
-            );
-            dw = Some(tensor(w_grad, w_shape.to_vec()));
-            db = b_grad.map(|v| tensor(v, vec![s.cout]));
-        } else if let Some(dx) = dx.as_deref_mut() {
-            lib.conv2d_backward_data(&s, &dyv, &wv, dx);
+        let dx_tensor = |v| tensor(v, x_shape.to_vec());
+        if !want_dw {
+            let dx = want_dx.then(|| dx_tensor(lib.conv2d_backward_data(&s, &dyv, &wv)));
+            return (dx, None, None);
         }
-        (dx.map(|v| tensor(v, x_shape.to_vec())), dw, db)
+        let grads = lib.conv2d_backward(&s, &values(&x), &dyv, &wv, want_dx);
+        (
+            grads.dx.map(dx_tensor),
+            Some(tensor(grads.dw, w_shape.to_vec())),
+            grads.db.map(|v| tensor(v, vec![s.cout])),
+        )
     }
 
     fn transposed_backward(
@@ -522,15 +510,10 @@ mod fast {
         let (dyv, wv) = (values(&dy), values(&w));
         // The transposed convolution's input gradient is the convolution itself applied to
         // dy, its weight gradient the convolution's with dy as input and x as output gradient.
-        let dx = want_dx.then(|| {
-            let mut dx = vec![0.0; x_shape.iter().product()];
-            lib.conv2d_forward(&s, &dyv, &wv, None, &mut dx);
-            tensor(dx, x_shape.to_vec())
-        });
+        let dx = want_dx.then(|| tensor(lib.conv2d_forward(&s, &dyv, &wv, None), x_shape.to_vec()));
         let (mut dw, mut db) = (None, None);
         if want_dw {
-            let mut w_grad = vec![0.0; w_shape.iter().product()];
-            lib.conv2d_backward(&s, &dyv, &values(&x), &wv, None, &mut w_grad, None);
+            let w_grad = lib.conv2d_backward(&s, &dyv, &values(&x), &wv, false).dw;
             dw = Some(tensor(w_grad, w_shape.to_vec()));
             let plane = s.hw[0] * s.hw[1];
             db = t

@@ -14,7 +14,7 @@
 //! One decoder per task and per camera; the trainer owns that bookkeeping.
 
 use crate::conv::Conv2d;
-use crate::norm::group_norm;
+use crate::norm::group_norm_relu;
 use crate::profile::{OpShape, linear, note};
 use burn::module::{Module, Param};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
@@ -226,10 +226,10 @@ impl MapDecoder {
             let [_, _, h, w] = x.dims();
             x = resize(x, [2 * h, 2 * w], mode.clone());
             let y = s.conv.forward(x);
-            x = relu(match &s.norm {
-                Some(norm) => group_norm(norm, y),
-                None => y,
-            });
+            x = match &s.norm {
+                Some(norm) => group_norm_relu(norm, y),
+                None => relu(y),
+            };
         }
         let y = self.head.forward(x);
         let [_, _, h, w] = y.dims();

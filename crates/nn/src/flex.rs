@@ -4,6 +4,7 @@
 use burn::backend::flex::FlexTensor;
 use burn::tensor::{DType, Device, TensorData};
 use std::borrow::Cow;
+use std::mem::MaybeUninit;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// True for f32 tensors on the flex CPU device, with or without autodiff.
@@ -37,6 +38,19 @@ pub(crate) fn owned(t: FlexTensor) -> FlexTensor {
 /// A flex tensor over `v` (no copy).
 pub(crate) fn tensor(v: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(v, shape))
+}
+
+/// A vector of `len` values that `fill` writes in full, not zeroed first: zeroing is one more
+/// single-threaded pass over memory that the kernels overwrite anyway.
+///
+/// # Safety
+/// `fill` must write every element of the slice it is given.
+pub(crate) unsafe fn filled(len: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut v = Vec::with_capacity(len);
+    fill(&mut v.spare_capacity_mut()[..len]);
+    // SAFETY: the caller's promise: all `len` values are written.
+    unsafe { v.set_len(len) };
+    v
 }
 
 /// A process-wide on/off setting that kernels read on every call (which kernels to use, which

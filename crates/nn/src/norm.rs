@@ -7,13 +7,25 @@
 //! (sample, group) blocks, through a burn backend extension with a handwritten backward pass.
 //! Other devices and non-affine norms take burn's module.
 
+use crate::flex::filled;
 use crate::profile::{OpShape, note};
 use crate::simd;
 use burn::nn::GroupNorm;
 use burn::tensor::{DType, Device, Tensor};
+use std::mem::MaybeUninit;
 
 /// `norm.forward(x)` for x (N, C, ...), fused on the flex device.
 pub fn group_norm<const D: usize>(norm: &GroupNorm, x: Tensor<D>) -> Tensor<D> {
+    normalize(norm, x, false)
+}
+
+/// `relu(norm.forward(x))`, one kernel on the flex device: the ReLU and its gradient mask run
+/// inside GroupNorm's passes instead of as two more single-threaded passes over the tensor.
+pub fn group_norm_relu<const D: usize>(norm: &GroupNorm, x: Tensor<D>) -> Tensor<D> {
+    normalize(norm, x, true)
+}
+
+fn normalize<const D: usize>(norm: &GroupNorm, x: Tensor<D>, relu: bool) -> Tensor<D> {
     note(|| OpShape::GroupNorm {
         x: x.dims().to_vec(),
         groups: norm.num_groups,
@@ -25,12 +37,37 @@ pub fn group_norm<const D: usize>(norm: &GroupNorm, x: Tensor<D>) -> Tensor<D> {
                 x.into_dispatch(),
                 gamma.val().into_dispatch(),
                 beta.val().into_dispatch(),
-                norm.num_groups,
-                norm.epsilon,
+                Norm {
+                    groups: norm.num_groups,
+                    eps: norm.epsilon,
+                    relu,
+                },
             ))
         }
+        _ if relu => burn::tensor::activation::relu(norm.forward(x)),
         _ => norm.forward(x),
     }
+}
+
+/// What a fused GroupNorm computes besides its tensors.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Norm {
+    groups: usize,
+    eps: f64,
+    /// A ReLU on the output.
+    relu: bool,
+}
+
+/// burn's ReLU, NaN kept (as PyTorch): the output where it is positive or NaN, else 0.
+#[inline(always)]
+pub(crate) fn relu_value(y: f32) -> f32 {
+    if y.is_nan() || y > 0.0 { y } else { 0.0 }
+}
+
+/// The gradient through that ReLU, from its output.
+#[inline(always)]
+pub(crate) fn relu_gate(y: f32, d: f32) -> f32 {
+    if y.is_nan() || y > 0.0 { d } else { 0.0 }
 }
 
 static FORCE_BURN: crate::flex::Switch = crate::flex::Switch::off();
@@ -113,13 +150,21 @@ fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f64 {
     total
 }
 
-/// (sum of dy, sum of dy * xhat) over one channel's values.
+/// (sum of dy, sum of dy * xhat) over one channel's values, dy passed through `gate(x, dy)`
+/// first (the fused ReLU's mask, or the identity).
 #[inline(always)]
-fn channel_sums(x: &[f32], dy: &[f32], mean: f32, rstd: f32) -> (f64, f64) {
+fn channel_sums(
+    x: &[f32],
+    dy: &[f32],
+    mean: f32,
+    rstd: f32,
+    gate: impl Fn(f32, f32) -> f32,
+) -> (f64, f64) {
     if x.len() < 16 {
         // The U-Net's shortest maps (4 or 8 steps): lanes would cost more than the sums.
         let (mut d, mut dx) = (0.0f32, 0.0f32);
         for (&a, &b) in x.iter().zip(dy) {
+            let b = gate(a, b);
             d += b;
             dx += b * ((a - mean) * rstd);
         }
@@ -131,11 +176,13 @@ fn channel_sums(x: &[f32], dy: &[f32], mean: f32, rstd: f32) -> (f64, f64) {
         let (mut xc, mut dc) = (xr.chunks_exact(16), dr.chunks_exact(16));
         for (a, b) in (&mut xc).zip(&mut dc) {
             for i in 0..16 {
-                ld[i] += b[i];
-                ldx[i] += b[i] * ((a[i] - mean) * rstd);
+                let g = gate(a[i], b[i]);
+                ld[i] += g;
+                ldx[i] += g * ((a[i] - mean) * rstd);
             }
         }
         for (&a, &b) in xc.remainder().iter().zip(dc.remainder()) {
+            let b = gate(a, b);
             ld[0] += b;
             ldx[0] += b * ((a - mean) * rstd);
         }
@@ -149,12 +196,36 @@ fn channel_sums(x: &[f32], dy: &[f32], mean: f32, rstd: f32) -> (f64, f64) {
 /// forward pass keeps them for the backward pass, which then reads x twice instead of four times.
 type Stats = Vec<[f32; 2]>;
 
-fn forward(x: &[f32], gamma: &[f32], beta: &[f32], b: Blocks, eps: f64) -> (Vec<f32>, Stats) {
+/// The affine map of channel `c` of a block with statistics (mean, rstd): y = x * scale + shift.
+/// The forward pass and the ReLU mask of the backward pass compute y from it alike, so the mask
+/// sees the forward's values bit for bit.
+#[inline(always)]
+fn affine(gamma: &[f32], beta: &[f32], c: usize, mean: f32, rstd: f32) -> (f32, f32) {
+    let scale = rstd * gamma[c];
+    (scale, beta[c] - mean * scale)
+}
+
+fn forward(x: &[f32], gamma: &[f32], beta: &[f32], b: Blocks, norm: Norm) -> (Vec<f32>, Stats) {
+    match norm.relu {
+        true => forward_with::<true>(x, gamma, beta, b, norm.eps),
+        false => forward_with::<false>(x, gamma, beta, b, norm.eps),
+    }
+}
+
+fn forward_with<const RELU: bool>(
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    b: Blocks,
+    eps: f64,
+) -> (Vec<f32>, Stats) {
     use rayon::prelude::*;
-    let mut y = vec![0.0f32; x.len()];
     let mut st = vec![[0.0f32; 2]; b.n * b.groups];
     let cg = b.c / b.groups;
-    type Item<'a> = (usize, ((&'a mut [f32], &'a [f32]), &'a mut [f32; 2]));
+    type Item<'a> = (
+        usize,
+        ((&'a mut [MaybeUninit<f32>], &'a [f32]), &'a mut [f32; 2]),
+    );
     let block = |(i, ((yb, xb), sb)): Item| {
         simd::wide(
             #[inline(always)]
@@ -163,48 +234,68 @@ fn forward(x: &[f32], gamma: &[f32], beta: &[f32], b: Blocks, eps: f64) -> (Vec<
                 *sb = [mean, rstd];
                 let c0 = (i % b.groups) * cg;
                 for (k, (yc, xc)) in yb.chunks_mut(b.s).zip(xb.chunks(b.s)).enumerate() {
-                    let scale = rstd * gamma[c0 + k];
-                    let shift = beta[c0 + k] - mean * scale;
+                    let (scale, shift) = affine(gamma, beta, c0 + k, mean, rstd);
                     for (o, &v) in yc.iter_mut().zip(xc) {
-                        *o = v * scale + shift;
+                        let y = v * scale + shift;
+                        o.write(if RELU { relu_value(y) } else { y });
                     }
                 }
             },
         )
     };
-    if x.len() < PARALLEL_FROM {
-        y.chunks_mut(b.len())
-            .zip(x.chunks(b.len()))
-            .zip(st.iter_mut())
-            .enumerate()
-            .for_each(block);
-    } else {
-        y.par_chunks_mut(b.len())
-            .zip(x.par_chunks(b.len()))
-            .zip(st.par_iter_mut())
-            .enumerate()
-            .for_each(block);
-    }
+    let fill = |y: &mut [MaybeUninit<f32>]| {
+        if x.len() < PARALLEL_FROM {
+            y.chunks_mut(b.len())
+                .zip(x.chunks(b.len()))
+                .zip(st.iter_mut())
+                .enumerate()
+                .for_each(block);
+        } else {
+            y.par_chunks_mut(b.len())
+                .zip(x.par_chunks(b.len()))
+                .zip(st.par_iter_mut())
+                .enumerate()
+                .for_each(block);
+        }
+    };
+    // SAFETY: the blocks cover y, and each block writes each of its values.
+    let y = unsafe { filled(x.len(), fill) };
     (y, st)
 }
 
-/// (dx, dgamma, dbeta) of y = GroupNorm(x) * gamma + beta for upstream gradient dy, with the
-/// forward pass's statistics.
+/// (dx, dgamma, dbeta) of y = GroupNorm(x) * gamma + beta (and its ReLU where `norm.relu`) for
+/// upstream gradient dy, with the forward pass's statistics.
 fn backward(
     x: &[f32],
-    gamma: &[f32],
+    [gamma, beta]: [&[f32]; 2],
+    dy: &[f32],
+    st: &[[f32; 2]],
+    b: Blocks,
+    norm: Norm,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    match norm.relu {
+        true => backward_with::<true>(x, [gamma, beta], dy, st, b),
+        false => backward_with::<false>(x, [gamma, beta], dy, st, b),
+    }
+}
+
+fn backward_with<const RELU: bool>(
+    x: &[f32],
+    [gamma, beta]: [&[f32]; 2],
     dy: &[f32],
     st: &[[f32; 2]],
     b: Blocks,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     use rayon::prelude::*;
     let cg = b.c / b.groups;
-    let mut dx = vec![0.0f32; x.len()];
     // Per block and channel: sum(dy) and sum(dy * xhat), reduced over samples afterwards.
     let mut partial = vec![[0.0f64; 2]; b.n * b.c];
     type Item<'a> = (
         usize,
-        (((&'a mut [f32], &'a [f32]), &'a [f32]), &'a mut [[f64; 2]]),
+        (
+            ((&'a mut [MaybeUninit<f32>], &'a [f32]), &'a [f32]),
+            &'a mut [[f64; 2]],
+        ),
     );
     let block = |(i, (((dxb, xb), dyb), part)): Item| {
         simd::wide(
@@ -212,10 +303,21 @@ fn backward(
             || {
                 let [mean, rstd] = st[i];
                 let c0 = (i % b.groups) * cg;
+                // dy through the ReLU's mask, from the output the forward pass computed.
+                let gate = |c: usize| {
+                    let (scale, shift) = affine(gamma, beta, c, mean, rstd);
+                    move |v: f32, d: f32| {
+                        if RELU {
+                            relu_gate(v * scale + shift, d)
+                        } else {
+                            d
+                        }
+                    }
+                };
                 // With g = dy * gamma: dx = rstd * (g - mean(g) - xhat * mean(g * xhat)).
                 let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
                 for (k, (xc, dyc)) in xb.chunks(b.s).zip(dyb.chunks(b.s)).enumerate() {
-                    let (sd, sdx) = channel_sums(xc, dyc, mean, rstd);
+                    let (sd, sdx) = channel_sums(xc, dyc, mean, rstd, gate(c0 + k));
                     part[k] = [sd, sdx];
                     let g = gamma[c0 + k] as f64;
                     sum_g += g * sd;
@@ -230,30 +332,35 @@ fn backward(
                     .enumerate()
                 {
                     let g = gamma[c0 + k];
+                    let gate = gate(c0 + k);
                     for ((o, &v), &d) in dxc.iter_mut().zip(xc).zip(dyc) {
                         let xhat = (v - mean) * rstd;
-                        *o = rstd * (d * g - mean_g - xhat * mean_gx);
+                        o.write(rstd * (gate(v, d) * g - mean_g - xhat * mean_gx));
                     }
                 }
             },
         )
     };
     let len = b.len();
-    if x.len() < PARALLEL_FROM {
-        dx.chunks_mut(len)
-            .zip(x.chunks(len))
-            .zip(dy.chunks(len))
-            .zip(partial.chunks_mut(cg))
-            .enumerate()
-            .for_each(block);
-    } else {
-        dx.par_chunks_mut(len)
-            .zip(x.par_chunks(len))
-            .zip(dy.par_chunks(len))
-            .zip(partial.par_chunks_mut(cg))
-            .enumerate()
-            .for_each(block);
-    }
+    let fill = |dx: &mut [MaybeUninit<f32>]| {
+        if x.len() < PARALLEL_FROM {
+            dx.chunks_mut(len)
+                .zip(x.chunks(len))
+                .zip(dy.chunks(len))
+                .zip(partial.chunks_mut(cg))
+                .enumerate()
+                .for_each(block);
+        } else {
+            dx.par_chunks_mut(len)
+                .zip(x.par_chunks(len))
+                .zip(dy.par_chunks(len))
+                .zip(partial.par_chunks_mut(cg))
+                .enumerate()
+                .for_each(block);
+        }
+    };
+    // SAFETY: the blocks cover dx, and each block writes each of its values.
+    let dx = unsafe { filled(x.len(), fill) };
     let (mut dgamma, mut dbeta) = (vec![0.0f64; b.c], vec![0.0f64; b.c]);
     for (i, p) in partial.iter().enumerate() {
         dbeta[i % b.c] += p[0];
@@ -264,7 +371,7 @@ fn backward(
 }
 
 mod fused {
-    use super::{Blocks, Stats, backward, forward};
+    use super::{Blocks, Norm, Stats, backward, forward};
     use crate::flex::{tensor, values};
     use burn::backend::autodiff::checkpoint::base::Checkpointer;
     use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -283,8 +390,7 @@ mod fused {
             x: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
-            groups: usize,
-            eps: f64,
+            norm: Norm,
         ) -> FloatTensor<Self>;
     }
 
@@ -295,15 +401,14 @@ mod fused {
             x: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
-            groups: usize,
-            eps: f64,
+            norm: Norm,
         ) -> (FloatTensor<Self>, Stats);
         fn fused_group_norm_backward(
             x: FloatTensor<Self>,
-            gamma: FloatTensor<Self>,
+            affine: [FloatTensor<Self>; 2],
             dy: FloatTensor<Self>,
             stats: &[[f32; 2]],
-            groups: usize,
+            norm: Norm,
         ) -> [FloatTensor<Self>; 3];
     }
 
@@ -312,10 +417,9 @@ mod fused {
             x: FlexTensor,
             gamma: FlexTensor,
             beta: FlexTensor,
-            groups: usize,
-            eps: f64,
+            norm: Norm,
         ) -> FlexTensor {
-            Self::fused_group_norm_with_stats(x, gamma, beta, groups, eps).0
+            Self::fused_group_norm_with_stats(x, gamma, beta, norm).0
         }
     }
 
@@ -324,25 +428,25 @@ mod fused {
             x: FlexTensor,
             gamma: FlexTensor,
             beta: FlexTensor,
-            groups: usize,
-            eps: f64,
+            norm: Norm,
         ) -> (FlexTensor, Stats) {
             let dims = x.layout().shape().to_vec();
-            let b = Blocks::of(&dims, groups);
-            let (y, st) = forward(&values(&x), &values(&gamma), &values(&beta), b, eps);
+            let b = Blocks::of(&dims, norm.groups);
+            let (y, st) = forward(&values(&x), &values(&gamma), &values(&beta), b, norm);
             (tensor(y, dims), st)
         }
 
         fn fused_group_norm_backward(
             x: FlexTensor,
-            gamma: FlexTensor,
+            [gamma, beta]: [FlexTensor; 2],
             dy: FlexTensor,
             stats: &[[f32; 2]],
-            groups: usize,
+            norm: Norm,
         ) -> [FlexTensor; 3] {
             let dims = x.layout().shape().to_vec();
-            let b = Blocks::of(&dims, groups);
-            let (dx, dg, db) = backward(&values(&x), &values(&gamma), &values(&dy), stats, b);
+            let b = Blocks::of(&dims, norm.groups);
+            let affine = [&values(&gamma)[..], &values(&beta)[..]];
+            let (dx, dg, db) = backward(&values(&x), affine, &values(&dy), stats, b, norm);
             [
                 tensor(dx, dims),
                 tensor(dg, vec![b.c]),
@@ -355,7 +459,7 @@ mod fused {
     struct GroupNormBackward;
 
     impl<B: FusedGroupNormGrad> Backward<B, 3> for GroupNormBackward {
-        type State = (NodeId, NodeId, usize, Stats);
+        type State = ([NodeId; 3], Norm, Stats);
 
         fn backward(
             self,
@@ -365,10 +469,12 @@ mod fused {
         ) {
             let [node_x, node_gamma, node_beta] = ops.parents;
             let dy = grads.consume::<B>(&ops.node);
-            let (x_id, gamma_id, groups, stats) = ops.state;
+            let ([x_id, gamma_id, beta_id], norm, stats) = ops.state;
             let x = checkpointer.retrieve_node_output::<FloatTensor<B>>(x_id);
             let gamma = checkpointer.retrieve_node_output::<FloatTensor<B>>(gamma_id);
-            let [dx, dgamma, dbeta] = B::fused_group_norm_backward(x, gamma, dy, &stats, groups);
+            let beta = checkpointer.retrieve_node_output::<FloatTensor<B>>(beta_id);
+            let [dx, dgamma, dbeta] =
+                B::fused_group_norm_backward(x, [gamma, beta], dy, &stats, norm);
             for (node, g) in [(node_x, dx), (node_gamma, dgamma), (node_beta, dbeta)] {
                 if let Some(node) = node {
                     grads.register::<B>(node.id, g);
@@ -382,8 +488,7 @@ mod fused {
             x: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
-            groups: usize,
-            eps: f64,
+            norm: Norm,
         ) -> FloatTensor<Self> {
             match GroupNormBackward
                 .prepare::<C>([x.node(), gamma.node(), beta.node()])
@@ -391,22 +496,24 @@ mod fused {
                 .stateful()
             {
                 OpsKind::Tracked(mut prep) => {
-                    let (x_id, gamma_id) = (prep.checkpoint(&x), prep.checkpoint(&gamma));
+                    let ids = [
+                        prep.checkpoint(&x),
+                        prep.checkpoint(&gamma),
+                        prep.checkpoint(&beta),
+                    ];
                     let (y, stats) = B::fused_group_norm_with_stats(
                         x.into_primitive(),
                         gamma.into_primitive(),
                         beta.into_primitive(),
-                        groups,
-                        eps,
+                        norm,
                     );
-                    prep.finish((x_id, gamma_id, groups, stats), y)
+                    prep.finish((ids, norm, stats), y)
                 }
                 OpsKind::UnTracked(prep) => prep.finish(B::fused_group_norm(
                     x.into_primitive(),
                     gamma.into_primitive(),
                     beta.into_primitive(),
-                    groups,
-                    eps,
+                    norm,
                 )),
             }
         }

@@ -3,13 +3,14 @@
 //! spatial softmax (robomimic's keypoint head, 32 keypoints -> 64 features) and global average
 //! pooling (seed 000's 256-d latent that its decoders read).
 
+use crate::act::add_relu;
 use crate::conv::Conv2d;
-use crate::norm::group_norm;
+use crate::norm::{group_norm, group_norm_relu};
 use crate::profile::linear;
 use burn::module::Module;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -157,13 +158,13 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let h = relu(group_norm(&self.norm1, self.conv1.forward(x.clone())));
+        let h = group_norm_relu(&self.norm1, self.conv1.forward(x.clone()));
         let h = group_norm(&self.norm2, self.conv2.forward(h));
         let skip = match &self.downsample {
             Some(d) => group_norm(&d.norm, d.conv.forward(x)),
             None => x,
         };
-        relu(h + skip)
+        add_relu(h, skip)
     }
 }
 
@@ -198,7 +199,7 @@ impl Resnet18 {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let x = relu(group_norm(&self.stem_norm, self.stem.forward(x)));
+        let x = group_norm_relu(&self.stem_norm, self.stem.forward(x));
         let mut x = self.pool.forward(x);
         for b in &self.blocks {
             x = b.forward(x);
@@ -229,7 +230,7 @@ impl SmallCnn {
 
     fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
         for (c, n) in self.convs.iter().zip(&self.norms) {
-            x = relu(group_norm(n, c.forward(x)));
+            x = group_norm_relu(n, c.forward(x));
         }
         x
     }

@@ -1,5 +1,6 @@
 //! manirep's CPU kernels give the same bits at every vector width the CPU offers (baseline SSE2,
-//! AVX2, AVX-512): GroupNorm forward and gradients, Mish and its gradient, AdamW and the EMA.
+//! AVX2, AVX-512): GroupNorm (alone and with its ReLU) forward and gradients, Mish and the
+//! residual ReLU with their gradients, AdamW and the EMA.
 //! A width this CPU lacks is skipped by `limit_width` (it never goes wider than the CPU).
 //!
 //! The width is process-wide; since every width gives the same results, the other tests of
@@ -30,11 +31,15 @@ fn run_kernels() -> Vec<Vec<u32>> {
         )));
         let x = tensor(numbers(n, 2, 3.0, 1.0), dims, &d).require_grad();
         let r = tensor(numbers(n, 3, 1.0, 0.0), dims, &d);
-        let y = norm::group_norm(&m, x.clone());
-        out.push(values(y.clone()));
-        let g = (y * r).sum().backward();
-        out.push(values(x.grad(&g).unwrap()));
-        out.push(values(m.gamma.as_ref().unwrap().val().grad(&g).unwrap()));
+        for y in [
+            norm::group_norm(&m, x.clone()),
+            norm::group_norm_relu(&m, x.clone()),
+        ] {
+            out.push(values(y.clone()));
+            let g = (y * r.clone()).sum().backward();
+            out.push(values(x.grad(&g).unwrap()));
+            out.push(values(m.gamma.as_ref().unwrap().val().grad(&g).unwrap()));
+        }
     }
     // Mish over its whole range, small and parallel.
     for n in [301usize, 70_001] {
@@ -42,6 +47,10 @@ fn run_kernels() -> Vec<Vec<u32>> {
         let y = act::mish(x.clone());
         out.push(values(y.clone()));
         let r = tensor(numbers(n, 5, 1.0, 0.0), [n], &d);
+        out.push(values(x.grad(&(y * r.clone()).sum().backward()).unwrap()));
+        let b = tensor(numbers(n, 6, 20.0, 0.0), [n], &d);
+        let y = act::add_relu(x.clone(), b);
+        out.push(values(y.clone()));
         out.push(values(x.grad(&(y * r).sum().backward()).unwrap()));
     }
     // AdamW and EMA on a parameter longer than one parallel chunk.

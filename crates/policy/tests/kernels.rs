@@ -3,7 +3,7 @@
 //! switches are process-wide.
 
 use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
-use manirep_nn::act::force_burn_mish;
+use manirep_nn::act::force_burn_activations;
 use manirep_nn::conv::{conv_path, force_burn_kernels};
 use manirep_nn::norm::force_burn_group_norm;
 use manirep_policy::RunConfig;
@@ -73,7 +73,7 @@ fn losses(store: &Path, out: &Path) -> Vec<f64> {
 fn use_burn_kernels(on: bool) {
     force_burn_kernels(on);
     force_burn_group_norm(on);
-    force_burn_mish(on);
+    force_burn_activations(on);
 }
 
 #[test]
