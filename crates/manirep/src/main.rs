@@ -393,25 +393,34 @@ fn short_openmp_spin() {
     }
 }
 
-/// Holds the caller's `GLIBC_TUNABLES` while the program runs itself again with huge pages.
+/// Holds the caller's `GLIBC_TUNABLES` while the program runs itself again with ours.
 const TUNABLES_BEFORE: &str = "MANIREP_GLIBC_TUNABLES_BEFORE";
-const HUGE_PAGE_MALLOC: &str = "glibc.malloc.hugetlb=1";
 
-/// Training frees and allocates activations and gradients of tens of MB at every step; glibc
-/// returns blocks above its mmap threshold (32 MB at most) to the kernel and maps them again,
-/// and each step faults them back in 4 KB at a time: 564,000 page faults in a 5-step `bench
-/// encdec`. glibc's `glibc.malloc.hugetlb=1` tunable asks for transparent huge pages instead
-/// (18,000 faults; median step 1,005-1,026 against 1,046-1,130 ms in three alternations with
-/// the tunable set by hand, 2026-12-15 00:59-01:01 UTC). glibc reads tunables only as a process
-/// starts, so the program starts itself again once with the tunable added (same process id,
+/// glibc's allocator settings for training (name, value): transparent huge pages; blocks up to
+/// 256 MB from the heap instead of their own mappings; and no heap trimming below 4 GB free.
+const MALLOC_TUNABLES: [(&str, &str); 3] = [
+    ("glibc.malloc.hugetlb", "1"),
+    ("glibc.malloc.mmap_threshold", "268435456"),
+    ("glibc.malloc.trim_threshold", "4294967296"),
+];
+
+/// Training frees and allocates activations and gradients of tens of MB at every step. glibc
+/// gives each block above its mmap threshold (128 KB, rising to at most 32 MB) a mapping of its
+/// own and unmaps it at `free`, so every step faulted the same memory in again, zeroed by the
+/// kernel 4 KB at a time: 564,000 page faults in a 5-step `bench encdec`. With huge pages
+/// (`glibc.malloc.hugetlb=1`) that fell to 18,000 (median step 1,005-1,026 against 1,046-1,130
+/// ms, 2026-12-15 00:59-01:01 UTC) but the kernel still zeroed 4 % of the step's samples; with
+/// the blocks on the heap and the heap kept, memory freed in one step serves the next without
+/// the kernel (1,400-2,200 faults; 876 / 886 against 984 / 970 ms in two alternations and
+/// peak RSS 529 against 552 MB, 2026-12-15 03:15 UTC). glibc reads tunables only as a process
+/// starts, so the program starts itself again once with them added (same process id,
 /// arguments and streams), then gives its children (the Python workers) the caller's setting
-/// back. A caller's own `glibc.malloc.hugetlb` setting wins; if the exec fails the run goes on
-/// with small pages.
+/// back. A tunable the caller set wins; if the exec fails the run goes on with glibc's defaults.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn huge_page_malloc() {
+fn tune_malloc() {
     use std::os::unix::process::CommandExt;
     if let Some(before) = std::env::var_os(TUNABLES_BEFORE) {
-        // The second start: glibc has read the tunable; children get the caller's value.
+        // The second start: glibc has read the tunables; children get the caller's value.
         // SAFETY: the first statements of `main`, while this is the only thread.
         unsafe {
             std::env::remove_var(TUNABLES_BEFORE);
@@ -423,17 +432,25 @@ fn huge_page_malloc() {
         return;
     }
     let before = std::env::var_os("GLIBC_TUNABLES").unwrap_or_default();
-    if before.to_string_lossy().contains("glibc.malloc.hugetlb") {
+    let set_by_caller = before.to_string_lossy().into_owned();
+    let ours: Vec<String> = MALLOC_TUNABLES
+        .iter()
+        .filter(|(name, _)| !set_by_caller.contains(&format!("{name}=")))
+        .map(|(name, value)| format!("{name}={value}"))
+        .collect();
+    if ours.is_empty() {
         return;
     }
     let Ok(exe) = std::env::current_exe() else {
         return;
     };
     let mut tunables = before.clone();
-    if !tunables.is_empty() {
-        tunables.push(":");
+    for t in ours {
+        if !tunables.is_empty() {
+            tunables.push(":");
+        }
+        tunables.push(t);
     }
-    tunables.push(HUGE_PAGE_MALLOC);
     let mut args = std::env::args_os();
     let mut again = std::process::Command::new(exe);
     if let Some(arg0) = args.next() {
@@ -448,10 +465,10 @@ fn huge_page_malloc() {
 }
 
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn huge_page_malloc() {}
+fn tune_malloc() {}
 
 fn main() {
-    huge_page_malloc();
+    tune_malloc();
     short_openmp_spin();
     exit_with_parent();
     let cli = Cli::parse();
