@@ -358,6 +358,43 @@ mod tests {
     }
 
     #[test]
+    fn add_relu_gradient_matches_finite_differences() {
+        let d = Device::flex().autodiff();
+        let a = [0.7f32, -1.2, 0.3, 2.0, -0.4];
+        let b = [0.5f32, 0.4, -0.9, -0.6, 1.1];
+        let r = [1.5f64, -0.5, 2.0, 0.25, -1.0];
+        let loss =
+            |a: &[f64], b: &[f64]| -> f64 { (0..5).map(|i| r[i] * (a[i] + b[i]).max(0.0)).sum() };
+        let t = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [5]), &d);
+        let (ta, tb) = (t(&a).require_grad(), t(&b).require_grad());
+        let rt = Tensor::<1>::from_data(TensorData::new(r.map(|v| v as f32).to_vec(), [5]), &d);
+        let g = (add_relu(ta.clone(), tb.clone()) * rt).sum().backward();
+        let (ga, gb) = (values(ta.grad(&g).unwrap()), values(tb.grad(&g).unwrap()));
+        let (a0, b0) = (a.map(|v| v as f64), b.map(|v| v as f64));
+        let h = 1e-3;
+        for j in 0..5 {
+            let (mut up, mut down) = (a0, a0);
+            up[j] += h;
+            down[j] -= h;
+            let fd_a = (loss(&up, &b0) - loss(&down, &b0)) / (2.0 * h);
+            let (mut up, mut down) = (b0, b0);
+            up[j] += h;
+            down[j] -= h;
+            let fd_b = (loss(&a0, &up) - loss(&a0, &down)) / (2.0 * h);
+            assert!(
+                (ga[j] as f64 - fd_a).abs() < 1e-3,
+                "da[{j}]: {} vs {fd_a}",
+                ga[j]
+            );
+            assert!(
+                (gb[j] as f64 - fd_b).abs() < 1e-3,
+                "db[{j}]: {} vs {fd_b}",
+                gb[j]
+            );
+        }
+    }
+
+    #[test]
     fn derivative_matches_finite_differences() {
         for x in [-8.0f32, -1.3, -0.2, 0.0, 0.4, 1.1, 3.7, 19.0, 25.0] {
             let h = 1e-2f64;
