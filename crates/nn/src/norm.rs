@@ -1,11 +1,13 @@
-//! GroupNorm as one fused kernel per pass on the CPU.
+//! GroupNorm, alone or followed by a ReLU, as one fused kernel per pass on the CPU.
 //!
 //! burn composes GroupNorm from a dozen tensor ops (reshape, mean, variance, broadcasts, affine),
 //! each a pass over memory with its own allocation and autodiff node; on the decoders' 64 x 64
 //! maps that is 8x PyTorch's time forward and 7x backward (`manirep bench ops`). Here the forward
 //! is one pass for the statistics and one for the output, the backward two passes, parallel over
 //! (sample, group) blocks, through a burn backend extension with a handwritten backward pass.
-//! Other devices and non-affine norms take burn's module.
+//! A following ReLU (every conv-GN-ReLU of the trunks and decoders) is applied in the output
+//! pass and its mask in the backward passes. Other devices and non-affine norms take burn's
+//! module.
 
 use crate::flex::filled;
 use crate::profile::{OpShape, note};
