@@ -423,3 +423,71 @@ fn render_live_episode_and_bad_options() {
     ]));
     assert!(err.contains("flow"), "{err}");
 }
+
+/// The allocator tunables: the program runs with ours added to the caller's `GLIBC_TUNABLES`
+/// (a tunable the caller set keeps the caller's value) and hands its children the caller's
+/// setting back. A stand-in "Python" for the robosuite worker records its own environment and
+/// the one its parent, the manirep process, was started with, then fails.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[test]
+fn glibc_tunables_are_ours_in_the_process_and_the_callers_in_its_children() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().display();
+    let python = dir.path().join("python");
+    std::fs::write(
+        &python,
+        format!(
+            "#!/bin/sh\nenv > {d}/child_env\ntr '\\0' '\\n' < /proc/$PPID/environ > {d}/parent_env\nexit 3\n"
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(&python, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let child_tunables = || -> Vec<String> {
+        std::fs::read_to_string(dir.path().join("child_env"))
+            .unwrap()
+            .lines()
+            .filter(|l| l.starts_with("GLIBC_TUNABLES=") || l.starts_with("MANIREP_GLIBC"))
+            .map(String::from)
+            .collect()
+    };
+    for caller in [None, Some("glibc.malloc.mmap_threshold=1048576")] {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_manirep"));
+        cmd.args(["demos", "--task", "robosuite:square", "--episodes", "1"])
+            .args(["--threads", "1", "--quiet", "--out"])
+            .arg(dir.path().join("square.zarr"))
+            .env("MANIREP_ROBOSUITE_PYTHON", &python)
+            .env_remove("GLIBC_TUNABLES");
+        if let Some(c) = caller {
+            cmd.env("GLIBC_TUNABLES", c);
+        }
+        let out = cmd.output().unwrap();
+        assert!(!out.status.success(), "the stand-in worker cannot succeed");
+        let child = child_tunables();
+        let want_child: Vec<String> = caller
+            .map(|c| format!("GLIBC_TUNABLES={c}"))
+            .into_iter()
+            .collect();
+        assert_eq!(
+            child, want_child,
+            "caller {caller:?}: the worker's environment"
+        );
+        // glibc splits the variable it parsed at its colons in place, so the process's start
+        // environment shows the tunables as separate strings.
+        let mut set: Vec<String> = std::fs::read_to_string(dir.path().join("parent_env"))
+            .unwrap()
+            .lines()
+            .flat_map(|l| l.trim_start_matches("GLIBC_TUNABLES=").split(':'))
+            .filter(|t| t.starts_with("glibc."))
+            .map(String::from)
+            .collect();
+        set.sort();
+        let threshold = caller.unwrap_or("glibc.malloc.mmap_threshold=268435456");
+        let want = [
+            "glibc.malloc.hugetlb=1",
+            threshold,
+            "glibc.malloc.trim_threshold=4294967296",
+        ];
+        assert_eq!(set, want, "caller {caller:?}: the process's tunables");
+    }
+}
