@@ -13,7 +13,6 @@
 //! mish(x) = x n / (n + 2) and mish'(x) = t + x (1 - t^2) sigmoid(x) with t = n / (n + 2).
 
 use crate::flex::filled;
-use crate::norm::{relu_gate, relu_value};
 use burn::tensor::Tensor;
 use std::mem::MaybeUninit;
 
@@ -50,6 +49,18 @@ static FORCE_BURN: crate::flex::Switch = crate::flex::Switch::off();
 /// kernels; for side-by-side measurements and tests in one process.
 pub fn force_burn_activations(on: bool) {
     FORCE_BURN.set(on);
+}
+
+/// burn's ReLU, NaN kept (as PyTorch): the output where it is positive or NaN, else 0.
+#[inline(always)]
+pub(crate) fn relu_value(y: f32) -> f32 {
+    if y.is_nan() || y > 0.0 { y } else { 0.0 }
+}
+
+/// The gradient through that ReLU, from its output.
+#[inline(always)]
+pub(crate) fn relu_gate(y: f32, d: f32) -> f32 {
+    if y.is_nan() || y > 0.0 { d } else { 0.0 }
 }
 
 /// Above this, mish(x) = x and mish'(x) = 1 to f32 precision (and exp(2x) would overflow).

@@ -9,6 +9,7 @@
 //! pass and its mask in the backward passes. Other devices and non-affine norms take burn's
 //! module.
 
+use crate::act::{relu_gate, relu_value};
 use crate::flex::filled;
 use crate::profile::{OpShape, note};
 use crate::simd;
@@ -58,18 +59,6 @@ pub(crate) struct Norm {
     eps: f64,
     /// A ReLU on the output.
     relu: bool,
-}
-
-/// burn's ReLU, NaN kept (as PyTorch): the output where it is positive or NaN, else 0.
-#[inline(always)]
-pub(crate) fn relu_value(y: f32) -> f32 {
-    if y.is_nan() || y > 0.0 { y } else { 0.0 }
-}
-
-/// The gradient through that ReLU, from its output.
-#[inline(always)]
-pub(crate) fn relu_gate(y: f32, d: f32) -> f32 {
-    if y.is_nan() || y > 0.0 { d } else { 0.0 }
 }
 
 static FORCE_BURN: crate::flex::Switch = crate::flex::Switch::off();
