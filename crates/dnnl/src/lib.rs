@@ -729,10 +729,10 @@ impl Drop for PrimitiveDesc<'_> {
 
 /// A reorder between two layouts of the same tensor (cached with its op, never destroyed).
 /// Like the convolutions it takes a scratchpad per call: oneDNN's default (library) mode may
-/// share one scratchpad between primitives and is not safe to execute concurrently. With
-/// default attributes, joint-training tests running in parallel threads of one process
-/// diverged from their first step about one time in six (2 of 7 runs of
-/// `cargo test -p manirep-policy --test aux`); with user scratchpads, 0 of 25.
+/// share one scratchpad between primitives and is not safe to execute concurrently. (The
+/// joint-training tests' runs that diverged from their first step when run in parallel threads
+/// were first put down to that; the cause that CI later showed was burn's process-wide random
+/// generator, see `manirep_nn::backend::seeded`.)
 struct Primitive {
     prim: dnnl_primitive_t,
     scratch: dnnl_memory_desc_t,

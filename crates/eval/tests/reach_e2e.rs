@@ -3,7 +3,7 @@
 
 use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
 use manirep_eval::{collect_demos, evaluate};
-use manirep_nn::Device;
+use manirep_nn::{Device, backend};
 use manirep_policy::checkpoint;
 use manirep_policy::model::DiffusionModel;
 use manirep_policy::runner::Runner;
@@ -72,8 +72,9 @@ fn synthetic_task_is_learned() {
     let device = Device::flex();
     let trained = Arc::new(DiffusionPolicy::load(run, true, &device).unwrap());
     let side = checkpoint::read_sidecar(&checkpoint::resolve(run).unwrap()).unwrap();
-    device.seed(7);
-    let fresh = DiffusionModel::new(&side.config.policy, side.dims, &device);
+    let fresh = backend::seeded_module(&device, 7, || {
+        DiffusionModel::new(&side.config.policy, side.dims, &device)
+    });
     let untrained = Arc::new(DiffusionPolicy::from_parts(fresh, &side, device));
     let seeds: Vec<u64> = (100_000..100_024).collect();
     let (d_trained, d_untrained) = (

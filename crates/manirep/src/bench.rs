@@ -291,11 +291,12 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
     let p = &cfg.policy;
     let (side, dims) = shapes(preset, &cfg);
     let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
-    dev.seed(0);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let b = random_batch(batch, p.n_obs_steps, side, dims, p.horizon, &mut rng);
     let schedule = NoiseSchedule::new(p.noise.clone());
-    let mut model = Some(DiffusionModel::new(p, dims, &dev));
+    let mut model = Some(backend::seeded_module(&dev, 0, || {
+        DiffusionModel::new(p, dims, &dev)
+    }));
     let mut ema = Some(model.as_ref().expect("set").valid());
     let mut adam = AdamState::default();
     let oc = &cfg.train.optim;
@@ -392,8 +393,7 @@ fn infer_bench(preset: &str, repeats: usize) -> Result<serde_json::Value> {
     let p = &cfg.policy;
     let (side, dims) = shapes(preset, &cfg);
     let dev: Device = backend::device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
-    dev.seed(0);
-    let model = DiffusionModel::new(p, dims, &dev);
+    let model = backend::seeded_module(&dev, 0, || DiffusionModel::new(p, dims, &dev));
     let schedule = NoiseSchedule::new(p.noise.clone());
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let b = random_batch(1, p.n_obs_steps, side, dims, p.horizon, &mut rng);
@@ -677,13 +677,14 @@ pub(crate) fn joint_setup(cfg: &RunConfig, shapes_of: &str, batch: usize) -> Res
     let p = &cfg.policy;
     let (side, dims) = shapes(shapes_of, cfg);
     let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
-    dev.seed(0);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut b = random_batch(batch, p.n_obs_steps, side, dims, p.horizon, &mut rng);
     random_aux(&mut b, &mut rng);
     Ok(JointSetup {
         schedule: NoiseSchedule::new(p.noise.clone()),
-        model: DiffusionModel::with_aux(p, &cfg.aux, dims, &dev),
+        model: backend::seeded_module(&dev, 0, || {
+            DiffusionModel::with_aux(p, &cfg.aux, dims, &dev)
+        }),
         dev,
         batch: b,
         dims,
@@ -762,17 +763,16 @@ struct EncDec {
 fn encdec_bench(batch: usize, side: usize, repeats: usize) -> Result<serde_json::Value> {
     let cfg = RunConfig::load("paper", &[]).map_err(anyhow::Error::msg)?;
     let dev = backend::train_device(DeviceKind::Cpu).map_err(anyhow::Error::msg)?;
-    dev.seed(0);
     let enc = &cfg.policy.encoder;
     let grid = side.div_ceil(32);
     let decoder = manirep_nn::decoders::MapDecoderConfig {
         latent: enc.out_dim,
         ..manirep_nn::decoders::MapDecoderConfig::paper([grid, grid])
     };
-    let mut model = Some(EncDec {
+    let mut model = Some(backend::seeded_module(&dev, 0, || EncDec {
         encoder: enc.init(&dev),
         decoder: decoder.init(3, &dev),
-    });
+    }));
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let images = Tensor::<4>::from_data(
         TensorData::new(

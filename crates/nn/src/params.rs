@@ -72,6 +72,21 @@ pub fn collect_grads<M: Module>(module: &M, grads: &Gradients) -> Vec<Named> {
     v.out
 }
 
+struct Draw;
+
+impl ModuleVisitor for Draw {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        param.val();
+    }
+}
+
+/// Give every float parameter of `module` its initial value now, in visiting order. burn draws
+/// a new module's parameters lazily, at their first use; [`crate::backend::seeded_module`]
+/// calls this so that the draws happen while it holds the random generator.
+pub fn draw_initial_values<M: Module>(module: &M) {
+    module.visit(&mut Draw);
+}
+
 struct Replace<F> {
     path: Vec<String>,
     f: F,

@@ -187,9 +187,12 @@ mod tests {
         w_shape: [usize; 3],
     ) {
         let d = Device::flex().autodiff();
-        d.seed(3);
-        let x0 = Tensor::<3>::random(x_shape, Distribution::Normal(0.0, 1.0), &d);
-        let w0 = Tensor::<3>::random(w_shape, Distribution::Normal(0.0, 0.3), &d);
+        let (x0, w0) = crate::backend::seeded(&d, 3, || {
+            (
+                Tensor::<3>::random(x_shape, Distribution::Normal(0.0, 1.0), &d),
+                Tensor::<3>::random(w_shape, Distribution::Normal(0.0, 0.3), &d),
+            )
+        });
         let run = |f: &dyn Fn(Tensor<3>, Tensor<3>) -> Tensor<3>| {
             let (x, w) = (
                 x0.clone().detach().require_grad(),

@@ -8,7 +8,7 @@ use crate::scheduler::{NoiseSchedule, Sampler};
 use anyhow::{Result, bail};
 use manirep_data::Observation;
 use manirep_data::loader::crop_to_planar;
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::{Device, Tensor, TensorData, backend};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
@@ -47,7 +47,10 @@ impl DiffusionPolicy {
         let side_path = checkpoint::resolve(path)?;
         let side = checkpoint::read_sidecar(&side_path)?;
         let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
-        let model = DiffusionModel::new(&side.config.policy, side.dims, device);
+        // The initial values are overwritten by the checkpoint's; any seed does.
+        let model = backend::seeded_module(device, 0, || {
+            DiffusionModel::new(&side.config.policy, side.dims, device)
+        });
         let model = checkpoint::load_module(
             model,
             &tensors,

@@ -283,7 +283,10 @@ fn resume_state(
     }
     let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
     let inner = train_dev.clone().inner();
-    let model = DiffusionModel::with_aux(&cfg.policy, &cfg.aux, data.dims, train_dev);
+    // The initial values are overwritten by the checkpoint's; any seed does.
+    let model = backend::seeded_module(train_dev, 0, || {
+        DiffusionModel::with_aux(&cfg.policy, &cfg.aux, data.dims, train_dev)
+    });
     let model = checkpoint::load_module(model, &tensors, "model", train_dev, side_path)?;
     let ema = checkpoint::load_module(model.valid(), &tensors, "ema", &inner, side_path)?;
     let adam = checkpoint::load_adam(&tensors, side.adam_t, &inner);
@@ -467,8 +470,9 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let mut st = match existing.filter(|_| opts.resume) {
         Some(side) => resume_state(&side, cfg, &data, &train_dev)?,
         None => {
-            train_dev.seed(tc.seed);
-            let model = DiffusionModel::with_aux(&cfg.policy, &cfg.aux, data.dims, &train_dev);
+            let model = backend::seeded_module(&train_dev, tc.seed, || {
+                DiffusionModel::with_aux(&cfg.policy, &cfg.aux, data.dims, &train_dev)
+            });
             let ema = model.valid();
             State {
                 model,

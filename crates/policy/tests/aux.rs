@@ -253,8 +253,9 @@ fn missing_ground_truth_names_the_key_and_the_fix() {
 fn interference_metric_is_plus_one_for_identical_and_minus_one_for_opposed_objectives() {
     // A toy model: one linear layer; objectives L, L and -L.
     let device = backend::train_device(backend::DeviceKind::Cpu).unwrap();
-    device.seed(3);
-    let layer = manirep_nn::burn::nn::LinearConfig::new(5, 3).init(&device);
+    let layer = backend::seeded_module(&device, 3, || {
+        manirep_nn::burn::nn::LinearConfig::new(5, 3).init(&device)
+    });
     let x = Tensor::<2>::from_data(
         TensorData::new((0..20).map(|i| i as f32 / 7.0).collect::<Vec<_>>(), [4, 5]),
         &device,
@@ -348,4 +349,38 @@ fn an_image_only_run_scores_its_reconstructions() {
             .iter()
             .all(|s| s["task"] == "image" && s["constant"].as_f64().unwrap() > 0.0)
     );
+}
+
+/// Runs trained at once on several threads of one process (as tests and library users do)
+/// give the numbers of the same run trained alone. Before model construction held burn's
+/// process-wide random generator (`backend::seeded_module`), 6 threads started together got 4
+/// different first losses out of 6 (and CI once failed the two tests above that way).
+#[test]
+fn runs_on_concurrent_threads_match_a_run_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = aux_store(dir.path(), true);
+    let cfg = config(&store, &["aux.tasks=[mask]", "aux.decoder_channels=16"]);
+    let curve = |d: PathBuf| -> Vec<(u64, u64)> {
+        let rows = metrics(&run(&cfg, &d)).unwrap();
+        rows.iter()
+            .map(|r| (r.loss.to_bits(), r.grad_norm.to_bits()))
+            .collect()
+    };
+    let alone = curve(dir.path().join("alone"));
+    let start = std::sync::Barrier::new(6);
+    let together: Vec<_> = std::thread::scope(|s| {
+        let runs: Vec<_> = (0..6)
+            .map(|i| {
+                let (start, curve, dir) = (&start, &curve, dir.path());
+                s.spawn(move || {
+                    start.wait();
+                    curve(dir.join(format!("t{i}")))
+                })
+            })
+            .collect();
+        runs.into_iter().map(|r| r.join().unwrap()).collect()
+    });
+    for (i, c) in together.iter().enumerate() {
+        assert_eq!(c, &alone, "thread {i}");
+    }
 }
