@@ -396,10 +396,9 @@ fn short_openmp_spin() {
 /// Holds the caller's `GLIBC_TUNABLES` while the program runs itself again with ours.
 const TUNABLES_BEFORE: &str = "MANIREP_GLIBC_TUNABLES_BEFORE";
 
-/// glibc's allocator settings for training (name, value): transparent huge pages; blocks up to
-/// 256 MB from the heap instead of their own mappings; and no heap trimming below 4 GB free.
-const MALLOC_TUNABLES: [(&str, &str); 3] = [
-    ("glibc.malloc.hugetlb", "1"),
+/// glibc's allocator settings for training (name, value): blocks up to 256 MB from the heap
+/// instead of their own mappings, and no heap trimming below 4 GB free.
+const MALLOC_TUNABLES: [(&str, &str); 2] = [
     ("glibc.malloc.mmap_threshold", "268435456"),
     ("glibc.malloc.trim_threshold", "4294967296"),
 ];
@@ -407,15 +406,18 @@ const MALLOC_TUNABLES: [(&str, &str); 3] = [
 /// Training frees and allocates activations and gradients of tens of MB at every step. glibc
 /// gives each block above its mmap threshold (128 KB, rising to at most 32 MB) a mapping of its
 /// own and unmaps it at `free`, so every step faulted the same memory in again, zeroed by the
-/// kernel 4 KB at a time: 564,000 page faults in a 5-step `bench encdec`. With huge pages
-/// (`glibc.malloc.hugetlb=1`) that fell to 18,000 (median step 1,005-1,026 against 1,046-1,130
-/// ms, 2026-12-15 00:59-01:01 UTC) but the kernel still zeroed 4 % of the step's samples; with
-/// the blocks on the heap and the heap kept, memory freed in one step serves the next without
-/// the kernel (1,400-2,200 faults; 876 / 886 against 984 / 970 ms in two alternations and
-/// peak RSS 529 against 552 MB, 2026-12-15 03:15 UTC). glibc reads tunables only as a process
-/// starts, so the program starts itself again once with them added (same process id,
-/// arguments and streams), then gives its children (the Python workers) the caller's setting
-/// back. A tunable the caller set wins; if the exec fails the run goes on with glibc's defaults.
+/// kernel 4 KB at a time: 564,000 page faults in a 5-step `bench encdec`. With the blocks on
+/// the heap and the heap kept, memory freed in one step serves the next without the kernel
+/// (1,400-2,200 faults; 876 / 886 against 984 / 970 ms in two alternations and peak RSS 529
+/// against 552 MB, 2026-12-15 03:15 UTC). Transparent huge pages (`glibc.malloc.hugetlb=1`),
+/// set here before that, are no longer: once the heap is reused they did not speed up a step
+/// (median of steps 2-9 541 against 536 ms in five alternations) and a process that took its
+/// huge pages fresh spent 15-23 s in the kernel at its first steps (sys time of a 9-step
+/// `bench encdec` 14.6-22.7 s against 0.23-0.27 s, 2026-12-15 05:40 UTC). glibc reads
+/// tunables only as a process starts, so the program starts itself again once with them added
+/// (same process id, arguments and streams), then gives its children (the Python workers) the
+/// caller's setting back. A tunable the caller set wins; if the exec fails the run goes on
+/// with glibc's defaults.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn tune_malloc() {
     use std::os::unix::process::CommandExt;

@@ -483,11 +483,7 @@ fn glibc_tunables_are_ours_in_the_process_and_the_callers_in_its_children() {
             .collect();
         set.sort();
         let threshold = caller.unwrap_or("glibc.malloc.mmap_threshold=268435456");
-        let want = [
-            "glibc.malloc.hugetlb=1",
-            threshold,
-            "glibc.malloc.trim_threshold=4294967296",
-        ];
+        let want = [threshold, "glibc.malloc.trim_threshold=4294967296"];
         assert_eq!(set, want, "caller {caller:?}: the process's tunables");
     }
 }
