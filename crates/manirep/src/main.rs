@@ -413,7 +413,7 @@ const MALLOC_TUNABLES: [(&str, &str); 2] = [
 /// set here before that, are no longer: once the heap is reused they did not speed up a step
 /// (median of steps 2-9 541 against 536 ms in five alternations) and a process that took its
 /// huge pages fresh spent 15-23 s in the kernel at its first steps (sys time of a 9-step
-/// `bench encdec` 14.6-22.7 s against 0.23-0.27 s, 2026-12-15 05:40 UTC). glibc reads
+/// `bench encdec` 14.6-22.7 s against 0.23-0.27 s, 2026-12-15 05:15 UTC). glibc reads
 /// tunables only as a process starts, so the program starts itself again once with them added
 /// (same process id, arguments and streams), then gives its children (the Python workers) the
 /// caller's setting back. A tunable the caller set wins; if the exec fails the run goes on
