@@ -352,9 +352,10 @@ fn an_image_only_run_scores_its_reconstructions() {
 }
 
 /// Runs trained at once on several threads of one process (as tests and library users do)
-/// give the numbers of the same run trained alone. Before model construction held burn's
-/// process-wide random generator (`backend::seeded_module`), 6 threads started together got 4
-/// different first losses out of 6 (and CI once failed the two tests above that way).
+/// give the numbers of the same run trained alone. Before models drew their parameters while
+/// holding burn's process-wide random generator (`backend::seeded_module`), 4 of 6 threads
+/// started together got another first loss than the run alone (and CI once failed the two
+/// tests above that way).
 #[test]
 fn runs_on_concurrent_threads_match_a_run_alone() {
     let dir = tempfile::tempdir().unwrap();
