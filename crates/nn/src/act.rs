@@ -54,10 +54,11 @@ pub fn force_burn_activations(on: bool) {
 /// burn's ReLU, NaN kept (as PyTorch): the output where it is positive or NaN, else 0.
 #[inline(always)]
 pub(crate) fn relu_value(y: f32) -> f32 {
-    if y.is_nan() || y > 0.0 { y } else { 0.0 }
+    relu_gate(y, y)
 }
 
-/// The gradient through that ReLU, from its output.
+/// The gradient through that ReLU: `d` where `y`, its input or its output (positive or NaN at
+/// the same places), is positive or NaN, else 0.
 #[inline(always)]
 pub(crate) fn relu_gate(y: f32, d: f32) -> f32 {
     if y.is_nan() || y > 0.0 { d } else { 0.0 }
