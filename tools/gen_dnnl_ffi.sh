@@ -10,7 +10,7 @@ header=${DNNL_HEADER:-/usr/include/oneapi/dnnl/dnnl.h}
   echo "#![allow(non_camel_case_types, non_snake_case, non_upper_case_globals, dead_code, clippy::all)]"
   bindgen "$header" \
     --dynamic-loading Dnnl \
-    --allowlist-function 'dnnl_(engine|stream|memory|memory_desc|primitive|primitive_desc|primitive_attr|convolution|deconvolution|reorder|version).*' \
+    --allowlist-function 'dnnl_(engine|stream|memory|memory_desc|primitive|primitive_desc|primitive_attr|convolution|deconvolution|reorder|version|get_effective_cpu_isa).*' \
     --allowlist-var 'DNNL_ARG_.*|DNNL_MAX_NDIMS' --allowlist-type 'dnnl_stream_flags_t' \
     --no-prepend-enum-name --no-layout-tests --no-doc-comments --use-core \
     -- -I/usr/include

@@ -1437,6 +1437,18 @@ pub struct dnnl_version_t {
     pub cpu_runtime: ::core::ffi::c_uint,
     pub gpu_runtime: ::core::ffi::c_uint,
 }
+pub const dnnl_cpu_isa_all: dnnl_cpu_isa_t = 0;
+pub const dnnl_cpu_isa_sse41: dnnl_cpu_isa_t = 1;
+pub const dnnl_cpu_isa_avx: dnnl_cpu_isa_t = 3;
+pub const dnnl_cpu_isa_avx2: dnnl_cpu_isa_t = 7;
+pub const dnnl_cpu_isa_avx512_mic: dnnl_cpu_isa_t = 15;
+pub const dnnl_cpu_isa_avx512_mic_4ops: dnnl_cpu_isa_t = 31;
+pub const dnnl_cpu_isa_avx512_core: dnnl_cpu_isa_t = 39;
+pub const dnnl_cpu_isa_avx512_core_vnni: dnnl_cpu_isa_t = 103;
+pub const dnnl_cpu_isa_avx512_core_bf16: dnnl_cpu_isa_t = 231;
+pub const dnnl_cpu_isa_avx512_core_amx: dnnl_cpu_isa_t = 999;
+pub const dnnl_cpu_isa_avx2_vnni: dnnl_cpu_isa_t = 1031;
+pub type dnnl_cpu_isa_t = ::core::ffi::c_uint;
 pub struct Dnnl {
     __library: ::libloading::Library,
     pub dnnl_primitive_desc_iterator_create: Result<
@@ -1972,6 +1984,8 @@ pub struct Dnnl {
     pub dnnl_stream_destroy:
         Result<unsafe extern "C" fn(stream: dnnl_stream_t) -> dnnl_status_t, ::libloading::Error>,
     pub dnnl_version: Result<unsafe extern "C" fn() -> *const dnnl_version_t, ::libloading::Error>,
+    pub dnnl_get_effective_cpu_isa:
+        Result<unsafe extern "C" fn() -> dnnl_cpu_isa_t, ::libloading::Error>,
 }
 impl Dnnl {
     pub unsafe fn new<P>(path: P) -> Result<Self, ::libloading::Error>
@@ -2158,6 +2172,9 @@ impl Dnnl {
         let dnnl_stream_wait = __library.get(b"dnnl_stream_wait\0").map(|sym| *sym);
         let dnnl_stream_destroy = __library.get(b"dnnl_stream_destroy\0").map(|sym| *sym);
         let dnnl_version = __library.get(b"dnnl_version\0").map(|sym| *sym);
+        let dnnl_get_effective_cpu_isa = __library
+            .get(b"dnnl_get_effective_cpu_isa\0")
+            .map(|sym| *sym);
         Ok(Dnnl {
             __library,
             dnnl_primitive_desc_iterator_create,
@@ -2230,6 +2247,7 @@ impl Dnnl {
             dnnl_stream_wait,
             dnnl_stream_destroy,
             dnnl_version,
+            dnnl_get_effective_cpu_isa,
         })
     }
     pub unsafe fn dnnl_primitive_desc_iterator_create(
@@ -3090,6 +3108,12 @@ impl Dnnl {
     pub unsafe fn dnnl_version(&self) -> *const dnnl_version_t {
         (self
             .dnnl_version
+            .as_ref()
+            .expect("Expected function, got error."))()
+    }
+    pub unsafe fn dnnl_get_effective_cpu_isa(&self) -> dnnl_cpu_isa_t {
+        (self
+            .dnnl_get_effective_cpu_isa
             .as_ref()
             .expect("Expected function, got error."))()
     }

@@ -81,6 +81,44 @@ impl Library {
         (v.major, v.minor, v.patch)
     }
 
+    /// The widest instruction set oneDNN dispatches to: the CPU's, or lower where
+    /// `ONEDNN_MAX_CPU_ISA` caps it (oneDNN's names, e.g. "avx2", "avx512_core_amx").
+    pub fn effective_isa(&self) -> &'static str {
+        const NAMES: [(dnnl_cpu_isa_t, &str); 10] = [
+            (dnnl_cpu_isa_sse41, "sse41"),
+            (dnnl_cpu_isa_avx, "avx"),
+            (dnnl_cpu_isa_avx2, "avx2"),
+            (dnnl_cpu_isa_avx2_vnni, "avx2_vnni"),
+            (dnnl_cpu_isa_avx512_mic, "avx512_mic"),
+            (dnnl_cpu_isa_avx512_mic_4ops, "avx512_mic_4ops"),
+            (dnnl_cpu_isa_avx512_core, "avx512_core"),
+            (dnnl_cpu_isa_avx512_core_vnni, "avx512_core_vnni"),
+            (dnnl_cpu_isa_avx512_core_bf16, "avx512_core_bf16"),
+            (dnnl_cpu_isa_avx512_core_amx, "avx512_core_amx"),
+        ];
+        // SAFETY: no arguments; reads the library's dispatch state.
+        let isa = unsafe { self.api.dnnl_get_effective_cpu_isa() };
+        NAMES
+            .iter()
+            .find(|(v, _)| *v == isa)
+            .map_or("unknown", |(_, name)| name)
+    }
+
+    /// Whether bf16 convolutions run here: all three passes of a small one are implemented.
+    pub fn bf16_convolutions(&'static self) -> bool {
+        self.supports(&Conv2dShape {
+            n: 1,
+            cin: 16,
+            hw: [8, 8],
+            cout: 16,
+            kernel: [3, 3],
+            stride: [1, 1],
+            padding: [1, 1],
+            bias: false,
+            precision: Precision::Bf16,
+        })
+    }
+
     /// Whether oneDNN implements every pass of this convolution (primitives are created and
     /// cached on the first question).
     pub fn supports(&'static self, shape: &Conv2dShape) -> bool {

@@ -154,8 +154,54 @@ fn three_passes_match_direct_convolution() {
     }
 }
 
+/// Whether the CPU has what oneDNN 2.6's `avx512_core` kernels need.
+fn cpu_has_avx512_core() -> bool {
+    is_x86_feature_detected!("avx512f")
+        && is_x86_feature_detected!("avx512bw")
+        && is_x86_feature_detected!("avx512dq")
+        && is_x86_feature_detected!("avx512vl")
+}
+
+/// The cap oneDNN reads, upper-cased, if set.
+fn isa_cap() -> Option<String> {
+    ["ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA"]
+        .iter()
+        .find_map(|v| std::env::var(v).ok().filter(|v| !v.trim().is_empty()))
+        .map(|v| v.trim().to_ascii_uppercase())
+}
+
 #[test]
-fn bf16_passes_stay_within_bf16_rounding() {
+fn effective_isa_follows_the_cpu_and_the_cap() {
+    let lib = library().expect("libdnnl.so.2 not found: apt-get install libdnnl-dev");
+    let isa = lib.effective_isa();
+    let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+    // The prefix of oneDNN's name for the widest ISA it may use here.
+    let uncapped = if cpu_has_avx512_core() {
+        "avx512_core"
+    } else if avx2 {
+        "avx2"
+    } else {
+        "" // older CPUs: not asserted
+    };
+    let want = match isa_cap().as_deref() {
+        None | Some("ALL") => uncapped,
+        Some("SSE41") => "sse41",
+        Some("AVX2") if avx2 => "avx2",
+        Some(cap) if cap.starts_with("AVX512_CORE") => uncapped,
+        Some(_) => "",
+    };
+    assert!(
+        isa.starts_with(want),
+        "cap {:?}: oneDNN runs at {isa}",
+        isa_cap()
+    );
+}
+
+/// bf16 convolutions exist exactly where oneDNN runs its `avx512_core` kernels or above; there
+/// their three passes stay within bf16 rounding, elsewhere no pass is offered (and the
+/// callers refuse `bf16`, crates/nn/tests/cpu.rs).
+#[test]
+fn bf16_passes_stay_within_bf16_rounding_where_the_cpu_has_them() {
     let lib = library().expect("libdnnl.so.2 not found: apt-get install libdnnl-dev");
     let s = Conv2dShape {
         n: 2,
@@ -168,7 +214,14 @@ fn bf16_passes_stay_within_bf16_rounding() {
         precision: Precision::Bf16,
         bias: false,
     };
-    assert!(lib.supports(&s), "no bf16 convolution on this CPU");
+    let isa = lib.effective_isa();
+    let expected = isa.starts_with("avx512_core");
+    assert_eq!(lib.bf16_convolutions(), expected, "oneDNN at {isa}");
+    assert_eq!(lib.supports(&s), expected, "oneDNN at {isa}: {s:?}");
+    if !expected {
+        eprintln!("oneDNN at {isa}: no bf16 convolutions, as expected; numerics not run");
+        return;
+    }
     let [ho, wo] = s.out_hw();
     let x = values(s.n * s.cin * s.hw[0] * s.hw[1], 5);
     let w = values(s.cout * s.cin * 9, 6);

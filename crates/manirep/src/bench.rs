@@ -749,8 +749,7 @@ fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
 fn set_precision(name: &str) -> Result<()> {
     let p: manirep_nn::conv::ConvPrecision = serde_json::from_value(json!(name))
         .map_err(|_| anyhow::anyhow!("--precision: expected f32 or bf16, got '{name}'"))?;
-    manirep_nn::conv::set_conv_precision(p);
-    Ok(())
+    manirep_nn::conv::set_conv_precision(p).map_err(|e| anyhow::anyhow!("--precision {name}: {e}"))
 }
 
 /// ResNet-18-GN encoder + image decoder, one camera.
@@ -805,7 +804,7 @@ fn encdec_bench(batch: usize, side: usize, repeats: usize) -> Result<serde_json:
 
 /// Run a benchmark and print (and optionally write) its JSON.
 pub fn run(cmd: BenchCmd) -> Result<()> {
-    let (value, out) = match cmd {
+    let (mut value, out) = match cmd {
         BenchCmd::Encdec {
             batch,
             side,
@@ -885,6 +884,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
             (v, out)
         }
     };
+    value["cpu"] = json!(manirep_nn::cpu::report());
     let text = serde_json::to_string_pretty(&value)?;
     println!("{text}");
     if let Some(path) = out {

@@ -247,6 +247,8 @@ enum ImportCmd {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    // A cap oneDNN would silently ignore is refused before any kernel runs.
+    manirep_nn::cpu::isa_cap().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::Quickstart { out, task, steps } => commands::quickstart(&out, &task, steps),
         Command::Demos {

@@ -200,11 +200,63 @@ pub enum ConvPrecision {
     Bf16,
 }
 
+impl ConvPrecision {
+    /// "f32" or "bf16", as configs spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            ConvPrecision::F32 => "f32",
+            ConvPrecision::Bf16 => "bf16",
+        }
+    }
+}
+
 static BF16: crate::flex::Switch = crate::flex::Switch::off();
 
-/// Set the arithmetic of every later convolution in this process (a run-wide choice).
-pub fn set_conv_precision(p: ConvPrecision) {
+/// Set the arithmetic of every later convolution in this process (a run-wide choice). bf16 is
+/// refused, with the reason ([`bf16_support`]), where oneDNN cannot convolve in bf16: a run
+/// that asked for it never silently trains in f32 on burn's kernels instead.
+pub fn set_conv_precision(p: ConvPrecision) -> Result<(), String> {
+    if p == ConvPrecision::Bf16 {
+        bf16_support()?;
+    }
     BF16.set(p == ConvPrecision::Bf16);
+    Ok(())
+}
+
+/// Whether oneDNN can run bf16 convolutions here; otherwise why not, naming what is missing.
+/// oneDNN 2.6 has them from AVX-512 (`avx512_core`) up: none on AVX2-only CPUs, nor under a
+/// lower `ONEDNN_MAX_CPU_ISA`.
+pub fn bf16_support() -> Result<(), String> {
+    #[cfg(feature = "dnnl")]
+    if let Some(lib) = manirep_dnnl::library()
+        && !burn_forced()
+    {
+        if lib.bf16_convolutions() {
+            return Ok(());
+        }
+        let (a, b, c) = lib.version();
+        let cap = match crate::cpu::isa_cap() {
+            Ok(Some(cap)) => format!(", capped by ONEDNN_MAX_CPU_ISA={}", cap.name),
+            _ => String::new(),
+        };
+        return Err(format!(
+            "bf16 convolutions need AVX-512 (oneDNN's avx512_core); oneDNN {a}.{b}.{c} runs at {}{cap} on this CPU ({}); use f32",
+            lib.effective_isa(),
+            crate::cpu::model()
+        ));
+    }
+    Err("bf16 convolutions need oneDNN, and convolutions run on burn's kernels here (libdnnl.so.2 not loaded: Debian's libdnnl-dev; or MANIREP_CONV=burn); use f32".into())
+}
+
+/// The widest instruction set oneDNN dispatches to, when convolutions run on it.
+pub fn onednn_isa() -> Option<&'static str> {
+    #[cfg(feature = "dnnl")]
+    if let Some(lib) = manirep_dnnl::library()
+        && !burn_forced()
+    {
+        return Some(lib.effective_isa());
+    }
+    None
 }
 
 /// The arithmetic set by [`set_conv_precision`].

@@ -6,12 +6,15 @@
 //! Also owns [`backend`] and [`params`], the only places that know how burn selects devices and
 //! walks parameters, so that a burn upgrade touches this crate alone.
 //!
+//! Also owns [`cpu`]: the instruction-set cap and the report of which kernels a run chose.
+//!
 //! Must not know: files, datasets, noise schedulers or training loops. Modules are pure functions
 //! of their inputs and parameters.
 
 pub mod act;
 pub mod backend;
 pub mod conv;
+pub mod cpu;
 pub mod decoders;
 mod flex;
 pub mod norm;

@@ -21,10 +21,22 @@ pub enum Width {
     Avx512,
 }
 
+impl Width {
+    /// "baseline", "avx2" or "avx512".
+    pub fn name(self) -> &'static str {
+        match self {
+            Width::Baseline => "baseline",
+            Width::Avx2 => "avx2",
+            Width::Avx512 => "avx512",
+        }
+    }
+}
+
 /// 0: not detected yet; otherwise 1 + the index of the chosen width.
 static CHOSEN: AtomicU8 = AtomicU8::new(0);
 
-/// The width [`wide`] uses: the CPU's best unless [`limit_width`] set a narrower one.
+/// The width [`wide`] uses: the CPU's best within the run's instruction-set cap
+/// ([`crate::cpu::isa_cap`]), unless [`limit_width`] set a narrower one.
 pub fn width() -> Width {
     match CHOSEN.load(Ordering::Relaxed) {
         0 => {
@@ -39,7 +51,7 @@ pub fn width() -> Width {
 }
 
 /// Use at most `w` from now on (for tests and side-by-side measurements); never wider than the
-/// CPU supports.
+/// CPU supports or the cap allows.
 pub fn limit_width(w: Width) {
     let best = detect();
     let chosen = if encode(w) < encode(best) { w } else { best };
@@ -54,7 +66,18 @@ fn encode(w: Width) -> u8 {
     }
 }
 
+/// The CPU's widest vectors within the cap; an unknown cap is ignored here, as oneDNN ignores
+/// it (the command-line program refuses it before any kernel runs).
 fn detect() -> Width {
+    let best = hardware();
+    match crate::cpu::isa_cap() {
+        Ok(Some(cap)) if encode(cap.width) < encode(best) => cap.width,
+        _ => best,
+    }
+}
+
+/// The CPU's widest vectors.
+pub fn hardware() -> Width {
     #[cfg(target_arch = "x86_64")]
     {
         if is_x86_feature_detected!("avx512f")

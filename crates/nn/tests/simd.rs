@@ -1,7 +1,8 @@
 //! manirep's CPU kernels give the same bits at every vector width the CPU offers (baseline SSE2,
 //! AVX2, AVX-512): GroupNorm (alone and with its ReLU) forward and gradients, Mish and the
 //! residual ReLU with their gradients, AdamW and the EMA.
-//! A width this CPU lacks is skipped by `limit_width` (it never goes wider than the CPU).
+//! A width this CPU lacks, or `ONEDNN_MAX_CPU_ISA` excludes, is skipped by `limit_width` (it never
+//! goes wider than either); the test checks that it compared every width the machine can run.
 //!
 //! The width is process-wide; since every width gives the same results, the other tests of
 //! this binary are unaffected by the switches here.
@@ -83,14 +84,39 @@ fn run_kernels() -> Vec<Vec<u32>> {
         .collect()
 }
 
+/// The widths this machine can run within `ONEDNN_MAX_CPU_ISA`, from its features as read
+/// here.
+fn runnable_widths() -> Vec<Width> {
+    let f = manirep_nn::cpu::features();
+    let has = |names: &[&str]| names.iter().all(|n| f.contains(n));
+    let cap = manirep_nn::cpu::isa_cap()
+        .expect("a known cap")
+        .map(|c| c.width);
+    let mut widths = vec![Width::Baseline];
+    if has(&["avx2", "fma"]) && cap != Some(Width::Baseline) {
+        widths.push(Width::Avx2);
+        if has(&["avx512f", "avx512bw", "avx512dq", "avx512vl"])
+            && cap.is_none_or(|c| c == Width::Avx512)
+        {
+            widths.push(Width::Avx512);
+        }
+    }
+    widths
+}
+
 #[test]
 fn every_vector_width_gives_the_same_bits() {
     let best = width();
     limit_width(Width::Baseline);
     assert_eq!(width(), Width::Baseline);
     let reference = run_kernels();
+    let mut ran = vec![Width::Baseline];
     for w in [Width::Avx2, Width::Avx512] {
         limit_width(w);
+        if ran.contains(&width()) {
+            continue; // narrower than asked: this CPU or the cap stops below `w`
+        }
+        ran.push(width());
         let got = run_kernels();
         for (k, (a, b)) in got.iter().zip(&reference).enumerate() {
             if let Some(i) = (0..a.len()).find(|&i| a[i] != b[i]) {
@@ -103,6 +129,12 @@ fn every_vector_width_gives_the_same_bits() {
             }
         }
     }
+    assert_eq!(ran, runnable_widths(), "widths compared");
+    assert_eq!(
+        ran.last(),
+        Some(&best),
+        "the default is the widest runnable"
+    );
     limit_width(best);
     assert_eq!(width(), best);
 }

@@ -113,7 +113,8 @@ pub struct TrainConfig {
     #[serde(default)]
     pub optim: OptimConfig,
     /// Convolution arithmetic: `f32`, or `bf16` (oneDNN reads inputs in bf16 on AMX /
-    /// AVX-512-BF16 units; weights, optimiser state and everything else stay f32).
+    /// AVX-512-BF16 units; weights, optimiser state and everything else stay f32). bf16 needs
+    /// AVX-512; training refuses it on a CPU without (`manirep_nn::conv::bf16_support`).
     #[serde(default)]
     pub precision: manirep_nn::conv::ConvPrecision,
 }

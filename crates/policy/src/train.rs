@@ -450,7 +450,8 @@ fn median(v: &mut [f64]) -> f64 {
 /// Train (or resume) a policy.
 pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &cfg.train;
-    manirep_nn::conv::set_conv_precision(tc.precision);
+    manirep_nn::conv::set_conv_precision(tc.precision)
+        .map_err(|e| anyhow::anyhow!("train.precision = \"{}\": {e}", tc.precision.name()))?;
     let data = load_data(&cfg.data, &cfg.aux.tasks, tc.seed)?;
     if !cfg.aux.tasks.is_empty() && cfg.policy.crop.is_none() {
         bail!(
@@ -483,7 +484,9 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         }
     };
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    checkpoint::write_atomic(&out.join("config.toml"), cfg.to_toml().as_bytes())?;
+    // The machine heads the resolved config as a comment: which CPU and kernels gave the run.
+    let config = format!("# {}\n{}", manirep_nn::cpu::report(), cfg.to_toml());
+    checkpoint::write_atomic(&out.join("config.toml"), config.as_bytes())?;
     let metrics_path = out.join("metrics.jsonl");
     // Rows past the checkpoint came from the interrupted part of the run: drop them.
     let kept: Vec<MetricsRow> = read_metrics(&metrics_path)?
