@@ -163,18 +163,28 @@ fn labels(spec: &StudySpec) -> BTreeMap<String, String> {
         .collect()
 }
 
+/// The machine writing the report: CPU, vector features, kernels chosen, cores.
 fn machine() -> String {
-    let model = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|s| s.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    format!("{model}, {cores} cores available")
+    format!("{}; {cores} cores available", manirep_nn::cpu::report())
+}
+
+/// The distinct machines the cells trained on, from the comment that heads each run's
+/// config.toml (a study resumed elsewhere lists each).
+fn training_machines(out: &Path, plans: &[CellPlan]) -> Vec<String> {
+    let mut seen: Vec<String> = Vec::new();
+    for p in plans {
+        let config = CellDir(cell_dir(out, p)).run().join("config.toml");
+        let Ok(text) = std::fs::read_to_string(config) else {
+            continue;
+        };
+        if let Some(m) = text.lines().next().and_then(|l| l.strip_prefix("# "))
+            && !seen.iter().any(|s| s == m)
+        {
+            seen.push(m.to_string());
+        }
+    }
+    seen
 }
 
 fn header(
@@ -236,6 +246,10 @@ fn header(
         interval_name(spec)
     );
     let _ = writeln!(md, "- machine: {}", machine());
+    let trained = training_machines(out, plans);
+    if !trained.is_empty() {
+        let _ = writeln!(md, "- cells trained on: {}", trained.join("; and "));
+    }
     let _ = writeln!(
         md,
         "- time: {} of cell work (training and evaluation, summed over finished cells); the last `manirep study` run took {} wall time, {} worker(s)",

@@ -113,6 +113,9 @@ fn smoke_study_survives_a_kill_and_writes_every_output() {
     ] {
         assert!(report.contains(heading), "report.md lacks {heading:?}");
     }
+    // Every cell trained here, so the machine the cells name is this one, once.
+    let machine = format!("- cells trained on: {}\n", manirep_nn::cpu::report());
+    assert!(report.contains(&machine), "report.md lacks {machine:?}");
     for plot in [
         "sample_efficiency_pusht",
         "reward_pusht",
