@@ -35,6 +35,7 @@ pub fn make(name: &str) -> Result<Box<dyn Env>, String> {
         "pusht" => {
             let tokens: Vec<&str> = arg.map_or(Vec::new(), |a| a.split(':').collect());
             let (variant, size) = pusht::Variant::parse(name, &tokens)?;
+            pusht::physics::available()?;
             let cfg = pusht::PushTConfig {
                 variant,
                 resolution: size.unwrap_or(96),

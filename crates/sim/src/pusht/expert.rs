@@ -1,8 +1,8 @@
 //! The scripted PushT expert: from privileged state, plan one push stroke at a time with the
 //! simulator itself, walk to its start without touching the block, execute it, repeat.
 //!
-//! The reference keeps no velocity between physics steps and has frictionless contacts, so the
-//! block moves only while pushed, and only along contact normals. That makes pushing a search
+//! The reference zeroes velocities before each solve and has frictionless contacts, so the
+//! block moves only while pushed (one physics step late), and only along contact normals. That makes pushing a search
 //! problem: the block stays where the last stroke left it while the agent walks, so a stroke
 //! simulated from the current state predicts its outcome well. Each plan scores candidate
 //! strokes (a contact on the T's outline, a push direction in its normal cone, a length) by
@@ -48,9 +48,9 @@ impl Default for ExpertParams {
             push_speed: 60.0,
             walk_speed: 250.0,
             clearance: 6.0,
-            rho: 60.0,
+            rho: 90.0,
             walk_weight: 0.03,
-            lengths: vec![1.5, 4.0, 10.0, 25.0, 50.0],
+            lengths: vec![2.4, 6.4, 16.0, 40.0, 80.0],
         }
     }
 }

@@ -1,5 +1,7 @@
 //! PushT: push a T-shaped block onto a goal pose with a disk agent (REFERENCE.md section 2).
 
+#[allow(clippy::all, clippy::pedantic, unsafe_op_in_unsafe_fn)]
+mod chipmunk_ffi;
 pub mod expert;
 pub mod failure;
 pub mod geometry;
