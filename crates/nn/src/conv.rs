@@ -98,12 +98,16 @@ fn burn_forced() -> bool {
     FORCE_BURN.is_on()
 }
 
+/// oneDNN, when convolutions run on it (loaded, and burn's kernels not forced).
+#[cfg(feature = "dnnl")]
+fn onednn() -> Option<&'static manirep_dnnl::Library> {
+    manirep_dnnl::library().filter(|_| !burn_forced())
+}
+
 /// Which path convolutions take now: "onednn X.Y.Z" or "burn".
 pub fn conv_path() -> String {
     #[cfg(feature = "dnnl")]
-    if let Some(lib) = manirep_dnnl::library()
-        && !burn_forced()
-    {
+    if let Some(lib) = onednn() {
         let (a, b, c) = lib.version();
         return format!("onednn {a}.{b}.{c}");
     }
@@ -228,9 +232,7 @@ pub fn set_conv_precision(p: ConvPrecision) -> Result<(), String> {
 /// lower `ONEDNN_MAX_CPU_ISA`.
 pub fn bf16_support() -> Result<(), String> {
     #[cfg(feature = "dnnl")]
-    if let Some(lib) = manirep_dnnl::library()
-        && !burn_forced()
-    {
+    if let Some(lib) = onednn() {
         if lib.bf16_convolutions() {
             return Ok(());
         }
@@ -251,11 +253,8 @@ pub fn bf16_support() -> Result<(), String> {
 /// The widest instruction set oneDNN dispatches to, when convolutions run on it.
 pub fn onednn_isa() -> Option<&'static str> {
     #[cfg(feature = "dnnl")]
-    if let Some(lib) = manirep_dnnl::library()
-        && !burn_forced()
-    {
-        return Some(lib.effective_isa());
-    }
+    return onednn().map(|lib| lib.effective_isa());
+    #[cfg(not(feature = "dnnl"))]
     None
 }
 
