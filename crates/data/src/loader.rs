@@ -176,7 +176,18 @@ pub fn make_batch(
     seed: u64,
     step: usize,
 ) -> Batch {
-    let idx = order.indices(step);
+    batch_of(data, sampler, &order.indices(step), spec, seed, step)
+}
+
+/// Build the batch of the windows `idx` of `sampler`; `(seed, step)` draws its random crops.
+pub fn batch_of(
+    data: &Dataset,
+    sampler: &SequenceSampler,
+    idx: &[usize],
+    spec: &BatchSpec,
+    seed: u64,
+    step: usize,
+) -> Batch {
     let to = spec.n_obs_steps;
     let mut rng =
         ChaCha8Rng::seed_from_u64(seed.wrapping_add(0xC0FFEE) ^ (step as u64).rotate_left(17));
@@ -186,7 +197,7 @@ pub fn make_batch(
         let (ch, cw) = spec.crop.unwrap_or((cam.height, cam.width));
         let mut buf = Vec::with_capacity(idx.len() * to * 3 * ch * cw);
         let mut cam_offsets = Vec::with_capacity(idx.len() * to);
-        for &i in &idx {
+        for &i in idx {
             let w = sampler.window(i);
             let mut draw = || {
                 if spec.random_crop {
@@ -226,12 +237,12 @@ pub fn make_batch(
         .iter()
         .zip(&data.cameras)
         .zip(&offsets)
-        .map(|((gt, cam), offs)| aux_batch(gt, cam, offs, &idx, sampler, spec))
+        .map(|((gt, cam), offs)| aux_batch(gt, cam, offs, idx, sampler, spec))
         .collect();
     let (s, a) = (data.low_dim_dim, data.action_dim);
     let mut low_dim = Vec::with_capacity(idx.len() * to * s);
     let mut actions = Vec::with_capacity(idx.len() * sampler.horizon * a);
-    for &i in &idx {
+    for &i in idx {
         let w = sampler.window(i);
         for t in 0..to {
             let f = w.frame(t);

@@ -132,6 +132,7 @@ pub fn write(
     }
     weights_section(&mut md, &ctx)?;
     failures_section(&mut md, spec, &summaries, &labels);
+    learning_section(&mut md, &ctx, out, plans)?;
     interference_section(&mut md, &ctx, out, plans)?;
     cells_section(&mut md, out, plans, &failed)?;
     let path = out.join("report.md");
@@ -579,6 +580,139 @@ fn mode_label(name: &str) -> String {
 
 /// Gradient interference: cosine between the action and auxiliary gradients on the encoders
 /// over training, per method (mean over seeds), at the largest demonstration count.
+/// A training-metrics column of every seed's run of one cell, by step.
+type ByStep = BTreeMap<usize, Vec<f64>>;
+
+/// `column` of the metrics rows of the runs of (`setting`, `method`, `demos`), all seeds, by step.
+fn metric_by_step(
+    out: &Path,
+    plans: &[CellPlan],
+    (setting, method, demos): (&str, &str, usize),
+    column: impl Fn(&manirep_policy::train::MetricsRow) -> Option<f64>,
+) -> Result<ByStep> {
+    let mut by_step = ByStep::new();
+    for p in plans
+        .iter()
+        .filter(|p| p.setting == setting && p.method == method && p.demos == demos)
+    {
+        let run = CellDir(cell_dir(out, p)).run();
+        if !run.join("metrics.jsonl").exists() {
+            continue;
+        }
+        for r in manirep_policy::train::metrics(&run)? {
+            if let Some(v) = column(&r) {
+                by_step.entry(r.step).or_default().push(v);
+            }
+        }
+    }
+    Ok(by_step)
+}
+
+/// The mean over seeds at each step, with the seeds' range as the interval when there are two
+/// or more.
+fn step_series(label: &str, by_step: &ByStep) -> Series {
+    let points = by_step
+        .iter()
+        .map(|(&step, v)| {
+            let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            Point {
+                x: step as f64,
+                y: v.iter().sum::<f64>() / v.len() as f64,
+                interval: (v.len() > 1).then_some((lo, hi)),
+            }
+        })
+        .collect();
+    Series {
+        label: label.to_string(),
+        points,
+    }
+}
+
+fn step_chart(title: String, y_label: &str, series: Vec<Series>) -> Chart {
+    Chart {
+        title,
+        x_label: "training step".into(),
+        y_label: y_label.into(),
+        series,
+        y_range: None,
+        x_ticks: None,
+    }
+}
+
+/// The held-out signals of every checkpoint (validation loss, open-loop action error): a
+/// table of the last checkpoint's per cell, and curves against the step at the largest
+/// demonstration count.
+fn learning_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPlan]) -> Result<()> {
+    let (spec, labels) = (ctx.spec, ctx.labels);
+    let val_loss = |r: &manirep_policy::train::MetricsRow| r.val.map(|v| v.val_loss);
+    let action = |r: &manirep_policy::train::MetricsRow| r.val.map(|v| v.val_action_mse);
+    let mut wrote = false;
+    for st in &spec.settings {
+        let mut rows_md = String::new();
+        for m in &spec.methods {
+            for &k in &spec.demos {
+                let cell = (st.name.as_str(), m.name.as_str(), k);
+                let (l, a) = (
+                    metric_by_step(out, plans, cell, val_loss)?,
+                    metric_by_step(out, plans, cell, action)?,
+                );
+                let (Some((step, l)), Some((_, a))) = (l.last_key_value(), a.last_key_value())
+                else {
+                    continue;
+                };
+                let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+                let _ = writeln!(
+                    rows_md,
+                    "| {} | {k} | {step} | {:.4} | {:.4} |",
+                    labels[&m.name],
+                    mean(l),
+                    mean(a)
+                );
+            }
+        }
+        if rows_md.is_empty() {
+            continue;
+        }
+        if !wrote {
+            let _ = writeln!(
+                md,
+                "## Learning signals
+"
+            );
+            let _ = writeln!(
+                md,
+                "Scored at every checkpoint on the held-out demonstrations, with the EMA weights, without rollouts: the validation loss (the training objective, on fixed noise and diffusion steps, so checkpoints and runs compare) and the open-loop action error (MSE of the sampled action chunk against the demonstration's over the prediction horizon, actions normalised to [-1, 1]). Lower is better; means over training seeds, bars their range.\n"
+            );
+            wrote = true;
+        }
+        let _ = writeln!(
+            md,
+            "| method | demonstrations | step | validation loss | action error |\n|---|---|---|---|---|\n{rows_md}"
+        );
+        let k = spec.demos_needed();
+        for (name, column, y_label) in [
+            ("val_loss", &val_loss as &dyn Fn(&_) -> _, "validation loss"),
+            ("action_error", &action, "open-loop action MSE"),
+        ] {
+            let mut series = Vec::new();
+            for m in &spec.methods {
+                let by_step = metric_by_step(out, plans, (&st.name, &m.name, k), column)?;
+                if !by_step.is_empty() {
+                    series.push(step_series(&labels[&m.name], &by_step));
+                }
+            }
+            let title = format!("{}: {y_label}, {k} demonstrations", st.name);
+            ctx.plot(
+                md,
+                &step_chart(title, y_label, series),
+                &format!("{name}_{}", st.name),
+            )?;
+        }
+    }
+    Ok(())
+}
+
 fn interference_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPlan]) -> Result<()> {
     let (spec, labels) = (ctx.spec, ctx.labels);
     let k = spec.demos_needed();
@@ -587,32 +721,10 @@ fn interference_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPla
         let mut series = Vec::new();
         let mut rows_md = String::new();
         for m in &spec.methods {
-            let mut by_step: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
-            for p in plans
-                .iter()
-                .filter(|p| p.setting == st.name && p.method == m.name && p.demos == k)
-            {
-                let run = CellDir(cell_dir(out, p)).run();
-                if !run.join("metrics.jsonl").exists() {
-                    continue;
-                }
-                for r in manirep_policy::train::metrics(&run)? {
-                    if let Some(c) = r.grad_cos {
-                        by_step.entry(r.step).or_default().push(c);
-                    }
-                }
-            }
+            let by_step = metric_by_step(out, plans, (&st.name, &m.name, k), |r| r.grad_cos)?;
             if by_step.is_empty() {
                 continue;
             }
-            let points: Vec<Point> = by_step
-                .iter()
-                .map(|(&step, v)| Point {
-                    x: step as f64,
-                    y: v.iter().sum::<f64>() / v.len() as f64,
-                    interval: None,
-                })
-                .collect();
             let all: Vec<f64> = by_step.values().flatten().copied().collect();
             let neg = all.iter().filter(|c| **c < 0.0).count();
             let _ = writeln!(
@@ -623,10 +735,9 @@ fn interference_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPla
                 all.iter().sum::<f64>() / all.len() as f64,
                 100.0 * neg as f64 / all.len() as f64
             );
-            series.push(Series {
-                label: labels[&m.name].clone(),
-                points,
-            });
+            let mut line = step_series(&labels[&m.name], &by_step);
+            line.points.iter_mut().for_each(|p| p.interval = None);
+            series.push(line);
         }
         if series.is_empty() {
             continue;
@@ -644,15 +755,8 @@ fn interference_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPla
             md,
             "| method | measurements | mean cosine | negative |\n|---|---|---|---|\n{rows_md}"
         );
-        let chart = Chart {
-            title: format!("{}: gradient cosine (action vs auxiliary)", st.name),
-            x_label: "training step".into(),
-            y_label: "cosine".into(),
-            series,
-            y_range: None,
-            x_ticks: None,
-        };
-        ctx.plot(md, &chart, &name)?;
+        let title = format!("{}: gradient cosine (action vs auxiliary)", st.name);
+        ctx.plot(md, &step_chart(title, "cosine", series), &name)?;
     }
     Ok(())
 }

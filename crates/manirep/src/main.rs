@@ -206,6 +206,15 @@ enum PolicyCmd {
         /// Checkpoint sidecar, tensor file, or run directory.
         checkpoint: PathBuf,
     },
+    /// Score a checkpoint's EMA weights on its run's validation episodes: the validation loss
+    /// and the open-loop action error, as the trainer logs them (one JSON line).
+    Validate {
+        /// Checkpoint sidecar, tensor file, or run directory.
+        checkpoint: PathBuf,
+        /// Episode store (default: the one it was trained on).
+        #[arg(long)]
+        store: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -288,6 +297,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Policy {
             what: PolicyCmd::Info { checkpoint },
         } => commands::policy_info(&checkpoint),
+        Command::Policy {
+            what: PolicyCmd::Validate { checkpoint, store },
+        } => {
+            let score =
+                manirep_policy::validation::validate_checkpoint(&checkpoint, store.as_deref())?;
+            println!("{}", serde_json::to_string(&score)?);
+            Ok(())
+        }
         Command::Data {
             what: DataCmd::Info { store },
         } => {

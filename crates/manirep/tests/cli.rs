@@ -108,6 +108,8 @@ fn demos_train_info_eval() {
         "train.batch_size=4",
         "--set",
         "train.checkpoint_every=3",
+        "--set",
+        "data.val_ratio=0.2",
     ]);
     assert!(
         out.status.success(),
@@ -117,6 +119,50 @@ fn demos_train_info_eval() {
     let info = manirep(&["policy", "info", &run]);
     let text = String::from_utf8_lossy(&info.stdout);
     assert!(text.contains("step         6 of 6"), "{text}");
+    // Every checkpoint's metrics row carries the held-out signals ...
+    let rows: Vec<serde_json::Value> =
+        std::fs::read_to_string(dir.path().join("run/metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+    let scored: Vec<&serde_json::Value> = rows
+        .iter()
+        .filter(|r| r.get("val_loss").is_some())
+        .collect();
+    assert_eq!(
+        scored
+            .iter()
+            .map(|r| r["step"].as_u64().unwrap())
+            .collect::<Vec<_>>(),
+        vec![3, 6]
+    );
+    for r in &scored {
+        for key in ["val_loss", "val_action_mse"] {
+            let v = r[key].as_f64().unwrap();
+            assert!(v.is_finite() && v > 0.0, "{key} = {v}");
+        }
+    }
+    // ... and `policy validate` scores the checkpoint again: the same value every time, equal
+    // to the one the trainer logged for it.
+    let validate = || {
+        let out = manirep(&["policy", "validate", &run]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).trim().to_string()
+    };
+    let first = validate();
+    assert_eq!(first, validate(), "validation is not deterministic");
+    let score: serde_json::Value = serde_json::from_str(&first).unwrap();
+    let logged = scored[1]["val_loss"].as_f64().unwrap();
+    let again = score["loss"].as_f64().unwrap();
+    assert!(
+        (logged - again).abs() <= 1e-6 * logged,
+        "trainer logged {logged}, policy validate gives {again}"
+    );
     let out = manirep(&[
         "eval",
         "--checkpoint",
@@ -150,8 +196,8 @@ fn demos_train_info_eval() {
     ]));
 }
 
-/// (step, loss bits, grad-norm bits) of every metrics row.
-fn curve(run: &std::path::Path) -> Vec<(u64, u64, u64)> {
+/// (step, loss bits, grad-norm bits, validation-loss bits) of every metrics row.
+fn curve(run: &std::path::Path) -> Vec<(u64, u64, u64, Option<u64>)> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
         .lines()
@@ -161,6 +207,7 @@ fn curve(run: &std::path::Path) -> Vec<(u64, u64, u64)> {
                 v["step"].as_u64().unwrap(),
                 v["loss"].as_f64().unwrap().to_bits(),
                 v["grad_norm"].as_f64().unwrap().to_bits(),
+                v.get("val_loss").map(|x| x.as_f64().unwrap().to_bits()),
             )
         })
         .collect()
@@ -202,6 +249,8 @@ fn sigkill_then_resume_gives_the_same_loss_curve() {
             "train.checkpoint_every=10",
             "--set",
             "train.log_every=2",
+            "--set",
+            "data.val_ratio=0.2",
         ]
         .iter()
         .map(|s| s.to_string())
@@ -253,6 +302,7 @@ fn sigkill_then_resume_gives_the_same_loss_curve() {
         curve(dir.path().join("killed").as_path()),
     );
     assert_eq!(a.len(), 30);
+    assert_eq!(a.iter().filter(|r| r.3.is_some()).count(), 6);
     assert_eq!(
         a, b,
         "the resumed run's loss curve differs from the uninterrupted one"

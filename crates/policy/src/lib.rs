@@ -14,6 +14,7 @@ pub mod optim;
 pub mod runner;
 pub mod scheduler;
 pub mod train;
+pub mod validation;
 
 pub use config::RunConfig;
 pub use runner::{DiffusionPolicy, Policy};

@@ -157,11 +157,27 @@ pub fn action_loss(
         TensorData::new(batch.actions.clone(), [b, horizon, dims.action]),
         device,
     );
-    let noise_v = randn(rng, b * horizon * dims.action);
-    let noise = Tensor::<3>::from_data(TensorData::new(noise_v, [b, horizon, dims.action]), device);
+    let noise = randn(rng, b * horizon * dims.action);
     let t: Vec<usize> = (0..b)
         .map(|_| rng.random_range(0..schedule.config.num_train_timesteps))
         .collect();
+    noise_prediction_loss(model, schedule, cond, actions, noise, &t)
+}
+
+/// The epsilon-prediction MSE of clean normalised `actions` (B, horizon, action) noised with
+/// `noise` (as many values) to the diffusion steps `t` (one per window), given the condition.
+pub fn noise_prediction_loss(
+    model: &DiffusionModel,
+    schedule: &NoiseSchedule,
+    cond: Tensor<2>,
+    actions: Tensor<3>,
+    noise: Vec<f32>,
+    t: &[usize],
+) -> Tensor<1> {
+    let device = &cond.device();
+    let shape = actions.dims();
+    let b = shape[0];
+    let noise = Tensor::<3>::from_data(TensorData::new(noise, shape), device);
     let (ca, cn): (Vec<f32>, Vec<f32>) = t.iter().map(|&t| schedule.noise_coefficients(t)).unzip();
     let ca = Tensor::<1>::from_floats(ca.as_slice(), device).reshape([b, 1, 1]);
     let cn = Tensor::<1>::from_floats(cn.as_slice(), device).reshape([b, 1, 1]);

@@ -11,6 +11,7 @@ use crate::config::{AuxTask, DataConfig, GradientRule, RunConfig};
 use crate::model::{DiffusionModel, Dims};
 use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update};
 use crate::scheduler::NoiseSchedule;
+use crate::validation::ValidationSet;
 use anyhow::{Context, Result, bail};
 use manirep_data::MinMax;
 use manirep_data::loader::{
@@ -73,6 +74,18 @@ pub struct MetricsRow {
     /// Norm of w * L_aux's gradient on the encoders, at this step.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grad_norm_aux: Option<f64>,
+    /// Held-out signals of the EMA weights, at checkpoint steps (`crate::validation`).
+    #[serde(default, flatten, skip_serializing_if = "Option::is_none")]
+    pub val: Option<ValRow>,
+}
+
+/// The validation columns of a checkpoint's metrics row.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ValRow {
+    /// Validation epsilon-prediction loss.
+    pub val_loss: f64,
+    /// Open-loop action error on validation windows (normalised units).
+    pub val_action_mse: f64,
 }
 
 /// What a finished (or stopped) run reports.
@@ -537,6 +550,8 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         }
     }
     let picture_batch = picture_batch(cfg, &data, &spec);
+    let validation = ValidationSet::new(cfg, &data.dataset, &data.val_episodes);
+    let inner = train_dev.clone().inner();
     let schedule = NoiseSchedule::new(p.noise.clone());
     let total = tc.steps;
     let end = opts.stop_after.map_or(total, |s| s.min(total));
@@ -615,7 +630,15 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         window_ms += ms + wait_ms;
         window_wait += wait_ms;
         last = (loss_v as f64, lr, norm);
-        if st.step % tc.log_every == 0 || st.step == total {
+        let checkpoint_now = st.step % tc.checkpoint_every == 0 || st.step == total;
+        if st.step % tc.log_every == 0 || checkpoint_now {
+            let val = validation.as_ref().filter(|_| checkpoint_now).map(|v| {
+                let s = v.score(&st.ema, cfg, data.dims, &inner);
+                ValRow {
+                    val_loss: s.loss,
+                    val_action_mse: s.action_mse,
+                }
+            });
             let k = window_loss.len() as f64;
             let row = MetricsRow {
                 step: st.step,
@@ -630,18 +653,18 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
                 grad_cos: last_interference.map(|x| x.0),
                 grad_norm_action: last_interference.map(|x| x.1),
                 grad_norm_aux: last_interference.map(|x| x.2),
+                val,
             };
             last_interference = None;
             writeln!(metrics_file, "{}", serde_json::to_string(&row)?)?;
             metrics_file.flush()?;
             (window_loss, window_ms, window_wait) = (Vec::new(), 0.0, 0.0);
         }
-        if st.step % tc.checkpoint_every == 0 || st.step == total {
+        if checkpoint_now {
             // Keep the checkpoint consistent with the metrics it follows.
             metrics_file.sync_data()?;
             checkpoint_path = Some(save_state(&ckpt_dir, cfg, &data, &st)?);
             if let Some(pb) = &picture_batch {
-                let inner = train_dev.clone().inner();
                 crate::aux::write_checkpoint_report(
                     &st.model.valid(),
                     cfg,
