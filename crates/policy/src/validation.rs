@@ -35,7 +35,7 @@ pub const ACTION_WINDOWS: usize = 64;
 /// Windows per forward pass.
 const CHUNK: usize = 64;
 /// Seed of the fixed noise: a constant, not the run's seed, so that runs compare.
-const NOISE_SEED: u64 = 0x7a1_1d;
+const NOISE_SEED: u64 = 0x7a11d;
 
 /// The held-out signals of one set of weights.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
