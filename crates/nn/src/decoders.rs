@@ -4,8 +4,12 @@
 //!   optical flow). The latent is projected by one linear layer to a `channels x H' x W'` map,
 //!   where `H' x W'` is the encoder's output grid, then `stages` blocks of
 //!   [x2 upsample, 3x3 conv, GroupNorm, ReLU] double the resolution and halve the width
-//!   (512 -> 256 -> 128 -> 64 -> 32 -> 16 in the paper), a 3x3 conv head gives the task's
-//!   channels at `2^stages x` the grid, and a bilinear resize brings it to the target size.
+//!   (512 -> 256 -> 128 -> 64 -> 32 -> 16 in the paper) and a 3x3 conv head gives the task's
+//!   channels. Upsampling stops at the target size: a stage whose doubling would pass it
+//!   resizes to it instead, so no stage runs above the resolution of the map it predicts
+//!   (seed 000's five stages from ResNet-18's 3 x 3 grid at an 84 x 84 crop give 6, 12, 24, 48
+//!   and 84 rather than 96 resized down). [`stages_to`] is the stage count that just reaches
+//!   a target; with fewer stages a bilinear resize brings the head's output up to it.
 //! * [`KeypointDecoder`]: an MLP latent -> 128 -> 64 -> 4 x 2.
 //! * Losses: [`mse`], [`masked_mse`] (keypoints with a validity mask), [`bce_with_logits`]
 //!   (the paper's sigmoid + BCE in its stable form) and [`UncertaintyWeights`], learnable
@@ -125,10 +129,9 @@ impl MapDecoderConfig {
             .collect()
     }
 
-    /// Resolution of the head's output before the final resize: `grid * 2^stages`.
-    pub fn native_hw(&self) -> [usize; 2] {
-        let f = 1usize << self.stages;
-        [self.grid[0] * f, self.grid[1] * f]
+    /// Resolution of the head's output for a `target`-sized map (before any final resize).
+    pub fn head_hw(&self, target: [usize; 2]) -> [usize; 2] {
+        head_hw(self.grid, self.stages, target)
     }
 
     /// Build a decoder whose head has `out_channels` channels (3 for an image, 2 for flow,
@@ -164,6 +167,28 @@ impl MapDecoderConfig {
             upsample: self.upsample,
         }
     }
+}
+
+/// Stages that take `grid` to at least `target` by doublings: `ceil(log2(target / grid))`,
+/// the larger over the two axes (0 when the grid already covers the target).
+pub fn stages_to(grid: [usize; 2], target: [usize; 2]) -> usize {
+    let axis = |g: usize, t: usize| {
+        let mut s = 0;
+        while g << s < t {
+            s += 1;
+        }
+        s
+    };
+    axis(grid[0], target[0]).max(axis(grid[1], target[1]))
+}
+
+/// The resolution after one stage: doubled, but not past the target.
+fn stage_hw([h, w]: [usize; 2], [th, tw]: [usize; 2]) -> [usize; 2] {
+    [(2 * h).min(th.max(h)), (2 * w).min(tw.max(w))]
+}
+
+fn head_hw(grid: [usize; 2], stages: usize, target: [usize; 2]) -> [usize; 2] {
+    (0..stages).fold(grid, |hw, _| stage_hw(hw, target))
 }
 
 /// GroupNorm groups for `channels`: the largest count up to 8 that divides the channels and
@@ -221,10 +246,19 @@ impl MapDecoder {
         let [b, _] = latent.dims();
         let [gh, gw] = self.grid;
         let mut x = linear(&self.project, latent).reshape([b, self.channels, gh, gw]);
-        let mode = self.upsample.mode();
         for s in &self.stages {
             let [_, _, h, w] = x.dims();
-            x = resize(x, [2 * h, 2 * w], mode.clone());
+            let next = stage_hw([h, w], out_hw);
+            // An exact doubling uses the configured kernel; the step that lands on the
+            // target (or a stage past it) resizes bilinearly.
+            let mode = if next == [2 * h, 2 * w] {
+                self.upsample.mode()
+            } else {
+                InterpolateMode::Bilinear
+            };
+            if next != [h, w] {
+                x = resize(x, next, mode);
+            }
             let y = s.conv.forward(x);
             x = match &s.norm {
                 Some(norm) => group_norm_relu(norm, y),
@@ -240,10 +274,9 @@ impl MapDecoder {
         }
     }
 
-    /// Resolution of the head's output before the final resize.
-    pub fn native_hw(&self) -> [usize; 2] {
-        let f = 1usize << self.stages.len();
-        [self.grid[0] * f, self.grid[1] * f]
+    /// Resolution of the head's output for a `target`-sized map (before any final resize).
+    pub fn head_hw(&self, target: [usize; 2]) -> [usize; 2] {
+        head_hw(self.grid, self.stages.len(), target)
     }
 }
 

@@ -89,6 +89,15 @@ impl EncoderConfig {
         }
     }
 
+    /// How many input pixels one feature-map cell spans along each axis (the trunk's stride).
+    pub fn downsampling(&self) -> usize {
+        match self.trunk {
+            TrunkKind::Resnet18 => 32,
+            TrunkKind::SmallCnn => 8,
+            TrunkKind::SmallCnnFine => 4,
+        }
+    }
+
     /// Channels of the trunk's feature map.
     pub fn feature_channels(&self) -> usize {
         match self.trunk {

@@ -57,19 +57,36 @@ fn map_decoder_output_shapes() {
         let z = Tensor::<2>::random([b, cfg.latent], Distribution::Normal(0.0, 1.0), &d);
         let y = dec.forward(z, hw);
         assert_eq!(y.dims(), [b, out, hw[0], hw[1]], "{cfg:?} -> {hw:?}");
-        assert_eq!(dec.native_hw(), cfg.native_hw());
+        assert_eq!(dec.head_hw(hw), cfg.head_hw(hw));
         let finite = values(y).iter().all(|v| v.is_finite());
         assert!(finite, "non-finite output for {cfg:?}");
     }
-    assert_eq!(small(3, [2, 3]).native_hw(), [16, 24]);
+    // Three doublings of 2 x 3, stopped at the target: no stage runs above it, and a target
+    // beyond the stages' reach is met by the final resize.
+    assert_eq!(small(3, [2, 3]).head_hw([100, 100]), [16, 24]);
+    assert_eq!(small(3, [2, 3]).head_hw([12, 20]), [12, 20]);
+    assert_eq!(small(3, [5, 5]).head_hw([40, 40]), [40, 40]);
+}
+
+#[test]
+fn stages_reach_the_target_by_doublings() {
+    use manirep_nn::decoders::stages_to;
+    // cpu-small at a 40 x 40 crop: 5 -> 10 -> 20 -> 40.
+    assert_eq!(stages_to([5, 5], [40, 40]), 3);
+    // ResNet-18 at 84 x 84: 3 -> 6 -> 12 -> 24 -> 48 -> 84 (capped from 96).
+    assert_eq!(stages_to([3, 3], [84, 84]), 5);
+    assert_eq!(MapDecoderConfig::paper([3, 3]).head_hw([84, 84]), [84, 84]);
+    // The larger axis decides; a grid that covers the target needs none.
+    assert_eq!(stages_to([2, 4], [16, 17]), 3);
+    assert_eq!(stages_to([8, 8], [8, 8]), 0);
 }
 
 #[test]
 fn paper_decoder_maps_84_from_a_3x3_grid() {
     let d = Device::flex();
-    // ResNet-18 turns 84x84 into 3x3 (ceil(84 / 32)); the decoder returns 96x96, resized.
+    // ResNet-18 turns 84x84 into 3x3 (ceil(84 / 32)); the last stage lands on 84x84.
     let cfg = MapDecoderConfig::paper([3, 3]);
-    assert_eq!(cfg.native_hw(), [96, 96]);
+    assert_eq!(cfg.head_hw([84, 84]), [84, 84]);
     assert_eq!(cfg.stage_channels(), vec![256, 128, 64, 32, 16]);
     let z = Tensor::<2>::random([1, 256], Distribution::Normal(0.0, 1.0), &d);
     for (out, hw) in [(3, [84, 84]), (2, [84, 84]), (1, [76, 76])] {

@@ -20,7 +20,7 @@ use manirep_nn::burn;
 use manirep_nn::burn::module::Module;
 use manirep_nn::decoders::{
     KeypointDecoder, KeypointDecoderConfig, MapDecoder, MapDecoderConfig, UncertaintyWeights,
-    bce_with_logits, masked_mse, mse,
+    bce_with_logits, masked_mse, mse, stages_to,
 };
 use manirep_nn::params::{self, Named};
 use manirep_nn::{Device, Tensor, TensorData};
@@ -37,26 +37,34 @@ pub struct AuxHeads {
     uncertainty: Vec<UncertaintyWeights>,
 }
 
-/// The decoders' source grid for a crop: ResNet-18's 32x downsampling, rounded up.
-pub fn decoder_grid(crop: [usize; 2]) -> [usize; 2] {
-    [crop[0].div_ceil(32), crop[1].div_ceil(32)]
+/// The decoders' source grid for a crop: the encoder's feature-map grid, the crop divided by
+/// the trunk's stride and rounded up (ResNet-18: 32x, seed 000's 3 x 3 at 84 x 84; the
+/// cpu-small trunk: 8x, 5 x 5 at 40 x 40).
+pub fn decoder_grid(crop: [usize; 2], downsampling: usize) -> [usize; 2] {
+    [
+        crop[0].div_ceil(downsampling),
+        crop[1].div_ceil(downsampling),
+    ]
 }
 
 impl AuxHeads {
-    /// Decoders for `cfg.tasks`, reading per-camera latents of width `latent`.
+    /// Decoders for `cfg.tasks`, reading per-camera latents of width `latent` of an encoder
+    /// whose trunk downsamples by `downsampling`, predicting `crop`-sized maps.
     pub fn new(
         cfg: &AuxConfig,
         latent: usize,
+        downsampling: usize,
         cameras: usize,
         crop: [usize; 2],
         device: &Device,
     ) -> Self {
+        let grid = decoder_grid(crop, downsampling);
         let map = |latent: usize| MapDecoderConfig {
             latent,
             channels: cfg.decoder_channels,
-            stages: cfg.decoder_stages,
+            stages: cfg.decoder_stages.unwrap_or_else(|| stages_to(grid, crop)),
             min_channels: cfg.decoder_min_channels,
-            grid: decoder_grid(crop),
+            grid,
             upsample: Default::default(),
             group_norm: cfg.decoder_group_norm,
         };

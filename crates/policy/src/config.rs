@@ -226,9 +226,10 @@ pub struct AuxConfig {
     /// First-stage width of the map decoders (the seed: 512; halved at each stage).
     #[serde(default = "d_dec_channels")]
     pub decoder_channels: usize,
-    /// Upsampling stages of the map decoders (the seed: 5).
-    #[serde(default = "d_dec_stages")]
-    pub decoder_stages: usize,
+    /// Upsampling stages of the map decoders; by default as many as take the encoder's grid
+    /// to the crop by doublings (the seed's ResNet-18 at 84 x 84: 5; cpu-small at 40 x 40: 3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decoder_stages: Option<usize>,
     /// Narrowest decoder stage (the seed: 16).
     #[serde(default = "d_dec_min")]
     pub decoder_min_channels: usize,
@@ -255,7 +256,7 @@ impl Default for AuxConfig {
             weighting: AuxWeighting::default(),
             gradients: GradientRule::default(),
             decoder_channels: d_dec_channels(),
-            decoder_stages: d_dec_stages(),
+            decoder_stages: None,
             decoder_min_channels: d_dec_min(),
             decoder_group_norm: true,
             flow_input: FlowInput::default(),
@@ -270,9 +271,6 @@ fn d_aux_weight() -> f64 {
 }
 fn d_dec_channels() -> usize {
     512
-}
-fn d_dec_stages() -> usize {
-    5
 }
 fn d_dec_min() -> usize {
     16
@@ -508,7 +506,7 @@ impl RunConfig {
             return Err("aux.tasks: flow needs policy.n_obs_steps >= 2 (it is predicted from the previous and current observations)".into());
         }
         if !a.tasks.is_empty()
-            && (a.decoder_stages == 0
+            && (a.decoder_stages == Some(0)
                 || a.decoder_min_channels == 0
                 || a.decoder_channels < a.decoder_min_channels)
         {

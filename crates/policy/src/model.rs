@@ -64,6 +64,7 @@ impl DiffusionModel {
             m.aux = vec![AuxHeads::new(
                 aux,
                 cfg.encoder.out_dim,
+                cfg.encoder.downsampling(),
                 dims.cameras,
                 crop,
                 device,
