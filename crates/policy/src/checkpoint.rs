@@ -50,6 +50,13 @@ pub struct Sidecar {
     pub tensors: String,
     /// Parameters in the model.
     pub num_params: usize,
+    /// Episodes of the store it trained on (after `data.max_train_episodes`); empty in
+    /// checkpoints that predate the record.
+    #[serde(default)]
+    pub train_episodes: Vec<usize>,
+    /// Episodes held out for validation.
+    #[serde(default)]
+    pub val_episodes: Vec<usize>,
 }
 
 /// Tensors by name: (shape, values).

@@ -326,6 +326,8 @@ fn save_state(dir: &Path, cfg: &RunConfig, data: &LoadedData, st: &State) -> Res
         adam_t: st.adam.t,
         tensors: String::new(),
         num_params: params::count(&st.model),
+        train_episodes: data.train_episodes.clone(),
+        val_episodes: data.val_episodes.clone(),
     };
     checkpoint::save(dir, &mut side, &tensors)
 }
