@@ -36,6 +36,7 @@ fn opts(dir: &Path) -> TrainOptions {
         resume: false,
         progress: false,
         stop_after: None,
+        checkpoint_initial: false,
     }
 }
 

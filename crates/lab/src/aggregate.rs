@@ -207,14 +207,71 @@ pub fn baseline(spec: &StudySpec) -> String {
         .clone()
 }
 
+/// The untrained policy of one setting: its initial weights (step 0 of the baseline cells that
+/// evaluated them, one per training seed) on the study's scenarios.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Untrained {
+    /// Setting name.
+    pub setting: String,
+    /// Training seeds whose initial weights were evaluated.
+    pub seeds: usize,
+    /// Success rate and mean max reward, with intervals over seeds and scenarios.
+    pub values: BTreeMap<Metric, Estimate>,
+}
+
+/// The untrained policy of every setting whose cells evaluated one (`eval.untrained`).
+pub fn untrained(spec: &StudySpec, rows: &[CheckpointRow]) -> Vec<Untrained> {
+    let st = &spec.stats;
+    spec.settings
+        .iter()
+        .filter_map(|s| {
+            let mine: Vec<&CheckpointRow> = rows
+                .iter()
+                .filter(|r| r.cell_done && r.step == 0 && r.setting == s.name)
+                .collect();
+            if mine.is_empty() {
+                return None;
+            }
+            let values = [Metric::Success, Metric::Reward]
+                .into_iter()
+                .map(|metric| {
+                    let g = group(&mine, metric);
+                    let conv = Convention::MeanOfLast;
+                    let key = format!("{}/untrained/{metric:?}", s.name);
+                    let (lo, hi) =
+                        stats::bootstrap(&g, conv, st.resamples, st.confidence, hash(&key));
+                    let value = stats::estimate(&g, conv);
+                    let e = Estimate {
+                        value,
+                        lo,
+                        hi,
+                        vs_baseline: None,
+                    };
+                    (metric, e)
+                })
+                .collect();
+            Some(Untrained {
+                setting: s.name.clone(),
+                seeds: mine.len(),
+                values,
+            })
+        })
+        .collect()
+}
+
 /// Summaries of every (setting, method, demonstrations) with at least one finished seed.
 pub fn summarize(spec: &StudySpec, rows: &[CheckpointRow]) -> Result<Vec<Summary>> {
     let base = baseline(spec);
     let st = &spec.stats;
+    // Step 0 is the untrained policy ([`untrained`]), not one of the cell's checkpoints.
     let pick = |setting: &str, method: &str, demos: usize| -> Vec<&CheckpointRow> {
         rows.iter()
             .filter(|r| {
-                r.cell_done && r.setting == setting && r.method == method && r.demos == demos
+                r.cell_done
+                    && r.step > 0
+                    && r.setting == setting
+                    && r.method == method
+                    && r.demos == demos
             })
             .collect()
     };

@@ -5,7 +5,8 @@
 //! cells/<setting>/<method>/demos-<k>/seed-<s>/
 //!   plan.json              what the cell is (written by the study before it starts)
 //!   run/                   the training run: config.toml, metrics.jsonl, checkpoints/, aux/
-//!   eval/step_<N>.jsonl    one evaluated checkpoint: an episode per line (atomic)
+//!   eval/step_<N>.jsonl    one evaluated checkpoint: an episode per line (atomic); step 0
+//!                          is the untrained policy, where the plan asks for it
 //!   done.json              written last: the cell is complete
 //!   failed.json            the error of the last attempt, if it failed
 //!   log.txt                the cell's output
@@ -45,6 +46,9 @@ pub struct CellPlan {
     pub eval: EvalSpec,
     /// Threads for training and evaluation episodes.
     pub threads: usize,
+    /// Evaluate the initial weights too (checkpoint step 0: the untrained policy).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub untrained: bool,
 }
 
 impl CellPlan {
@@ -175,9 +179,10 @@ fn steps_in(dir: &Path, suffix: &str) -> Result<Vec<usize>> {
     Ok(steps)
 }
 
-/// The last `k` checkpoint steps of a run.
+/// The last `k` checkpoint steps of a run (the initial weights, step 0, never count).
 pub fn last_checkpoints(run: &Path, k: usize) -> Result<Vec<usize>> {
-    let steps = steps_in(&run.join("checkpoints"), ".json")?;
+    let mut steps = steps_in(&run.join("checkpoints"), ".json")?;
+    steps.retain(|&s| s > 0);
     Ok(steps[steps.len().saturating_sub(k)..].to_vec())
 }
 
@@ -206,6 +211,7 @@ pub fn run(dir: &Path, log: &mut dyn FnMut(&str)) -> Result<CellDone> {
         resume,
         progress: false,
         stop_after: None,
+        checkpoint_initial: plan.untrained,
     };
     let summary = train(&cfg, &opts).context("training")?;
     let train_seconds = started.elapsed().as_secs_f64();
@@ -221,7 +227,8 @@ pub fn run(dir: &Path, log: &mut dyn FnMut(&str)) -> Result<CellDone> {
     let device = manirep_nn::backend::device(manirep_nn::backend::DeviceKind::Cpu)
         .map_err(anyhow::Error::msg)?;
     let seeds = plan.scenario_seeds();
-    for &step in &steps {
+    let untrained = plan.untrained.then_some(0);
+    for &step in untrained.iter().chain(&steps) {
         let path = cell.eval(step);
         if path.exists() {
             continue;
@@ -252,7 +259,7 @@ pub fn run(dir: &Path, log: &mut dyn FnMut(&str)) -> Result<CellDone> {
         median_step_ms: step_ms.get(step_ms.len() / 2).copied().unwrap_or(0.0),
         train_seconds,
         eval_seconds: started.elapsed().as_secs_f64(),
-        evaluated: steps,
+        evaluated: untrained.into_iter().chain(steps).collect(),
         num_params: summary.num_params,
     };
     write_json(&cell.done(), &done)?;

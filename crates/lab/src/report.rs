@@ -63,7 +63,13 @@ pub fn write(
     std::fs::create_dir_all(&plots)?;
     let mut md = String::new();
     let failed = failures(out, plans)?;
-    header(&mut md, spec, out, plans, info, failed.len())?;
+    let lead = lead(
+        spec,
+        &summaries,
+        &aggregate::untrained(spec, &rows),
+        &labels,
+    );
+    header(&mut md, spec, out, plans, info, failed.len(), &lead)?;
     let _ = writeln!(md, "## Success rates (seed 000's convention)\n");
     let _ = writeln!(
         md,
@@ -188,6 +194,61 @@ fn training_machines(out: &Path, plans: &[CellPlan]) -> Vec<String> {
     seen
 }
 
+/// The report's first lines: what success and reward mean, and, where the study evaluated
+/// the untrained policy, whether the trained baseline beats it.
+fn lead(
+    spec: &StudySpec,
+    summaries: &[Summary],
+    untrained: &[aggregate::Untrained],
+    labels: &BTreeMap<String, String>,
+) -> String {
+    let mut md = String::new();
+    let pusht = spec.settings.iter().all(|s| s.task.starts_with("pusht"));
+    let _ = writeln!(
+        md,
+        "**What the numbers mean.** *Success* is the share of episodes that reached the task's goal{}. *Mean max reward* is the highest reward an episode reached, averaged over episodes{}; it shows progress long before success does. Each is averaged over the last {} checkpoints and the training seeds; intervals are {:.0} %.\n",
+        if pusht {
+            " (PushT: the T block covers at least 95 % of its target)"
+        } else {
+            ""
+        },
+        if pusht {
+            " (PushT: the block's coverage of the target divided by 0.95, capped at 1; an untrained policy that only bumps the block gets about 0.15)"
+        } else {
+            ""
+        },
+        spec.eval.last_checkpoints,
+        100.0 * spec.stats.confidence
+    );
+    let base = aggregate::baseline(spec);
+    let k = spec.demos_needed();
+    for u in untrained {
+        let (Some(ur), Some(tr)) = (
+            u.values.get(&Metric::Reward),
+            find(summaries, &u.setting, &base, k)
+                .and_then(|s| s.values.get(&(Metric::Reward, ConventionKey::Mean))),
+        ) else {
+            continue;
+        };
+        let verdict = if tr.lo > ur.hi {
+            format!(
+                "the intervals do not overlap: **the trained policy learned** (+{:.2} mean max reward).",
+                tr.value - ur.value
+            )
+        } else if tr.hi < ur.lo {
+            "**the trained policy is worse than the untrained one**: training went wrong.".into()
+        } else {
+            "the intervals overlap: **at this budget the trained policy is not distinguishable from an untrained one**; it needs more training (docs/LEARNING.md).".into()
+        };
+        let _ = writeln!(
+            md,
+            "**Did training work?** On `{}`, the untrained policy (its initial weights, on the same scenarios) reaches a mean max reward of {:.3} [{:.3}, {:.3}]; {} trained on {k} demonstrations reaches {:.3} [{:.3}, {:.3}]: {verdict}\n",
+            u.setting, ur.value, ur.lo, ur.hi, labels[&base], tr.value, tr.lo, tr.hi
+        );
+    }
+    md
+}
+
 fn header(
     md: &mut String,
     spec: &StudySpec,
@@ -195,8 +256,10 @@ fn header(
     plans: &[CellPlan],
     info: &RunInfo,
     failed: usize,
+    lead: &str,
 ) -> Result<()> {
     let _ = writeln!(md, "# Study `{}`\n", spec.name);
+    md.push_str(lead);
     if !spec.description.is_empty() {
         let _ = writeln!(md, "{}\n", spec.description.trim());
     }

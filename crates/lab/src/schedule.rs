@@ -64,6 +64,8 @@ pub struct StudyOutcome {
 /// Every cell of the grid, in table order (setting, method, demonstrations, seed).
 pub fn plans(spec: &StudySpec, out: &Path, threads: usize) -> Vec<CellPlan> {
     let mut v = Vec::new();
+    let base = crate::aggregate::baseline(spec);
+    let most = spec.demos_needed();
     for s in &spec.settings {
         let store = spec.store_path(s, out);
         for m in &spec.methods {
@@ -80,6 +82,7 @@ pub fn plans(spec: &StudySpec, out: &Path, threads: usize) -> Vec<CellPlan> {
                         task: s.task.clone(),
                         eval: spec.eval.clone(),
                         threads,
+                        untrained: spec.eval.untrained && m.name == base && k == most,
                     });
                 }
             }
@@ -224,14 +227,15 @@ fn prepare_stores(
         }
         let store = spec.store_path(s, out);
         progress(&format!(
-            "setting {}: store {} ({} demonstrations of {})",
+            "setting {}: store {} ({} demonstrations of {}, the last {} held out)",
             s.name,
             store.display(),
-            spec.demos_needed(),
-            s.task
+            spec.demos_to_collect(),
+            s.task,
+            spec.validation
         ));
         backend
-            .prepare_store(&s.task, s.demo_seed, spec.demos_needed(), &store, &aux)
+            .prepare_store(&s.task, s.demo_seed, spec.demos_to_collect(), &store, &aux)
             .with_context(|| format!("setting '{}': preparing {}", s.name, store.display()))?;
     }
     Ok(())

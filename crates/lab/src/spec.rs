@@ -23,6 +23,10 @@ pub struct StudySpec {
     pub set: Vec<String>,
     /// Demonstration counts: each cell trains on the first k demonstrations of its store.
     pub demos: Vec<usize>,
+    /// Demonstrations collected beyond the largest count and held out from every cell, on
+    /// which each checkpoint's learning signals are scored (`data.val_last`).
+    #[serde(default = "d_validation")]
+    pub validation: usize,
     /// Training seeds.
     pub seeds: Vec<u64>,
     /// Cells trained at once (each gets cores / workers threads).
@@ -112,6 +116,14 @@ pub struct EvalSpec {
     /// Sampler override, e.g. `ddim-16`.
     #[serde(default)]
     pub sampler: Option<String>,
+    /// Also evaluate the untrained policy (each baseline cell's initial weights, at the largest
+    /// demonstration count) on the same scenarios: the floor a trained policy must clear.
+    #[serde(default)]
+    pub untrained: bool,
+}
+
+fn d_validation() -> usize {
+    4
 }
 
 fn d_first() -> u64 {
@@ -280,8 +292,11 @@ impl StudySpec {
 
     /// The overrides of one cell, in the order they apply.
     pub fn cell_overrides(&self, s: &Setting, m: &Method, demos: usize, seed: u64) -> Vec<String> {
-        // The first k demonstrations exactly: no validation split.
-        let mut set = vec!["data.val_ratio=0".to_string()];
+        // The first k demonstrations exactly, validated on the store's last ones.
+        let mut set = vec![
+            "data.val_ratio=0".to_string(),
+            format!("data.val_last={}", self.validation),
+        ];
         set.extend(self.set.iter().cloned());
         set.extend(s.set.iter().cloned());
         set.extend(m.set.iter().cloned());
@@ -357,6 +372,11 @@ impl StudySpec {
     pub fn demos_needed(&self) -> usize {
         self.demos.iter().copied().max().unwrap_or(0)
     }
+
+    /// Demonstrations each setting's store holds: the largest count and the held-out ones.
+    pub fn demos_to_collect(&self) -> usize {
+        self.demos_needed() + self.validation
+    }
 }
 
 /// The seed's names of the auxiliary tasks.
@@ -408,6 +428,8 @@ scenarios = 3
         let cfg = s.run_config(&s.settings[0], &s.methods[1], 4, 0).unwrap();
         assert_eq!(cfg.data.max_train_episodes, Some(4));
         assert_eq!(cfg.data.val_ratio, 0.0);
+        assert_eq!(cfg.data.val_last, 4, "the default held-out demonstrations");
+        assert_eq!(s.demos_to_collect(), 8);
         assert_eq!(cfg.train.checkpoint_every, 10);
         assert_eq!(
             s.method_label(&s.methods[1], &cfg),

@@ -174,6 +174,7 @@ pub fn train(
         resume,
         progress,
         stop_after: None,
+        checkpoint_initial: false,
     };
     let s = manirep_policy::train::train(&cfg, &opts)?;
     println!(

@@ -86,7 +86,14 @@ fn smoke_study_survives_a_kill_and_writes_every_output() {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    assert_eq!(rows.len(), 8 * 2, "8 cells x 2 evaluated checkpoints");
+    assert_eq!(
+        rows.len(),
+        8 * 2 + 1,
+        "8 cells x 2 evaluated checkpoints, and the untrained policy"
+    );
+    let untrained: Vec<_> = rows.iter().filter(|r| r["step"] == 0).collect();
+    assert_eq!(untrained.len(), 1);
+    assert!(untrained[0]["method"] == "baseline" && untrained[0]["demos"] == 8);
     let mut keys: Vec<String> = rows
         .iter()
         .map(|r| format!("{}/{}/{}/{}", r["method"], r["demos"], r["seed"], r["step"]))
@@ -102,6 +109,9 @@ fn smoke_study_survives_a_kill_and_writes_every_output() {
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for heading in [
         "8 cells, 8 finished",
+        "**What the numbers mean.**",
+        "**Did training work?** On `pusht`, the untrained policy",
+        "## Learning signals",
         "## Success rates (seed 000's convention)",
         "## Mean max reward",
         "## Diffusion Policy's convention",
@@ -121,6 +131,8 @@ fn smoke_study_survives_a_kill_and_writes_every_output() {
         "reward_pusht",
         "loss_weight_pusht_mask",
         "interference_pusht",
+        "val_loss_pusht",
+        "action_error_pusht",
     ] {
         for ext in ["png", "svg"] {
             let p = out.join("plots").join(format!("{plot}.{ext}"));

@@ -29,12 +29,21 @@ pub struct DataConfig {
     /// Action array.
     #[serde(default = "d_action")]
     pub action: String,
-    /// Fraction of episodes held out for validation.
+    /// Fraction of episodes held out for validation, chosen at random with the run's seed.
     #[serde(default = "d_val")]
     pub val_ratio: f64,
+    /// Hold out the store's last n episodes for validation instead (needs `val_ratio = 0`):
+    /// the same held-out demonstrations for every run on the store, whatever its seed or
+    /// `max_train_episodes` (a study's cells).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub val_last: usize,
     /// Train on only the first k training episodes (sample-efficiency studies).
     #[serde(default)]
     pub max_train_episodes: Option<usize>,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 fn d_action() -> String {
@@ -496,6 +505,12 @@ impl RunConfig {
             return Err(format!(
                 "policy.inference.steps = {s} must be in 1..={}",
                 p.noise.num_train_timesteps
+            ));
+        }
+        if self.data.val_last > 0 && self.data.val_ratio > 0.0 {
+            return Err(format!(
+                "data.val_last = {} and data.val_ratio = {}: hold out one way (set data.val_ratio = 0)",
+                self.data.val_last, self.data.val_ratio
             ));
         }
         let a = &self.aux;

@@ -40,6 +40,9 @@ pub struct TrainOptions {
     pub progress: bool,
     /// Stop after this global step without a final checkpoint, as if killed (tests, budgets).
     pub stop_after: Option<usize>,
+    /// Write a checkpoint of the initial weights (step 0) before the first step of a new run,
+    /// so that the untrained policy can be evaluated like any checkpoint.
+    pub checkpoint_initial: bool,
 }
 
 /// One row of `metrics.jsonl`.
@@ -197,12 +200,24 @@ pub fn load_data(cfg: &DataConfig, aux: &[AuxTask], seed: u64) -> Result<LoadedD
         action_dim,
         aux: load_aux(&store, cfg, aux)?,
     };
-    let (train_episodes, val_episodes) = split_episodes(
-        store.num_episodes(),
-        cfg.val_ratio,
-        seed,
-        cfg.max_train_episodes,
-    );
+    let episodes = store.num_episodes();
+    let (train_episodes, val_episodes) = if cfg.val_last > 0 {
+        if cfg.val_last >= episodes {
+            bail!(
+                "data.val_last = {}: store {} holds only {episodes} episodes",
+                cfg.val_last,
+                cfg.store.display()
+            );
+        }
+        let first_val = episodes - cfg.val_last;
+        let mut train: Vec<usize> = (0..first_val).collect();
+        if let Some(k) = cfg.max_train_episodes {
+            train.truncate(k);
+        }
+        (train, (first_val..episodes).collect())
+    } else {
+        split_episodes(episodes, cfg.val_ratio, seed, cfg.max_train_episodes)
+    };
     if train_episodes.is_empty() {
         bail!(
             "store {}: no training episodes left after the validation split",
@@ -517,6 +532,9 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let mut metrics_file = std::fs::OpenOptions::new()
         .append(true)
         .open(&metrics_path)?;
+    if opts.checkpoint_initial && st.step == 0 {
+        save_state(&ckpt_dir, cfg, &data, &st)?;
+    }
 
     let p = &cfg.policy;
     let sampler = SequenceSampler::new(

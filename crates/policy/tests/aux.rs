@@ -94,6 +94,7 @@ fn opts(dir: &Path, resume: bool) -> TrainOptions {
         resume,
         progress: false,
         stop_after: None,
+        checkpoint_initial: false,
     }
 }
 

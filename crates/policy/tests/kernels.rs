@@ -65,6 +65,7 @@ fn losses(store: &Path, out: &Path) -> Vec<f64> {
         resume: false,
         progress: false,
         stop_after: None,
+        checkpoint_initial: false,
     };
     train(&cfg, &opts).unwrap();
     metrics(out).unwrap().iter().map(|r| r.loss).collect()
