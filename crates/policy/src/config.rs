@@ -372,6 +372,7 @@ pub const PRESETS: &[(&str, &str)] = &[
         "pusht-flow",
         include_str!("../../../configs/pusht-flow.toml"),
     ),
+    ("pusht-gpu", include_str!("../../../configs/pusht-gpu.toml")),
 ];
 
 /// Parse a TOML value given on the command line; bare words become strings.
