@@ -8,7 +8,7 @@ use manirep_data::Observation;
 use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
 use manirep_policy::runner::Runner;
 use manirep_policy::{DiffusionPolicy, Policy};
-use manirep_sim::{Env, FailureMode};
+use manirep_sim::{Env, EnvSpec, FailureMode};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -62,7 +62,8 @@ pub fn rollout(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> Episode
     result
 }
 
-/// Evaluate on every seed, `threads` episodes at a time; results come back in seed order.
+/// Evaluate on every seed, `threads` episodes at a time (each thread its own environment and
+/// the policy `make_policy` builds for its spec); results come back in seed order.
 pub fn evaluate<E, P>(
     make_env: E,
     make_policy: P,
@@ -71,7 +72,7 @@ pub fn evaluate<E, P>(
 ) -> Vec<EpisodeResult>
 where
     E: Fn() -> Box<dyn Env> + Sync,
-    P: Fn() -> Box<dyn Policy> + Sync,
+    P: Fn(&EnvSpec) -> Box<dyn Policy> + Sync,
 {
     let next = AtomicUsize::new(0);
     let out = Mutex::new(vec![None; seeds.len()]);
@@ -79,7 +80,7 @@ where
         for _ in 0..threads.clamp(1, seeds.len().max(1)) {
             s.spawn(|| {
                 let mut env = make_env();
-                let mut policy = make_policy();
+                let mut policy = make_policy(env.spec());
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     if i >= seeds.len() {
@@ -108,8 +109,18 @@ pub fn evaluate_diffusion(
     threads: usize,
 ) -> Result<Vec<EpisodeResult>> {
     manirep_bridge::check_task(task).map_err(anyhow::Error::msg)?;
+    // A native task's cameras are checked here, before any thread starts (a worker task's
+    // environment is a process, started once per thread below).
+    if !manirep_bridge::is_remote(task) {
+        let env = manirep_bridge::make(task).map_err(anyhow::Error::msg)?;
+        Runner::for_cameras(policy.clone(), &env.spec().cameras)?;
+    }
     let make_env = || manirep_bridge::make(task).unwrap_or_else(|e| panic!("{e}"));
-    let make_policy = || Box::new(Runner::new(policy.clone())) as Box<dyn Policy>;
+    let make_policy = |spec: &EnvSpec| {
+        let runner = Runner::for_cameras(policy.clone(), &spec.cameras)
+            .unwrap_or_else(|e| panic!("{task}: {e}"));
+        Box::new(runner) as Box<dyn Policy>
+    };
     Ok(evaluate(make_env, make_policy, seeds, threads))
 }
 

@@ -55,7 +55,7 @@ fn trained() -> &'static (tempfile::TempDir, PathBuf) {
 /// Mean final distance to the target over seeded scenarios.
 fn mean_final_distance(policy: Arc<DiffusionPolicy>, seeds: &[u64]) -> f64 {
     let make_env = || Box::new(Reach::new(ReachConfig::default())) as Box<dyn Env>;
-    let make_policy = || Box::new(Runner::new(policy.clone())) as Box<dyn Policy>;
+    let make_policy = |_: &_| Box::new(Runner::new(policy.clone())) as Box<dyn Policy>;
     let results = evaluate(make_env, make_policy, seeds, 2);
     results
         .iter()

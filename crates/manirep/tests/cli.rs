@@ -181,6 +181,45 @@ fn demos_train_info_eval() {
     );
     let rows = std::fs::read_to_string(dir.path().join("eval/results.jsonl")).unwrap();
     assert_eq!(rows.lines().count(), 3);
+    // A policy trained on one of the task's two cameras is fed that camera alone.
+    let top = p("top");
+    let out = manirep(&[
+        "train",
+        "--config",
+        "reach",
+        "--store",
+        &store,
+        "--out",
+        &top,
+        "--quiet",
+        "--set",
+        "train.steps=2",
+        "--set",
+        "train.batch_size=4",
+        "--set",
+        "data.cameras=[\"image_wrist\"]",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = manirep(&[
+        "eval",
+        "--checkpoint",
+        &top,
+        "--task",
+        "reach",
+        "--episodes",
+        "2",
+        "--out",
+        &p("eval-top"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // Starting again in the same directory without --resume is refused.
     one_line_error(&manirep(&[
         "train",

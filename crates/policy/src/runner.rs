@@ -173,20 +173,51 @@ impl DiffusionPolicy {
 /// Receding-horizon execution of a shared [`DiffusionPolicy`] for one environment.
 pub struct Runner {
     policy: Arc<DiffusionPolicy>,
+    /// The observation's images the policy reads, in its order (`None`: all, as they come).
+    cameras: Option<Vec<usize>>,
     history: VecDeque<Observation>,
     queue: VecDeque<Vec<f32>>,
     rng: ChaCha8Rng,
 }
 
 impl Runner {
-    /// A runner over `policy`.
+    /// A runner over `policy`, fed every camera of the observations in their order.
     pub fn new(policy: Arc<DiffusionPolicy>) -> Self {
         Self {
             policy,
+            cameras: None,
             history: VecDeque::new(),
             queue: VecDeque::new(),
             rng: ChaCha8Rng::seed_from_u64(0),
         }
+    }
+
+    /// A runner that passes the policy the cameras it was trained on, picked by name from an
+    /// environment whose observations hold `env_cameras` in that order (a store key
+    /// `image_<name>` or `<name>` names camera `<name>`): a policy trained on the top camera
+    /// alone runs in a task that renders two.
+    pub fn for_cameras(policy: Arc<DiffusionPolicy>, env_cameras: &[String]) -> Result<Self> {
+        let keys = &policy.config.data.cameras;
+        let found: Option<Vec<usize>> = keys
+            .iter()
+            .map(|k| {
+                let name = k.strip_prefix("image_").unwrap_or(k);
+                env_cameras.iter().position(|c| c == name || c == k)
+            })
+            .collect();
+        let cameras = match found {
+            Some(idx) => Some(idx),
+            // Keys that do not name the task's cameras (another naming scheme): in order,
+            // when there are as many.
+            None if keys.len() == env_cameras.len() => None,
+            None => bail!(
+                "the policy's cameras {keys:?} are not among the task's cameras {env_cameras:?}"
+            ),
+        };
+        Ok(Self {
+            cameras,
+            ..Self::new(policy)
+        })
     }
 }
 
@@ -198,6 +229,17 @@ impl Policy for Runner {
     }
 
     fn act(&mut self, obs: &Observation) -> Vec<f32> {
+        let picked;
+        let obs = match &self.cameras {
+            Some(idx) => {
+                picked = Observation {
+                    images: idx.iter().map(|&i| obs.images[i].clone()).collect(),
+                    low_dim: obs.low_dim.clone(),
+                };
+                &picked
+            }
+            None => obs,
+        };
         let to = self.policy.config.policy.n_obs_steps;
         // Before To frames exist the first one is repeated, as the sampler's padding does.
         while self.history.len() < to {
