@@ -182,44 +182,40 @@ fn demos_train_info_eval() {
     let rows = std::fs::read_to_string(dir.path().join("eval/results.jsonl")).unwrap();
     assert_eq!(rows.lines().count(), 3);
     // A policy trained on one of the task's two cameras is fed that camera alone.
-    let top = p("top");
-    let out = manirep(&[
-        "train",
-        "--config",
-        "reach",
-        "--store",
-        &store,
-        "--out",
-        &top,
+    let one = p("one-camera");
+    let mut args = vec![
+        "train", "--config", "reach", "--store", &store, "--out", &one,
+    ];
+    args.extend([
         "--quiet",
         "--set",
         "train.steps=2",
         "--set",
         "train.batch_size=4",
-        "--set",
-        "data.cameras=[\"image_wrist\"]",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let out = manirep(&[
-        "eval",
-        "--checkpoint",
-        &top,
-        "--task",
-        "reach",
-        "--episodes",
-        "2",
-        "--out",
-        &p("eval-top"),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    args.extend(["--set", "data.cameras=[\"image_wrist\"]"]);
+    let eval_one = p("eval-one-camera");
+    for args in [
+        args,
+        vec![
+            "eval",
+            "--checkpoint",
+            &one,
+            "--task",
+            "reach",
+            "--episodes",
+            "2",
+            "--out",
+            &eval_one,
+        ],
+    ] {
+        let out = manirep(&args);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
     // Starting again in the same directory without --resume is refused.
     one_line_error(&manirep(&[
         "train",
