@@ -644,15 +644,15 @@ fn mode_label(name: &str) -> String {
 /// Gradient interference: cosine between the action and auxiliary gradients on the encoders
 /// over training, per method (mean over seeds), at the largest demonstration count.
 /// A training-metrics column of every seed's run of one cell, by step.
-type ByStep = BTreeMap<usize, Vec<f64>>;
+type ByStep<T = f64> = BTreeMap<usize, Vec<T>>;
 
 /// `column` of the metrics rows of the runs of (`setting`, `method`, `demos`), all seeds, by step.
-fn metric_by_step(
+fn metric_by_step<T>(
     out: &Path,
     plans: &[CellPlan],
     (setting, method, demos): (&str, &str, usize),
-    column: impl Fn(&manirep_policy::train::MetricsRow) -> Option<f64>,
-) -> Result<ByStep> {
+    column: impl Fn(&manirep_policy::train::MetricsRow) -> Option<T>,
+) -> Result<ByStep<T>> {
     let mut by_step = ByStep::new();
     for p in plans
         .iter()
@@ -708,41 +708,48 @@ fn step_chart(title: String, y_label: &str, series: Vec<Series>) -> Chart {
 /// demonstration count.
 fn learning_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPlan]) -> Result<()> {
     let (spec, labels) = (ctx.spec, ctx.labels);
-    let val_loss = |r: &manirep_policy::train::MetricsRow| r.val.map(|v| v.val_loss);
-    let action = |r: &manirep_policy::train::MetricsRow| r.val.map(|v| v.val_action_mse);
+    let k_max = spec.demos_needed();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let mut wrote = false;
     for st in &spec.settings {
         let mut rows_md = String::new();
+        let (mut loss_lines, mut action_lines) = (Vec::new(), Vec::new());
         for m in &spec.methods {
             for &k in &spec.demos {
-                let cell = (st.name.as_str(), m.name.as_str(), k);
-                let (l, a) = (
-                    metric_by_step(out, plans, cell, val_loss)?,
-                    metric_by_step(out, plans, cell, action)?,
-                );
-                let (Some((step, l)), Some((_, a))) = (l.last_key_value(), a.last_key_value())
+                // One read of the cell's metrics: (validation loss, action error) by step.
+                let pairs = metric_by_step(out, plans, (&st.name, &m.name, k), |r| {
+                    r.val.map(|v| [v.val_loss, v.val_action_mse])
+                })?;
+                let split = |i: usize| -> ByStep {
+                    pairs
+                        .iter()
+                        .map(|(&s, v)| (s, v.iter().map(|p| p[i]).collect()))
+                        .collect()
+                };
+                let (loss, action) = (split(0), split(1));
+                let (Some((step, l)), Some((_, a))) =
+                    (loss.last_key_value(), action.last_key_value())
                 else {
                     continue;
                 };
-                let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+                let label = &labels[&m.name];
                 let _ = writeln!(
                     rows_md,
-                    "| {} | {k} | {step} | {:.4} | {:.4} |",
-                    labels[&m.name],
+                    "| {label} | {k} | {step} | {:.4} | {:.4} |",
                     mean(l),
                     mean(a)
                 );
+                if k == k_max {
+                    loss_lines.push(step_series(label, &loss));
+                    action_lines.push(step_series(label, &action));
+                }
             }
         }
         if rows_md.is_empty() {
             continue;
         }
         if !wrote {
-            let _ = writeln!(
-                md,
-                "## Learning signals
-"
-            );
+            let _ = writeln!(md, "## Learning signals\n");
             let _ = writeln!(
                 md,
                 "Scored at every checkpoint on the held-out demonstrations, with the EMA weights, without rollouts: the validation loss (the training objective, on fixed noise and diffusion steps, so checkpoints and runs compare) and the open-loop action error (MSE of the sampled action chunk against the demonstration's over the prediction horizon, actions normalised to [-1, 1]). Lower is better; means over training seeds, bars their range.\n"
@@ -753,24 +760,13 @@ fn learning_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPlan]) 
             md,
             "| method | demonstrations | step | validation loss | action error |\n|---|---|---|---|---|\n{rows_md}"
         );
-        let k = spec.demos_needed();
-        for (name, column, y_label) in [
-            ("val_loss", &val_loss as &dyn Fn(&_) -> _, "validation loss"),
-            ("action_error", &action, "open-loop action MSE"),
+        for (name, series, y_label) in [
+            ("val_loss", loss_lines, "validation loss"),
+            ("action_error", action_lines, "open-loop action MSE"),
         ] {
-            let mut series = Vec::new();
-            for m in &spec.methods {
-                let by_step = metric_by_step(out, plans, (&st.name, &m.name, k), column)?;
-                if !by_step.is_empty() {
-                    series.push(step_series(&labels[&m.name], &by_step));
-                }
-            }
-            let title = format!("{}: {y_label}, {k} demonstrations", st.name);
-            ctx.plot(
-                md,
-                &step_chart(title, y_label, series),
-                &format!("{name}_{}", st.name),
-            )?;
+            let title = format!("{}: {y_label}, {k_max} demonstrations", st.name);
+            let name = format!("{name}_{}", st.name);
+            ctx.plot(md, &step_chart(title, y_label, series), &name)?;
         }
     }
     Ok(())
