@@ -115,7 +115,8 @@ pub fn write(
     let _ = writeln!(md, "## Mean max reward\n");
     let _ = writeln!(
         md,
-        "The reward of the task (PushT: goal coverage / 0.95, capped at 1), the highest reached in each episode, averaged like the success rates; it separates policies that all fail the success threshold.\n"
+        "The reward of the task{}, the highest reached in each episode, averaged like the success rates; it separates policies that all fail the success threshold.\n",
+        task_terms(spec).1
     );
     for s in &spec.settings {
         let caption = s.caption();
@@ -203,20 +204,10 @@ fn lead(
     labels: &BTreeMap<String, String>,
 ) -> String {
     let mut md = String::new();
-    let pusht = spec.settings.iter().all(|s| s.task.starts_with("pusht"));
+    let (success, reward) = task_terms(spec);
     let _ = writeln!(
         md,
-        "**What the numbers mean.** *Success* is the share of episodes that reached the task's goal{}. *Mean max reward* is the highest reward an episode reached, averaged over episodes{}; it shows progress long before success does. Each is averaged over the last {} checkpoints and the training seeds; intervals are {:.0} %.\n",
-        if pusht {
-            " (PushT: the T block covers at least 95 % of its target)"
-        } else {
-            ""
-        },
-        if pusht {
-            " (PushT: the block's coverage of the target divided by 0.95, capped at 1; an untrained policy that only bumps the block gets about 0.15)"
-        } else {
-            ""
-        },
+        "**What the numbers mean.** *Success* is the share of episodes that reached the task's goal{success}. *Mean max reward* is the highest reward an episode reached, averaged over episodes{reward}; it shows progress long before success does. Each is averaged over the last {} checkpoints and the training seeds; intervals are {:.0} %.\n",
         spec.eval.last_checkpoints,
         100.0 * spec.stats.confidence
     );
@@ -247,6 +238,25 @@ fn lead(
         );
     }
     md
+}
+
+/// What success and reward are on the study's task, as parenthetical clauses (empty where
+/// the settings mix tasks or the task has no description here).
+fn task_terms(spec: &StudySpec) -> (&'static str, &'static str) {
+    let all = |prefix: &str| spec.settings.iter().all(|s| s.task.starts_with(prefix));
+    if all("pusht") {
+        (
+            " (PushT: the T block covers at least 95 % of its target)",
+            " (PushT: the block's coverage of the target divided by 0.95, capped at 1; an untrained policy that only bumps the block gets about 0.15)",
+        )
+    } else if all("pickplace") {
+        (
+            " (pick-and-place: the block was picked up and let go with at least 95 % of its area inside the target region, and stayed there with the fingers open for 3 steps)",
+            " (pick-and-place: the share of the block's area inside the target region, whether held or not; every block starts outside it, so a policy that never carries the block scores 0)",
+        )
+    } else {
+        ("", "")
+    }
 }
 
 fn header(
@@ -598,7 +608,7 @@ fn failures_section(
         let _ = writeln!(md, "### {}\n", st.name);
         let _ = writeln!(
             md,
-            "Failed episodes by cause, counted over every evaluated checkpoint and seed (episodes per column in the last row); the categories and their thresholds are in the task's classifier (PushT: `crates/sim/src/pusht/failure.rs`).\n"
+            "Failed episodes by cause, counted over every evaluated checkpoint and seed (episodes per column in the last row); the categories and their thresholds are in the task's classifier (PushT: `crates/sim/src/pusht/failure.rs`; pick-and-place: `classify` in `crates/sim/src/pickplace.rs`).\n"
         );
         let mut t = String::from("| failure mode |");
         for c in &cols {

@@ -282,15 +282,19 @@ pub fn policy_info(ckpt: &Path) -> Result<()> {
 /// The study `manirep quickstart` runs for a task.
 fn quick_study(task: &str) -> Result<(&'static str, &'static str)> {
     Ok(match task {
-        "pusht" => (
+        "pickplace" => (
             "quickstart.toml",
             include_str!("../../../studies/quickstart.toml"),
+        ),
+        "pusht" => (
+            "quickstart-pusht.toml",
+            include_str!("../../../studies/quickstart-pusht.toml"),
         ),
         "reach" => (
             "quickstart-reach.toml",
             include_str!("../../../studies/quickstart-reach.toml"),
         ),
-        other => bail!("quickstart: unknown task '{other}' (pusht or reach)"),
+        other => bail!("quickstart: unknown task '{other}' (pickplace, pusht or reach)"),
     })
 }
 

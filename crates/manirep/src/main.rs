@@ -24,16 +24,18 @@ enum Command {
         /// Output directory.
         #[arg(long, default_value = "runs/quickstart")]
         out: PathBuf,
-        /// Task: pusht (the default) or reach (a one-minute check of the whole stack).
-        #[arg(long, default_value = "pusht")]
+        /// Task: pickplace (the default), pusht (seed 000's benchmark, too little training
+        /// in 15 minutes to learn) or reach (a one-minute check of the whole stack).
+        #[arg(long, default_value = "pickplace")]
         task: String,
-        /// Training steps (default: 1000 for pusht, 600 for reach).
+        /// Training steps (default: the study's, 3000 for pickplace, 1000 for pusht, 600
+        /// for reach).
         #[arg(long)]
         steps: Option<usize>,
     },
     /// Collect scripted-expert demonstrations into a new episode store.
     Demos {
-        /// Task name: pusht[:shadow][:clutter][:light][:ood-object][:ood-dim][:SIZE], reach[:N].
+        /// Task name: pusht[:shadow][:clutter][:light][:ood-object][:ood-dim][:SIZE], pickplace[:SIZE], reach[:SIZE].
         #[arg(long)]
         task: String,
         /// Successful episodes to keep.

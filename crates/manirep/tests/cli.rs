@@ -572,3 +572,76 @@ fn glibc_tunables_are_ours_in_the_process_and_the_callers_in_its_children() {
         assert_eq!(set, want, "caller {caller:?}: the process's tunables");
     }
 }
+
+#[test]
+fn pickplace_demos_annotate_and_train_with_every_auxiliary_task() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |s: &str| dir.path().join(s).to_str().unwrap().to_string();
+    let store = p("pickplace.zarr");
+    let ok = |out: Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    ok(manirep(&[
+        "demos",
+        "--task",
+        "pickplace:48",
+        "--episodes",
+        "4",
+        "--out",
+        &store,
+        "--quiet",
+    ]));
+    // Algorithm 2 sees the close on the block and the open over the target in every episode.
+    let text = ok(manirep(&["annotate", &store, "--aux", "keypoints"]));
+    assert!(text.contains("8 transitions in 4 episodes"), "{text}");
+    let run = p("run");
+    ok(manirep(&[
+        "train",
+        "--config",
+        "pickplace-mask",
+        "--store",
+        &store,
+        "--out",
+        &run,
+        "--quiet",
+        "--set",
+        r#"aux.tasks=["mask","keypoints","flow"]"#,
+        "--set",
+        "train.steps=4",
+        "--set",
+        "train.batch_size=4",
+        "--set",
+        "train.log_every=2",
+        "--set",
+        "train.checkpoint_every=4",
+        "--set",
+        "data.val_ratio=0.25",
+    ]));
+    let last: serde_json::Value = std::fs::read_to_string(dir.path().join("run/metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .next_back()
+        .unwrap();
+    for task in ["mask", "keypoints", "flow"] {
+        let v = last["aux_losses"][task].as_f64();
+        assert!(v.is_some_and(f64::is_finite), "{task}: {last}");
+    }
+    let text = ok(manirep(&[
+        "eval",
+        "--checkpoint",
+        &run,
+        "--task",
+        "pickplace:48",
+        "--episodes",
+        "2",
+        "--out",
+        &p("eval"),
+    ]));
+    assert!(text.contains("2 episodes"), "{text}");
+}

@@ -373,6 +373,26 @@ pub const PRESETS: &[(&str, &str)] = &[
         include_str!("../../../configs/pusht-flow.toml"),
     ),
     ("pusht-gpu", include_str!("../../../configs/pusht-gpu.toml")),
+    (
+        "pickplace-baseline",
+        include_str!("../../../configs/pickplace-baseline.toml"),
+    ),
+    (
+        "pickplace-image",
+        include_str!("../../../configs/pickplace-image.toml"),
+    ),
+    (
+        "pickplace-mask",
+        include_str!("../../../configs/pickplace-mask.toml"),
+    ),
+    (
+        "pickplace-keypoints",
+        include_str!("../../../configs/pickplace-keypoints.toml"),
+    ),
+    (
+        "pickplace-flow",
+        include_str!("../../../configs/pickplace-flow.toml"),
+    ),
 ];
 
 /// Parse a TOML value given on the command line; bare words become strings.
