@@ -12,6 +12,7 @@ pub mod env;
 pub mod pickplace;
 pub mod pusht;
 pub mod reach;
+pub mod views;
 
 pub use env::{Env, EnvSpec, FailureMode, Step};
 

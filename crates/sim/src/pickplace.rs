@@ -17,9 +17,10 @@
 
 use crate::env::{Env, EnvSpec, FailureMode, Step};
 use crate::pusht::geometry::{Pose, Vec2, convex_overlap};
-use crate::pusht::render::{self, Camera, Frame, Item, Scene, Shape};
+use crate::pusht::render::{Camera, Frame, Item, Scene, Shape};
+use crate::views::{Views, describe_top_and_wrist, f32_array};
 use manirep_data::Observation;
-use manirep_data::store::{ArrayData, Values};
+use manirep_data::store::ArrayData;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -333,12 +334,8 @@ pub struct PickPlace {
     steps: usize,
     /// Consecutive steps the block has been placed.
     settled: usize,
-    frames: [Frame; 2],
-    prev_frames: [Frame; 2],
-    scene: Scene,
-    prev_scene: Scene,
-    cams: [Camera; 2],
-    prev_cams: [Camera; 2],
+    /// Top and wrist views, now and before the last step.
+    views: Views<2>,
 }
 
 impl PickPlace {
@@ -360,26 +357,13 @@ impl PickPlace {
             action_high: vec![512.0, 512.0, 1.0],
             max_steps: cfg.max_steps,
         };
-        let blank = || [Frame::new(n, n), Frame::new(n, n)];
-        let empty = Scene {
-            floor: colors::FLOOR,
-            items: Vec::new(),
-            light: None,
-            intensity: 1.0,
-        };
-        let cam = Camera::top(n, n);
         Self {
             world: sample_scenario(0),
             expert: Expert::new(0, cfg.max_speed),
             spec,
             steps: 0,
             settled: 0,
-            frames: blank(),
-            prev_frames: blank(),
-            scene: empty.clone(),
-            prev_scene: empty,
-            cams: [cam; 2],
-            prev_cams: [cam; 2],
+            views: Views::new(n, colors::FLOOR),
             cfg,
         }
     }
@@ -391,7 +375,7 @@ impl PickPlace {
 
     /// Current frames (RGB and instance ids): top, wrist.
     pub fn frames(&self) -> &[Frame; 2] {
-        &self.frames
+        self.views.frames()
     }
 
     fn build_scene(&self) -> Scene {
@@ -457,39 +441,18 @@ impl PickPlace {
         ]
     }
 
-    fn render(&mut self) {
-        self.scene = self.build_scene();
-        self.cams = self.build_cameras();
-        for (frame, cam) in self.frames.iter_mut().zip(&self.cams) {
-            render::render_into(&self.scene, cam, frame);
-        }
-    }
-
     fn observation(&self) -> Observation {
         let w = &self.world;
         Observation {
-            images: self.frames.iter().map(|f| f.rgb.clone()).collect(),
+            images: self.views.images(),
             low_dim: vec![w.gripper[0] as f32, w.gripper[1] as f32, w.opening as f32],
         }
     }
 
     /// Exact optical flow of the last step for camera `cam` (0 top, 1 wrist).
     pub fn flow(&self, cam: usize) -> Vec<f32> {
-        render::flow(
-            &self.prev_scene,
-            &self.scene,
-            &self.prev_cams[cam],
-            &self.cams[cam],
-            &self.prev_frames[cam].ids,
-        )
+        self.views.flow(cam)
     }
-}
-
-fn f32_array(shape: Vec<usize>, v: impl IntoIterator<Item = f64>) -> ArrayData {
-    ArrayData::new(
-        shape,
-        Values::F32(v.into_iter().map(|x| x as f32).collect()),
-    )
 }
 
 /// Columns of [`Env::state`].
@@ -518,10 +481,7 @@ impl Env for PickPlace {
         self.expert = Expert::new(seed, self.cfg.max_speed);
         self.steps = 0;
         self.settled = 0;
-        self.render();
-        self.prev_scene = self.scene.clone();
-        self.prev_cams = self.cams;
-        self.prev_frames = self.frames.clone();
+        self.views.reset(self.build_scene(), self.build_cameras());
         self.observation()
     }
 
@@ -539,10 +499,7 @@ impl Env for PickPlace {
         let close = action.get(2).is_some_and(|&g| g > 0.5);
         self.world.step(goal, close, self.cfg.max_speed);
         self.steps += 1;
-        std::mem::swap(&mut self.frames, &mut self.prev_frames);
-        std::mem::swap(&mut self.scene, &mut self.prev_scene);
-        self.prev_cams = self.cams;
-        self.render();
+        self.views.advance(self.build_scene(), self.build_cameras());
         self.settled = if self.world.placed() {
             self.settled + 1
         } else {
@@ -585,20 +542,8 @@ impl Env for PickPlace {
     }
 
     fn frame_extras(&mut self) -> Vec<(String, ArrayData)> {
-        let n = self.cfg.resolution;
         let w = self.world;
-        let mut out: Vec<(String, ArrayData)> = self
-            .spec
-            .cameras
-            .iter()
-            .zip(&self.frames)
-            .map(|(cam, f)| {
-                (
-                    format!("ids_{cam}"),
-                    ArrayData::new(vec![n, n], Values::U8(f.ids.clone())),
-                )
-            })
-            .collect();
+        let mut out = self.views.id_arrays(&self.spec.cameras);
         out.push((
             "block_pose".into(),
             f32_array(vec![3], [w.block.x, w.block.y, w.block.angle]),
@@ -617,29 +562,14 @@ impl Env for PickPlace {
     }
 
     fn step_extras(&mut self) -> Vec<(String, ArrayData)> {
-        let n = self.cfg.resolution;
-        (0..2)
-            .map(|c| {
-                (
-                    format!("flow_{}", self.spec.cameras[c]),
-                    ArrayData::new(vec![n, n, 2], Values::F32(self.flow(c))),
-                )
-            })
-            .collect()
+        self.views.flow_arrays(&self.spec.cameras)
     }
 
     fn describe(&self) -> serde_json::Value {
-        let n = self.cfg.resolution;
-        let top = Camera::top(n, n);
         serde_json::json!({
             "task": "pickplace",
             "task_version": TASK_VERSION,
-            "cameras": {
-                "top": { "width": n, "height": n, "span": top.span, "center": top.center,
-                         "follows": null, "world_to_pixel": top.matrix() },
-                "wrist": { "width": n, "height": n, "span": self.cfg.wrist_span, "center": null,
-                           "follows": "agent", "world_to_pixel": null },
-            },
+            "cameras": describe_top_and_wrist(self.cfg.resolution, self.cfg.wrist_span),
             "ids": ids::NAMES.iter().map(|(i, n)| serde_json::json!([i, n])).collect::<Vec<_>>(),
             "active_ids": [ids::BLOCK, ids::TARGET],
             // Algorithm 2 on the finger opening (agent_pos column 2), which moves by 0.25 a
@@ -847,12 +777,12 @@ mod tests {
             env.step(&a);
         }
         let before = env.world().block;
+        let ids = env.frames()[0].ids.clone();
         let g = env.world().gripper;
         env.step(&[(g[0] + 16.0) as f32, g[1] as f32, 1.0]);
         let moved = env.world().block.x - before.x;
         assert!((moved - 16.0).abs() < 1e-9);
         let flow = env.flow(0);
-        let ids = &env.prev_frames[0].ids;
         let scale = 96.0 / 512.0;
         let block_px: Vec<usize> = (0..ids.len()).filter(|&i| ids[i] == ids::BLOCK).collect();
         assert!(!block_px.is_empty());

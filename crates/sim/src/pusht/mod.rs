@@ -28,10 +28,11 @@ pub fn sample_scenario(seed: u64) -> (Vec2, Pose) {
 pub use variant::Variant;
 
 use crate::env::{Env, EnvSpec, FailureMode, Step};
+use crate::views::{Views, describe_top_and_wrist, f32_array};
 use expert::{Expert, ExpertView};
 use geometry::{GOAL, T_PARTS, coverage, reward};
 use manirep_data::Observation;
-use manirep_data::store::{ArrayData, Values};
+use manirep_data::store::ArrayData;
 use physics::{AGENT_RADIUS, Physics, PhysicsConfig, WALL_RADIUS, WALLS};
 use render::{Camera, Frame, Item, Scene, Shape};
 use variant::Appearance;
@@ -123,13 +124,8 @@ pub struct PushT {
     expert: Expert,
     steps: usize,
     coverage: f64,
-    /// Current frames (top, wrist) and the ones before the last step, for flow.
-    frames: [Frame; 2],
-    prev_frames: [Frame; 2],
-    scene: Scene,
-    prev_scene: Scene,
-    cams: [Camera; 2],
-    prev_cams: [Camera; 2],
+    /// Top and wrist views, now and before the last step.
+    views: Views<2>,
 }
 
 impl PushT {
@@ -146,14 +142,6 @@ impl PushT {
             action_high: vec![512.0, 512.0],
             max_steps: cfg.max_steps,
         };
-        let blank = || [Frame::new(n, n), Frame::new(n, n)];
-        let cam = Camera::top(n, n);
-        let empty = Scene {
-            floor: colors::FLOOR,
-            items: Vec::new(),
-            light: None,
-            intensity: 1.0,
-        };
         Self {
             physics: Physics::new(cfg.physics.clone()),
             spec,
@@ -161,12 +149,7 @@ impl PushT {
             expert: Expert::jittered(0),
             steps: 0,
             coverage: 0.0,
-            frames: blank(),
-            prev_frames: blank(),
-            scene: empty.clone(),
-            prev_scene: empty,
-            cams: [cam; 2],
-            prev_cams: [cam; 2],
+            views: Views::new(n, colors::FLOOR),
             cfg,
         }
     }
@@ -183,29 +166,23 @@ impl PushT {
 
     /// Cameras of the current frame: top, wrist.
     pub fn cameras(&self) -> &[Camera; 2] {
-        &self.cams
+        self.views.cameras()
     }
 
     /// Current frames (RGB and instance ids): top, wrist.
     pub fn frames(&self) -> &[Frame; 2] {
-        &self.frames
+        self.views.frames()
     }
 
     /// Scene of the current frame (item poses, light), for ground truth.
     pub fn scene(&self) -> &Scene {
-        &self.scene
+        self.views.scene()
     }
 
     /// Exact optical flow of the last step for camera `cam` (0 top, 1 wrist): H*W*2 pixel
     /// displacements from the frame before the step to the frame after it.
     pub fn flow(&self, cam: usize) -> Vec<f32> {
-        render::flow(
-            &self.prev_scene,
-            &self.scene,
-            &self.prev_cams[cam],
-            &self.cams[cam],
-            &self.prev_frames[cam].ids,
-        )
+        self.views.flow(cam)
     }
 
     fn build_scene(&self) -> Scene {
@@ -292,19 +269,10 @@ impl PushT {
         ]
     }
 
-    /// Render the current state into the current frames.
-    fn render(&mut self) {
-        self.scene = self.build_scene();
-        self.cams = self.build_cameras();
-        for (frame, cam) in self.frames.iter_mut().zip(&self.cams) {
-            render::render_into(&self.scene, cam, frame);
-        }
-    }
-
     fn observation(&self) -> Observation {
         let a = self.physics.agent_pos();
         Observation {
-            images: self.frames.iter().map(|f| f.rgb.clone()).collect(),
+            images: self.views.images(),
             low_dim: vec![a[0] as f32, a[1] as f32],
         }
     }
@@ -322,13 +290,6 @@ fn wall_shapes() -> Vec<Shape> {
         .collect()
 }
 
-fn f32_array(shape: Vec<usize>, v: impl IntoIterator<Item = f64>) -> ArrayData {
-    ArrayData::new(
-        shape,
-        Values::F32(v.into_iter().map(|x| x as f32).collect()),
-    )
-}
-
 impl Env for PushT {
     fn spec(&self) -> &EnvSpec {
         &self.spec
@@ -342,11 +303,7 @@ impl Env for PushT {
         self.expert = Expert::jittered(seed);
         self.steps = 0;
         self.coverage = coverage(&self.physics.block_pose(), &GOAL);
-        self.render();
-        // Before any step the flow is zero: the "previous" frame is the first one.
-        self.prev_scene = self.scene.clone();
-        self.prev_cams = self.cams;
-        self.prev_frames = self.frames.clone();
+        self.views.reset(self.build_scene(), self.build_cameras());
         self.observation()
     }
 
@@ -364,10 +321,7 @@ impl Env for PushT {
         self.physics.step(target);
         self.steps += 1;
         self.coverage = coverage(&self.physics.block_pose(), &GOAL);
-        std::mem::swap(&mut self.frames, &mut self.prev_frames);
-        std::mem::swap(&mut self.scene, &mut self.prev_scene);
-        self.prev_cams = self.cams;
-        self.render();
+        self.views.advance(self.build_scene(), self.build_cameras());
         let success = self.coverage > geometry::SUCCESS_COVERAGE;
         Step {
             obs: self.observation(),
@@ -399,21 +353,9 @@ impl Env for PushT {
     }
 
     fn frame_extras(&mut self) -> Vec<(String, ArrayData)> {
-        let n = self.cfg.resolution;
         let b = self.physics.block_pose();
         let corners = geometry::t_parts(&b);
-        let mut out: Vec<(String, ArrayData)> = self
-            .spec
-            .cameras
-            .iter()
-            .zip(&self.frames)
-            .map(|(cam, f)| {
-                (
-                    format!("ids_{cam}"),
-                    ArrayData::new(vec![n, n], Values::U8(f.ids.clone())),
-                )
-            })
-            .collect();
+        let mut out = self.views.id_arrays(&self.spec.cameras);
         out.push(("block_pose".into(), f32_array(vec![3], [b.x, b.y, b.angle])));
         out.push((
             "agent_vel".into(),
@@ -437,39 +379,15 @@ impl Env for PushT {
     }
 
     fn step_extras(&mut self) -> Vec<(String, ArrayData)> {
-        let n = self.cfg.resolution;
-        (0..2)
-            .map(|c| {
-                let name = format!("flow_{}", self.spec.cameras[c]);
-                (
-                    name,
-                    ArrayData::new(vec![n, n, 2], Values::F32(self.flow(c))),
-                )
-            })
-            .collect()
+        self.views.flow_arrays(&self.spec.cameras)
     }
 
     fn describe(&self) -> serde_json::Value {
-        let cam = |c: &Camera, follows: Option<&str>| {
-            serde_json::json!({
-                "width": c.width, "height": c.height, "span": c.span,
-                "center": if follows.is_some() { serde_json::Value::Null } else { serde_json::json!(c.center) },
-                "follows": follows,
-                "world_to_pixel": if follows.is_some() { serde_json::Value::Null } else { serde_json::json!(c.matrix()) },
-            })
-        };
-        let top = Camera::top(self.cfg.resolution, self.cfg.resolution);
-        let wrist = Camera {
-            center: [0.0, 0.0],
-            span: self.cfg.wrist_span,
-            width: self.cfg.resolution,
-            height: self.cfg.resolution,
-        };
         serde_json::json!({
             "task": "pusht",
             "task_version": TASK_VERSION,
             "variant": self.cfg.variant,
-            "cameras": { "top": cam(&top, None), "wrist": cam(&wrist, Some("agent")) },
+            "cameras": describe_top_and_wrist(self.cfg.resolution, self.cfg.wrist_span),
             "ids": ids::NAMES.iter().map(|(i, n)| serde_json::json!([i, n])).collect::<Vec<_>>(),
             "active_ids": [ids::BLOCK, ids::GOAL],
             "physics": {
