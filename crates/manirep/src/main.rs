@@ -24,8 +24,9 @@ enum Command {
         /// Output directory.
         #[arg(long, default_value = "runs/quickstart")]
         out: PathBuf,
-        /// Task: pickplace (the default), pusht (seed 000's benchmark, too little training
-        /// in 15 minutes to learn) or reach (a one-minute check of the whole stack).
+        /// Task: pickplace (the default), pusht (Diffusion Policy's benchmark, which needs
+        /// far more training than a quickstart gives it) or reach (a one-minute check of the
+        /// whole stack).
         #[arg(long, default_value = "pickplace")]
         task: String,
         /// Training steps (default: the study's, 3000 for pickplace, 1000 for pusht, 600
