@@ -61,11 +61,11 @@ pub mod ids {
     pub const RIGHT_FINGER: u8 = 6;
     /// Names for legends, in id order.
     pub const NAMES: [(u8, &str); 5] = [
-        (2, "target"),
-        (3, "block"),
-        (4, "palm"),
-        (5, "left finger"),
-        (6, "right finger"),
+        (TARGET, "target"),
+        (BLOCK, "block"),
+        (PALM, "palm"),
+        (LEFT_FINGER, "left finger"),
+        (RIGHT_FINGER, "right finger"),
     ];
 }
 
@@ -614,7 +614,10 @@ pub fn classify(trajectory: &[Vec<f32>]) -> FailureMode {
     if !ever_held {
         let travelled: f64 = trajectory
             .windows(2)
-            .map(|p| (col(&p[1], 0) - col(&p[0], 0)).hypot(col(&p[1], 1) - col(&p[0], 1)))
+            .map(|p| {
+                (col(&p[1], state::GRIPPER) - col(&p[0], state::GRIPPER))
+                    .hypot(col(&p[1], state::GRIPPER + 1) - col(&p[0], state::GRIPPER + 1))
+            })
             .sum();
         return if travelled < 40.0 {
             FailureMode::ExecutionStalling
