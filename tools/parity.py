@@ -7,14 +7,21 @@ action error; `manirep eval`: the same scenarios), into one JSON file and a plot
 For seed s the PyTorch run takes manirep's seed-s run as its template, so both sides train on
 the same episodes with the same normalisers. Runs already finished in --work are reused.
 
+Without --steps every budget is a run of its own (its cosine schedule ends at the budget); with
+--steps N one run of N steps per seed and side is scored at each budget's checkpoint (every
+budget must divide N, and the checkpoints are written every gcd of the budgets).
+
 Usage:
     .venv-tools/bin/python tools/parity.py --manirep target/release/manirep --store STORE \\
         --config pusht-baseline --set train.optim.lr=1e-3 --seeds 0 1 2 --budgets 500 2000 \\
         --episodes 50 --work /tmp/parity --out docs/bench/parity.json
+    .venv-tools/bin/python tools/parity.py --manirep target/release/manirep --store STORE \
+        --config pickplace-baseline --task pickplace:48 --steps 3000 --budgets 1500 3000 ...
 """
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -35,34 +42,43 @@ def one_thread():
     return env
 
 
+def schedule(a, budget):
+    """(run length, checkpoint interval, run name suffix) of the run that holds `budget`."""
+    if a.steps is None:
+        return budget, budget, f"{budget}"
+    return a.steps, math.gcd(*a.budgets), f"of{a.steps}"
+
+
 def train_pair(a, seed, budget):
     """Both sides' runs of one (seed, budget); returns their run directories."""
-    mine = os.path.join(a.work, f"manirep-s{seed}-{budget}")
-    torch_dir = os.path.join(a.work, f"pytorch-s{seed}-{budget}")
-    final = f"checkpoints/step_{budget:08d}.json"
+    steps, every, name = schedule(a, budget)
+    mine = os.path.join(a.work, f"manirep-s{seed}-{name}")
+    torch_dir = os.path.join(a.work, f"pytorch-s{seed}-{name}")
+    final = f"checkpoints/step_{steps:08d}.json"
     if not os.path.exists(os.path.join(mine, final)):
         sets = sum((["--set", s] for s in a.set), [])
         run([a.manirep, "train", "--config", a.config, "--store", a.store, "--out", mine, "--quiet",
-             "--set", f"train.steps={budget}", "--set", f"train.seed={seed}",
-             "--set", f"train.checkpoint_every={budget}", *sets] + (["--resume"] if os.path.exists(mine) else []),
+             "--set", f"train.steps={steps}", "--set", f"train.seed={seed}",
+             "--set", f"train.checkpoint_every={every}", *sets] + (["--resume"] if os.path.exists(mine) else []),
             env=one_thread())
     if not os.path.exists(os.path.join(torch_dir, final)):
         run([sys.executable, os.path.join(HERE, "train_torch.py"), "--template", os.path.join(mine, final),
-             "--store", a.store, "--steps", str(budget), "--seed", str(seed), "--out", torch_dir,
-             "--checkpoint-every", str(budget), "--threads", "1"])
+             "--store", a.store, "--steps", str(steps), "--seed", str(seed), "--out", torch_dir,
+             "--checkpoint-every", str(every), "--threads", "1"])
     return {"manirep": mine, "pytorch": torch_dir}
 
 
 def score(a, run_dir, budget):
     ckpt = os.path.join(run_dir, f"checkpoints/step_{budget:08d}.json")
     val = json.loads(run([a.manirep, "policy", "validate", ckpt]))
-    ev = os.path.join(run_dir, "eval")
+    ev = os.path.join(run_dir, f"eval-{budget}")
     results = os.path.join(ev, "results.jsonl")
     if not os.path.exists(results) or sum(1 for _ in open(results)) != a.episodes:
         run([a.manirep, "eval", "--checkpoint", ckpt, "--task", a.task, "--episodes", str(a.episodes),
              "--threads", str(a.eval_threads), "--out", ev])
     episodes = [json.loads(l) for l in open(results)]
     rows = [json.loads(l) for l in open(os.path.join(run_dir, "metrics.jsonl"))]
+    rows = [r for r in rows if r["step"] <= budget]
     last = rows[-max(1, len(rows) // 10):]
     return {
         "train_loss_last10pct": statistics.mean(r["loss_mean"] for r in last),
@@ -85,11 +101,14 @@ def main():
     ap.add_argument("--task", default="pusht:48")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--budgets", type=int, nargs="+", default=[500, 2000])
+    ap.add_argument("--steps", type=int, help="one run of this length per seed, scored at every budget")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--eval-threads", type=int, default=1)
     ap.add_argument("--work", required=True)
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
+    if a.steps is not None and any(a.steps % b for b in a.budgets):
+        sys.exit(f"--steps {a.steps}: every budget must divide it (budgets {a.budgets})")
     os.makedirs(a.work, exist_ok=True)
     results = []
     for budget in a.budgets:
@@ -100,7 +119,7 @@ def main():
                 r.update(side=side, seed=seed, budget=budget)
                 results.append(r)
                 json.dump({"config": a.config, "set": a.set, "store": a.store, "task": a.task,
-                           "episodes": a.episodes, "results": results}, open(a.out, "w"), indent=1)
+                           "steps": a.steps, "episodes": a.episodes, "results": results}, open(a.out, "w"), indent=1)
     for budget in a.budgets:
         for side in ("manirep", "pytorch"):
             rs = [r for r in results if r["budget"] == budget and r["side"] == side]
