@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use manirep_data::Observation;
 use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
 use manirep_policy::runner::Runner;
-use manirep_policy::{DiffusionPolicy, Policy};
+use manirep_policy::{ChunkPolicy, Policy};
 use manirep_sim::{Env, EnvSpec, FailureMode};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -99,11 +99,11 @@ where
         .collect()
 }
 
-/// Roll a trained Diffusion Policy out on task `task` (native or in workers) for every scenario seed,
+/// Roll a trained policy out on task `task` (native or in workers) for every scenario seed,
 /// `threads` episodes at a time (each thread its own environment and action queue, all
 /// sharing the one network).
-pub fn evaluate_diffusion(
-    policy: Arc<DiffusionPolicy>,
+pub fn evaluate_trained(
+    policy: Arc<dyn ChunkPolicy>,
     task: &str,
     seeds: &[u64],
     threads: usize,

@@ -14,13 +14,12 @@
 
 use crate::spec::EvalSpec;
 use anyhow::{Context, Result, bail};
-use manirep_eval::{EpisodeResult, evaluate_diffusion, read_results, write_results};
+use manirep_eval::{EpisodeResult, evaluate_trained, read_results, write_results};
 use manirep_policy::checkpoint::write_atomic;
 use manirep_policy::train::{TrainOptions, train};
-use manirep_policy::{DiffusionPolicy, RunConfig};
+use manirep_policy::{RunConfig, load_policy};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 /// Everything needed to run a cell, as the study resolved it.
@@ -236,11 +235,16 @@ pub fn run(dir: &Path, log: &mut dyn FnMut(&str)) -> Result<CellDone> {
         let sidecar = run_dir
             .join("checkpoints")
             .join(format!("step_{step:08}.json"));
-        let mut policy = DiffusionPolicy::load(&sidecar, true, &device)?;
-        if let Some(s) = &plan.eval.sampler {
-            policy.sampler = s.parse().map_err(anyhow::Error::msg)?;
-        }
-        let results = evaluate_diffusion(Arc::new(policy), &plan.task, &seeds, plan.threads)?;
+        // The study's sampler applies to the classes that sample (not to a BC head).
+        let sampler = plan
+            .eval
+            .sampler
+            .as_deref()
+            .filter(|_| cfg.policy.kind.samples())
+            .map(|s| s.parse().map_err(anyhow::Error::msg))
+            .transpose()?;
+        let policy = load_policy(&sidecar, true, sampler, &device)?;
+        let results = evaluate_trained(policy, &plan.task, &seeds, plan.threads)?;
         let (s, r) = manirep_eval::summarize(&results);
         log(&format!(
             "{}: checkpoint {step}: success {s:.3}, mean max reward {r:.3} over {} scenarios",

@@ -668,7 +668,6 @@ pub(crate) fn random_aux(b: &mut Batch, rng: &mut ChaCha8Rng) {
 pub(crate) struct JointSetup {
     pub dev: Device,
     pub batch: Batch,
-    pub schedule: NoiseSchedule,
     pub dims: Dims,
     pub model: DiffusionModel,
 }
@@ -681,7 +680,6 @@ pub(crate) fn joint_setup(cfg: &RunConfig, shapes_of: &str, batch: usize) -> Res
     let mut b = random_batch(batch, p.n_obs_steps, side, dims, p.horizon, &mut rng);
     random_aux(&mut b, &mut rng);
     Ok(JointSetup {
-        schedule: NoiseSchedule::new(p.noise.clone()),
         model: backend::seeded_module(&dev, 0, || {
             DiffusionModel::with_aux(p, &cfg.aux, dims, &dev)
         }),
@@ -707,7 +705,6 @@ fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
         let JointSetup {
             dev,
             batch: b,
-            schedule,
             dims,
             model,
         } = joint_setup(&cfg, "cpu-small", batch)?;
@@ -720,7 +717,6 @@ fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
             let pass = manirep_policy::aux::StepPass {
                 model: &m,
                 cfg: &cfg,
-                schedule: &schedule,
                 batch: &b,
                 dims,
                 device: &dev,

@@ -202,14 +202,12 @@ pub fn ops_bench(
     let JointSetup {
         dev,
         batch: b,
-        schedule,
         dims,
         model,
     } = joint_setup(&cfg, preset, batch)?;
     let pass = manirep_policy::aux::StepPass {
         model: &model,
         cfg: &cfg,
-        schedule: &schedule,
         batch: &b,
         dims,
         device: &dev,

@@ -2,11 +2,11 @@
 
 use anyhow::{Context, Result, bail};
 use manirep_data::store::StoreWriter;
-use manirep_eval::{EpisodeResult, collect_demos, evaluate_diffusion, summarize, write_results};
+use manirep_eval::{EpisodeResult, collect_demos, evaluate_trained, summarize, write_results};
 use manirep_nn::backend;
 use manirep_policy::checkpoint;
 use manirep_policy::train::{TrainOptions, TrainSummary};
-use manirep_policy::{DiffusionPolicy, RunConfig};
+use manirep_policy::{ChunkPolicy, RunConfig, load_policy};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -199,11 +199,11 @@ pub fn eval(
     sampler: Option<&str>,
     out: &Path,
 ) -> Result<Vec<EpisodeResult>> {
-    let mut policy = DiffusionPolicy::load(ckpt, true, &cpu()?)?;
-    if let Some(s) = sampler {
-        policy.sampler = s.parse().map_err(anyhow::Error::msg)?;
-    }
-    evaluate_policy(Arc::new(policy), task, episodes, seed, threads, out)
+    let sampler = sampler
+        .map(|s| s.parse().map_err(anyhow::Error::msg))
+        .transpose()?;
+    let policy = load_policy(ckpt, true, sampler, &cpu()?)?;
+    evaluate_policy(policy, task, episodes, seed, threads, out)
 }
 
 /// The CPU inference device.
@@ -213,7 +213,7 @@ fn cpu() -> Result<manirep_nn::Device> {
 
 /// Roll `policy` out on scenarios `seed..seed + episodes` and write `out/results.jsonl`.
 fn evaluate_policy(
-    policy: Arc<DiffusionPolicy>,
+    policy: Arc<dyn ChunkPolicy>,
     task: &str,
     episodes: usize,
     seed: u64,
@@ -221,7 +221,7 @@ fn evaluate_policy(
     out: &Path,
 ) -> Result<Vec<EpisodeResult>> {
     let seeds: Vec<u64> = (seed..seed + episodes as u64).collect();
-    let results = evaluate_diffusion(policy, task, &seeds, threads)?;
+    let results = evaluate_trained(policy, task, &seeds, threads)?;
     write_results(&out.join("results.jsonl"), &results)?;
     let (success, reward) = summarize(&results);
     println!(
@@ -244,6 +244,7 @@ pub fn policy_info(ckpt: &Path) -> Result<()> {
         "written by   manirep {} (format {})",
         side.manirep_version, side.format
     );
+    println!("class        {}", p.kind.name());
     println!("step         {} of {}", side.step, side.config.train.steps);
     println!("parameters   {}", side.num_params);
     println!(

@@ -52,6 +52,10 @@ pub struct EncoderConfig {
     /// Keypoints of the spatial-softmax head.
     #[serde(default = "default_keypoints")]
     pub keypoints: usize,
+    /// Keep the encoder's weights fixed in training (no gradients, no optimiser state): a
+    /// policy head, or a probe, learns on the features of a given encoder.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub frozen: bool,
 }
 
 fn default_keypoints() -> usize {
@@ -66,6 +70,7 @@ impl EncoderConfig {
             pool: PoolKind::SpatialSoftmax,
             out_dim: 64,
             keypoints: 32,
+            frozen: false,
         }
     }
 
@@ -76,6 +81,7 @@ impl EncoderConfig {
             pool: PoolKind::AvgPool,
             out_dim: 256,
             keypoints: 32,
+            frozen: false,
         }
     }
 
@@ -86,6 +92,7 @@ impl EncoderConfig {
             pool: PoolKind::SpatialSoftmax,
             out_dim: 64,
             keypoints: 32,
+            frozen: false,
         }
     }
 

@@ -11,9 +11,9 @@
 //! needs To >= 2, and costs no extra encoder pass).
 
 use crate::RunConfig;
+use crate::class::PolicyNet;
 use crate::config::{AuxConfig, AuxTask, AuxWeighting, FlowInput};
-use crate::model::{DiffusionModel, Dims, action_loss, batch_inputs, step_rng};
-use crate::scheduler::NoiseSchedule;
+use crate::model::{Dims, batch_inputs, step_rng};
 use manirep_data::Image;
 use manirep_data::loader::{AuxBatch, Batch};
 use manirep_nn::burn;
@@ -343,13 +343,11 @@ pub struct JointLoss {
 /// Everything one training step's passes read: the model as it is before the step, and the
 /// step's batch. Every pass draws the diffusion noise from the step's own RNG, so recomputing a
 /// step gives the same numbers.
-pub struct StepPass<'a> {
+pub struct StepPass<'a, M> {
     /// The model before the step.
-    pub model: &'a DiffusionModel,
+    pub model: &'a M,
     /// The run's configuration.
     pub cfg: &'a RunConfig,
-    /// The noise schedule.
-    pub schedule: &'a NoiseSchedule,
     /// The step's batch.
     pub batch: &'a Batch,
     /// Network widths.
@@ -373,25 +371,19 @@ fn encoder_cosine(ga: &[Named], gx: &[Named]) -> (f64, f64, f64) {
     gradient_cosine(&enc(ga), &enc(gx))
 }
 
-impl StepPass<'_> {
+impl<M: PolicyNet> StepPass<'_, M> {
     /// L_total = w * L_aux + L_action of the batch.
     pub fn loss(&self) -> JointLoss {
         let (model, p) = (self.model, &self.cfg.policy);
         let mut rng = step_rng(self.cfg.train.seed, self.batch.step);
         let (images, low_dim) = batch_inputs(self.batch, self.dims, self.device);
-        let feats = model.features(images.clone(), low_dim);
-        let action = action_loss(
-            model,
-            self.schedule,
-            feats.clone(),
-            self.batch,
-            self.dims,
-            p.horizon,
-            &mut rng,
-            self.device,
-        );
+        let mut feats = model.features(images.clone(), low_dim);
+        if p.encoder.frozen {
+            feats = feats.detach();
+        }
+        let action = model.action_loss(feats.clone(), self.batch, self.cfg, self.dims, &mut rng);
         let action_v = action.clone().into_scalar::<f32>() as f64;
-        let Some(heads) = model.aux.first() else {
+        let Some(heads) = model.aux_heads() else {
             return JointLoss {
                 total: action.clone(),
                 action: action_v,
@@ -540,8 +532,8 @@ fn with_keypoints(mut img: Image, pts: &[f32], valid: &[f32], color: [u8; 3]) ->
 /// in `dir` (`step_<step>_<task>_<camera>.png`), and every task's [`HeldOutScore`] over the
 /// whole batch in `step_<step>_scores.json` (also returned).
 #[allow(clippy::too_many_arguments)]
-pub fn write_checkpoint_report(
-    model: &DiffusionModel,
+pub fn write_checkpoint_report<M: PolicyNet>(
+    model: &M,
     cfg: &RunConfig,
     batch: &Batch,
     dims: Dims,
@@ -551,7 +543,7 @@ pub fn write_checkpoint_report(
     step: usize,
     device: &Device,
 ) -> anyhow::Result<Vec<HeldOutScore>> {
-    let Some(heads) = model.aux.first() else {
+    let Some(heads) = model.aux_heads() else {
         return Ok(Vec::new());
     };
     let (images, low_dim) = batch_inputs(batch, dims, device);

@@ -242,9 +242,15 @@ pub fn latest(dir: &Path) -> Result<Option<PathBuf>> {
     Ok(Some(dir.join(l.sidecar)))
 }
 
-/// Resolve a user's checkpoint argument: a sidecar `.json`, a `.safetensors` file, or a run or
-/// checkpoint directory (its latest).
+/// Resolve a user's checkpoint argument: a sidecar `.json`, a `.safetensors` file, a
+/// `latest.json` pointer, or a run or checkpoint directory (its latest).
 pub fn resolve(arg: &Path) -> Result<PathBuf> {
+    if arg.file_name().is_some_and(|n| n == "latest.json")
+        && let Some(dir) = arg.parent()
+        && let Some(p) = latest(dir)?
+    {
+        return Ok(p);
+    }
     if arg.is_dir() {
         for dir in [arg.join("checkpoints"), arg.to_path_buf()] {
             if let Some(p) = latest(&dir)? {

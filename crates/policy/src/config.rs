@@ -3,6 +3,7 @@
 //! Every section denies unknown keys, so a typo is an error that names the key instead of a
 //! silently ignored setting. A run writes its fully resolved configuration next to its outputs.
 
+use crate::class::PolicyKind;
 use crate::optim::OptimConfig;
 use crate::scheduler::{NoiseConfig, Sampler};
 use manirep_nn::backend::DeviceKind;
@@ -57,6 +58,9 @@ fn d_val() -> f64 {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
+    /// The policy class ([`PolicyKind`]), default `diffusion`.
+    #[serde(default, skip_serializing_if = "PolicyKind::is_default")]
+    pub kind: PolicyKind,
     /// Prediction horizon Tp.
     #[serde(default = "d_horizon")]
     pub horizon: usize,
@@ -547,6 +551,10 @@ impl RunConfig {
                 || a.decoder_channels < a.decoder_min_channels)
         {
             return Err("aux: decoder_stages and decoder_min_channels must be positive and decoder_channels >= decoder_min_channels".into());
+        }
+        p.kind.check_config(self)?;
+        if p.encoder.frozen && !a.tasks.is_empty() && a.gradients == GradientRule::Pcgrad {
+            return Err("policy.encoder.frozen: PCGrad acts on the encoder's gradients, a frozen one has none; set aux.gradients = \"sum\"".into());
         }
         if self.train.batch_size == 0 || self.train.steps == 0 {
             return Err("train.batch_size and train.steps must be positive".into());

@@ -8,6 +8,7 @@
 
 pub mod aux;
 pub mod checkpoint;
+pub mod class;
 pub mod config;
 pub mod model;
 pub mod optim;
@@ -16,5 +17,6 @@ pub mod scheduler;
 pub mod train;
 pub mod validation;
 
+pub use class::{PolicyKind, PolicyNet};
 pub use config::RunConfig;
-pub use runner::{DiffusionPolicy, Policy};
+pub use runner::{ChunkPolicy, DiffusionPolicy, LoadedPolicy, Policy, load_policy};

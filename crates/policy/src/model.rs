@@ -2,7 +2,8 @@
 //! and its denoising loop.
 
 use crate::aux::AuxHeads;
-use crate::config::{AuxConfig, PolicyConfig};
+use crate::class::PolicyNet;
+use crate::config::{AuxConfig, PolicyConfig, RunConfig};
 use crate::scheduler::{NoiseSchedule, Sampler};
 use manirep_data::loader::{Batch, ImageBatch};
 use manirep_nn::burn;
@@ -57,19 +58,7 @@ impl DiffusionModel {
     /// depend on them.
     pub fn with_aux(cfg: &PolicyConfig, aux: &AuxConfig, dims: Dims, device: &Device) -> Self {
         let mut m = Self::new(cfg, dims, device);
-        if !aux.tasks.is_empty() {
-            let crop = cfg
-                .crop
-                .expect("joint training needs policy.crop (checked on load)");
-            m.aux = vec![AuxHeads::new(
-                aux,
-                cfg.encoder.out_dim,
-                cfg.encoder.downsampling(),
-                dims.cameras,
-                crop,
-                device,
-            )];
-        }
+        m.aux = aux_decoders(cfg, aux, dims, device);
         m
     }
 
@@ -85,6 +74,125 @@ impl DiffusionModel {
         let [n, f] = feats.dims();
         feats.reshape([batch, n / batch * f])
     }
+}
+
+impl PolicyNet for DiffusionModel {
+    const SAMPLES: bool = true;
+
+    fn build(cfg: &RunConfig, dims: Dims, device: &Device) -> Self {
+        Self::with_aux(&cfg.policy, &cfg.aux, dims, device)
+    }
+
+    fn build_for_inference(cfg: &RunConfig, dims: Dims, device: &Device) -> Self {
+        Self::new(&cfg.policy, dims, device)
+    }
+
+    fn encoder(&self) -> &ObsEncoder {
+        &self.obs_encoder
+    }
+
+    fn aux_heads(&self) -> Option<&AuxHeads> {
+        self.aux.first()
+    }
+
+    fn action_loss(
+        &self,
+        feats: Tensor<2>,
+        batch: &Batch,
+        cfg: &RunConfig,
+        dims: Dims,
+        rng: &mut ChaCha8Rng,
+    ) -> Tensor<1> {
+        let schedule = NoiseSchedule::new(cfg.policy.noise.clone());
+        let device = feats.device();
+        action_loss(
+            self,
+            &schedule,
+            feats,
+            batch,
+            dims,
+            cfg.policy.horizon,
+            rng,
+            &device,
+        )
+    }
+
+    /// Fixed noise from `rng`; diffusion steps cycle through the schedule by window index,
+    /// so every step is scored equally often.
+    fn held_out_loss(
+        &self,
+        feats: Tensor<2>,
+        batch: &Batch,
+        first: usize,
+        cfg: &RunConfig,
+        dims: Dims,
+        rng: &mut ChaCha8Rng,
+    ) -> Tensor<1> {
+        let p = &cfg.policy;
+        let schedule = NoiseSchedule::new(p.noise.clone());
+        let steps = schedule.config.num_train_timesteps;
+        let (b, device) = (batch.size, feats.device());
+        let [n, f] = feats.dims();
+        let cond = feats.reshape([b, n / b * f]);
+        let shape = [b, p.horizon, dims.action];
+        let actions =
+            Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), shape), &device);
+        let noise = randn(rng, b * p.horizon * dims.action);
+        let t: Vec<usize> = (first..first + b).map(|i| i % steps).collect();
+        noise_prediction_loss(self, &schedule, cond, actions, noise, &t)
+    }
+
+    fn act(
+        &self,
+        feats: Tensor<2>,
+        batch: usize,
+        cfg: &RunConfig,
+        dims: Dims,
+        rng: &mut ChaCha8Rng,
+    ) -> Tensor<3> {
+        let p = &cfg.policy;
+        let [n, f] = feats.dims();
+        let cond = feats.reshape([batch, n / batch * f]);
+        let schedule = NoiseSchedule::new(p.noise.clone());
+        sample_actions(
+            self,
+            &schedule,
+            cond,
+            p.inference,
+            p.horizon,
+            dims.action,
+            rng,
+        )
+    }
+
+    fn chunk_start(_: &RunConfig) -> usize {
+        0
+    }
+}
+
+/// The auxiliary decoders of joint training for a policy's encoders: one set for `aux.tasks`,
+/// or none when the list is empty. Every class builds its own network first and these after
+/// it, so the policy's initial weights do not depend on the tasks.
+pub fn aux_decoders(
+    cfg: &PolicyConfig,
+    aux: &AuxConfig,
+    dims: Dims,
+    device: &Device,
+) -> Vec<AuxHeads> {
+    if aux.tasks.is_empty() {
+        return Vec::new();
+    }
+    let crop = cfg
+        .crop
+        .expect("joint training needs policy.crop (checked on load)");
+    vec![AuxHeads::new(
+        aux,
+        cfg.encoder.out_dim,
+        cfg.encoder.downsampling(),
+        dims.cameras,
+        crop,
+        device,
+    )]
 }
 
 /// Host image batch -> tensor (n, 3, h, w).

@@ -203,9 +203,22 @@ fn adamw_composed(
 
 /// Move `ema` toward `model` with the decay of `step`.
 pub fn ema_update<M: Module, E: Module>(ema: E, model: &M, cfg: &OptimConfig, step: usize) -> E {
+    ema_update_except(ema, model, cfg, step, |_| false)
+}
+
+/// [`ema_update`] for every parameter but those `fixed` names, which keep their EMA value
+/// bit for bit (a frozen encoder's: `d * p + (1 - d) * p` need not round back to `p`).
+pub fn ema_update_except<M: Module, E: Module>(
+    ema: E,
+    model: &M,
+    cfg: &OptimConfig,
+    step: usize,
+    fixed: impl Fn(&str) -> bool,
+) -> E {
     let decay = ema_decay(cfg, step) as f32;
     let mut current: HashMap<String, Tensor<1>> = params::collect(model)
         .into_iter()
+        .filter(|p| !fixed(&p.path))
         .map(|p| (p.path, p.value))
         .collect();
     params::replace(ema, |path, e| match current.remove(path) {

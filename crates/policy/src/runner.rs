@@ -1,10 +1,11 @@
-//! Inference: a trained Diffusion Policy behind the [`Policy`] trait, with receding-horizon
-//! execution (predict Tp actions from To observations, execute Ta of them, predict again).
+//! Inference: a trained policy of any class behind the [`Policy`] trait, with receding-horizon
+//! execution (predict an action chunk from To observations, execute Ta of them, predict again).
 
 use crate::checkpoint::{self, Normalizers, Sidecar};
+use crate::class::{ClassVisitor, PolicyNet};
 use crate::config::RunConfig;
-use crate::model::{DiffusionModel, Dims, sample_actions};
-use crate::scheduler::{NoiseSchedule, Sampler};
+use crate::model::{DiffusionModel, Dims};
+use crate::scheduler::Sampler;
 use anyhow::{Result, bail};
 use manirep_data::Observation;
 use manirep_data::loader::crop_to_planar;
@@ -12,7 +13,7 @@ use manirep_nn::{Device, Tensor, TensorData, backend};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::VecDeque;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// What an evaluator drives: observations in, one action out per step.
@@ -23,64 +24,82 @@ pub trait Policy: Send {
     fn act(&mut self, obs: &Observation) -> Vec<f32>;
 }
 
-/// A trained Diffusion Policy, shareable across evaluation threads.
-pub struct DiffusionPolicy {
+/// A trained policy of any class, shareable across evaluation threads: observation histories
+/// in, the actions to execute out.
+pub trait ChunkPolicy: Send + Sync {
+    /// The run configuration it was trained with (inference settings as overridden).
+    fn config(&self) -> &RunConfig;
+    /// Action chunks for a batch of observation histories (each exactly To frames, oldest
+    /// first): returns, per history, the Ta actions to execute (unnormalised).
+    fn predict(
+        &self,
+        histories: &[Vec<Observation>],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<Vec<f32>>>>;
+}
+
+/// A trained policy network with what inference needs besides its weights.
+pub struct LoadedPolicy<M> {
     /// Network weights used for inference (the EMA weights of a checkpoint).
-    pub model: DiffusionModel,
+    pub model: M,
     /// Run configuration.
     pub config: RunConfig,
     /// Widths.
     pub dims: Dims,
     /// Normalisers.
     pub normalizers: Normalizers,
-    /// Noise schedule.
-    pub schedule: NoiseSchedule,
-    /// Sampler for action chunks.
-    pub sampler: Sampler,
     /// Inference device.
     pub device: Device,
 }
 
-impl DiffusionPolicy {
-    /// Load the EMA weights (or the raw weights with `ema = false`) of a checkpoint.
+/// A trained Diffusion Policy.
+pub type DiffusionPolicy = LoadedPolicy<DiffusionModel>;
+
+impl<M: PolicyNet> LoadedPolicy<M> {
+    /// Load the EMA weights (or the raw weights with `ema = false`) of a checkpoint of class `M`.
     pub fn load(path: &Path, ema: bool, device: &Device) -> Result<Self> {
         let side_path = checkpoint::resolve(path)?;
         let side = checkpoint::read_sidecar(&side_path)?;
+        Self::load_sidecar(&side_path, side, ema, device)
+    }
+
+    fn load_sidecar(side_path: &Path, side: Sidecar, ema: bool, device: &Device) -> Result<Self> {
         let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
         // The initial values are overwritten by the checkpoint's; any seed does.
         let model = backend::seeded_module(device, 0, || {
-            DiffusionModel::new(&side.config.policy, side.dims, device)
+            M::build_for_inference(&side.config, side.dims, device)
         });
-        let model = checkpoint::load_module(
-            model,
-            &tensors,
-            if ema { "ema" } else { "model" },
-            device,
-            &side_path,
-        )?;
+        let prefix = if ema { "ema" } else { "model" };
+        let model = checkpoint::load_module(model, &tensors, prefix, device, side_path)?;
         Ok(Self::from_parts(model, &side, device.clone()))
     }
 
     /// Assemble from a model and a sidecar.
-    pub fn from_parts(model: DiffusionModel, side: &Sidecar, device: Device) -> Self {
+    pub fn from_parts(model: M, side: &Sidecar, device: Device) -> Self {
         Self {
             model,
             config: side.config.clone(),
             dims: side.dims,
             normalizers: side.normalizers.clone(),
-            schedule: NoiseSchedule::new(side.config.policy.noise.clone()),
-            sampler: side.config.policy.inference,
             device,
         }
     }
 
-    /// Action chunks for a batch of observation histories (each exactly To frames, oldest
-    /// first): returns, per history, the Ta actions to execute (unnormalised).
-    pub fn predict(
-        &self,
-        histories: &[Vec<Observation>],
-        rng: &mut ChaCha8Rng,
-    ) -> Result<Vec<Vec<Vec<f32>>>> {
+    /// Use `sampler` at inference instead of the configured one.
+    pub fn set_sampler(&mut self, sampler: Sampler) -> Result<()> {
+        if !M::SAMPLES {
+            bail!(
+                "a {} policy has no sampler to set",
+                self.config.policy.kind.name()
+            );
+        }
+        self.config.policy.inference = sampler;
+        Ok(())
+    }
+
+    /// The histories' images (one (B * To, 3, h, w) tensor per camera, centre-cropped) and
+    /// normalised low-dim state (B * To, S).
+    fn inputs(&self, histories: &[Vec<Observation>]) -> Result<(Vec<Tensor<4>>, Tensor<2>)> {
         let p = &self.config.policy;
         let (b, to) = (histories.len(), p.n_obs_steps);
         let mut cams: Vec<Vec<f32>> = vec![Vec::new(); self.dims.cameras];
@@ -147,32 +166,81 @@ impl DiffusionPolicy {
             .map(|(v, &(h, w))| Tensor::<4>::from_data(TensorData::new(v, [b * to, 3, h, w]), d))
             .collect();
         let low = Tensor::<2>::from_data(TensorData::new(low, [b * to, self.dims.low_dim]), d);
-        let cond = self.model.condition(images, low, b);
-        let x = sample_actions(
-            &self.model,
-            &self.schedule,
-            cond,
-            self.sampler,
-            p.horizon,
-            self.dims.action,
-            rng,
-        );
-        let mut values = manirep_nn::params::to_vec(&x.reshape([b * p.horizon * self.dims.action]));
+        Ok((images, low))
+    }
+}
+
+impl<M: PolicyNet> ChunkPolicy for LoadedPolicy<M> {
+    fn config(&self) -> &RunConfig {
+        &self.config
+    }
+
+    fn predict(
+        &self,
+        histories: &[Vec<Observation>],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<Vec<f32>>>> {
+        let (images, low) = self.inputs(histories)?;
+        let (cfg, b, a) = (&self.config, histories.len(), self.dims.action);
+        let feats = self.model.features(images, low);
+        let chunk = self.model.act(feats, b, cfg, self.dims, rng);
+        let len = chunk.dims()[1];
+        let mut values = manirep_nn::params::to_vec(&chunk.reshape([b * len * a]));
         self.normalizers.action.unnormalize(&mut values);
-        let a = self.dims.action;
+        // Execute window positions To - 1 .. To - 1 + Ta of the chunk.
+        let first = cfg.policy.n_obs_steps - 1 - M::chunk_start(cfg);
         Ok((0..b)
             .map(|i| {
-                (to - 1..to - 1 + p.n_action_steps)
-                    .map(|t| values[(i * p.horizon + t) * a..(i * p.horizon + t + 1) * a].to_vec())
+                (first..first + cfg.policy.n_action_steps)
+                    .map(|t| values[(i * len + t) * a..(i * len + t + 1) * a].to_vec())
                     .collect()
             })
             .collect())
     }
 }
 
-/// Receding-horizon execution of a shared [`DiffusionPolicy`] for one environment.
+struct Load<'a> {
+    side_path: PathBuf,
+    side: Sidecar,
+    ema: bool,
+    sampler: Option<Sampler>,
+    device: &'a Device,
+}
+
+impl ClassVisitor for Load<'_> {
+    type Output = Result<Arc<dyn ChunkPolicy>>;
+    fn visit<M: PolicyNet>(self) -> Self::Output {
+        let mut policy =
+            LoadedPolicy::<M>::load_sidecar(&self.side_path, self.side, self.ema, self.device)?;
+        if let Some(s) = self.sampler {
+            policy.set_sampler(s)?;
+        }
+        Ok(Arc::new(policy))
+    }
+}
+
+/// Load a checkpoint of any class: its EMA weights (raw with `ema = false`), with `sampler`
+/// replacing the configured one when given.
+pub fn load_policy(
+    path: &Path,
+    ema: bool,
+    sampler: Option<Sampler>,
+    device: &Device,
+) -> Result<Arc<dyn ChunkPolicy>> {
+    let side_path = checkpoint::resolve(path)?;
+    let side = checkpoint::read_sidecar(&side_path)?;
+    side.config.policy.kind.visit(Load {
+        side_path,
+        side,
+        ema,
+        sampler,
+        device,
+    })
+}
+
+/// Receding-horizon execution of a shared [`ChunkPolicy`] for one environment.
 pub struct Runner {
-    policy: Arc<DiffusionPolicy>,
+    policy: Arc<dyn ChunkPolicy>,
     /// The observation's images the policy reads, in its order (`None`: all, as they come).
     cameras: Option<Vec<usize>>,
     history: VecDeque<Observation>,
@@ -182,7 +250,7 @@ pub struct Runner {
 
 impl Runner {
     /// A runner over `policy`, fed every camera of the observations in their order.
-    pub fn new(policy: Arc<DiffusionPolicy>) -> Self {
+    pub fn new(policy: Arc<dyn ChunkPolicy>) -> Self {
         Self {
             policy,
             cameras: None,
@@ -196,8 +264,8 @@ impl Runner {
     /// environment whose observations hold `env_cameras` in that order (a store key
     /// `image_<name>` or `<name>` names camera `<name>`): a policy trained on the top camera
     /// alone runs in a task that renders two.
-    pub fn for_cameras(policy: Arc<DiffusionPolicy>, env_cameras: &[String]) -> Result<Self> {
-        let keys = &policy.config.data.cameras;
+    pub fn for_cameras(policy: Arc<dyn ChunkPolicy>, env_cameras: &[String]) -> Result<Self> {
+        let keys = &policy.config().data.cameras;
         let found: Option<Vec<usize>> = keys
             .iter()
             .map(|k| {
@@ -240,7 +308,7 @@ impl Policy for Runner {
             }
             None => obs,
         };
-        let to = self.policy.config.policy.n_obs_steps;
+        let to = self.policy.config().policy.n_obs_steps;
         // Before To frames exist the first one is repeated, as the sampler's padding does.
         while self.history.len() < to {
             self.history.push_back(obs.clone());

@@ -7,10 +7,10 @@
 
 use crate::aux::StepPass;
 use crate::checkpoint::{self, Normalizers, Sidecar, TensorMap};
+use crate::class::{ClassVisitor, PolicyNet};
 use crate::config::{AuxTask, DataConfig, GradientRule, RunConfig};
-use crate::model::{DiffusionModel, Dims};
-use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update};
-use crate::scheduler::NoiseSchedule;
+use crate::model::Dims;
+use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update_except};
 use crate::validation::ValidationSet;
 use anyhow::{Context, Result, bail};
 use manirep_data::MinMax;
@@ -20,7 +20,6 @@ use manirep_data::loader::{
 use manirep_data::sampler::{BatchOrder, SequenceSampler, split_episodes};
 use manirep_data::store::{EpisodeStore, Values};
 use manirep_nn::backend;
-use manirep_nn::burn::module::Module;
 use manirep_nn::params;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -279,19 +278,19 @@ pub fn metrics(run_dir: &Path) -> Result<Vec<MetricsRow>> {
 }
 
 /// The model, EMA and optimiser state at some step.
-struct State {
-    model: DiffusionModel,
-    ema: DiffusionModel,
+struct State<M> {
+    model: M,
+    ema: M,
     adam: AdamState,
     step: usize,
 }
 
-fn resume_state(
+fn resume_state<M: PolicyNet>(
     side_path: &Path,
     cfg: &RunConfig,
     data: &LoadedData,
     train_dev: &manirep_nn::Device,
-) -> Result<State> {
+) -> Result<State<M>> {
     let side = checkpoint::read_sidecar(side_path)?;
     if side.config.policy != cfg.policy
         || side.config.data != cfg.data
@@ -312,9 +311,7 @@ fn resume_state(
     let tensors = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
     let inner = train_dev.clone().inner();
     // The initial values are overwritten by the checkpoint's; any seed does.
-    let model = backend::seeded_module(train_dev, 0, || {
-        DiffusionModel::with_aux(&cfg.policy, &cfg.aux, data.dims, train_dev)
-    });
+    let model = backend::seeded_module(train_dev, 0, || M::build(cfg, data.dims, train_dev));
     let model = checkpoint::load_module(model, &tensors, "model", train_dev, side_path)?;
     let ema = checkpoint::load_module(model.valid(), &tensors, "ema", &inner, side_path)?;
     let adam = checkpoint::load_adam(&tensors, side.adam_t, &inner);
@@ -326,7 +323,12 @@ fn resume_state(
     })
 }
 
-fn save_state(dir: &Path, cfg: &RunConfig, data: &LoadedData, st: &State) -> Result<PathBuf> {
+fn save_state<M: PolicyNet>(
+    dir: &Path,
+    cfg: &RunConfig,
+    data: &LoadedData,
+    st: &State<M>,
+) -> Result<PathBuf> {
     let mut tensors = TensorMap::new();
     checkpoint::add_module(&mut tensors, "model", &st.model);
     checkpoint::add_module(&mut tensors, "ema", &st.ema);
@@ -477,8 +479,29 @@ fn median(v: &mut [f64]) -> f64 {
     v[v.len() / 2]
 }
 
-/// Train (or resume) a policy.
+/// Train (or resume) a policy of the class `policy.kind` names.
 pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
+    cfg.policy.kind.visit(Train { cfg, opts })
+}
+
+struct Train<'a> {
+    cfg: &'a RunConfig,
+    opts: &'a TrainOptions,
+}
+
+impl ClassVisitor for Train<'_> {
+    type Output = Result<TrainSummary>;
+    fn visit<M: PolicyNet>(self) -> Self::Output {
+        train_net::<M>(self.cfg, self.opts)
+    }
+}
+
+/// Whether `path` names a parameter that training leaves as it is.
+fn fixed_parameter(cfg: &RunConfig, path: &str) -> bool {
+    cfg.policy.encoder.frozen && path.starts_with("obs_encoder.")
+}
+
+fn train_net<M: PolicyNet>(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &cfg.train;
     manirep_nn::conv::set_conv_precision(tc.precision)
         .map_err(|e| anyhow::anyhow!("train.precision = \"{}\": {e}", tc.precision.name()))?;
@@ -502,7 +525,7 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         Some(side) => resume_state(&side, cfg, &data, &train_dev)?,
         None => {
             let model = backend::seeded_module(&train_dev, tc.seed, || {
-                DiffusionModel::with_aux(&cfg.policy, &cfg.aux, data.dims, &train_dev)
+                M::build(cfg, data.dims, &train_dev)
             });
             let ema = model.valid();
             State {
@@ -572,7 +595,6 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let picture_batch = picture_batch(cfg, &data, &spec);
     let validation = ValidationSet::new(cfg, &data.dataset, &data.val_episodes);
     let inner = train_dev.clone().inner();
-    let schedule = NoiseSchedule::new(p.noise.clone());
     let total = tc.steps;
     let end = opts.stop_after.map_or(total, |s| s.min(total));
     let mut loader = Loader::spawn(
@@ -597,7 +619,9 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         // The interference passes run before the step's own forward pass: each backward pass
         // frees its graph, and the step's graph must not share nodes with theirs.
         let joint = !cfg.aux.tasks.is_empty();
+        // A frozen encoder receives no gradient to measure.
         let measure = joint
+            && !p.encoder.frozen
             && cfg.aux.interference_every > 0
             && (st.step + 1) % cfg.aux.interference_every == 0;
         // PCGrad computes both gradients anyway and measures on the way.
@@ -605,7 +629,6 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         let pass = StepPass {
             model: &st.model,
             cfg,
-            schedule: &schedule,
             batch: &batch,
             dims: data.dims,
             device: &train_dev,
@@ -638,7 +661,9 @@ pub fn train(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
         let lr = cosine_lr(&tc.optim, st.step, total);
         let (model, norm) = adamw_step(st.model, g, &mut st.adam, &tc.optim, lr);
         st.model = model;
-        st.ema = ema_update(st.ema, &st.model, &tc.optim, st.step);
+        st.ema = ema_update_except(st.ema, &st.model, &tc.optim, st.step, |path| {
+            fixed_parameter(cfg, path)
+        });
         st.step += 1;
 
         let ms = t0.elapsed().as_secs_f64() * 1e3;

@@ -1,28 +1,28 @@
 //! Learning signals without rollouts, scored on held-out demonstrations at every checkpoint:
 //!
-//! - the **validation loss**: the epsilon-prediction MSE of the training objective on windows
-//!   of the validation episodes, with noise and diffusion steps fixed by a constant seed (every
-//!   step of the schedule equally often), so that two checkpoints, or two runs on the same
-//!   split, are scored on exactly the same problem;
-//! - the **open-loop action error**: the MSE between the action chunk the policy samples (its
-//!   configured sampler, fixed noise) and the demonstration's, over the whole prediction
-//!   horizon, in normalised units (actions scaled to [-1, 1]).
+//! - the **validation loss**: the class's training objective (Diffusion Policy's
+//!   epsilon-prediction MSE, a BC head's action MSE) on windows of the validation episodes,
+//!   with every random draw fixed by a constant seed (for diffusion: noise, and every step of
+//!   the schedule equally often), so that two checkpoints, or two runs on the same split, are
+//!   scored on exactly the same problem;
+//! - the **open-loop action error**: the MSE between the action chunk the policy predicts (its
+//!   configured sampler, fixed noise) and the demonstration's at the same window positions
+//!   (Diffusion Policy's: the whole prediction horizon), in normalised units (actions scaled
+//!   to [-1, 1]).
 //!
 //! Windows are centred crops (as at inference), spread evenly over the validation episodes.
 
 use crate::checkpoint;
+use crate::class::{ClassVisitor, PolicyNet};
 use crate::config::RunConfig;
-use crate::model::{
-    DiffusionModel, Dims, batch_inputs, noise_prediction_loss, randn, sample_actions,
-};
-use crate::runner::DiffusionPolicy;
-use crate::scheduler::NoiseSchedule;
+use crate::model::{Dims, batch_inputs};
+use crate::runner::LoadedPolicy;
 use crate::train::load_data;
 use anyhow::{Result, bail};
 use manirep_data::loader::{Batch, BatchSpec, Dataset, batch_of};
 use manirep_data::sampler::SequenceSampler;
 use manirep_nn::backend;
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -93,58 +93,44 @@ impl ValidationSet {
     }
 
     /// Score `model` (the EMA weights, on an inference device).
-    pub fn score(
+    pub fn score<M: PolicyNet>(
         &self,
-        model: &DiffusionModel,
+        model: &M,
         cfg: &RunConfig,
         dims: Dims,
         device: &Device,
     ) -> ValidationScore {
-        let p = &cfg.policy;
-        let schedule = NoiseSchedule::new(p.noise.clone());
-        let steps = schedule.config.num_train_timesteps;
         // Every stride-th window is sampled, so that the sampled ones span the episodes.
         let stride = LOSS_WINDOWS / ACTION_WINDOWS;
+        let to = cfg.policy.n_obs_steps;
+        let start = M::chunk_start(cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(NOISE_SEED);
         let (mut loss_sum, mut windows) = (0.0, 0);
         let (mut err_sum, mut sampled) = (0.0, 0);
         for batch in &self.batches {
             let b = batch.size;
             let (images, low_dim) = batch_inputs(batch, dims, device);
-            let cond = model.condition(images, low_dim, b);
-            let shape = [b, p.horizon, dims.action];
-            let actions =
-                Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), shape), device);
-            let noise = randn(&mut rng, b * p.horizon * dims.action);
-            let t: Vec<usize> = (windows..windows + b).map(|i| i % steps).collect();
-            let loss = noise_prediction_loss(model, &schedule, cond.clone(), actions, noise, &t);
+            let feats = model.features(images, low_dim);
+            let loss = model.held_out_loss(feats.clone(), batch, windows, cfg, dims, &mut rng);
             loss_sum += loss.into_scalar::<f32>() as f64 * b as f64;
             let pick: Vec<usize> = (0..b).filter(|i| (windows + i) % stride == 0).collect();
             windows += b;
             if pick.is_empty() {
                 continue;
             }
-            let rows = Tensor::<1, manirep_nn::Int>::from_ints(
-                pick.iter()
-                    .map(|&i| i as i64)
-                    .collect::<Vec<_>>()
-                    .as_slice(),
-                device,
-            );
-            let chunk = sample_actions(
-                model,
-                &schedule,
-                cond.select(0, rows),
-                p.inference,
-                p.horizon,
-                dims.action,
-                &mut rng,
-            );
-            let got =
-                manirep_nn::params::to_vec(&chunk.reshape([pick.len() * p.horizon * dims.action]));
-            let per = p.horizon * dims.action;
+            let frames: Vec<i64> = pick
+                .iter()
+                .flat_map(|&i| (i * to..(i + 1) * to).map(|f| f as i64))
+                .collect();
+            let rows = Tensor::<1, manirep_nn::Int>::from_ints(frames.as_slice(), device);
+            let chunk = model.act(feats.select(0, rows), pick.len(), cfg, dims, &mut rng);
+            let len = chunk.dims()[1];
+            let got = manirep_nn::params::to_vec(&chunk.reshape([pick.len() * len * dims.action]));
+            // The demonstration's actions at the chunk's window positions.
+            let (per, window) = (len * dims.action, cfg.policy.horizon * dims.action);
             for (k, &i) in pick.iter().enumerate() {
-                let want = &batch.actions[i * per..(i + 1) * per];
+                let first = i * window + start * dims.action;
+                let want = &batch.actions[first..first + per];
                 let have = &got[k * per..(k + 1) * per];
                 err_sum += want
                     .iter()
@@ -161,6 +147,22 @@ impl ValidationSet {
             windows,
             action_windows: sampled,
         }
+    }
+}
+
+struct Validate<'a> {
+    side_path: &'a Path,
+    cfg: &'a RunConfig,
+    set: &'a ValidationSet,
+    dims: Dims,
+}
+
+impl ClassVisitor for Validate<'_> {
+    type Output = Result<ValidationScore>;
+    fn visit<M: PolicyNet>(self) -> Self::Output {
+        let device = backend::device(self.cfg.device).map_err(anyhow::Error::msg)?;
+        let policy = LoadedPolicy::<M>::load(self.side_path, true, &device)?;
+        Ok(self.set.score(&policy.model, self.cfg, self.dims, &device))
     }
 }
 
@@ -188,9 +190,12 @@ pub fn validate_checkpoint(path: &Path, store: Option<&Path>) -> Result<Validati
             cfg.data.val_ratio
         );
     };
-    let device = backend::device(cfg.device).map_err(anyhow::Error::msg)?;
-    let policy = DiffusionPolicy::load(&side_path, true, &device)?;
-    Ok(set.score(&policy.model, &cfg, data.dims, &device))
+    cfg.policy.kind.visit(Validate {
+        side_path: &side_path,
+        cfg: &cfg,
+        set: &set,
+        dims: data.dims,
+    })
 }
 
 #[cfg(test)]
