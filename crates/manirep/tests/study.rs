@@ -156,3 +156,70 @@ fn smoke_study_survives_a_kill_and_writes_every_output() {
         results
     );
 }
+
+#[test]
+fn a_study_compares_policy_classes_side_by_side() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = dir.path().join("classes.toml");
+    std::fs::write(
+        &study,
+        r#"name = "classes"
+description = "Diffusion Policy beside a BC MLP head, tens of steps: the numbers are not results."
+config = "pusht-baseline"
+set = ["train.steps=20", "train.batch_size=8", "train.log_every=5", "train.optim.warmup_steps=5"]
+demos = [4]
+seeds = [0]
+workers = 2
+
+[[setting]]
+name = "pusht"
+task = "pusht:48"
+
+[[method]]
+name = "baseline"
+
+[[method]]
+name = "bc-mlp"
+config = "pusht-bc-mlp"
+
+[eval]
+checkpoint_every = 10
+last_checkpoints = 2
+scenarios = 3
+sampler = "ddim-8"
+"#,
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    let st = Command::new(exe())
+        .arg("study")
+        .arg(&study)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(out.join("results.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    for method in ["baseline", "bc-mlp"] {
+        let steps: Vec<&serde_json::Value> = rows
+            .iter()
+            .filter(|r| r["method"] == method)
+            .map(|r| &r["step"])
+            .collect();
+        assert_eq!(steps, [10, 20], "{method}: evaluated checkpoints");
+    }
+    let cfg =
+        std::fs::read_to_string(out.join("cells/pusht/bc-mlp/demos-4/seed-0/run/config.toml"))
+            .unwrap();
+    assert!(cfg.contains("kind = \"bc-mlp\""), "{cfg}");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("| bc-mlp |"), "report.md has no bc-mlp row");
+}

@@ -147,6 +147,7 @@ macro_rules! policy_classes {
 
 policy_classes! {
     Diffusion = "diffusion" => crate::model::DiffusionModel,
+    BcMlp = "bc-mlp" => crate::bc_mlp::BcMlpModel,
 }
 
 impl PolicyKind {

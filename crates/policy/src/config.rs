@@ -3,6 +3,7 @@
 //! Every section denies unknown keys, so a typo is an error that names the key instead of a
 //! silently ignored setting. A run writes its fully resolved configuration next to its outputs.
 
+use crate::bc_mlp::MlpConfig;
 use crate::class::PolicyKind;
 use crate::optim::OptimConfig;
 use crate::scheduler::{NoiseConfig, Sampler};
@@ -86,6 +87,9 @@ pub struct PolicyConfig {
     /// Sampler used at inference.
     #[serde(default = "d_sampler")]
     pub inference: Sampler,
+    /// The MLP head of a `bc-mlp` policy (its defaults when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mlp: Option<MlpConfig>,
 }
 
 fn d_horizon() -> usize {
@@ -396,6 +400,14 @@ pub const PRESETS: &[(&str, &str)] = &[
     (
         "pickplace-flow",
         include_str!("../../../configs/pickplace-flow.toml"),
+    ),
+    (
+        "pusht-bc-mlp",
+        include_str!("../../../configs/pusht-bc-mlp.toml"),
+    ),
+    (
+        "pickplace-bc-mlp",
+        include_str!("../../../configs/pickplace-bc-mlp.toml"),
     ),
 ];
 

@@ -7,6 +7,7 @@
 //! studies.
 
 pub mod aux;
+pub mod bc_mlp;
 pub mod checkpoint;
 pub mod class;
 pub mod config;
