@@ -6,11 +6,9 @@
 //! frame's camera matrices, `camera_<camera>`, replayed the same way.
 
 use crate::{RemoteEnv, remote_config};
+use manirep_data::keys::{CameraArray, SIM_STATE as STATE_KEY};
 use manirep_data::store::{ArrayData, DType, EpisodeStore, StoreWriter, Values};
 use std::path::Path;
-
-/// The key holding each frame's full simulator state.
-pub const STATE_KEY: &str = "sim_state";
 
 /// Whether the store at `path` was recorded from a worker task with replayable states.
 pub fn replayable(store: &EpisodeStore) -> Option<String> {
@@ -43,16 +41,16 @@ fn episode_states(store: &EpisodeStore, e: usize) -> Result<(Vec<f64>, usize), S
     }
 }
 
-/// `<prefix><camera>` for each camera, less the keys the store has unless `replace`.
+/// The `kind` array of each camera, less the keys the store has unless `replace`.
 fn keys_to_write(
     store: &EpisodeStore,
     cameras: &[String],
-    prefix: &str,
+    kind: CameraArray,
     replace: bool,
 ) -> Vec<String> {
     cameras
         .iter()
-        .map(|c| format!("{prefix}{c}"))
+        .map(|c| kind.key(c))
         .filter(|k| replace || store.key(k).is_none())
         .collect()
 }
@@ -69,7 +67,7 @@ pub fn camera_projections(
     let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
     let (store, mut env) = open_replay(path)?;
     let cameras = manirep_sim::Env::spec(&env).cameras.clone();
-    let wanted = keys_to_write(&store, &cameras, "camera_", replace);
+    let wanted = keys_to_write(&store, &cameras, CameraArray::Projection, replace);
     if wanted.is_empty() {
         return Ok(wanted);
     }
@@ -89,7 +87,7 @@ pub fn camera_projections(
     let mut writer = StoreWriter::open_append(path).map_err(|e| err(&e))?;
     let n = store.num_frames();
     for (cam, v) in cameras.iter().zip(values) {
-        let key = format!("camera_{cam}");
+        let key = CameraArray::Projection.key(cam);
         if !wanted.contains(&key) {
             continue;
         }
@@ -107,13 +105,13 @@ pub fn camera_projections(
 /// What one camera's replayed episode gives, from its frames' states (one row each).
 type EpisodePass<'a> = dyn FnMut(&mut RemoteEnv, &str, &[&[f64]]) -> Result<Values, String> + 'a;
 
-/// Writes `<prefix><camera>` for every camera of the store's task, `dtype` and `[h, w, tail..]`
+/// Writes the `kind` array of every camera of the store's task, `dtype` and `[h, w, tail..]`
 /// per frame, from `episode` run on each episode's states; keys that exist are kept unless
 /// `replace`. One camera per pass, streamed episode by episode: each key is one crash-safe
 /// add and memory stays at one episode. Returns the keys written.
 fn per_camera_pass(
     path: &Path,
-    prefix: &str,
+    kind: CameraArray,
     dtype: DType,
     tail: &[usize],
     replace: bool,
@@ -124,14 +122,14 @@ fn per_camera_pass(
     let (store, mut env) = open_replay(path)?;
     let cameras = manirep_sim::Env::spec(&env).cameras.clone();
     let (h, w) = manirep_sim::Env::spec(&env).image_size;
-    let wanted = keys_to_write(&store, &cameras, prefix, replace);
+    let wanted = keys_to_write(&store, &cameras, kind, replace);
     if wanted.is_empty() {
         return Ok(wanted);
     }
     let mut writer = StoreWriter::open_append(path).map_err(|e| err(&e))?;
     let episodes = store.num_episodes();
     for key in &wanted {
-        let cam = key.strip_prefix(prefix).expect("prefixed");
+        let cam = key.strip_prefix(kind.prefix()).expect("prefixed");
         let mut new = writer
             .begin_array(key, dtype, &[&[h, w][..], tail].concat(), replace)
             .map_err(|x| err(&x))?;
@@ -157,7 +155,7 @@ pub fn exact_flow(
 ) -> Result<Vec<String>, String> {
     per_camera_pass(
         path,
-        "flow_",
+        CameraArray::Flow,
         DType::F32,
         &[2],
         replace,
@@ -187,7 +185,7 @@ pub fn instance_ids(
 ) -> Result<Vec<String>, String> {
     per_camera_pass(
         path,
-        "ids_",
+        CameraArray::Ids,
         DType::U8,
         &[],
         replace,

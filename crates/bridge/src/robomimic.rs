@@ -4,6 +4,7 @@
 
 use crate::protocol::{Array, DType, Message};
 use crate::worker::{Worker, WorkerSpec};
+use manirep_data::keys::{self, CameraArray};
 use manirep_data::store::{ArrayData, Episode, Values};
 use serde::Deserialize;
 use serde_json::{Value, json};
@@ -180,7 +181,7 @@ fn convert(
     let mut ep = Episode::new();
     let action = get("actions")?;
     ep.insert(
-        "action",
+        keys::ACTION,
         ArrayData::new(vec![len, width(action)], Values::F32(f32s(action))),
     );
     for (key, name) in [("rewards", "reward"), ("dones", "done")] {
@@ -194,7 +195,7 @@ fn convert(
         .flat_map(|t| flat[t * w..(t + 1) * w].iter().copied().chain([t as f64]))
         .collect();
     ep.insert(
-        "sim_state",
+        keys::SIM_STATE,
         ArrayData::new(vec![len, w + 1], Values::F64(sim)),
     );
     let mut agent = vec![Vec::new(); len];
@@ -207,7 +208,7 @@ fn convert(
     }
     let agent_w = agent[0].len();
     ep.insert(
-        "agent_pos",
+        keys::AGENT_POS,
         ArrayData::new(vec![len, agent_w], Values::F32(agent.concat())),
     );
     for (name, _) in &reply.arrays {
@@ -219,7 +220,10 @@ fn convert(
         }
         let a = get(name)?;
         if let Some(camera) = key.strip_suffix("_image") {
-            ep.insert(format!("image_{camera}"), image(a, flip, path, demo, key)?);
+            ep.insert(
+                CameraArray::Image.key(camera),
+                image(a, flip, path, demo, key)?,
+            );
         } else {
             let shape = [vec![len], a.shape[1..].to_vec()].concat();
             ep.insert(

@@ -17,6 +17,7 @@
 //! Annotation runs after collection: a store with annotated keys takes further episodes only
 //! if they supply those keys too (see [`crate::store`]).
 
+use crate::keys::{self, CameraArray};
 use std::collections::BTreeSet;
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -603,7 +604,7 @@ impl GripperSource {
         };
         GripperSource {
             trace: cols("trace").unwrap_or_else(|| pusht("agent_contact", 1)),
-            position: cols("position").unwrap_or_else(|| pusht("agent_pos", 2)),
+            position: cols("position").unwrap_or_else(|| pusht(keys::AGENT_POS, 2)),
             epsilon: k.and_then(|k| k.get("epsilon")).and_then(Value::as_f64),
         }
     }
@@ -645,7 +646,7 @@ fn parse_camera(name: &str, v: &Value) -> CameraModel {
     }
     if v.get("model").and_then(Value::as_str) == Some("pinhole") {
         return CameraModel::PerFrame {
-            key: format!("camera_{name}"),
+            key: CameraArray::Projection.key(name),
         };
     }
     let num = |k: &str| v.get(k).and_then(Value::as_f64);
@@ -677,11 +678,14 @@ enum Job {
 impl Job {
     fn keys(&self) -> Vec<String> {
         match self {
-            Job::Mask { cam } => vec![format!("mask_{cam}")],
+            Job::Mask { cam } => vec![CameraArray::Mask.key(cam)],
             Job::Keypoints { cam, .. } => {
-                vec![format!("keypoints_{cam}"), format!("keypoints_valid_{cam}")]
+                vec![
+                    CameraArray::Keypoints.key(cam),
+                    CameraArray::KeypointsValid.key(cam),
+                ]
             }
-            Job::Flow { cam, .. } => vec![format!("flow_{cam}")],
+            Job::Flow { cam, .. } => vec![CameraArray::Flow.key(cam)],
         }
     }
 }
@@ -791,7 +795,7 @@ pub fn annotate_store_with(
                         )
                     })?;
                 for (cam, _) in &cameras {
-                    let ids = format!("ids_{cam}");
+                    let ids = CameraArray::Ids.key(cam);
                     match store.key(&ids) {
                         Some(k) if k.dtype == DType::U8 && k.frame_shape().len() == 2 => {
                             jobs.push(Job::Mask { cam: cam.clone() });
@@ -805,7 +809,7 @@ pub fn annotate_store_with(
                         }
                         None => skip(
                             &mut report,
-                            format!("mask_{cam}"),
+                            CameraArray::Mask.key(cam),
                             format!("no key '{ids}'"),
                         ),
                     }
@@ -849,7 +853,7 @@ pub fn annotate_store_with(
                         _ => None,
                     };
                     match missing {
-                        Some(reason) => skip(&mut report, format!("keypoints_{cam}"), reason),
+                        Some(reason) => skip(&mut report, CameraArray::Keypoints.key(cam), reason),
                         None => jobs.push(Job::Keypoints {
                             cam: cam.clone(),
                             model: model.clone(),
@@ -859,7 +863,7 @@ pub fn annotate_store_with(
             }
             AuxGt::Flow => {
                 for (cam, _) in &cameras {
-                    let key = format!("flow_{cam}");
+                    let key = CameraArray::Flow.key(cam);
                     let estimated = annotations
                         .get(&key)
                         .and_then(|a| a.get("method"))
@@ -873,7 +877,7 @@ pub fn annotate_store_with(
                         );
                         continue;
                     }
-                    let image = format!("image_{cam}");
+                    let image = CameraArray::Image.key(cam);
                     match store.key(&image) {
                         Some(k)
                             if k.dtype == DType::U8
@@ -917,8 +921,8 @@ pub fn annotate_store_with(
     for job in &jobs {
         let (written, record) = match job {
             Job::Mask { cam } => {
-                let key = format!("mask_{cam}");
-                let ids = format!("ids_{cam}");
+                let key = CameraArray::Mask.key(cam);
+                let ids = CameraArray::Ids.key(cam);
                 let shape = store.key(&ids).expect("planned").frame_shape().to_vec();
                 let mut new = writer.begin_array(&key, DType::U8, &shape, opts.replace)?;
                 for e in 0..episodes {
@@ -936,8 +940,8 @@ pub fn annotate_store_with(
                 (vec![new.finish()?], vec![(key, record)])
             }
             Job::Keypoints { cam, model } => {
-                let key = format!("keypoints_{cam}");
-                let valid_key = format!("keypoints_valid_{cam}");
+                let key = CameraArray::Keypoints.key(cam);
+                let valid_key = CameraArray::KeypointsValid.key(cam);
                 let n = store.num_frames();
                 let (mut kp, mut valid) = (Vec::with_capacity(n * 8), Vec::with_capacity(n * 4));
                 let mut counts = Vec::with_capacity(episodes);
@@ -1025,8 +1029,8 @@ pub fn annotate_store_with(
                 (vec![a, b], vec![(key, record), (valid_key, valid_record)])
             }
             Job::Flow { cam, h, w } => {
-                let key = format!("flow_{cam}");
-                let image = format!("image_{cam}");
+                let key = CameraArray::Flow.key(cam);
+                let image = CameraArray::Image.key(cam);
                 let (h, w) = (*h, *w);
                 let mut new = writer.begin_array(&key, DType::F32, &[h, w, 2], opts.replace)?;
                 for e in 0..episodes {

@@ -5,6 +5,7 @@
 
 use anyhow::{Context, Result};
 use manirep_data::Observation;
+use manirep_data::keys::{self, CameraArray};
 use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
 use manirep_policy::runner::Runner;
 use manirep_policy::{ChunkPolicy, Policy};
@@ -247,12 +248,12 @@ pub fn record_episode(env: &mut dyn Env, seed: u64) -> Result<(Episode, bool)> {
     }
     let mut ep = Episode::new();
     for (c, name) in cams.iter().enumerate() {
-        ep.insert(format!("image_{name}"), to_frames(&frames, c));
+        ep.insert(CameraArray::Image.key(name), to_frames(&frames, c));
     }
     let low: Vec<Vec<f32>> = frames.iter().map(|o| o.low_dim.clone()).collect();
-    ep.insert("agent_pos", rows(&low));
-    ep.insert("action", rows(&actions));
-    ep.insert("state", rows(&states));
+    ep.insert(keys::AGENT_POS, rows(&low));
+    ep.insert(keys::ACTION, rows(&actions));
+    ep.insert(keys::STATE, rows(&states));
     for (key, a) in extras.stacked()? {
         ep.insert(key, a);
     }

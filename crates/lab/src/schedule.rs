@@ -9,6 +9,7 @@ use crate::aggregate::cell_dir;
 use crate::cell::{CellDir, CellPlan, write_json};
 use crate::spec::StudySpec;
 use anyhow::{Context, Result, bail};
+use manirep_data::keys::CameraArray;
 use manirep_data::store::EpisodeStore;
 use manirep_policy::config::AuxTask;
 use serde::{Deserialize, Serialize};
@@ -246,14 +247,14 @@ fn prepare_stores(
 /// derives them from (PushT records ids, worker stores get them by replay); flow unless
 /// present (PushT records it, worker stores get it by replay). Image reconstruction needs none.
 fn missing_ground_truth(store: &EpisodeStore, aux: &[AuxTask]) -> Vec<&'static str> {
-    let has = |prefix: &str| store.keys().iter().any(|k| k.name.starts_with(prefix));
+    let has = |kind: CameraArray| store.keys().iter().any(|k| kind.matches(&k.name));
     let mut out = Vec::new();
     for t in aux {
         let needed = match t {
             AuxTask::Image => false,
-            AuxTask::Mask => !has("mask_") && !has("ids_"),
-            AuxTask::Keypoints => !has("keypoints_"),
-            AuxTask::Flow => !has("flow_"),
+            AuxTask::Mask => !has(CameraArray::Mask) && !has(CameraArray::Ids),
+            AuxTask::Keypoints => !has(CameraArray::Keypoints),
+            AuxTask::Flow => !has(CameraArray::Flow),
         };
         if needed {
             out.push(t.name());

@@ -3,6 +3,7 @@
 
 use anyhow::{Context, Result, bail};
 use manirep_data::Image;
+use manirep_data::keys::CameraArray;
 use manirep_data::store::{Episode, EpisodeStore, Values};
 use manirep_viz::{FilmFrame, FilmOptions, filmstrip, write_png};
 use std::path::Path;
@@ -98,7 +99,7 @@ fn stored_reel(path: &Path, episode: usize, camera: &str) -> Result<Reel> {
 
 /// One camera's frames, ids and flow out of an episode's arrays (`origin` names it in errors).
 fn reel(mut ep: Episode, camera: &str, info: &serde_json::Value, origin: &str) -> Result<Reel> {
-    let image_key = [format!("image_{camera}"), camera.to_string()]
+    let image_key = [CameraArray::Image.key(camera), camera.to_string()]
         .into_iter()
         .find(|k| ep.arrays.contains_key(k))
         .with_context(|| {
@@ -139,11 +140,11 @@ fn reel(mut ep: Episode, camera: &str, info: &serde_json::Value, origin: &str) -
         }
         Ok(Some(a.values))
     };
-    let ids = match per_frame(&format!("ids_{camera}"), h * w)? {
+    let ids = match per_frame(&CameraArray::Ids.key(camera), h * w)? {
         Some(Values::U8(v)) => Some(v.chunks(h * w).map(<[u8]>::to_vec).collect()),
         _ => None,
     };
-    let flow = match per_frame(&format!("flow_{camera}"), h * w * 2)? {
+    let flow = match per_frame(&CameraArray::Flow.key(camera), h * w * 2)? {
         Some(Values::F32(v)) => Some(v.chunks(h * w * 2).map(<[f32]>::to_vec).collect()),
         _ => None,
     };

@@ -15,6 +15,7 @@ use crate::class::PolicyNet;
 use crate::config::{AuxConfig, AuxTask, AuxWeighting, FlowInput};
 use crate::model::{Dims, batch_inputs, step_rng};
 use manirep_data::Image;
+use manirep_data::keys::camera_name;
 use manirep_data::loader::{AuxBatch, Batch};
 use manirep_nn::burn;
 use manirep_nn::burn::module::Module;
@@ -797,10 +798,6 @@ fn task_score(task: AuxTask, c: usize, out: &AuxOutputs, batch: &Batch, to: usiz
             held_out(&values(out.flow[c].clone()), t, &ones(t.len()), n, Loss::L2)
         }
     }
-}
-
-fn camera_name(key: &str) -> &str {
-    key.strip_prefix("image_").unwrap_or(key)
 }
 
 #[cfg(test)]

@@ -49,7 +49,7 @@ fn is_zero(n: &usize) -> bool {
 }
 
 fn d_action() -> String {
-    "action".into()
+    manirep_data::keys::ACTION.into()
 }
 fn d_val() -> f64 {
     0.02

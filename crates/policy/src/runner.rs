@@ -8,6 +8,7 @@ use crate::model::{DiffusionModel, Dims};
 use crate::scheduler::Sampler;
 use anyhow::{Result, bail};
 use manirep_data::Observation;
+use manirep_data::keys::camera_name;
 use manirep_data::loader::crop_to_planar;
 use manirep_nn::{Device, Tensor, TensorData, backend};
 use rand::SeedableRng;
@@ -269,7 +270,7 @@ impl Runner {
         let found: Option<Vec<usize>> = keys
             .iter()
             .map(|k| {
-                let name = k.strip_prefix("image_").unwrap_or(k);
+                let name = camera_name(k);
                 env_cameras.iter().position(|c| c == name || c == k)
             })
             .collect();

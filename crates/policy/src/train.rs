@@ -14,6 +14,7 @@ use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update_except};
 use crate::validation::ValidationSet;
 use anyhow::{Context, Result, bail};
 use manirep_data::MinMax;
+use manirep_data::keys::CameraArray;
 use manirep_data::loader::{
     Batch, BatchSpec, CameraAux, CameraFrames, Dataset, Loader, make_batch,
 };
@@ -390,14 +391,9 @@ fn picture_batch(cfg: &RunConfig, data: &LoadedData, spec: &BatchSpec) -> Option
     ))
 }
 
-/// Suffix naming a camera's ground truth: `image_top` -> `top`, other keys unchanged.
-fn camera_suffix(key: &str) -> &str {
-    key.strip_prefix("image_").unwrap_or(key)
-}
-
 /// Ground truth of the auxiliary tasks for every camera (empty without such tasks). Masks come
 /// from `mask_<camera>`, or are computed from `ids_<camera>` and the task's active ids (native
-/// tasks); keypoints from `keypoints_<camera>`; flow from `flow_<camera>`.
+/// tasks); keypoints from `keypoints_<camera>`; flow from `flow_<camera>` ([`CameraArray`]).
 fn load_aux(store: &EpisodeStore, cfg: &DataConfig, tasks: &[AuxTask]) -> Result<Vec<CameraAux>> {
     let needs = |t| tasks.contains(&t);
     if !(needs(AuxTask::Mask) || needs(AuxTask::Keypoints) || needs(AuxTask::Flow)) {
@@ -424,10 +420,12 @@ fn load_aux(store: &EpisodeStore, cfg: &DataConfig, tasks: &[AuxTask]) -> Result
         .unwrap_or_default();
     let mut out = Vec::new();
     for cam in &cfg.cameras {
-        let sfx = camera_suffix(cam);
         let mut aux = CameraAux::default();
         if needs(AuxTask::Mask) {
-            let (mk, ik) = (format!("mask_{sfx}"), format!("ids_{sfx}"));
+            let (mk, ik) = (
+                CameraArray::Mask.key_for_image(cam),
+                CameraArray::Ids.key_for_image(cam),
+            );
             let bytes = |key: &str| -> Result<Vec<u8>> {
                 match store.read(key, 0..n)?.values {
                     Values::U8(v) => Ok(v),
@@ -450,7 +448,10 @@ fn load_aux(store: &EpisodeStore, cfg: &DataConfig, tasks: &[AuxTask]) -> Result
             });
         }
         if needs(AuxTask::Keypoints) {
-            let (kk, vk) = (format!("keypoints_{sfx}"), format!("keypoints_valid_{sfx}"));
+            let (kk, vk) = (
+                CameraArray::Keypoints.key_for_image(cam),
+                CameraArray::KeypointsValid.key_for_image(cam),
+            );
             if store.key(&kk).is_none() || store.key(&vk).is_none() {
                 return Err(missing(&kk, "run `manirep annotate STORE --aux keypoints`"));
             }
@@ -458,7 +459,7 @@ fn load_aux(store: &EpisodeStore, cfg: &DataConfig, tasks: &[AuxTask]) -> Result
             aux.keypoints_valid = Some(f32s(&vk)?);
         }
         if needs(AuxTask::Flow) {
-            let fk = format!("flow_{sfx}");
+            let fk = CameraArray::Flow.key_for_image(cam);
             if store.key(&fk).is_none() {
                 return Err(missing(&fk, "run `manirep annotate STORE --aux flow`"));
             }

@@ -20,6 +20,7 @@ use crate::pusht::geometry::{Pose, Vec2, convex_overlap};
 use crate::pusht::render::{Camera, Frame, Item, Scene, Shape};
 use crate::views::{Views, describe_top_and_wrist, f32_array};
 use manirep_data::Observation;
+use manirep_data::keys;
 use manirep_data::store::ArrayData;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -576,8 +577,8 @@ impl Env for PickPlace {
             // step while the fingers travel and holds still once they are open, shut or on
             // the block; the keypoints are the gripper's positions at those frames.
             "keypoints": {
-                "trace": { "key": "agent_pos", "columns": [2, 3] },
-                "position": { "key": "agent_pos", "columns": [0, 2] },
+                "trace": { "key": keys::AGENT_POS, "columns": [2, 3] },
+                "position": { "key": keys::AGENT_POS, "columns": [0, 2] },
                 "epsilon": 0.1,
             },
             "block_side": BLOCK_SIDE,

@@ -4,6 +4,7 @@
 
 use crate::pusht::render::{self, Camera, Frame, Scene};
 use manirep_data::Image;
+use manirep_data::keys::CameraArray;
 use manirep_data::store::{ArrayData, Values};
 
 /// Current and previous frames of `N` square cameras.
@@ -102,7 +103,7 @@ impl<const N: usize> Views<N> {
             .map(|(cam, f)| {
                 let (h, w) = (f.rgb.height, f.rgb.width);
                 (
-                    format!("ids_{cam}"),
+                    CameraArray::Ids.key(cam),
                     ArrayData::new(vec![h, w], Values::U8(f.ids.clone())),
                 )
             })
@@ -118,7 +119,7 @@ impl<const N: usize> Views<N> {
                 let f = &self.frames[c];
                 let (h, w) = (f.rgb.height, f.rgb.width);
                 (
-                    format!("flow_{cam}"),
+                    CameraArray::Flow.key(cam),
                     ArrayData::new(vec![h, w, 2], Values::F32(self.flow(c))),
                 )
             })
