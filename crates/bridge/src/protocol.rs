@@ -12,6 +12,15 @@ pub const VERSION: u64 = 1;
 
 /// Largest header accepted, so a corrupt length cannot make us allocate gigabytes.
 const MAX_HEADER: usize = 64 << 20;
+/// Largest array accepted (a batch of renders is megabytes); a corrupt shape is refused.
+const MAX_ARRAY: usize = 4 << 30;
+
+/// Bytes of `shape` elements of `dtype`; `None` when that overflows.
+fn byte_len(dtype: DType, shape: &[usize]) -> Option<usize> {
+    shape
+        .iter()
+        .try_fold(dtype.size(), |acc, &d| acc.checked_mul(d))
+}
 
 /// Element types that cross the pipe.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -105,7 +114,8 @@ macro_rules! typed_access {
 impl Array {
     /// Checks that `bytes` holds exactly `shape`'s elements.
     pub fn new(dtype: DType, shape: Vec<usize>, bytes: Vec<u8>) -> Result<Array, String> {
-        let want = shape.iter().product::<usize>() * dtype.size();
+        let want = byte_len(dtype, &shape)
+            .ok_or_else(|| format!("array of {} {shape:?} overflows", dtype.name()))?;
         if bytes.len() != want {
             return Err(format!(
                 "array of {} {shape:?} needs {want} bytes, has {}",
@@ -246,8 +256,26 @@ impl Message {
         let mut arrays = Vec::with_capacity(specs.len());
         for spec in specs {
             let (name, dtype, shape) = parse_spec(&spec)?;
-            let mut bytes = vec![0u8; shape.iter().product::<usize>() * dtype.size()];
-            inp.read_exact(&mut bytes)?;
+            let want = byte_len(dtype, &shape)
+                .filter(|&n| n <= MAX_ARRAY)
+                .ok_or_else(|| {
+                    bad(format!(
+                        "array '{name}': {} {shape:?} is over the {MAX_ARRAY}-byte limit",
+                        dtype.name()
+                    ))
+                })?;
+            // Read what arrives rather than allocate what the header claims.
+            let mut bytes = Vec::new();
+            Read::take(&mut *inp, want as u64).read_to_end(&mut bytes)?;
+            if bytes.len() != want {
+                return Err(io::Error::new(
+                    io::ErrorKind::UnexpectedEof,
+                    format!(
+                        "array '{name}': the stream ended after {} of {want} bytes",
+                        bytes.len()
+                    ),
+                ));
+            }
             arrays.push((name, Array::new(dtype, shape, bytes).map_err(bad)?));
         }
         Ok(Some(Message { header, arrays }))

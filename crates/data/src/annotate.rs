@@ -935,7 +935,7 @@ pub fn annotate_store_with(
                 }
                 let record = json!({
                     "task": "mask", "from": ids, "active_ids": active,
-                    "method": "active ids (seed 000 Algorithm 1)",
+                    "method": "active ids (the auxiliary-task paper's Algorithm 1)",
                 });
                 (vec![new.finish()?], vec![(key, record)])
             }
@@ -1020,7 +1020,7 @@ pub fn annotate_store_with(
                     CameraModel::Unknown => Value::Null,
                 };
                 let record = json!({
-                    "task": "keypoints", "method": "gripper transitions (seed 000 Algorithm 2)",
+                    "task": "keypoints", "method": "gripper transitions (the auxiliary-task paper's Algorithm 2)",
                     "trace": gripper.trace.describe(), "epsilon": epsilon,
                     "points": format!("{} at the transition frames (height 0 if 2-D), first 4", gripper.position.describe()),
                     "camera": camera, "valid": valid_key,
@@ -1046,7 +1046,7 @@ pub fn annotate_store_with(
                     "task": "flow", "method": "global_matching", "from": image,
                     "features": "patch_features", "patch_radius": opts.flow_radius,
                     "temperature": opts.flow_temperature,
-                    "note": "seed 000 eqs. (1)-(4); frame t to t + 1, zeros at each episode's last frame",
+                    "note": "the auxiliary-task paper's eqs. (1)-(4); frame t to t + 1, zeros at each episode's last frame",
                 });
                 (vec![new.finish()?], vec![(key, record)])
             }

@@ -70,7 +70,10 @@ pub fn write(
         &labels,
     );
     header(&mut md, spec, out, plans, info, failed.len(), &lead)?;
-    let _ = writeln!(md, "## Success rates (seed 000's convention)\n");
+    let _ = writeln!(
+        md,
+        "## Success rates (the auxiliary-task paper's convention)\n"
+    );
     let _ = writeln!(
         md,
         "Each entry: the mean over training seeds of the mean success rate of the last {} checkpoints, each evaluated on {} scenarios. **Bold**: best in its column. ▲ / ▼: better / worse than the baseline by more than the noise (the {:.0} % paired-bootstrap interval of the difference excludes zero); unmarked differences are inside it.\n",

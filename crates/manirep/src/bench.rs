@@ -118,8 +118,9 @@ pub enum BenchCmd {
         out: Option<PathBuf>,
     },
     /// Median ms per training step of one camera's ResNet-18-GN encoder (the paper preset's)
-    /// and seed 000's image decoder (512 channels, five stages), L2 reconstruction, AdamW: the
-    /// convolution-bound benchmark of issue 5, shared with `tools/bench_torch.py --what encdec`.
+    /// and the auxiliary-task paper's image decoder (512 channels, five stages), L2
+    /// reconstruction, AdamW: the convolution-bound benchmark, shared with
+    /// `tools/bench_torch.py --what encdec`.
     Encdec {
         /// Batch size.
         #[arg(long, default_value_t = 32)]

@@ -430,12 +430,12 @@ const MALLOC_TUNABLES: [(&str, &str); 2] = [
 /// own and unmaps it at `free`, so every step faulted the same memory in again, zeroed by the
 /// kernel 4 KB at a time: 564,000 page faults in a 5-step `bench encdec`. With the blocks on
 /// the heap and the heap kept, memory freed in one step serves the next without the kernel
-/// (1,400-2,200 faults; 876 / 886 against 984 / 970 ms in two alternations and peak RSS 529
-/// against 552 MB, 2026-12-15 03:15 UTC). Transparent huge pages (`glibc.malloc.hugetlb=1`),
-/// set here before that, are no longer: once the heap is reused they did not speed up a step
-/// (median of steps 2-9 541 against 536 ms in five alternations) and a process that took its
-/// huge pages fresh spent 15-23 s in the kernel at its first steps (sys time of a 9-step
-/// `bench encdec` 14.6-22.7 s against 0.23-0.27 s, 2026-12-15 05:15 UTC). glibc reads
+/// (1,400-2,200 faults; `manirep bench encdec` 876 / 886 against 984 / 970 ms in two
+/// alternations, peak RSS 529 against 552 MB; docs/bench/HISTORY.md). Transparent huge pages
+/// (`glibc.malloc.hugetlb=1`) are not set: once the heap is reused they do not speed up a step
+/// (median of steps 2-9 541 against 536 ms in five alternations), and a process that takes its
+/// huge pages fresh spends 15-23 s in the kernel at its first steps (sys time of a 9-step
+/// `bench encdec` 14.6-22.7 s against 0.23-0.27 s). glibc reads
 /// tunables only as a process starts, so the program starts itself again once with them added
 /// (same process id, arguments and streams), then gives its children (the Python workers) the
 /// caller's setting back. A tunable the caller set wins; if the exec fails the run goes on

@@ -112,7 +112,7 @@ fn smoke_study_survives_a_kill_and_writes_every_output() {
         "**What the numbers mean.**",
         "**Did training work?** On `pusht`, the untrained policy",
         "## Learning signals",
-        "## Success rates (seed 000's convention)",
+        "## Success rates (the auxiliary-task paper's convention)",
         "## Mean max reward",
         "## Diffusion Policy's convention",
         "## Auxiliary loss weight (Fig. 21)",

@@ -128,9 +128,9 @@ const MAX_POSITIONS_LARGE_WEIGHT: usize = 512;
 /// reads the weight in place. With few output positions per weight the GEMM wins: batch-1
 /// inference of the paper U-Net streams 1 GB of weights per denoising step (oneDNN made DDPM-100
 /// 15.5 -> 28.5 s), and at training batch 64 the paper U-Net's 4- and 8-step layers with 8-84 MB
-/// weights ran 1.5-4x faster as GEMMs (`bench ops --preset paper`, 2026-12-14 21:40 and 22:05
-/// UTC: 2048 x 4 steps, k 5: 136 / 194 / 393 ms forward / input / weight gradient on oneDNN,
-/// 78 / 100 / 127 as a GEMM). Small weights (cpu-small's U-Net) are 2-5x faster on oneDNN at every
+/// weights ran 1.5-4x faster as GEMMs (`manirep bench ops --preset paper`, the Intel machine
+/// of docs/PERFORMANCE.md: 2048 x 4 steps, k 5: 136 / 194 / 393 ms forward / input / weight
+/// gradient on oneDNN, 78 / 100 / 127 as a GEMM). Small weights (cpu-small's U-Net) are 2-5x faster on oneDNN at every
 /// length, and strided layers would compute every stride-1 output as a GEMM.
 fn temporal_on_onednn(positions: usize, weight: usize, stride: usize) -> bool {
     let large_and_short =

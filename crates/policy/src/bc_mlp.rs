@@ -62,7 +62,9 @@ impl MlpConfig {
     /// Consistency with the rest of the policy's shape.
     pub fn validate(&self, p: &PolicyConfig) -> Result<(), String> {
         let chunk = self.chunk(p);
-        if chunk < p.n_action_steps || p.n_obs_steps - 1 + chunk > p.horizon {
+        if chunk < p.n_action_steps
+            || p.n_obs_steps.saturating_sub(1).saturating_add(chunk) > p.horizon
+        {
             return Err(format!(
                 "policy.mlp.chunk = {chunk}: need n_action_steps ({}) <= chunk and n_obs_steps - 1 + chunk <= horizon ({})",
                 p.n_action_steps, p.horizon

@@ -439,7 +439,7 @@ fn resolve_extends(text: &str, origin: &str, depth: usize) -> Result<toml::Table
         None => {
             let dir = Path::new(origin).parent().unwrap_or(Path::new("."));
             let path = dir.join(name);
-            let t = std::fs::read_to_string(&path)
+            let t = read_config_file(&path)
                 .map_err(|e| format!("config {origin}: extends {}: {e}", path.display()))?;
             (t, path.display().to_string())
         }
@@ -447,6 +447,21 @@ fn resolve_extends(text: &str, origin: &str, depth: usize) -> Result<toml::Table
     let mut merged = resolve_extends(&base_text, &base_origin, depth + 1)?;
     merge(&mut merged, table);
     Ok(merged)
+}
+
+/// Largest configuration file read (a device or a huge file is refused, not read forever).
+const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// The text of a configuration file: a regular file of at most [`MAX_CONFIG_BYTES`].
+fn read_config_file(path: &Path) -> Result<String, String> {
+    let meta = std::fs::metadata(path).map_err(|e| e.to_string())?;
+    if !meta.is_file() {
+        return Err("not a regular file".into());
+    }
+    if meta.len() > MAX_CONFIG_BYTES {
+        return Err(format!("{} bytes, more than a configuration", meta.len()));
+    }
+    std::fs::read_to_string(path).map_err(|e| e.to_string())
 }
 
 /// Overlay `top` onto `base`: tables merge key by key, anything else replaces.
@@ -506,8 +521,7 @@ impl RunConfig {
             return Self::from_toml(text, &format!("preset '{path_or_preset}'"), overrides);
         }
         let path = Path::new(path_or_preset);
-        let text =
-            std::fs::read_to_string(path).map_err(|e| format!("config {}: {e}", path.display()))?;
+        let text = read_config_file(path).map_err(|e| format!("config {}: {e}", path.display()))?;
         Self::from_toml(&text, &path.display().to_string(), overrides)
     }
 
@@ -515,8 +529,10 @@ impl RunConfig {
     pub fn validate(&self) -> Result<(), String> {
         let p = &self.policy;
         let levels = p.unet.down_dims.len();
-        if levels == 0 {
-            return Err("policy.unet.down_dims must not be empty".into());
+        if levels == 0 || levels > 8 {
+            return Err(format!(
+                "policy.unet.down_dims has {levels} levels; 1 to 8 are supported"
+            ));
         }
         let div = 1usize << (levels - 1);
         if !p.horizon.is_multiple_of(div) {
@@ -525,14 +541,24 @@ impl RunConfig {
                 p.horizon
             ));
         }
-        if p.n_obs_steps == 0 || p.n_obs_steps + p.n_action_steps - 1 > p.horizon {
+        if p.n_obs_steps == 0
+            || p.n_action_steps == 0
+            || p.n_obs_steps.saturating_add(p.n_action_steps) - 1 > p.horizon
+        {
             return Err(
-                "policy: need 1 <= n_obs_steps and n_obs_steps + n_action_steps - 1 <= horizon"
+                "policy: need 1 <= n_obs_steps, 1 <= n_action_steps and n_obs_steps + n_action_steps - 1 <= horizon"
                     .into(),
             );
         }
-        if p.unet.down_dims.iter().any(|d| d % p.unet.n_groups != 0) {
-            return Err("policy.unet: every down_dims entry must be divisible by n_groups".into());
+        if p.unet.n_groups == 0
+            || p.unet
+                .down_dims
+                .iter()
+                .any(|d| *d == 0 || d % p.unet.n_groups != 0)
+        {
+            return Err(
+                "policy.unet: every down_dims entry must be a positive multiple of n_groups".into(),
+            );
         }
         if self.data.cameras.is_empty() {
             return Err("data.cameras must name at least one image array".into());
