@@ -40,7 +40,6 @@ use serde_json::{Map, Value, json};
 
 use crate::store::{DType, EpisodeStore, KeyInfo, StoreError, StoreWriter, Values};
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
