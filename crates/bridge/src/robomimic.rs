@@ -111,7 +111,7 @@ impl RobomimicFile {
             .into_owned();
         let reply = worker
             .command("robomimic_info", json!({ "path": path }), TIMEOUT)
-            .map_err(one_line)?;
+            .map_err(worker_message)?;
         let info = reply
             .get("info")
             .cloned()
@@ -140,7 +140,7 @@ impl RobomimicFile {
         let reply = self
             .worker
             .command("robomimic_read", request, TIMEOUT)
-            .map_err(one_line)?;
+            .map_err(worker_message)?;
         convert(&reply, &self.path, &demo, self.info.lengths[i], flip)
     }
 
@@ -149,7 +149,7 @@ impl RobomimicFile {
     }
 }
 
-fn one_line(e: crate::WorkerError) -> String {
+fn worker_message(e: crate::WorkerError) -> String {
     // The worker's own message names the file and the dataset path; its traceback is noise.
     match e {
         crate::WorkerError::Remote { error, .. } => error,

@@ -14,4 +14,13 @@ pub mod sampler;
 pub mod store;
 
 pub use normalizer::MinMax;
+
+/// Any message on one line, its whitespace runs (newlines of parsers and of zarrs included)
+/// collapsed to single spaces: what every error manirep prints is made of.
+pub fn one_line(text: impl std::fmt::Display) -> String {
+    text.to_string()
+        .split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
+}
 pub use observation::{Image, Observation};

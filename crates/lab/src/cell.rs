@@ -253,14 +253,13 @@ pub fn run(dir: &Path, log: &mut dyn FnMut(&str)) -> Result<CellDone> {
         ));
         write_results(&path, &results)?;
     }
-    let mut step_ms: Vec<f64> = manirep_policy::train::metrics(&run_dir)?
+    let step_ms: Vec<f64> = manirep_policy::train::metrics(&run_dir)?
         .iter()
         .map(|r| r.step_ms)
         .collect();
-    step_ms.sort_by(f64::total_cmp);
     let done = CellDone {
         steps: summary.steps,
-        median_step_ms: step_ms.get(step_ms.len() / 2).copied().unwrap_or(0.0),
+        median_step_ms: manirep_policy::train::median(step_ms),
         train_seconds,
         eval_seconds: started.elapsed().as_secs_f64(),
         evaluated: untrained.into_iter().chain(steps).collect(),

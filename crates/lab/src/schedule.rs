@@ -98,12 +98,9 @@ pub fn threads_per_worker(workers: usize) -> usize {
     (cores / workers.max(1)).max(1)
 }
 
-/// One-line error text.
+/// One-line error text, with its causes.
 pub fn one_line(e: &anyhow::Error) -> String {
-    format!("{e:#}")
-        .split_whitespace()
-        .collect::<Vec<_>>()
-        .join(" ")
+    manirep_data::one_line(format!("{e:#}"))
 }
 
 /// A lock on the study directory so that two runs never share it.

@@ -16,6 +16,7 @@ use manirep_policy::model::{
 };
 use manirep_policy::optim::{AdamState, adamw_step, ema_update};
 use manirep_policy::scheduler::{NoiseSchedule, Sampler};
+use manirep_policy::train::optimisation_step;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -221,10 +222,7 @@ pub fn peak_rss_mb() -> f64 {
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
-pub(crate) fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
+pub(crate) use manirep_policy::train::median;
 
 pub(crate) fn time<F: FnMut()>(repeats: usize, mut f: F) -> Vec<f64> {
     f(); // warm-up: first-touch allocations and kernel selection
@@ -314,12 +312,10 @@ fn train_bench(preset: &str, repeats: usize, batch: usize) -> Result<serde_json:
     };
     let mut step = 0usize;
     let whole = time(repeats, || {
-        let m = model.take().expect("model");
-        let grads = loss_at(&m, step).backward();
-        let g = params::collect_grads(&m, &grads);
-        let (m, _) = adamw_step(m, g, &mut adam, oc, 1e-4);
-        ema = Some(ema_update(ema.take().expect("ema"), &m, oc, step));
-        model = Some(m);
+        let (m, e) = (model.take().expect("model"), ema.take().expect("ema"));
+        let (m, e, _) = optimisation_step(m, e, &mut adam, &b, &cfg, dims, &dev, step, false)
+            .expect("finite loss");
+        (model, ema) = (Some(m), Some(e));
         step += 1;
     });
     // Components, each timed on its own with the same inputs.
@@ -709,30 +705,19 @@ fn aux_bench(repeats: usize, batch: usize) -> Result<serde_json::Value> {
             dims,
             model,
         } = joint_setup(&cfg, "cpu-small", batch)?;
-        let mut model = Some(model);
-        let mut ema = Some(model.as_ref().expect("set").valid());
+        let mut state = Some((model.valid(), model));
         let mut adam = AdamState::default();
-        let oc = &cfg.train.optim;
         let ms = time(repeats, || {
-            let m = model.take().expect("model");
-            let pass = manirep_policy::aux::StepPass {
-                model: &m,
-                cfg: &cfg,
-                batch: &b,
-                dims,
-                device: &dev,
-            };
-            let l = pass.loss();
-            let g = params::collect_grads(&m, &l.total.backward());
-            let (m, _) = adamw_step(m, g, &mut adam, oc, 1e-4);
-            ema = Some(ema_update(ema.take().expect("ema"), &m, oc, 0));
-            model = Some(m);
+            let (ema, m) = state.take().expect("model");
+            let (m, ema, _) = optimisation_step(m, ema, &mut adam, &b, &cfg, dims, &dev, 0, false)
+                .expect("finite loss");
+            state = Some((ema, m));
         });
         let med = median(ms.clone());
         if preset == "pusht-baseline" {
             base_ms = med;
         }
-        let m = model.expect("model");
+        let m = state.expect("model").1;
         rows.push(json!({
             "preset": preset, "tasks": cfg.aux.tasks, "step_ms": stats(&ms),
             "overhead": med / base_ms - 1.0, "params": params::count(&m),

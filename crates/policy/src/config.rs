@@ -421,8 +421,8 @@ fn parse_value(raw: &str) -> toml::Value {
 
 /// The TOML table of `text` with its `extends` chain merged in (at most 8 levels).
 fn resolve_extends(text: &str, origin: &str, depth: usize) -> Result<toml::Table, String> {
-    let mut table: toml::Table = toml::from_str(text)
-        .map_err(|e| format!("config {origin}: {}", one_line(&e.to_string())))?;
+    let mut table: toml::Table =
+        toml::from_str(text).map_err(|e| format!("config {origin}: {}", one_line(&e)))?;
     let Some(base) = table.remove("extends") else {
         return Ok(table);
     };
@@ -504,12 +504,9 @@ impl RunConfig {
     pub fn from_toml(text: &str, origin: &str, overrides: &[String]) -> Result<Self, String> {
         let mut table = resolve_extends(text, origin, 0)?;
         apply_overrides(&mut table, overrides)?;
-        let cfg: RunConfig =
-            toml::Value::Table(table)
-                .try_into()
-                .map_err(|e: toml::de::Error| {
-                    format!("config {origin}: {}", one_line(&e.to_string()))
-                })?;
+        let cfg: RunConfig = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| format!("config {origin}: {}", one_line(&e)))?;
         cfg.validate()
             .map_err(|e| format!("config {origin}: {e}"))?;
         Ok(cfg)
@@ -606,10 +603,7 @@ impl RunConfig {
     }
 }
 
-/// Collapse a multi-line parser message to one line.
-pub fn one_line(s: &str) -> String {
-    s.split_whitespace().collect::<Vec<_>>().join(" ")
-}
+pub use manirep_data::one_line;
 
 #[cfg(test)]
 mod tests {

@@ -472,11 +472,12 @@ fn load_aux(store: &EpisodeStore, cfg: &DataConfig, tasks: &[AuxTask]) -> Result
     Ok(out)
 }
 
-fn median(v: &mut [f64]) -> f64 {
+/// The median of `v` (the upper one of an even count; 0 for none).
+pub fn median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
         return 0.0;
     }
-    v.sort_by(|a, b| a.total_cmp(b));
+    v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
 
@@ -617,55 +618,29 @@ fn train_net<M: PolicyNet>(cfg: &RunConfig, opts: &TrainOptions) -> Result<Train
     while st.step < end {
         let (batch, wait) = loader.next_batch();
         let t0 = Instant::now();
-        // The interference passes run before the step's own forward pass: each backward pass
-        // frees its graph, and the step's graph must not share nodes with theirs.
-        let joint = !cfg.aux.tasks.is_empty();
         // A frozen encoder receives no gradient to measure.
-        let measure = joint
+        let measure = !cfg.aux.tasks.is_empty()
             && !p.encoder.frozen
             && cfg.aux.interference_every > 0
             && (st.step + 1) % cfg.aux.interference_every == 0;
-        // PCGrad computes both gradients anyway and measures on the way.
-        let pc = joint && cfg.aux.gradients == GradientRule::Pcgrad;
-        let pass = StepPass {
-            model: &st.model,
+        let (model, ema, done) = optimisation_step(
+            st.model,
+            st.ema,
+            &mut st.adam,
+            &batch,
             cfg,
-            batch: &batch,
-            dims: data.dims,
-            device: &train_dev,
-        };
-        let mut measured = (measure && !pc).then(|| pass.interference());
-        let parts = pass.loss();
-        let loss_v: f32 = parts.total.clone().into_scalar();
-        if !loss_v.is_finite() {
-            bail!(
-                "step {}: loss is {loss_v}; lower train.optim.lr or set train.optim.grad_clip",
-                st.step
-            );
-        }
-        let action_now = parts.action;
-        let aux_now: BTreeMap<String, f64> = parts
-            .aux
-            .iter()
-            .map(|(t, l)| (t.name().to_string(), *l))
-            .collect();
-        let g = if pc {
-            let (g, m) = pass.pcgrad(parts);
-            measured = measure.then_some(m);
-            g
-        } else {
-            params::collect_grads(&st.model, &parts.total.backward())
-        };
-        if measured.is_some() {
-            last_interference = measured;
-        }
-        let lr = cosine_lr(&tc.optim, st.step, total);
-        let (model, norm) = adamw_step(st.model, g, &mut st.adam, &tc.optim, lr);
-        st.model = model;
-        st.ema = ema_update_except(st.ema, &st.model, &tc.optim, st.step, |path| {
-            fixed_parameter(cfg, path)
-        });
+            data.dims,
+            &train_dev,
+            st.step,
+            measure,
+        )?;
+        (st.model, st.ema) = (model, ema);
         st.step += 1;
+        if done.interference.is_some() {
+            last_interference = done.interference;
+        }
+        let (loss_v, lr, norm) = (done.loss, done.lr, done.grad_norm);
+        let (action_now, aux_now) = (done.action_loss, done.aux_losses);
 
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         let wait_ms = wait.as_secs_f64() * 1e3;
@@ -736,7 +711,7 @@ fn train_net<M: PolicyNet>(cfg: &RunConfig, opts: &TrainOptions) -> Result<Train
         steps: st.step,
         final_loss: last.0,
         checkpoint: checkpoint_path.or(checkpoint::latest(&ckpt_dir)?),
-        median_step_ms: median(&mut step_times),
+        median_step_ms: median(step_times),
         data_wait_fraction: if total_time > 0.0 {
             total_wait / total_time
         } else {
@@ -744,6 +719,88 @@ fn train_net<M: PolicyNet>(cfg: &RunConfig, opts: &TrainOptions) -> Result<Train
         },
         num_params: params::count(&st.model),
     })
+}
+
+/// What one optimisation step reports.
+pub struct StepDone {
+    /// The step's (total) loss.
+    pub loss: f32,
+    /// Its action loss.
+    pub action_loss: f64,
+    /// Each auxiliary task's loss (unweighted).
+    pub aux_losses: BTreeMap<String, f64>,
+    /// The learning rate it used.
+    pub lr: f64,
+    /// The global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// (cosine, |grad L_action|, |grad w L_aux|) on the encoders, when measured.
+    pub interference: Option<(f64, f64, f64)>,
+}
+
+/// One optimisation step, the trainer's and the benchmarks': the joint loss of `batch` at
+/// global step `step` (PCGrad when configured, the interference measurement with `measure`),
+/// AdamW at the schedule's learning rate, the EMA. Refuses a non-finite loss.
+#[allow(clippy::too_many_arguments)]
+pub fn optimisation_step<M: PolicyNet>(
+    model: M,
+    ema: M,
+    adam: &mut AdamState,
+    batch: &Batch,
+    cfg: &RunConfig,
+    dims: Dims,
+    device: &manirep_nn::Device,
+    step: usize,
+    measure: bool,
+) -> Result<(M, M, StepDone)> {
+    let joint = !cfg.aux.tasks.is_empty();
+    // PCGrad computes both gradients anyway and measures on the way.
+    let pc = joint && cfg.aux.gradients == GradientRule::Pcgrad;
+    let pass = StepPass {
+        model: &model,
+        cfg,
+        batch,
+        dims,
+        device,
+    };
+    // The interference passes run before the step's own forward pass: each backward pass
+    // frees its graph, and the step's graph must not share nodes with theirs.
+    let mut interference = (measure && !pc).then(|| pass.interference());
+    let parts = pass.loss();
+    let loss: f32 = parts.total.clone().into_scalar();
+    if !loss.is_finite() {
+        bail!("step {step}: loss is {loss}; lower train.optim.lr or set train.optim.grad_clip");
+    }
+    let action_loss = parts.action;
+    let aux_losses = parts
+        .aux
+        .iter()
+        .map(|(t, l)| (t.name().to_string(), *l))
+        .collect();
+    let grads = if pc {
+        let (g, m) = pass.pcgrad(parts);
+        interference = measure.then_some(m);
+        g
+    } else {
+        params::collect_grads(&model, &parts.total.backward())
+    };
+    let tc = &cfg.train;
+    let lr = cosine_lr(&tc.optim, step, tc.steps);
+    let (model, grad_norm) = adamw_step(model, grads, adam, &tc.optim, lr);
+    let ema = ema_update_except(ema, &model, &tc.optim, step, |path| {
+        fixed_parameter(cfg, path)
+    });
+    Ok((
+        model,
+        ema,
+        StepDone {
+            loss,
+            action_loss,
+            aux_losses,
+            lr,
+            grad_norm,
+            interference,
+        },
+    ))
 }
 
 /// A progress bar on stderr counting `unit`s up to `total` from `start` (none unless `show`).

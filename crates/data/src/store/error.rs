@@ -47,11 +47,7 @@ pub enum StoreError {
     Interrupted { path: PathBuf, point: CrashPoint },
 }
 
-/// One line of any error's message (zarrs' messages may hold newlines).
-pub(super) fn one_line(e: impl fmt::Display) -> String {
-    let s = e.to_string();
-    s.split_whitespace().collect::<Vec<_>>().join(" ")
-}
+pub(super) use crate::one_line;
 
 pub(super) fn data_key(name: &str) -> String {
     format!("data/{name}")
