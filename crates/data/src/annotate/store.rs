@@ -328,331 +328,412 @@ pub fn annotate_store_with(
     opts: &AnnotateOptions,
     progress: &mut dyn FnMut(&str, usize, usize),
 ) -> Result<AnnotateReport, AnnotateError> {
-    let invalid = |msg: String| AnnotateError::Invalid {
-        path: path.to_path_buf(),
-        msg,
-    };
     // The writer first: it holds the lock and truncates an unfinished append.
     let mut writer = StoreWriter::open_append(path)?;
-    let store = EpisodeStore::open(path)?;
-    if store.num_episodes() == 0 {
-        return Err(invalid(
-            "has no episodes to annotate (annotate after collecting)".into(),
-        ));
-    }
-    let info = store
-        .attrs()
-        .get("task_info")
-        .cloned()
-        .unwrap_or(Value::Null);
-    let cameras: Vec<(String, CameraModel)> = match info.get("cameras").and_then(Value::as_object) {
-        Some(c) if !c.is_empty() => c
-            .iter()
-            .map(|(name, v)| (name.clone(), parse_camera(name, v)))
-            .collect(),
-        _ => {
-            return Err(invalid(
-                "has no task_info.cameras attribute (as `manirep demos` writes), so its cameras are unknown".into(),
-            ));
-        }
-    };
-    let annotations: Map<String, Value> = store
-        .attrs()
-        .get(ANNOTATIONS_ATTR)
-        .and_then(Value::as_object)
-        .cloned()
-        .unwrap_or_default();
-    let tasks: BTreeSet<AuxGt> = tasks.iter().copied().collect();
-    let gripper = GripperSource::from_task_info(&info);
-    let epsilon = opts.epsilon.or(gripper.epsilon).unwrap_or(CONTACT_EPSILON);
-
-    // Plan.
-    let mut jobs = Vec::new();
+    let a = Annotation::read(path, opts)?;
     let mut report = AnnotateReport::default();
-    let skip = |report: &mut AnnotateReport, key: String, reason: String| {
-        report.skipped.push(Skipped { key, reason });
-    };
-    let mut active: Vec<u8> = Vec::new();
-    for &task in &tasks {
+    let mut jobs = Vec::new();
+    let mut active = Vec::new();
+    for task in tasks.iter().copied().collect::<BTreeSet<AuxGt>>() {
         match task {
             AuxGt::Mask => {
-                active = info
-                    .get("active_ids")
-                    .and_then(Value::as_array)
-                    .and_then(|a| {
-                        a.iter()
-                            .map(|v| v.as_u64().and_then(|x| u8::try_from(x).ok()))
-                            .collect::<Option<Vec<u8>>>()
-                    })
-                    .ok_or_else(|| {
-                        invalid(
-                            "has no task_info.active_ids (a list of instance ids 0-255), needed for masks".into(),
-                        )
-                    })?;
-                for (cam, _) in &cameras {
-                    let ids = CameraArray::Ids.key(cam);
-                    match store.key(&ids) {
-                        Some(k) if k.dtype == DType::U8 && k.frame_shape().len() == 2 => {
-                            jobs.push(Job::Mask { cam: cam.clone() });
-                        }
-                        Some(k) => {
-                            return Err(invalid(format!(
-                                "key '{ids}' is {} {:?} per frame; masks need uint8 (H, W) instance ids",
-                                k.dtype,
-                                k.frame_shape()
-                            )));
-                        }
-                        None => skip(
-                            &mut report,
-                            CameraArray::Mask.key(cam),
-                            format!("no key '{ids}'"),
-                        ),
-                    }
-                }
+                let (j, ids) = a.plan_masks(&mut report)?;
+                jobs.extend(j);
+                active = ids;
             }
-            AuxGt::Keypoints => {
-                let width = |c: &Columns, what: &str| -> Result<usize, AnnotateError> {
-                    let k = store
-                        .key(&c.key)
-                        .ok_or_else(|| invalid(format!("has no key '{}' ({what})", c.key)))?;
-                    let w = k.frame_shape().iter().product::<usize>().max(1);
-                    if c.to > w {
-                        return Err(invalid(format!(
-                            "key '{}' has {w} values per frame; {what} reads columns {}..{}",
-                            c.key, c.from, c.to
-                        )));
-                    }
-                    Ok(c.to - c.from)
-                };
-                let t = width(
-                    &gripper.trace,
-                    "the gripper/contact trace Algorithm 2 finds keypoints in",
-                )?;
-                let p = width(
-                    &gripper.position,
-                    "the gripper position keypoints are taken at",
-                )?;
-                if t > 2 || !(2..=3).contains(&p) {
-                    return Err(invalid(format!(
-                        "Algorithm 2 needs a trace of 1 or 2 values and a position of 2 or 3; task_info gives {} and {}",
-                        gripper.trace.describe(),
-                        gripper.position.describe()
-                    )));
-                }
-                for (cam, model) in &cameras {
-                    let missing = match model {
-                        CameraModel::Unknown => Some("no camera model in task_info (neither world_to_pixel, pinhole nor follows agent with span)".to_string()),
-                        CameraModel::PerFrame { key } if store.key(key).is_none() => Some(format!(
-                            "no per-frame camera matrices '{key}' (replay the simulator states: `manirep annotate` does for worker tasks)"
-                        )),
-                        _ => None,
-                    };
-                    match missing {
-                        Some(reason) => skip(&mut report, CameraArray::Keypoints.key(cam), reason),
-                        None => jobs.push(Job::Keypoints {
-                            cam: cam.clone(),
-                            model: model.clone(),
-                        }),
-                    }
-                }
-            }
-            AuxGt::Flow => {
-                for (cam, _) in &cameras {
-                    let key = CameraArray::Flow.key(cam);
-                    let estimated = annotations
-                        .get(&key)
-                        .and_then(|a| a.get("method"))
-                        .and_then(Value::as_str)
-                        == Some("global_matching");
-                    if store.key(&key).is_some() && !estimated {
-                        skip(
-                            &mut report,
-                            key,
-                            "exists (exact simulator flow is kept)".into(),
-                        );
-                        continue;
-                    }
-                    let image = CameraArray::Image.key(cam);
-                    match store.key(&image) {
-                        Some(k)
-                            if k.dtype == DType::U8
-                                && k.frame_shape().len() == 3
-                                && k.frame_shape()[2] == 3 =>
-                        {
-                            jobs.push(Job::Flow {
-                                cam: cam.clone(),
-                                h: k.frame_shape()[0],
-                                w: k.frame_shape()[1],
-                            });
-                        }
-                        Some(k) => {
-                            return Err(invalid(format!(
-                                "key '{image}' is {} {:?} per frame; flow needs uint8 (H, W, 3) images",
-                                k.dtype,
-                                k.frame_shape()
-                            )));
-                        }
-                        None => skip(&mut report, key, format!("no key '{image}'")),
-                    }
-                }
-            }
+            AuxGt::Keypoints => jobs.extend(a.plan_keypoints(&mut report)?),
+            AuxGt::Flow => jobs.extend(a.plan_flow(&mut report)?),
         }
     }
     let existing: Vec<String> = jobs
         .iter()
         .flat_map(Job::keys)
-        .filter(|k| store.key(k).is_some())
+        .filter(|k| a.store.key(k).is_some())
         .collect();
     if !existing.is_empty() && !opts.replace {
-        return Err(invalid(format!(
+        return Err(a.invalid(format!(
             "already has {} (ask to replace to overwrite)",
             existing.join(", ")
         )));
     }
-
-    // Work.
-    let mut annotations = annotations;
-    let episodes = store.num_episodes();
+    let mut annotations = a.annotations.clone();
     for job in &jobs {
-        let (written, record) = match job {
-            Job::Mask { cam } => {
-                let key = CameraArray::Mask.key(cam);
-                let ids = CameraArray::Ids.key(cam);
-                let shape = store.key(&ids).expect("planned").frame_shape().to_vec();
-                let mut new = writer.begin_array(&key, DType::U8, &shape, opts.replace)?;
-                for e in 0..episodes {
-                    let a = store.read(&ids, store.episode_range(e))?;
-                    let Values::U8(v) = a.values else {
-                        unreachable!("checked uint8")
-                    };
-                    new.write(&Values::U8(active_mask(&v, &active)))?;
-                    progress(&key, e + 1, episodes);
-                }
-                let record = json!({
-                    "task": "mask", "from": ids, "active_ids": active,
-                    "method": "active ids (the auxiliary-task paper's Algorithm 1)",
-                });
-                (vec![new.finish()?], vec![(key, record)])
-            }
+        let (written, records) = match job {
+            Job::Mask { cam } => a.write_mask(&mut writer, cam, &active, progress)?,
             Job::Keypoints { cam, model } => {
-                let key = CameraArray::Keypoints.key(cam);
-                let valid_key = CameraArray::KeypointsValid.key(cam);
-                let n = store.num_frames();
-                let (mut kp, mut valid) = (Vec::with_capacity(n * 8), Vec::with_capacity(n * 4));
-                let mut counts = Vec::with_capacity(episodes);
-                for e in 0..episodes {
-                    let r = store.episode_range(e);
-                    let trace: Vec<[f64; 2]> = gripper
-                        .trace
-                        .read(&store, r.clone())?
-                        .iter()
-                        .map(|q| [q[0], *q.last().expect("1 or 2 columns")])
-                        .collect();
-                    let pos = gripper.position.read(&store, r.clone())?;
-                    let idx = transition_indices(&trace, epsilon);
-                    counts.push(idx.len());
-                    let points: Vec<[f64; 3]> = idx
-                        .iter()
-                        .take(4)
-                        .map(|&k| [pos[k][0], pos[k][1], pos[k].get(2).copied().unwrap_or(0.0)])
-                        .collect();
-                    let per_frame = match model {
-                        CameraModel::PerFrame { key } => match store.read(key, r.clone())?.values {
-                            Values::F64(v) if v.len() == r.len() * 12 => Some(v),
-                            _ => {
-                                return Err(invalid(format!(
-                                    "key '{key}' must hold one float64 3 x 4 projection per frame"
-                                )));
-                            }
-                        },
-                        _ => None,
-                    };
-                    for (t, here) in pos.iter().enumerate() {
-                        let (ext, k) = match model {
-                            CameraModel::Fixed(m) => orthographic(*m),
-                            CameraModel::FollowsAgent {
-                                span,
-                                width,
-                                height,
-                            } => orthographic(world_to_pixel(
-                                [here[0], here[1]],
-                                *span,
-                                *width,
-                                *height,
-                            )),
-                            CameraModel::PerFrame { .. } => {
-                                let m =
-                                    &per_frame.as_ref().expect("read above")[t * 12..t * 12 + 12];
-                                let p: [[f64; 4]; 3] =
-                                    std::array::from_fn(|i| std::array::from_fn(|j| m[i * 4 + j]));
-                                (p, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-                            }
-                            CameraModel::Unknown => unreachable!("not planned"),
-                        };
-                        let (target, mask) = keypoint_target(&project(&points, &ext, &k));
-                        kp.extend_from_slice(&target);
-                        valid.extend_from_slice(&mask);
-                    }
-                    progress(&key, e + 1, episodes);
-                }
-                report.keypoints_per_episode = Some(counts);
-                let put = |w: &mut StoreWriter, key: &str, shape: Vec<usize>, v: Vec<f32>| {
-                    let data = crate::store::ArrayData::new(shape, Values::F32(v));
-                    if opts.replace {
-                        w.replace_array(key, &data)
-                    } else {
-                        w.add_array(key, &data)
-                    }
-                };
-                let a = put(&mut writer, &key, vec![n, 4, 2], kp)?;
-                let b = put(&mut writer, &valid_key, vec![n, 4], valid)?;
-                let camera = match model {
-                    CameraModel::Fixed(m) => json!({"world_to_pixel": m}),
-                    CameraModel::FollowsAgent { span, .. } => {
-                        json!({"follows": "agent", "span": span, "center": gripper.position.key})
-                    }
-                    CameraModel::PerFrame { key } => json!({"projection_per_frame": key}),
-                    CameraModel::Unknown => Value::Null,
-                };
-                let record = json!({
-                    "task": "keypoints", "method": "gripper transitions (the auxiliary-task paper's Algorithm 2)",
-                    "trace": gripper.trace.describe(), "epsilon": epsilon,
-                    "points": format!("{} at the transition frames (height 0 if 2-D), first 4", gripper.position.describe()),
-                    "camera": camera, "valid": valid_key,
-                });
-                let valid_record = json!({"task": "keypoints", "validity_of": key});
-                (vec![a, b], vec![(key, record), (valid_key, valid_record)])
+                a.write_keypoints(&mut writer, cam, model, &mut report, progress)?
             }
-            Job::Flow { cam, h, w } => {
-                let key = CameraArray::Flow.key(cam);
-                let image = CameraArray::Image.key(cam);
-                let (h, w) = (*h, *w);
-                let mut new = writer.begin_array(&key, DType::F32, &[h, w, 2], opts.replace)?;
-                for e in 0..episodes {
-                    let a = store.read(&image, store.episode_range(e))?;
-                    let Values::U8(v) = a.values else {
-                        unreachable!("checked uint8")
-                    };
-                    let flows = episode_flow(&v, h, w, opts);
-                    new.write(&Values::F32(flows))?;
-                    progress(&key, e + 1, episodes);
-                }
-                let record = json!({
-                    "task": "flow", "method": "global_matching", "from": image,
-                    "features": "patch_features", "patch_radius": opts.flow_radius,
-                    "temperature": opts.flow_temperature,
-                    "note": "the auxiliary-task paper's eqs. (1)-(4); frame t to t + 1, zeros at each episode's last frame",
-                });
-                (vec![new.finish()?], vec![(key, record)])
-            }
+            Job::Flow { cam, h, w } => a.write_flow(&mut writer, cam, (*h, *w), progress)?,
         };
         report.written.extend(written);
-        for (k, r) in record {
-            annotations.insert(k, r);
-        }
+        annotations.extend(records);
         writer.set_attr(ANNOTATIONS_ATTR, Value::Object(annotations.clone()))?;
     }
     Ok(report)
+}
+
+/// Keys one job wrote and their annotation records.
+type Written = (Vec<KeyInfo>, Vec<(String, Value)>);
+
+/// What planning and writing an annotation read: the store and its task description.
+struct Annotation<'a> {
+    path: &'a Path,
+    opts: &'a AnnotateOptions,
+    store: EpisodeStore,
+    info: Value,
+    cameras: Vec<(String, CameraModel)>,
+    annotations: Map<String, Value>,
+    gripper: GripperSource,
+    epsilon: f64,
+}
+
+fn skip(report: &mut AnnotateReport, key: String, reason: String) {
+    report.skipped.push(Skipped { key, reason });
+}
+
+impl<'a> Annotation<'a> {
+    fn read(path: &'a Path, opts: &'a AnnotateOptions) -> Result<Self, AnnotateError> {
+        let invalid = |msg: String| AnnotateError::Invalid {
+            path: path.to_path_buf(),
+            msg,
+        };
+        let store = EpisodeStore::open(path)?;
+        if store.num_episodes() == 0 {
+            return Err(invalid(
+                "has no episodes to annotate (annotate after collecting)".into(),
+            ));
+        }
+        let info = store
+            .attrs()
+            .get("task_info")
+            .cloned()
+            .unwrap_or(Value::Null);
+        let cameras = match info.get("cameras").and_then(Value::as_object) {
+            Some(c) if !c.is_empty() => c
+                .iter()
+                .map(|(name, v)| (name.clone(), parse_camera(name, v)))
+                .collect(),
+            _ => {
+                return Err(invalid(
+                    "has no task_info.cameras attribute (as `manirep demos` writes), so its cameras are unknown".into(),
+                ));
+            }
+        };
+        let annotations = store
+            .attrs()
+            .get(ANNOTATIONS_ATTR)
+            .and_then(Value::as_object)
+            .cloned()
+            .unwrap_or_default();
+        let gripper = GripperSource::from_task_info(&info);
+        let epsilon = opts.epsilon.or(gripper.epsilon).unwrap_or(CONTACT_EPSILON);
+        Ok(Self {
+            path,
+            opts,
+            store,
+            info,
+            cameras,
+            annotations,
+            gripper,
+            epsilon,
+        })
+    }
+
+    fn invalid(&self, msg: String) -> AnnotateError {
+        AnnotateError::Invalid {
+            path: self.path.to_path_buf(),
+            msg,
+        }
+    }
+
+    /// A mask job per camera with instance ids, and the task's active ids.
+    fn plan_masks(
+        &self,
+        report: &mut AnnotateReport,
+    ) -> Result<(Vec<Job>, Vec<u8>), AnnotateError> {
+        let (store, info) = (&self.store, &self.info);
+        let mut jobs = Vec::new();
+        let active: Vec<u8> = info
+            .get("active_ids")
+            .and_then(Value::as_array)
+            .and_then(|a| {
+                a.iter()
+                    .map(|v| v.as_u64().and_then(|x| u8::try_from(x).ok()))
+                    .collect::<Option<Vec<u8>>>()
+            })
+            .ok_or_else(|| {
+                self.invalid(
+                    "has no task_info.active_ids (a list of instance ids 0-255), needed for masks"
+                        .into(),
+                )
+            })?;
+        for (cam, _) in &self.cameras {
+            let ids = CameraArray::Ids.key(cam);
+            match store.key(&ids) {
+                Some(k) if k.dtype == DType::U8 && k.frame_shape().len() == 2 => {
+                    jobs.push(Job::Mask { cam: cam.clone() });
+                }
+                Some(k) => {
+                    return Err(self.invalid(format!(
+                        "key '{ids}' is {} {:?} per frame; masks need uint8 (H, W) instance ids",
+                        k.dtype,
+                        k.frame_shape()
+                    )));
+                }
+                None => skip(
+                    report,
+                    CameraArray::Mask.key(cam),
+                    format!("no key '{ids}'"),
+                ),
+            }
+        }
+        Ok((jobs, active))
+    }
+
+    /// A keypoint job per camera with a camera model, once the gripper trace is checked.
+    fn plan_keypoints(&self, report: &mut AnnotateReport) -> Result<Vec<Job>, AnnotateError> {
+        let (store, gripper) = (&self.store, &self.gripper);
+        let mut jobs = Vec::new();
+        let width = |c: &Columns, what: &str| -> Result<usize, AnnotateError> {
+            let k = store
+                .key(&c.key)
+                .ok_or_else(|| self.invalid(format!("has no key '{}' ({what})", c.key)))?;
+            let w = k.frame_shape().iter().product::<usize>().max(1);
+            if c.to > w {
+                return Err(self.invalid(format!(
+                    "key '{}' has {w} values per frame; {what} reads columns {}..{}",
+                    c.key, c.from, c.to
+                )));
+            }
+            Ok(c.to - c.from)
+        };
+        let t = width(
+            &gripper.trace,
+            "the gripper/contact trace Algorithm 2 finds keypoints in",
+        )?;
+        let p = width(
+            &gripper.position,
+            "the gripper position keypoints are taken at",
+        )?;
+        if t > 2 || !(2..=3).contains(&p) {
+            return Err(self.invalid(format!(
+                "Algorithm 2 needs a trace of 1 or 2 values and a position of 2 or 3; task_info gives {} and {}",
+                gripper.trace.describe(),
+                gripper.position.describe()
+            )));
+        }
+        for (cam, model) in &self.cameras {
+            let missing = match model {
+                CameraModel::Unknown => Some("no camera model in task_info (neither world_to_pixel, pinhole nor follows agent with span)".to_string()),
+                CameraModel::PerFrame { key } if store.key(key).is_none() => Some(format!(
+                    "no per-frame camera matrices '{key}' (replay the simulator states: `manirep annotate` does for worker tasks)"
+                )),
+                _ => None,
+            };
+            match missing {
+                Some(reason) => skip(report, CameraArray::Keypoints.key(cam), reason),
+                None => jobs.push(Job::Keypoints {
+                    cam: cam.clone(),
+                    model: model.clone(),
+                }),
+            }
+        }
+        Ok(jobs)
+    }
+
+    /// A flow job per camera with images and without exact flow.
+    fn plan_flow(&self, report: &mut AnnotateReport) -> Result<Vec<Job>, AnnotateError> {
+        let store = &self.store;
+        let mut jobs = Vec::new();
+        for (cam, _) in &self.cameras {
+            let key = CameraArray::Flow.key(cam);
+            let estimated = self
+                .annotations
+                .get(&key)
+                .and_then(|a| a.get("method"))
+                .and_then(Value::as_str)
+                == Some("global_matching");
+            if store.key(&key).is_some() && !estimated {
+                skip(report, key, "exists (exact simulator flow is kept)".into());
+                continue;
+            }
+            let image = CameraArray::Image.key(cam);
+            match store.key(&image) {
+                Some(k)
+                    if k.dtype == DType::U8
+                        && k.frame_shape().len() == 3
+                        && k.frame_shape()[2] == 3 =>
+                {
+                    jobs.push(Job::Flow {
+                        cam: cam.clone(),
+                        h: k.frame_shape()[0],
+                        w: k.frame_shape()[1],
+                    });
+                }
+                Some(k) => {
+                    return Err(self.invalid(format!(
+                        "key '{image}' is {} {:?} per frame; flow needs uint8 (H, W, 3) images",
+                        k.dtype,
+                        k.frame_shape()
+                    )));
+                }
+                None => skip(report, key, format!("no key '{image}'")),
+            }
+        }
+        Ok(jobs)
+    }
+
+    /// `mask_<cam>` from `ids_<cam>` and the active ids (Algorithm 1).
+    fn write_mask(
+        &self,
+        writer: &mut StoreWriter,
+        cam: &str,
+        active: &[u8],
+        progress: &mut dyn FnMut(&str, usize, usize),
+    ) -> Result<Written, AnnotateError> {
+        let (store, opts, episodes) = (&self.store, self.opts, self.store.num_episodes());
+        let key = CameraArray::Mask.key(cam);
+        let ids = CameraArray::Ids.key(cam);
+        let shape = store.key(&ids).expect("planned").frame_shape().to_vec();
+        let mut new = writer.begin_array(&key, DType::U8, &shape, opts.replace)?;
+        for e in 0..episodes {
+            let a = store.read(&ids, store.episode_range(e))?;
+            let Values::U8(v) = a.values else {
+                unreachable!("checked uint8")
+            };
+            new.write(&Values::U8(active_mask(&v, active)))?;
+            progress(&key, e + 1, episodes);
+        }
+        let record = json!({
+            "task": "mask", "from": ids, "active_ids": active,
+            "method": "active ids (the auxiliary-task paper's Algorithm 1)",
+        });
+        Ok((vec![new.finish()?], vec![(key, record)]))
+    }
+
+    /// `keypoints_<cam>` and `keypoints_valid_<cam>` (Algorithm 2).
+    fn write_keypoints(
+        &self,
+        writer: &mut StoreWriter,
+        cam: &str,
+        model: &CameraModel,
+        report: &mut AnnotateReport,
+        progress: &mut dyn FnMut(&str, usize, usize),
+    ) -> Result<Written, AnnotateError> {
+        let (store, opts, episodes) = (&self.store, self.opts, self.store.num_episodes());
+        let (gripper, epsilon) = (&self.gripper, self.epsilon);
+        let key = CameraArray::Keypoints.key(cam);
+        let valid_key = CameraArray::KeypointsValid.key(cam);
+        let n = store.num_frames();
+        let (mut kp, mut valid) = (Vec::with_capacity(n * 8), Vec::with_capacity(n * 4));
+        let mut counts = Vec::with_capacity(episodes);
+        for e in 0..episodes {
+            let r = store.episode_range(e);
+            let trace: Vec<[f64; 2]> = gripper
+                .trace
+                .read(store, r.clone())?
+                .iter()
+                .map(|q| [q[0], *q.last().expect("1 or 2 columns")])
+                .collect();
+            let pos = gripper.position.read(store, r.clone())?;
+            let idx = transition_indices(&trace, epsilon);
+            counts.push(idx.len());
+            let points: Vec<[f64; 3]> = idx
+                .iter()
+                .take(4)
+                .map(|&k| [pos[k][0], pos[k][1], pos[k].get(2).copied().unwrap_or(0.0)])
+                .collect();
+            let per_frame = match model {
+                CameraModel::PerFrame { key } => match store.read(key, r.clone())?.values {
+                    Values::F64(v) if v.len() == r.len() * 12 => Some(v),
+                    _ => {
+                        return Err(self.invalid(format!(
+                            "key '{key}' must hold one float64 3 x 4 projection per frame"
+                        )));
+                    }
+                },
+                _ => None,
+            };
+            for (t, here) in pos.iter().enumerate() {
+                let (ext, k) = match model {
+                    CameraModel::Fixed(m) => orthographic(*m),
+                    CameraModel::FollowsAgent {
+                        span,
+                        width,
+                        height,
+                    } => orthographic(world_to_pixel([here[0], here[1]], *span, *width, *height)),
+                    CameraModel::PerFrame { .. } => {
+                        let m = &per_frame.as_ref().expect("read above")[t * 12..t * 12 + 12];
+                        let p: [[f64; 4]; 3] =
+                            std::array::from_fn(|i| std::array::from_fn(|j| m[i * 4 + j]));
+                        (p, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+                    }
+                    CameraModel::Unknown => unreachable!("not planned"),
+                };
+                let (target, mask) = keypoint_target(&project(&points, &ext, &k));
+                kp.extend_from_slice(&target);
+                valid.extend_from_slice(&mask);
+            }
+            progress(&key, e + 1, episodes);
+        }
+        report.keypoints_per_episode = Some(counts);
+        let put = |w: &mut StoreWriter, key: &str, shape: Vec<usize>, v: Vec<f32>| {
+            let data = crate::store::ArrayData::new(shape, Values::F32(v));
+            if opts.replace {
+                w.replace_array(key, &data)
+            } else {
+                w.add_array(key, &data)
+            }
+        };
+        let a = put(writer, &key, vec![n, 4, 2], kp)?;
+        let b = put(writer, &valid_key, vec![n, 4], valid)?;
+        let camera = match model {
+            CameraModel::Fixed(m) => json!({"world_to_pixel": m}),
+            CameraModel::FollowsAgent { span, .. } => {
+                json!({"follows": "agent", "span": span, "center": gripper.position.key})
+            }
+            CameraModel::PerFrame { key } => json!({"projection_per_frame": key}),
+            CameraModel::Unknown => Value::Null,
+        };
+        let record = json!({
+            "task": "keypoints", "method": "gripper transitions (the auxiliary-task paper's Algorithm 2)",
+            "trace": gripper.trace.describe(), "epsilon": epsilon,
+            "points": format!("{} at the transition frames (height 0 if 2-D), first 4", gripper.position.describe()),
+            "camera": camera, "valid": valid_key,
+        });
+        let valid_record = json!({"task": "keypoints", "validity_of": key});
+        Ok((vec![a, b], vec![(key, record), (valid_key, valid_record)]))
+    }
+
+    /// `flow_<cam>` by global matching of consecutive frames.
+    fn write_flow(
+        &self,
+        writer: &mut StoreWriter,
+        cam: &str,
+        (h, w): (usize, usize),
+        progress: &mut dyn FnMut(&str, usize, usize),
+    ) -> Result<Written, AnnotateError> {
+        let (store, opts, episodes) = (&self.store, self.opts, self.store.num_episodes());
+        let key = CameraArray::Flow.key(cam);
+        let image = CameraArray::Image.key(cam);
+        let mut new = writer.begin_array(&key, DType::F32, &[h, w, 2], opts.replace)?;
+        for e in 0..episodes {
+            let a = store.read(&image, store.episode_range(e))?;
+            let Values::U8(v) = a.values else {
+                unreachable!("checked uint8")
+            };
+            let flows = episode_flow(&v, h, w, opts);
+            new.write(&Values::F32(flows))?;
+            progress(&key, e + 1, episodes);
+        }
+        let record = json!({
+            "task": "flow", "method": "global_matching", "from": image,
+            "features": "patch_features", "patch_radius": opts.flow_radius,
+            "temperature": opts.flow_temperature,
+            "note": "the auxiliary-task paper's eqs. (1)-(4); frame t to t + 1, zeros at each episode's last frame",
+        });
+        Ok((vec![new.finish()?], vec![(key, record)]))
+    }
 }
 
 /// Global-matching flow of every frame of one episode (`images` = T frames of (h, w, 3)),
