@@ -122,14 +122,14 @@ def parity(a):
     d = json.load(open(a.json))
     res = d["results"]
     budgets = sorted({r["budget"] for r in res})
-    fig, axes = plt.subplots(1, 4, figsize=(16, 4))
+    fig, axes = plt.subplots(1, 5, figsize=(20, 4))
     colours = {"manirep": "tab:blue", "pytorch": "tab:orange"}
     for side in ("manirep", "pytorch"):
         for r in (r for r in res if r["side"] == side and r["budget"] == max(budgets)):
             xs, ys = zip(*r["train_curve"])
             axes[0].plot(xs, ys, color=colours[side], alpha=0.6,
                          label=f"{side}" if r["seed"] == min(x["seed"] for x in res) else None)
-        for i, key in enumerate(("val_loss", "val_action_mse", "mean_max_reward"), start=1):
+        for i, key in enumerate(("val_loss", "val_action_mse", "mean_max_reward", "success"), start=1):
             for j, b in enumerate(budgets):
                 ys = [r[key] for r in res if r["side"] == side and r["budget"] == b]
                 off = -0.1 if side == "manirep" else 0.1
@@ -137,7 +137,9 @@ def parity(a):
                                 label=side if j == 0 else None)
     axes[0].set(xlabel="training step", ylabel="training loss (mean per logged window)",
                 title=f"training loss, {max(budgets)}-step runs", yscale="log")
-    for ax, t in zip(axes[1:], ("validation loss", "open-loop action error", "mean max reward (50 scenarios)")):
+    n = d.get("episodes", 50)
+    for ax, t in zip(axes[1:], ("validation loss", "open-loop action error",
+                                f"mean max reward ({n} scenarios)", f"success ({n} scenarios)")):
         ax.set(xticks=range(len(budgets)), xticklabels=[f"{b} steps" for b in budgets], title=t)
     save(fig, axes, a.out)
 
@@ -156,7 +158,7 @@ def table(a):
                 print(f"| {b} | {side} | {len(rs)} | {col('train_loss_last10pct', '.4f')} | "
                       f"{col('val_loss', '.4f')} | {col('val_action_mse', '.4f')} | "
                       f"{col('mean_max_reward', '.3f')} (mean {mean('mean_max_reward'):.3f}) | "
-                      f"{col('success', '.2f')} |")
+                      f"{col('success', '.2f')} (mean {mean('success'):.3f}) |")
         return
     for label, run in zip(a.label, a.runs):
         c = json.load(open(os.path.join(run, "curve.json")))
