@@ -82,7 +82,7 @@ pub fn collect(out: &Path, plans: &[CellPlan]) -> Result<Vec<CheckpointRow>> {
     let mut rows = Vec::new();
     for plan in plans {
         let cell = CellDir(cell_dir(out, plan));
-        if cell.read_plan()?.as_ref() != Some(plan) {
+        if !cell.read_plan()?.is_some_and(|p| plan.same_experiment(&p)) {
             continue;
         }
         let done = cell.read_done()?.is_some();

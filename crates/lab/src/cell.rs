@@ -66,6 +66,26 @@ impl CellPlan {
         Ok(cfg)
     }
 
+    /// Whether `written` (a cell's `plan.json`) is this plan's experiment in a study directory
+    /// that has moved since (copied off a cluster, renamed): equal but for a store the study
+    /// collected itself, `<study>/stores/<setting>.zarr` in both.
+    pub fn same_experiment(&self, written: &CellPlan) -> bool {
+        let own = |p: &Path| {
+            p.parent()
+                .and_then(Path::file_name)
+                .is_some_and(|d| d == "stores")
+        };
+        self == written
+            || (own(&self.store)
+                && own(&written.store)
+                && self.store.file_name() == written.store.file_name()
+                && *self
+                    == CellPlan {
+                        store: self.store.clone(),
+                        ..written.clone()
+                    })
+    }
+
     /// The scenario seeds every checkpoint is evaluated on.
     pub fn scenario_seeds(&self) -> Vec<u64> {
         (0..self.eval.scenarios as u64)

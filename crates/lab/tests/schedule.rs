@@ -213,3 +213,20 @@ fn shipped_studies_load() {
     }
     assert!(seen >= 7, "{seen} study files");
 }
+
+#[test]
+fn a_moved_study_directory_reports_the_same_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let spec = study(dir.path(), &["baseline", "good"]);
+    run_study(&spec, &out, &Fake::default(), 1, &quiet).unwrap();
+    let rows = read_rows(&out).unwrap();
+    assert!(!rows.is_empty());
+    let moved = dir.path().join("copied-off-the-cluster");
+    std::fs::rename(&out, &moved).unwrap();
+    std::fs::remove_file(moved.join("results.jsonl")).unwrap();
+    let threads = manirep_lab::schedule::threads_per_worker(spec.workers);
+    let plans = manirep_lab::schedule::plans(&spec, &moved, threads);
+    manirep_lab::report::write(&spec, &moved, &plans, &Default::default()).unwrap();
+    assert_eq!(read_rows(&moved).unwrap(), rows);
+}
