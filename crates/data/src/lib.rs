@@ -6,6 +6,7 @@
 //! models; the loader hands out host buffers that the policy turns into tensors.
 
 pub mod annotate;
+pub mod aux_task;
 pub mod keys;
 pub mod loader;
 pub mod normalizer;

@@ -398,20 +398,20 @@ pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) ->
         .map(str::trim)
         .filter(|t| !t.is_empty())
         .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e}")))
-        .collect::<anyhow::Result<Vec<manirep_data::annotate::AuxGt>>>()?;
+        .collect::<anyhow::Result<Vec<manirep_data::aux_task::AuxTask>>>()?;
     // Worker tasks: instance ids (masks), camera matrices (keypoints) and exact flow
     // come from replaying the recorded simulator states.
     let opened = manirep_data::store::EpisodeStore::open(store)?;
     if manirep_bridge::replay::replayable(&opened).is_some() {
         drop(opened);
         use manirep_bridge::replay::{camera_projections, exact_flow, instance_ids};
-        use manirep_data::annotate::AuxGt;
+        use manirep_data::aux_task::AuxTask;
         type Replay =
             fn(&Path, bool, &mut dyn FnMut(&str, usize, usize)) -> Result<Vec<String>, String>;
-        let passes: [(AuxGt, Replay); 3] = [
-            (AuxGt::Mask, instance_ids),
-            (AuxGt::Keypoints, camera_projections),
-            (AuxGt::Flow, exact_flow),
+        let passes: [(AuxTask, Replay); 3] = [
+            (AuxTask::Mask, instance_ids),
+            (AuxTask::Keypoints, camera_projections),
+            (AuxTask::Flow, exact_flow),
         ];
         for (task, pass) in passes {
             if !tasks.contains(&task) {

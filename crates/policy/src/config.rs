@@ -152,39 +152,7 @@ fn d_prefetch() -> usize {
     4
 }
 
-/// An auxiliary task of seed 000 (Table III).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum AuxTask {
-    /// Reconstruct the current frame (L2 on [-1, 1] pixels).
-    Image,
-    /// Active-object mask of the current frame (binary cross-entropy).
-    Mask,
-    /// The episode's (up to) four keypoints, from the current frame (L2 on the valid ones).
-    Keypoints,
-    /// Optical flow from the previous observation to the current one (L2, pixels).
-    Flow,
-}
-
-impl AuxTask {
-    /// Every task, in the order losses are reported.
-    pub const ALL: [AuxTask; 4] = [
-        AuxTask::Image,
-        AuxTask::Mask,
-        AuxTask::Keypoints,
-        AuxTask::Flow,
-    ];
-
-    /// The lowercase name used in configs and metrics.
-    pub fn name(self) -> &'static str {
-        match self {
-            AuxTask::Image => "image",
-            AuxTask::Mask => "mask",
-            AuxTask::Keypoints => "keypoints",
-            AuxTask::Flow => "flow",
-        }
-    }
-}
+pub use manirep_data::aux_task::AuxTask;
 
 /// How the auxiliary losses are combined with each other.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]

@@ -30,11 +30,11 @@ pub use keypoints::*;
 pub use mask::*;
 pub use store::*;
 
+pub use crate::aux_task::AuxTask;
 use crate::keys::{self, CameraArray};
 use std::collections::BTreeSet;
 use std::fmt;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use serde_json::{Map, Value, json};
 
@@ -383,9 +383,9 @@ mod tests {
 
     #[test]
     fn aux_gt_names() {
-        for t in AuxGt::ALL {
-            assert_eq!(t.name().parse::<AuxGt>().unwrap(), t);
+        for t in AuxTask::ALL {
+            assert_eq!(t.name().parse::<AuxTask>().unwrap(), t);
         }
-        assert!("depth".parse::<AuxGt>().is_err());
+        assert!("depth".parse::<AuxTask>().is_err());
     }
 }

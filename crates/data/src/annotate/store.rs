@@ -2,48 +2,6 @@
 
 use super::*;
 
-/// One kind of auxiliary ground truth [`annotate_store`] can write.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum AuxGt {
-    /// `mask_<cam>`: uint8 (H, W) active-object masks from `ids_<cam>` (Algorithm 1).
-    Mask,
-    /// `keypoints_<cam>` float32 (4, 2) and `keypoints_valid_<cam>` float32 (4): the
-    /// episode's gripper-transition keypoints in the camera of each frame (Algorithm 2).
-    Keypoints,
-    /// `flow_<cam>`: float32 (H, W, 2), by global matching of `image_<cam>` frames where the
-    /// store has no (exact) flow. With patch features this is a rough estimate (see
-    /// [`global_matching_flow`]); prefer exact flow where the simulator gives it.
-    Flow,
-}
-
-impl AuxGt {
-    pub const ALL: [AuxGt; 3] = [AuxGt::Mask, AuxGt::Keypoints, AuxGt::Flow];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            AuxGt::Mask => "mask",
-            AuxGt::Keypoints => "keypoints",
-            AuxGt::Flow => "flow",
-        }
-    }
-}
-
-impl fmt::Display for AuxGt {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for AuxGt {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        AuxGt::ALL
-            .into_iter()
-            .find(|t| t.name() == s)
-            .ok_or_else(|| format!("unknown ground truth '{s}' (expected mask, keypoints or flow)"))
-    }
-}
-
 /// Settings of [`annotate_store_with`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct AnnotateOptions {
@@ -288,7 +246,7 @@ impl Job {
 /// [`annotate_store_with`] with default flow settings and no progress reports.
 pub fn annotate_store(
     path: &Path,
-    tasks: &[AuxGt],
+    tasks: &[AuxTask],
     epsilon: f64,
     replace: bool,
 ) -> Result<AnnotateReport, AnnotateError> {
@@ -303,8 +261,8 @@ pub fn annotate_store(
 /// Adds auxiliary ground truth to the manirep store at `path`, for every camera of its
 /// `task_info.cameras` attribute (as `manirep demos` writes it):
 ///
-/// - [`AuxGt::Mask`]: `mask_<cam>` from `ids_<cam>` and `task_info.active_ids`.
-/// - [`AuxGt::Keypoints`]: per episode, [`transition_indices`] on the gripper trace (PushT:
+/// - [`AuxTask::Mask`]: `mask_<cam>` from `ids_<cam>` and `task_info.active_ids`.
+/// - [`AuxTask::Keypoints`]: per episode, [`transition_indices`] on the gripper trace (PushT:
 ///   `(agent_contact, agent_contact)`; robosuite: `robot0_gripper_qpos`, columns 7..9 of
 ///   `agent_pos`, as `task_info.keypoints` says); the keypoints are the gripper's positions
 ///   at those frames (PushT: the agent's `(x, y, 0)`; robosuite: the end effector),
@@ -314,7 +272,7 @@ pub fn annotate_store(
 ///   rebuilt per frame by [`world_to_pixel`] around that frame's position; a pinhole camera
 ///   (`"model": "pinhole"`) uses the frame's 3 x 4 projection in `camera_<cam>` (written by
 ///   replaying the simulator states). Cameras with none of these are skipped.
-/// - [`AuxGt::Flow`]: nothing where `flow_<cam>` exists and was not written by this function
+/// - [`AuxTask::Flow`]: nothing where `flow_<cam>` exists and was not written by this function
 ///   (exact simulator flow); else [`global_matching_flow`] of [`patch_features`] of frames
 ///   `t` and `t + 1` of `image_<cam>`, zeros at each episode's last frame.
 ///
@@ -324,7 +282,7 @@ pub fn annotate_store(
 /// called as work proceeds.
 pub fn annotate_store_with(
     path: &Path,
-    tasks: &[AuxGt],
+    tasks: &[AuxTask],
     opts: &AnnotateOptions,
     progress: &mut dyn FnMut(&str, usize, usize),
 ) -> Result<AnnotateReport, AnnotateError> {
@@ -334,15 +292,16 @@ pub fn annotate_store_with(
     let mut report = AnnotateReport::default();
     let mut jobs = Vec::new();
     let mut active = Vec::new();
-    for task in tasks.iter().copied().collect::<BTreeSet<AuxGt>>() {
+    for task in tasks.iter().copied().collect::<BTreeSet<AuxTask>>() {
         match task {
-            AuxGt::Mask => {
+            AuxTask::Mask => {
                 let (j, ids) = a.plan_masks(&mut report)?;
                 jobs.extend(j);
                 active = ids;
             }
-            AuxGt::Keypoints => jobs.extend(a.plan_keypoints(&mut report)?),
-            AuxGt::Flow => jobs.extend(a.plan_flow(&mut report)?),
+            AuxTask::Keypoints => jobs.extend(a.plan_keypoints(&mut report)?),
+            AuxTask::Flow => jobs.extend(a.plan_flow(&mut report)?),
+            AuxTask::Image => skip(&mut report, "image".into(), "needs no ground truth".into()),
         }
     }
     let existing: Vec<String> = jobs
