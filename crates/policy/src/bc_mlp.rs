@@ -1,6 +1,7 @@
 //! Behaviour cloning with an MLP head (`policy.kind = "bc-mlp"`): the observation encoder of
 //! the diffusion policy, its To frames' features concatenated, then a ReLU MLP that regresses
-//! the next `chunk` actions (normalised units, MSE). Deterministic: no noise, no sampler.
+//! the next `chunk` actions (normalised units, MSE). Deterministic: no noise, no sampler; the
+//! diffusion sections of a configuration (`policy.unet`, `noise`, `inference`) are not read.
 //!
 //! With `policy.encoder.frozen = true` the encoder keeps its initial weights (no gradients,
 //! no optimiser state): the head then learns from fixed features, the frozen-encoder protocol
