@@ -10,7 +10,7 @@
 use crate::aux::AuxHeads;
 use crate::class::PolicyNet;
 use crate::config::{PolicyConfig, RunConfig};
-use crate::model::{Dims, aux_decoders};
+use crate::model::{Dims, aux_decoders, window_features};
 use manirep_data::loader::Batch;
 use manirep_nn::burn;
 use manirep_nn::burn::module::Module;
@@ -112,8 +112,7 @@ impl BcMlpModel {
 
     /// Normalised actions (B, chunk, action) from per-frame features (B * To, F).
     fn forward(&self, feats: Tensor<2>, batch: usize, chunk: usize, action: usize) -> Tensor<3> {
-        let [n, f] = feats.dims();
-        let mut x = feats.reshape([batch, n / batch * f]);
+        let mut x = window_features(feats, batch);
         for layer in &self.hidden {
             x = relu(layer.forward(x));
         }

@@ -62,17 +62,10 @@ impl DiffusionModel {
         m
     }
 
-    /// Per-frame features (N, out_dim) of per-camera images (N, 3, h, w) and low-dim (N, S).
-    pub fn features(&self, images: Vec<Tensor<4>>, low_dim: Tensor<2>) -> Tensor<2> {
-        self.obs_encoder.forward(images, low_dim)
-    }
-
     /// Global condition (B, To * F) from per-camera images (B * To, 3, h, w) and low-dim
     /// state (B * To, S), frames of a window adjacent.
     pub fn condition(&self, images: Vec<Tensor<4>>, low_dim: Tensor<2>, batch: usize) -> Tensor<2> {
-        let feats = self.obs_encoder.forward(images, low_dim);
-        let [n, f] = feats.dims();
-        feats.reshape([batch, n / batch * f])
+        window_features(self.obs_encoder.forward(images, low_dim), batch)
     }
 }
 
@@ -132,8 +125,7 @@ impl PolicyNet for DiffusionModel {
         let schedule = NoiseSchedule::new(p.noise.clone());
         let steps = schedule.config.num_train_timesteps;
         let (b, device) = (batch.size, feats.device());
-        let [n, f] = feats.dims();
-        let cond = feats.reshape([b, n / b * f]);
+        let cond = window_features(feats, b);
         let shape = [b, p.horizon, dims.action];
         let actions =
             Tensor::<3>::from_data(TensorData::new(batch.actions.clone(), shape), &device);
@@ -151,8 +143,7 @@ impl PolicyNet for DiffusionModel {
         rng: &mut ChaCha8Rng,
     ) -> Tensor<3> {
         let p = &cfg.policy;
-        let [n, f] = feats.dims();
-        let cond = feats.reshape([batch, n / batch * f]);
+        let cond = window_features(feats, batch);
         let schedule = NoiseSchedule::new(p.noise.clone());
         sample_actions(
             self,
@@ -193,6 +184,13 @@ pub fn aux_decoders(
         crop,
         device,
     )]
+}
+
+/// Per-window features (B, To * F) from per-frame ones (B * To, F), a window's frames adjacent:
+/// the condition of the U-Net, the input of a BC head.
+pub fn window_features(feats: Tensor<2>, batch: usize) -> Tensor<2> {
+    let [n, f] = feats.dims();
+    feats.reshape([batch, n / batch * f])
 }
 
 /// Host image batch -> tensor (n, 3, h, w).
@@ -260,8 +258,7 @@ pub fn action_loss(
     device: &Device,
 ) -> Tensor<1> {
     let b = batch.size;
-    let [n, f] = feats.dims();
-    let cond = feats.reshape([b, n / b * f]);
+    let cond = window_features(feats, b);
     let actions = Tensor::<3>::from_data(
         TensorData::new(batch.actions.clone(), [b, horizon, dims.action]),
         device,
