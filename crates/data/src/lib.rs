@@ -1,12 +1,12 @@
 //! Data of manirep: the episode store, observations, the sequence sampler, min-max normalisers,
-//! the prefetching batch loader, and the ground truth of auxiliary tasks (`annotate`).
+//! the prefetching batch loader, the ground truth of representation objectives and the annotations that write it.
 //!
 //! Owns: everything between files on disk and a batch of plain `f32` buffers.
 //! Must not know: models, tensors, schedulers or environments. The sampler knows nothing of
 //! models; the loader hands out host buffers that the policy turns into tensors.
 
 pub mod annotate;
-pub mod aux_task;
+pub mod ground_truth;
 pub mod keys;
 pub mod loader;
 pub mod normalizer;

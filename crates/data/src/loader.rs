@@ -5,10 +5,12 @@
 //! uninterrupted one would. Images are cropped here (random in training, centred otherwise) and
 //! converted to planar f32 in [0, 1], so the trainer receives ready buffers.
 
+use crate::ground_truth::{Cut, FrameTruth, GroundTruth, TruthBatch};
 use crate::normalizer::MinMax;
 use crate::sampler::{BatchOrder, SequenceSampler};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::thread::JoinHandle;
@@ -32,18 +34,9 @@ impl CameraFrames {
     }
 }
 
-/// Ground truth of auxiliary tasks for one camera, every frame (only what training asks for).
-#[derive(Clone, Debug, Default)]
-pub struct CameraAux {
-    /// Active-object masks, `frames * height * width`, 0 or 1.
-    pub mask: Option<Vec<u8>>,
-    /// Optical flow to the next frame, `frames * height * width * 2`, pixels.
-    pub flow: Option<Vec<f32>>,
-    /// Keypoints, `frames * 8` ((u, v) pixel coordinates of up to four keypoints).
-    pub keypoints: Option<Vec<f32>>,
-    /// Which of the four keypoints exist, `frames * 4`, 0 or 1.
-    pub keypoints_valid: Option<Vec<f32>>,
-}
+/// Ground truth of the representation objectives for one camera, every frame, by kind (only
+/// what training asks for).
+pub type CameraAux = BTreeMap<GroundTruth, FrameTruth>;
 
 /// Training data held in memory, low-dim and actions already normalised.
 #[derive(Clone, Debug)]
@@ -115,20 +108,9 @@ pub struct ImageBatch {
     pub data: Vec<f32>,
 }
 
-/// Auxiliary targets of one camera for a batch, cropped like the images. Single-frame tasks
-/// are labelled at each window's current frame (its last observation); flow at the frame
-/// before it, towards the current one.
-#[derive(Clone, Debug, Default)]
-pub struct AuxBatch {
-    /// (B, 1, h, w) masks.
-    pub mask: Option<Vec<f32>>,
-    /// (B, 2, h, w) flow from the previous observation's crop to the current one's, pixels.
-    pub flow: Option<Vec<f32>>,
-    /// (B, 4, 2) keypoints in the crop, scaled to [-1, 1] by the crop size.
-    pub keypoints: Option<Vec<f32>>,
-    /// (B, 4) keypoint validity.
-    pub keypoints_valid: Option<Vec<f32>>,
-}
+/// Targets of the representation objectives for one camera of a batch, cut like its images,
+/// by kind ([`TruthBatch`]).
+pub type AuxBatch = BTreeMap<GroundTruth, TruthBatch>;
 
 /// One training batch.
 #[derive(Clone, Debug)]
@@ -237,7 +219,19 @@ pub fn batch_of(
         .iter()
         .zip(&data.cameras)
         .zip(&offsets)
-        .map(|((gt, cam), offs)| aux_batch(gt, cam, offs, idx, sampler, spec))
+        .map(|((gt, cam), offsets)| {
+            let cut = Cut {
+                frame: (cam.height, cam.width),
+                crop: spec.crop.unwrap_or((cam.height, cam.width)),
+                to,
+                idx,
+                offsets,
+                sampler,
+            };
+            gt.iter()
+                .filter_map(|(&kind, truth)| Some((kind, truth.cut(&cut)?)))
+                .collect()
+        })
         .collect();
     let (s, a) = (data.low_dim_dim, data.action_dim);
     let mut low_dim = Vec::with_capacity(idx.len() * to * s);
@@ -261,84 +255,6 @@ pub fn batch_of(
         actions,
         aux,
     }
-}
-
-/// Auxiliary targets of one camera, cropped with the offsets the images used
-/// (`offsets[b * To + t]` = (top, left) of window b's frame t).
-fn aux_batch(
-    gt: &CameraAux,
-    cam: &CameraFrames,
-    offsets: &[(usize, usize)],
-    idx: &[usize],
-    sampler: &SequenceSampler,
-    spec: &BatchSpec,
-) -> AuxBatch {
-    let to = spec.n_obs_steps;
-    let (h, w) = (cam.height, cam.width);
-    let (ch, cw) = spec.crop.unwrap_or((h, w));
-    let cur = to - 1;
-    let mut out = AuxBatch::default();
-    if let Some(mask) = &gt.mask {
-        let mut buf = Vec::with_capacity(idx.len() * ch * cw);
-        for (b, &i) in idx.iter().enumerate() {
-            let f = sampler.window(i).frame(cur);
-            let (top, left) = offsets[b * to + cur];
-            for y in 0..ch {
-                let row = (f * h + top + y) * w + left;
-                buf.extend(mask[row..row + cw].iter().map(|&m| m as f32));
-            }
-        }
-        out.mask = Some(buf);
-    }
-    if let (Some(kp), Some(valid)) = (&gt.keypoints, &gt.keypoints_valid) {
-        let mut pts = Vec::with_capacity(idx.len() * 8);
-        let mut ok = Vec::with_capacity(idx.len() * 4);
-        for (b, &i) in idx.iter().enumerate() {
-            let f = sampler.window(i).frame(cur);
-            let (top, left) = offsets[b * to + cur];
-            for k in 0..4 {
-                let (u, v) = (kp[f * 8 + 2 * k], kp[f * 8 + 2 * k + 1]);
-                let (x, y) = (
-                    (u - left as f32) / cw as f32 * 2.0 - 1.0,
-                    (v - top as f32) / ch as f32 * 2.0 - 1.0,
-                );
-                pts.extend([x, y]);
-                // A keypoint outside the crop is not in the picture the decoder sees (a wrist
-                // camera's view leaves most of the episode's contacts out): not supervised.
-                let inside = x.abs() <= 1.0 && y.abs() <= 1.0;
-                ok.push(if inside { valid[f * 4 + k] } else { 0.0 });
-            }
-        }
-        out.keypoints = Some(pts);
-        out.keypoints_valid = Some(ok);
-    }
-    if let (Some(flow), true) = (&gt.flow, to >= 2) {
-        // Flow of the previous observation towards the current one, in crop coordinates: the
-        // stored flow plus the shift between the two crops. A window padded at the episode
-        // start repeats a frame, which then does not move.
-        let prev = to - 2;
-        let mut buf = vec![0.0; idx.len() * 2 * ch * cw];
-        for (b, &i) in idx.iter().enumerate() {
-            let win = sampler.window(i);
-            let (f0, f1) = (win.frame(prev), win.frame(cur));
-            let (t0, l0) = offsets[b * to + prev];
-            let (t1, l1) = offsets[b * to + cur];
-            let shift = [l0 as f32 - l1 as f32, t0 as f32 - t1 as f32];
-            let plane = ch * cw;
-            for y in 0..ch {
-                for x in 0..cw {
-                    let src = ((f0 * h + t0 + y) * w + l0 + x) * 2;
-                    let moved = f0 != f1;
-                    for c in 0..2 {
-                        let f = if moved { flow[src + c] } else { 0.0 };
-                        buf[b * 2 * plane + c * plane + y * cw + x] = f + shift[c];
-                    }
-                }
-            }
-        }
-        out.flow = Some(buf);
-    }
-    out
 }
 
 /// A background thread producing the batches of consecutive steps.
@@ -415,12 +331,20 @@ mod tests {
                 }
             }
         }
-        let aux = CameraAux {
-            flow: Some([1.0, 2.0].repeat(frames * h * w)),
-            keypoints: Some([4.0, 4.0, 50.0, 3.0, 4.0, 4.0, 4.0, 4.0].repeat(frames)),
-            keypoints_valid: Some([1.0, 1.0, 1.0, 0.0].repeat(frames)),
-            ..CameraAux::default()
-        };
+        let aux = CameraAux::from([
+            (
+                GroundTruth::Flow,
+                FrameTruth::Motion([1.0, 2.0].repeat(frames * h * w)),
+            ),
+            (
+                GroundTruth::Keypoints,
+                FrameTruth::Points {
+                    points: [4.0, 4.0, 50.0, 3.0, 4.0, 4.0, 4.0, 4.0].repeat(frames),
+                    valid: [1.0, 1.0, 1.0, 0.0].repeat(frames),
+                    k: 4,
+                },
+            ),
+        ]);
         Dataset {
             episode_ends: vec![frames],
             cameras: vec![CameraFrames {
@@ -463,14 +387,14 @@ mod tests {
         let mut shifted = 0;
         for step in 0..8 {
             let shared = batch(true, step);
-            let flow = shared.aux[0].flow.as_ref().unwrap();
+            let flow = &shared.aux[0][&GroundTruth::Flow].values;
             for b in 0..shared.size {
                 assert_eq!(offset(&shared, 2 * b), offset(&shared, 2 * b + 1));
                 let f = &flow[b * 32..(b + 1) * 32];
                 assert!(f[..16].iter().all(|&v| v == 1.0) && f[16..].iter().all(|&v| v == 2.0));
             }
             let own = batch(false, step);
-            let flow = own.aux[0].flow.as_ref().unwrap();
+            let flow = &own.aux[0][&GroundTruth::Flow].values;
             for b in 0..own.size {
                 let ((t0, l0), (t1, l1)) = (offset(&own, 2 * b), offset(&own, 2 * b + 1));
                 let want = [1.0 + l0 as f32 - l1 as f32, 2.0 + t0 as f32 - t1 as f32];
@@ -484,7 +408,7 @@ mod tests {
     #[test]
     fn keypoints_outside_the_crop_are_not_supervised() {
         let b = batch(false, 0);
-        let valid = b.aux[0].keypoints_valid.as_ref().unwrap();
+        let valid = b.aux[0][&GroundTruth::Keypoints].valid.as_ref().unwrap();
         for s in 0..b.size {
             // In the crop and valid, outside it, in it, invalid in the store.
             assert_eq!(&valid[s * 4..s * 4 + 4], &[1.0, 0.0, 1.0, 0.0]);

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use manirep_data::annotate::{
-    self, AnnotateOptions, AuxTask, global_matching_flow, patch_features, world_to_pixel,
+    self, AnnotateOptions, GroundTruth, global_matching_flow, patch_features, world_to_pixel,
 };
 use manirep_data::store::{
     self, ArrayData, CrashPoint, DType, Episode, EpisodeStore, StoreError, StoreWriter, Values,
@@ -316,7 +316,7 @@ fn crashes_while_adding_leave_a_sound_store() {
         assert!(EpisodeStore::open(&path).unwrap().key("mask_top").is_none());
 
         // The next annotation neither trips over nor keeps the leftovers.
-        annotate::annotate_store(&path, &[AuxTask::Mask], 0.5, false).unwrap();
+        annotate::annotate_store(&path, &[GroundTruth::Mask], 0.5, false).unwrap();
         assert!(leftovers(&path).is_empty(), "{point:?}");
         let r = EpisodeStore::open(&path).unwrap();
         let mask = r.read("mask_top", 0..n).unwrap();
@@ -344,7 +344,7 @@ fn a_write_cut_off_mid_array_is_ignored_then_cleaned() {
     assert_eq!(leftovers(&path).len(), 1);
     store::check(&path).unwrap();
     assert!(EpisodeStore::open(&path).unwrap().key("mask_top").is_none());
-    annotate::annotate_store(&path, &[AuxTask::Mask], 0.5, false).unwrap();
+    annotate::annotate_store(&path, &[GroundTruth::Mask], 0.5, false).unwrap();
     assert!(leftovers(&path).is_empty());
     store::check(&path).unwrap();
 }
@@ -364,7 +364,7 @@ fn annotate_store_writes_masks_keypoints_and_missing_flow() {
     let mut calls = 0;
     let report = annotate::annotate_store_with(
         &path,
-        &[AuxTask::Flow, AuxTask::Keypoints, AuxTask::Mask],
+        &[GroundTruth::Flow, GroundTruth::Keypoints, GroundTruth::Mask],
         &opts,
         &mut |_, done, total| {
             assert!(done >= 1 && done <= total && total == 2);
@@ -479,7 +479,7 @@ fn annotate_store_writes_masks_keypoints_and_missing_flow() {
     drop(r);
 
     // Again: refused as a whole, nothing written.
-    let e = annotate::annotate_store(&path, &[AuxTask::Mask, AuxTask::Flow], 0.5, false)
+    let e = annotate::annotate_store(&path, &[GroundTruth::Mask, GroundTruth::Flow], 0.5, false)
         .unwrap_err()
         .to_string();
     assert!(
@@ -488,7 +488,8 @@ fn annotate_store_writes_masks_keypoints_and_missing_flow() {
     );
     // With replace: masks and the estimated flow are rewritten, the exact flow kept.
     let report =
-        annotate::annotate_store(&path, &[AuxTask::Mask, AuxTask::Flow], 0.5, true).unwrap();
+        annotate::annotate_store(&path, &[GroundTruth::Mask, GroundTruth::Flow], 0.5, true)
+            .unwrap();
     let names: Vec<&str> = report.written.iter().map(|k| k.name.as_str()).collect();
     assert_eq!(names, ["mask_top", "mask_wrist", "flow_wrist"]);
     assert_eq!(report.skipped[0].key, "flow_top");
@@ -502,7 +503,7 @@ fn annotate_store_writes_masks_keypoints_and_missing_flow() {
 fn annotate_store_says_what_is_missing() {
     // No task_info.
     let (_d, path) = make_store(None);
-    let e = annotate::annotate_store(&path, &[AuxTask::Mask], 0.5, false)
+    let e = annotate::annotate_store(&path, &[GroundTruth::Mask], 0.5, false)
         .unwrap_err()
         .to_string();
     assert!(e.contains("task_info.cameras"), "{e}");
@@ -517,7 +518,7 @@ fn annotate_store_says_what_is_missing() {
     ep.arrays.remove("agent_contact");
     w.append_episode(&ep).unwrap();
     drop(w);
-    let e = annotate::annotate_store(&path, &[AuxTask::Keypoints], 0.5, false)
+    let e = annotate::annotate_store(&path, &[GroundTruth::Keypoints], 0.5, false)
         .unwrap_err()
         .to_string();
     assert_eq!(
@@ -537,8 +538,13 @@ fn annotate_store_says_what_is_missing() {
     let mut w = StoreWriter::create(&path2, attrs).unwrap();
     w.append_episode(&episode(1)).unwrap();
     drop(w);
-    let report =
-        annotate::annotate_store(&path2, &[AuxTask::Mask, AuxTask::Keypoints], 0.5, false).unwrap();
+    let report = annotate::annotate_store(
+        &path2,
+        &[GroundTruth::Mask, GroundTruth::Keypoints],
+        0.5,
+        false,
+    )
+    .unwrap();
     let skipped: Vec<&str> = report.skipped.iter().map(|s| s.key.as_str()).collect();
     assert_eq!(skipped, ["mask_side", "keypoints_side"]);
 }

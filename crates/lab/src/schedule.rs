@@ -9,7 +9,6 @@ use crate::aggregate::cell_dir;
 use crate::cell::{CellDir, CellPlan, write_json};
 use crate::spec::StudySpec;
 use anyhow::{Context, Result, bail};
-use manirep_data::keys::CameraArray;
 use manirep_data::store::EpisodeStore;
 use manirep_policy::config::AuxTask;
 use serde::{Deserialize, Serialize};
@@ -188,18 +187,12 @@ pub fn run_study(
     })
 }
 
-/// A cell's training cost in baseline steps: each map decoder (image, mask, flow) about
-/// doubles a cpu-small step (`manirep bench aux`), the keypoint MLP costs nothing.
+/// A cell's training cost in baseline steps: the baseline step plus each objective's
+/// ([`AuxTask::relative_cost`]).
 fn relative_cost(p: &CellPlan) -> usize {
-    use manirep_policy::config::AuxTask;
     p.run_config().map_or(0, |c| {
-        let maps = c
-            .aux
-            .tasks
-            .iter()
-            .filter(|t| **t != AuxTask::Keypoints)
-            .count();
-        c.train.steps * (1 + 2 * maps)
+        let objectives: usize = c.aux.tasks.iter().map(|t| t.relative_cost()).sum();
+        c.train.steps * (1 + objectives)
     })
 }
 
@@ -239,25 +232,14 @@ fn prepare_stores(
     Ok(())
 }
 
-/// The ground truth `manirep annotate` must add to `store` for the auxiliary tasks `aux`:
-/// keypoints unless present; masks unless there are masks or the instance ids training
-/// derives them from (PushT records ids, worker stores get them by replay); flow unless
-/// present (PushT records it, worker stores get it by replay). Image reconstruction needs none.
+/// The objectives in `aux` whose ground truth `manirep annotate` must add to `store`
+/// ([`manirep_data::ground_truth::GroundTruth::present`]: masks are also derived from instance ids, which PushT records
+/// and worker stores get by replay).
 fn missing_ground_truth(store: &EpisodeStore, aux: &[AuxTask]) -> Vec<&'static str> {
-    let has = |kind: CameraArray| store.keys().iter().any(|k| kind.matches(&k.name));
-    let mut out = Vec::new();
-    for t in aux {
-        let needed = match t {
-            AuxTask::Image => false,
-            AuxTask::Mask => !has(CameraArray::Mask) && !has(CameraArray::Ids),
-            AuxTask::Keypoints => !has(CameraArray::Keypoints),
-            AuxTask::Flow => !has(CameraArray::Flow),
-        };
-        if needed {
-            out.push(t.name());
-        }
-    }
-    out
+    aux.iter()
+        .filter(|t| t.ground_truth().is_some_and(|k| !k.present(store)))
+        .map(|t| t.name())
+        .collect()
 }
 
 fn run_cells(

@@ -353,7 +353,7 @@ impl StudySpec {
                 m.name.clone()
             };
         }
-        let names: Vec<&str> = cfg.aux.tasks.iter().map(|t| task_label(*t)).collect();
+        let names: Vec<&str> = cfg.aux.tasks.iter().map(|t| t.title()).collect();
         let mut l = format!("+ {}", names.join(" + "));
         if (cfg.aux.weight - 0.2).abs() > 1e-12 {
             l.push_str(&format!(" (w = {})", cfg.aux.weight));
@@ -376,17 +376,6 @@ impl StudySpec {
     /// Demonstrations each setting's store holds: the largest count and the held-out ones.
     pub fn demos_to_collect(&self) -> usize {
         self.demos_needed() + self.validation
-    }
-}
-
-/// The seed's names of the auxiliary tasks.
-pub fn task_label(t: manirep_policy::config::AuxTask) -> &'static str {
-    use manirep_policy::config::AuxTask;
-    match t {
-        AuxTask::Image => "Image Reconstruction",
-        AuxTask::Mask => "Mask Extraction",
-        AuxTask::Keypoints => "Keypoint Prediction",
-        AuxTask::Flow => "Optical Flow Estimation",
     }
 }
 

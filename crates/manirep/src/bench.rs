@@ -642,21 +642,32 @@ fn env_bench(
 pub(crate) fn random_aux(b: &mut Batch, rng: &mut ChaCha8Rng) {
     let (n, h, w) = (b.size, b.images[0].height, b.images[0].width);
     b.aux = (0..b.images.len())
-        .map(|_| manirep_data::loader::AuxBatch {
-            mask: Some(
-                randn(rng, n * h * w)
-                    .iter()
-                    .map(|v| (*v > 0.0) as u8 as f32)
-                    .collect(),
-            ),
-            flow: Some(randn(rng, n * 2 * h * w)),
-            keypoints: Some(
-                randn(rng, n * 8)
-                    .iter()
-                    .map(|v| v.clamp(-1.0, 1.0))
-                    .collect(),
-            ),
-            keypoints_valid: Some(vec![1.0; n * 4]),
+        .map(|_| {
+            use manirep_data::ground_truth::{GroundTruth, TruthBatch};
+            let values = |values| TruthBatch {
+                values,
+                valid: None,
+            };
+            let mask = randn(rng, n * h * w)
+                .iter()
+                .map(|v| (*v > 0.0) as u8 as f32)
+                .collect();
+            let flow = randn(rng, n * 2 * h * w);
+            let points = randn(rng, n * 8)
+                .iter()
+                .map(|v| v.clamp(-1.0, 1.0))
+                .collect();
+            manirep_data::loader::AuxBatch::from([
+                (GroundTruth::Mask, values(mask)),
+                (GroundTruth::Flow, values(flow)),
+                (
+                    GroundTruth::Keypoints,
+                    TruthBatch {
+                        values: points,
+                        valid: Some(vec![1.0; n * 4]),
+                    },
+                ),
+            ])
         })
         .collect();
 }

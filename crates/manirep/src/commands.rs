@@ -393,28 +393,36 @@ pub fn study_cell(dir: &Path) -> Result<()> {
 /// camera matrices, exact flow); every store then gets Algorithms 1-2 and global-matching flow
 /// where those arrays are still missing.
 pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) -> Result<()> {
+    use manirep_data::ground_truth::GroundTruth;
     let tasks = aux
         .split(',')
         .map(str::trim)
         .filter(|t| !t.is_empty())
         .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e}")))
-        .collect::<anyhow::Result<Vec<manirep_data::aux_task::AuxTask>>>()?;
+        .collect::<anyhow::Result<Vec<manirep_policy::config::AuxTask>>>()?;
+    let mut kinds: Vec<GroundTruth> = Vec::new();
+    for t in &tasks {
+        match t.ground_truth() {
+            Some(k) if !kinds.contains(&k) => kinds.push(k),
+            Some(_) => {}
+            None => println!("{t}: needs no ground truth"),
+        }
+    }
     // Worker tasks: instance ids (masks), camera matrices (keypoints) and exact flow
     // come from replaying the recorded simulator states.
     let opened = manirep_data::store::EpisodeStore::open(store)?;
     if manirep_bridge::replay::replayable(&opened).is_some() {
         drop(opened);
         use manirep_bridge::replay::{camera_projections, exact_flow, instance_ids};
-        use manirep_data::aux_task::AuxTask;
         type Replay =
             fn(&Path, bool, &mut dyn FnMut(&str, usize, usize)) -> Result<Vec<String>, String>;
-        let passes: [(AuxTask, Replay); 3] = [
-            (AuxTask::Mask, instance_ids),
-            (AuxTask::Keypoints, camera_projections),
-            (AuxTask::Flow, exact_flow),
+        let passes: [(GroundTruth, Replay); 3] = [
+            (GroundTruth::Mask, instance_ids),
+            (GroundTruth::Keypoints, camera_projections),
+            (GroundTruth::Flow, exact_flow),
         ];
-        for (task, pass) in passes {
-            if !tasks.contains(&task) {
+        for (kind, pass) in passes {
+            if !kinds.contains(&kind) {
                 continue;
             }
             let written = pass(store, replace, &mut |key, done, all| {
@@ -437,7 +445,7 @@ pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) ->
         ..Default::default()
     };
     let report =
-        manirep_data::annotate::annotate_store_with(store, &tasks, &opts, &mut |_, _, _| {})?;
+        manirep_data::annotate::annotate_store_with(store, &kinds, &opts, &mut |_, _, _| {})?;
     println!("{report}");
     Ok(())
 }

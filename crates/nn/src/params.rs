@@ -131,8 +131,8 @@ pub fn replace<M: Module>(module: M, f: impl FnMut(&str, Tensor<1>) -> Tensor<1>
     })
 }
 
-/// Host copy of a flat tensor's values.
-pub fn to_vec(t: &Tensor<1>) -> Vec<f32> {
+/// Host copy of a tensor's values, row-major.
+pub fn to_vec<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
     t.to_data()
         .convert::<f32>()
         .as_slice::<f32>()

@@ -7,10 +7,10 @@
 //! no optimiser state): the head then learns from fixed features, the frozen-encoder protocol
 //! of representation diagnostics.
 
-use crate::aux::AuxHeads;
 use crate::class::PolicyNet;
 use crate::config::{PolicyConfig, RunConfig};
 use crate::model::{Dims, aux_decoders, window_features};
+use crate::objective::AuxHeads;
 use manirep_data::loader::Batch;
 use manirep_nn::burn;
 use manirep_nn::burn::module::Module;

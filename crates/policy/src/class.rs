@@ -8,9 +8,9 @@
 //! checkpoints, receding-horizon execution, rollouts, studies) is shared. Adding a class is a
 //! module implementing the trait plus one line in [`policy_classes!`]'s invocation below.
 
-use crate::aux::AuxHeads;
 use crate::config::RunConfig;
 use crate::model::Dims;
+use crate::objective::AuxHeads;
 use manirep_data::loader::Batch;
 use manirep_nn::burn::module::Module;
 use manirep_nn::obs::ObsEncoder;

@@ -152,7 +152,7 @@ fn d_prefetch() -> usize {
     4
 }
 
-pub use manirep_data::aux_task::AuxTask;
+pub use crate::objective::AuxTask;
 
 /// How the auxiliary losses are combined with each other.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -287,14 +287,9 @@ fn tasks_list<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<AuxTask>, D:
     };
     let mut tasks = Vec::new();
     for n in names {
-        let t = AuxTask::ALL
-            .into_iter()
-            .find(|t| t.name() == n)
-            .ok_or_else(|| {
-                serde::de::Error::custom(format!(
-                    "aux.tasks: unknown task '{n}' (image, mask, keypoints, flow)"
-                ))
-            })?;
+        let t: AuxTask = n
+            .parse()
+            .map_err(|e| serde::de::Error::custom(format!("aux.tasks: {e}")))?;
         if !tasks.contains(&t) {
             tasks.push(t);
         }
@@ -545,8 +540,11 @@ impl RunConfig {
         if !a.weight.is_finite() || a.weight < 0.0 {
             return Err(format!("aux.weight = {} must be finite and >= 0", a.weight));
         }
-        if a.tasks.contains(&AuxTask::Flow) && p.n_obs_steps < 2 {
-            return Err("aux.tasks: flow needs policy.n_obs_steps >= 2 (it is predicted from the previous and current observations)".into());
+        if let Some(t) = a.tasks.iter().find(|t| p.n_obs_steps < t.min_obs_steps()) {
+            return Err(format!(
+                "aux.tasks: {t} needs policy.n_obs_steps >= {} (it reads that many observations per window)",
+                t.min_obs_steps()
+            ));
         }
         if !a.tasks.is_empty()
             && (a.decoder_stages == Some(0)

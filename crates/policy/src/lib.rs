@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod class;
 pub mod config;
 pub mod model;
+pub mod objective;
 pub mod optim;
 pub mod runner;
 pub mod scheduler;

@@ -1,9 +1,9 @@
 //! The Diffusion Policy network (observation encoder + ConditionalUnet1D), its training loss
 //! and its denoising loop.
 
-use crate::aux::AuxHeads;
 use crate::class::PolicyNet;
 use crate::config::{AuxConfig, PolicyConfig, RunConfig};
+use crate::objective::{AuxHeads, HeadSpec, decoder_grid};
 use crate::scheduler::{NoiseSchedule, Sampler};
 use manirep_data::loader::{Batch, ImageBatch};
 use manirep_nn::burn;
@@ -176,14 +176,13 @@ pub fn aux_decoders(
     let crop = cfg
         .crop
         .expect("joint training needs policy.crop (checked on load)");
-    vec![AuxHeads::new(
-        aux,
-        cfg.encoder.out_dim,
-        cfg.encoder.downsampling(),
-        dims.cameras,
+    let spec = HeadSpec {
+        cfg: aux,
+        latent: cfg.encoder.out_dim,
+        grid: decoder_grid(crop, cfg.encoder.downsampling()),
         crop,
-        device,
-    )]
+    };
+    vec![AuxHeads::new(&spec, dims.cameras, device)]
 }
 
 /// Per-window features (B, To * F) from per-frame ones (B * To, F), a window's frames adjacent:

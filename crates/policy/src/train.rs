@@ -14,7 +14,7 @@ use crate::optim::{AdamState, adamw_step, cosine_lr, ema_update_except};
 use crate::validation::ValidationSet;
 use anyhow::{Context, Result, bail};
 use manirep_data::MinMax;
-use manirep_data::keys::CameraArray;
+use manirep_data::ground_truth::GroundTruth;
 use manirep_data::loader::{
     Batch, BatchSpec, CameraAux, CameraFrames, Dataset, Loader, make_batch,
 };
@@ -23,7 +23,7 @@ use manirep_data::store::{EpisodeStore, Values};
 use manirep_nn::backend;
 use manirep_nn::params;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -391,85 +391,21 @@ fn picture_batch(cfg: &RunConfig, data: &LoadedData, spec: &BatchSpec) -> Option
     ))
 }
 
-/// Ground truth of the auxiliary tasks for every camera (empty without such tasks). Masks come
-/// from `mask_<camera>`, or are computed from `ids_<camera>` and the task's active ids (native
-/// tasks); keypoints from `keypoints_<camera>`; flow from `flow_<camera>` ([`CameraArray`]).
+/// The ground truth `tasks` read, for every camera (empty where none reads any).
 fn load_aux(store: &EpisodeStore, cfg: &DataConfig, tasks: &[AuxTask]) -> Result<Vec<CameraAux>> {
-    let needs = |t| tasks.contains(&t);
-    if !(needs(AuxTask::Mask) || needs(AuxTask::Keypoints) || needs(AuxTask::Flow)) {
+    let kinds: BTreeSet<GroundTruth> = tasks.iter().filter_map(|t| t.ground_truth()).collect();
+    if kinds.is_empty() {
         return Ok(Vec::new());
     }
-    let n = store.num_frames();
-    let missing = |key: &str, hint: &str| {
-        anyhow::anyhow!(
-            "store {}: no key '{key}' for the auxiliary task; {hint}",
-            cfg.store.display()
-        )
-    };
-    let f32s = |key: &str| -> Result<Vec<f32>> { Ok(store.read_f32(key, 0..n)?.1) };
-    let active: Vec<u8> = store
-        .attrs()
-        .get("task_info")
-        .and_then(|i| i.get("active_ids"))
-        .and_then(|a| a.as_array())
-        .map(|a| {
-            a.iter()
-                .filter_map(|v| v.as_u64().map(|x| x as u8))
+    cfg.cameras
+        .iter()
+        .map(|cam| {
+            kinds
+                .iter()
+                .map(|&k| Ok((k, k.load(store, cam)?)))
                 .collect()
         })
-        .unwrap_or_default();
-    let mut out = Vec::new();
-    for cam in &cfg.cameras {
-        let mut aux = CameraAux::default();
-        if needs(AuxTask::Mask) {
-            let (mk, ik) = (
-                CameraArray::Mask.key_for_image(cam),
-                CameraArray::Ids.key_for_image(cam),
-            );
-            let bytes = |key: &str| -> Result<Vec<u8>> {
-                match store.read(key, 0..n)?.values {
-                    Values::U8(v) => Ok(v),
-                    other => bail!(
-                        "store {}: key '{key}' is {}, expected uint8",
-                        cfg.store.display(),
-                        other.dtype()
-                    ),
-                }
-            };
-            aux.mask = Some(if store.key(&mk).is_some() {
-                bytes(&mk)?
-            } else if store.key(&ik).is_some() && !active.is_empty() {
-                bytes(&ik)?
-                    .iter()
-                    .map(|i| active.contains(i) as u8)
-                    .collect()
-            } else {
-                return Err(missing(&mk, "run `manirep annotate STORE --aux mask`"));
-            });
-        }
-        if needs(AuxTask::Keypoints) {
-            let (kk, vk) = (
-                CameraArray::Keypoints.key_for_image(cam),
-                CameraArray::KeypointsValid.key_for_image(cam),
-            );
-            if store.key(&kk).is_none() || store.key(&vk).is_none() {
-                return Err(missing(&kk, "run `manirep annotate STORE --aux keypoints`"));
-            }
-            aux.keypoints = Some(f32s(&kk)?);
-            aux.keypoints_valid = Some(f32s(&vk)?);
-        }
-        if needs(AuxTask::Flow) {
-            let fk = CameraArray::Flow.key_for_image(cam);
-            if store.key(&fk).is_none() {
-                return Err(missing(&fk, "run `manirep annotate STORE --aux flow`"));
-            }
-            let v = f32s(&fk)?;
-            first_non_finite(&cfg.store, &fk, &v, 1)?;
-            aux.flow = Some(v);
-        }
-        out.push(aux);
-    }
-    Ok(out)
+        .collect()
 }
 
 /// The median of `v` (the upper one of an even count; 0 for none).

@@ -1,9 +1,11 @@
 //! Joint training with auxiliary tasks: w = 0 changes nothing, the interference metric means
 //! what it says, and a joint run logs its parts and draws its pictures.
 
+use manirep_data::store::EpisodeStore;
 use manirep_nn::{Tensor, TensorData, backend, params};
 use manirep_policy::RunConfig;
 use manirep_policy::aux::gradient_cosine;
+use manirep_policy::config::AuxTask;
 use manirep_policy::train::{metrics, train};
 use std::path::PathBuf;
 
@@ -120,6 +122,52 @@ fn joint_run_logs_losses_interference_and_pictures() {
     let cfg = config(&store, &["aux.tasks=[mask]", "aux.decoder_channels=16"]);
     let e = train(&cfg, &opts(&out, true)).unwrap_err().to_string();
     assert!(e.contains("configuration differs"), "{e}");
+}
+
+/// Whatever the registry holds: each objective trains jointly under its name, draws its picture
+/// for every camera and is scored against the constant prediction, its name parses back and
+/// the ground truth it reads is what the store holds.
+#[test]
+fn every_registered_objective_trains_shows_and_scores_itself() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = aux_store(dir.path(), true);
+    let names: Vec<&str> = AuxTask::ALL.iter().map(|t| t.name()).collect();
+    let tasks = format!("aux.tasks=[{}]", names.join(","));
+    let out = run(
+        &config(&store, &[&tasks, "aux.decoder_channels=16"]),
+        &dir.path().join("all"),
+    );
+    let last = metrics(&out).unwrap().pop().unwrap();
+    let opened = EpisodeStore::open(&store).unwrap();
+    for &t in AuxTask::ALL {
+        assert_eq!(t.name().parse::<AuxTask>().unwrap(), t);
+        assert!(!t.title().is_empty());
+        assert!(
+            last.aux_losses[t.name()] > 0.0,
+            "{t}: {:?}",
+            last.aux_losses
+        );
+        if let Some(kind) = t.ground_truth() {
+            assert!(
+                kind.present(&opened),
+                "{t} reads {kind}, absent from the store"
+            );
+        }
+        for cam in ["top", "wrist"] {
+            let png = out.join(format!("aux/step_00000006_{t}_{cam}.png"));
+            assert!(png.exists(), "{} missing", png.display());
+        }
+    }
+    let scores: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(out.join("aux/step_00000006_scores.json")).unwrap())
+            .unwrap();
+    assert_eq!(scores.len(), 2 * AuxTask::ALL.len(), "{scores:?}");
+    assert!(
+        scores
+            .iter()
+            .all(|s| s["skill"].as_f64().unwrap().is_finite()),
+        "{scores:?}"
+    );
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! the annotator reads (camera models, active ids), and its output agrees with the ground
 //! truth the environment records.
 
-use manirep_data::annotate::{self, AuxTask, active_mask, transition_indices};
+use manirep_data::annotate::{self, GroundTruth, active_mask, transition_indices};
 use manirep_data::store::{self, ArrayData, Episode, EpisodeStore, StoreWriter, Values};
 use manirep_sim::Env;
 use manirep_sim::pusht::{PushT, PushTConfig, ids};
@@ -66,13 +66,9 @@ fn annotating_pusht_frames() {
     w.append_episode(&ep).unwrap();
     drop(w);
 
-    let report = annotate::annotate_store(
-        &path,
-        &AuxTask::WITH_GROUND_TRUTH,
-        annotate::CONTACT_EPSILON,
-        false,
-    )
-    .unwrap();
+    let report =
+        annotate::annotate_store(&path, &GroundTruth::ALL, annotate::CONTACT_EPSILON, false)
+            .unwrap();
     let skipped: Vec<&str> = report.skipped.iter().map(|s| s.key.as_str()).collect();
     assert_eq!(skipped, ["flow_top", "flow_wrist"], "exact flow is kept");
     assert_eq!(report.written.len(), 6);

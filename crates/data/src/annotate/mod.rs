@@ -30,7 +30,7 @@ pub use keypoints::*;
 pub use mask::*;
 pub use store::*;
 
-pub use crate::aux_task::AuxTask;
+pub use crate::ground_truth::GroundTruth;
 use crate::keys::{self, CameraArray};
 use std::collections::BTreeSet;
 use std::fmt;
@@ -382,10 +382,10 @@ mod tests {
     }
 
     #[test]
-    fn aux_gt_names() {
-        for t in AuxTask::ALL {
-            assert_eq!(t.name().parse::<AuxTask>().unwrap(), t);
+    fn ground_truth_names() {
+        for t in GroundTruth::ALL {
+            assert_eq!(t.name().parse::<GroundTruth>().unwrap(), t);
         }
-        assert!("depth".parse::<AuxTask>().is_err());
+        assert!("depth".parse::<GroundTruth>().is_err());
     }
 }

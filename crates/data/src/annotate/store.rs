@@ -246,7 +246,7 @@ impl Job {
 /// [`annotate_store_with`] with default flow settings and no progress reports.
 pub fn annotate_store(
     path: &Path,
-    tasks: &[AuxTask],
+    kinds: &[GroundTruth],
     epsilon: f64,
     replace: bool,
 ) -> Result<AnnotateReport, AnnotateError> {
@@ -255,14 +255,14 @@ pub fn annotate_store(
         replace,
         ..AnnotateOptions::default()
     };
-    annotate_store_with(path, tasks, &opts, &mut |_, _, _| {})
+    annotate_store_with(path, kinds, &opts, &mut |_, _, _| {})
 }
 
 /// Adds auxiliary ground truth to the manirep store at `path`, for every camera of its
 /// `task_info.cameras` attribute (as `manirep demos` writes it):
 ///
-/// - [`AuxTask::Mask`]: `mask_<cam>` from `ids_<cam>` and `task_info.active_ids`.
-/// - [`AuxTask::Keypoints`]: per episode, [`transition_indices`] on the gripper trace (PushT:
+/// - [`GroundTruth::Mask`]: `mask_<cam>` from `ids_<cam>` and `task_info.active_ids`.
+/// - [`GroundTruth::Keypoints`]: per episode, [`transition_indices`] on the gripper trace (PushT:
 ///   `(agent_contact, agent_contact)`; robosuite: `robot0_gripper_qpos`, columns 7..9 of
 ///   `agent_pos`, as `task_info.keypoints` says); the keypoints are the gripper's positions
 ///   at those frames (PushT: the agent's `(x, y, 0)`; robosuite: the end effector),
@@ -272,7 +272,7 @@ pub fn annotate_store(
 ///   rebuilt per frame by [`world_to_pixel`] around that frame's position; a pinhole camera
 ///   (`"model": "pinhole"`) uses the frame's 3 x 4 projection in `camera_<cam>` (written by
 ///   replaying the simulator states). Cameras with none of these are skipped.
-/// - [`AuxTask::Flow`]: nothing where `flow_<cam>` exists and was not written by this function
+/// - [`GroundTruth::Flow`]: nothing where `flow_<cam>` exists and was not written by this function
 ///   (exact simulator flow); else [`global_matching_flow`] of [`patch_features`] of frames
 ///   `t` and `t + 1` of `image_<cam>`, zeros at each episode's last frame.
 ///
@@ -282,7 +282,7 @@ pub fn annotate_store(
 /// called as work proceeds.
 pub fn annotate_store_with(
     path: &Path,
-    tasks: &[AuxTask],
+    kinds: &[GroundTruth],
     opts: &AnnotateOptions,
     progress: &mut dyn FnMut(&str, usize, usize),
 ) -> Result<AnnotateReport, AnnotateError> {
@@ -292,16 +292,15 @@ pub fn annotate_store_with(
     let mut report = AnnotateReport::default();
     let mut jobs = Vec::new();
     let mut active = Vec::new();
-    for task in tasks.iter().copied().collect::<BTreeSet<AuxTask>>() {
-        match task {
-            AuxTask::Mask => {
+    for kind in kinds.iter().copied().collect::<BTreeSet<GroundTruth>>() {
+        match kind {
+            GroundTruth::Mask => {
                 let (j, ids) = a.plan_masks(&mut report)?;
                 jobs.extend(j);
                 active = ids;
             }
-            AuxTask::Keypoints => jobs.extend(a.plan_keypoints(&mut report)?),
-            AuxTask::Flow => jobs.extend(a.plan_flow(&mut report)?),
-            AuxTask::Image => skip(&mut report, "image".into(), "needs no ground truth".into()),
+            GroundTruth::Keypoints => jobs.extend(a.plan_keypoints(&mut report)?),
+            GroundTruth::Flow => jobs.extend(a.plan_flow(&mut report)?),
         }
     }
     let existing: Vec<String> = jobs
