@@ -3,15 +3,15 @@
 //! [z_t, z_t - z_{t-1}] (or the pair [z_{t-1}, z_t] with `aux.flow_input = "pair"`), so it
 //! needs two observations per window and costs no extra encoder pass.
 
-use super::picture::{flow_picture, rgb};
-use super::score::{Loss, held_out};
+use super::picture::flow_picture;
+use super::score::{Loss, held_out_every};
 use super::{HeadSpec, Latents, Objective, Truth};
 use crate::config::{AuxConfig, FlowInput};
 use manirep_data::Image;
 use manirep_data::ground_truth::GroundTruth;
 use manirep_nn::decoders::{MapDecoder, mse};
 use manirep_nn::params;
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::{Device, Tensor};
 
 pub struct OpticalFlow;
 
@@ -40,17 +40,15 @@ impl Objective for OpticalFlow {
 
     fn loss(pred: Tensor<4>, truth: &Truth, c: usize) -> Tensor<1> {
         let (b, [h, w]) = (truth.batch.size, truth.hw());
-        let t = truth.of(c, GroundTruth::Flow).values.clone();
         mse(
             pred,
-            Tensor::from_data(TensorData::new(t, [b, 2, h, w]), truth.device),
+            truth.tensor(&truth.of(c, GroundTruth::Flow).values, [b, 2, h, w]),
         )
     }
 
     fn held_out(pred: &Tensor<4>, truth: &Truth, c: usize) -> (f64, f64) {
         let t = &truth.of(c, GroundTruth::Flow).values;
-        let ones = vec![1.0; t.len()];
-        held_out(&params::to_vec(pred), t, &ones, truth.batch.size, Loss::L2)
+        held_out_every(&params::to_vec(pred), t, truth.batch.size, Loss::L2)
     }
 
     fn picture(
@@ -64,19 +62,14 @@ impl Objective for OpticalFlow {
         let p = params::to_vec(pred);
         let t = &truth.of(c, GroundTruth::Flow).values;
         let max = t.iter().fold(0.0f32, |m, x| m.max(x.abs())).max(1e-3);
-        let frames = |back: usize| {
-            (0..count)
-                .map(|b| rgb(truth.frame(c, b, truth.to - 1 - back), h, w, |x| x))
-                .collect()
-        };
         let field = |v: &[f32]| {
             (0..count)
                 .map(|b| flow_picture(&v[b * per..(b + 1) * per], h, w, max))
                 .collect()
         };
         vec![
-            ("frame t-1".into(), frames(1)),
-            ("frame t".into(), frames(0)),
+            ("frame t-1".into(), truth.pictures(c, 1, count)),
+            ("frame t".into(), truth.pictures(c, 0, count)),
             (format!("truth |f|<={max:.1}px"), field(t)),
             ("predicted".into(), field(&p)),
         ]

@@ -2,7 +2,7 @@
 //! (the auxiliary-task paper's normalisation). Needs no ground truth.
 
 use super::picture::rgb;
-use super::score::{Loss, held_out};
+use super::score::{Loss, held_out_every};
 use super::{HeadSpec, Latents, Objective, Truth};
 use crate::config::AuxConfig;
 use manirep_data::Image;
@@ -48,8 +48,7 @@ impl Objective for ImageReconstruction {
             .flat_map(|b| truth.frame(c, b, truth.to - 1))
             .map(|&x| x * 2.0 - 1.0)
             .collect();
-        let ones = vec![1.0; t.len()];
-        held_out(&params::to_vec(pred), &t, &ones, n, Loss::L2)
+        held_out_every(&params::to_vec(pred), &t, n, Loss::L2)
     }
 
     fn picture(
@@ -61,11 +60,10 @@ impl Objective for ImageReconstruction {
         let [h, w] = truth.hw();
         let p = params::to_vec(pred);
         let per = 3 * h * w;
-        let input = (0..count).map(|b| rgb(truth.frame(c, b, truth.to - 1), h, w, |x| x));
         let predicted =
             (0..count).map(|b| rgb(&p[b * per..(b + 1) * per], h, w, |x| (x + 1.0) / 2.0));
         vec![
-            ("truth".into(), input.collect()),
+            ("truth".into(), truth.pictures(c, 0, count)),
             ("predicted".into(), predicted.collect()),
         ]
     }

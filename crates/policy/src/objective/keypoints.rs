@@ -1,7 +1,7 @@
 //! Keypoint prediction: the episode's (up to) four gripper-transition keypoints from the
 //! current frame, L2 on the valid ones in [-1, 1] crop coordinates (Algorithm 2's keypoints).
 
-use super::picture::{rgb, with_keypoints};
+use super::picture::with_keypoints;
 use super::score::{Loss, held_out};
 use super::{HeadSpec, Latents, Objective, Truth};
 use crate::config::AuxConfig;
@@ -9,7 +9,7 @@ use manirep_data::Image;
 use manirep_data::ground_truth::GroundTruth;
 use manirep_nn::decoders::{KeypointDecoder, KeypointDecoderConfig, masked_mse};
 use manirep_nn::params;
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::{Device, Tensor};
 
 pub struct KeypointPrediction;
 
@@ -46,11 +46,8 @@ impl Objective for KeypointPrediction {
 
     fn loss(pred: Tensor<3>, truth: &Truth, c: usize) -> Tensor<1> {
         let b = truth.batch.size;
-        let t = truth.of(c, GroundTruth::Keypoints).values.clone();
-        let t = Tensor::<3>::from_data(TensorData::new(t, [b, POINTS, 2]), truth.device);
-        let valid = validity(truth, c).to_vec();
-        let valid = Tensor::<2>::from_data(TensorData::new(valid, [b, POINTS]), truth.device);
-        masked_mse(pred, t, valid)
+        let t = truth.tensor(&truth.of(c, GroundTruth::Keypoints).values, [b, POINTS, 2]);
+        masked_mse(pred, t, truth.tensor(validity(truth, c), [b, POINTS]))
     }
 
     fn held_out(pred: &Tensor<3>, truth: &Truth, c: usize) -> (f64, f64) {
@@ -65,23 +62,17 @@ impl Objective for KeypointPrediction {
         c: usize,
         count: usize,
     ) -> Vec<(String, Vec<Image>)> {
-        let [h, w] = truth.hw();
         let p = params::to_vec(pred);
         let (t, v) = (
             &truth.of(c, GroundTruth::Keypoints).values,
             validity(truth, c),
         );
-        let input = |b: usize| rgb(truth.frame(c, b, truth.to - 1), h, w, |x| x);
         let marked = |pts: &[f32], color| {
-            (0..count)
-                .map(|b| {
+            let frames = truth.pictures(c, 0, count).into_iter().enumerate();
+            frames
+                .map(|(b, frame)| {
                     let (k, k2) = (b * POINTS, b * POINTS * 2);
-                    with_keypoints(
-                        input(b),
-                        &pts[k2..k2 + 2 * POINTS],
-                        &v[k..k + POINTS],
-                        color,
-                    )
+                    with_keypoints(frame, &pts[k2..k2 + 2 * POINTS], &v[k..k + POINTS], color)
                 })
                 .collect()
         };

@@ -1,15 +1,15 @@
 //! Mask extraction: the active object's mask of the current frame, binary cross-entropy on
 //! logits (Algorithm 1's masks).
 
-use super::picture::{gray, rgb};
-use super::score::{Loss, held_out};
+use super::picture::gray;
+use super::score::{Loss, held_out_every};
 use super::{HeadSpec, Latents, Objective, Truth};
 use crate::config::AuxConfig;
 use manirep_data::Image;
 use manirep_data::ground_truth::GroundTruth;
 use manirep_nn::decoders::{MapDecoder, bce_with_logits};
 use manirep_nn::params;
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::{Device, Tensor};
 
 pub struct MaskExtraction;
 
@@ -33,20 +33,12 @@ impl Objective for MaskExtraction {
     fn loss(logits: Tensor<4>, truth: &Truth, c: usize) -> Tensor<1> {
         let (b, [h, w]) = (truth.batch.size, truth.hw());
         let t = &truth.of(c, GroundTruth::Mask).values;
-        let t = Tensor::from_data(TensorData::new(t.clone(), [b, 1, h, w]), truth.device);
-        bce_with_logits(logits, t)
+        bce_with_logits(logits, truth.tensor(t, [b, 1, h, w]))
     }
 
     fn held_out(logits: &Tensor<4>, truth: &Truth, c: usize) -> (f64, f64) {
         let t = &truth.of(c, GroundTruth::Mask).values;
-        let ones = vec![1.0; t.len()];
-        held_out(
-            &params::to_vec(logits),
-            t,
-            &ones,
-            truth.batch.size,
-            Loss::Bce,
-        )
+        held_out_every(&params::to_vec(logits), t, truth.batch.size, Loss::Bce)
     }
 
     fn picture(
@@ -60,14 +52,13 @@ impl Objective for MaskExtraction {
         let p = params::to_vec(logits);
         let t = &truth.of(c, GroundTruth::Mask).values;
         let sigmoid = |x: &f32| 1.0 / (1.0 + (-x).exp());
-        let input = (0..count).map(|b| rgb(truth.frame(c, b, truth.to - 1), h, w, |x| x));
         let truth_maps = (0..count).map(|b| gray(&t[b * hw..(b + 1) * hw], h, w));
         let predicted = (0..count).map(|b| {
             let probs: Vec<f32> = p[b * hw..(b + 1) * hw].iter().map(sigmoid).collect();
             gray(&probs, h, w)
         });
         vec![
-            ("input".into(), input.collect()),
+            ("input".into(), truth.pictures(c, 0, count)),
             ("truth".into(), truth_maps.collect()),
             ("predicted".into(), predicted.collect()),
         ]

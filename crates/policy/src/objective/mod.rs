@@ -23,7 +23,7 @@ use manirep_data::loader::Batch;
 use manirep_nn::burn;
 use manirep_nn::burn::module::Module;
 use manirep_nn::decoders::{MapDecoderConfig, UncertaintyWeights, stages_to};
-use manirep_nn::{Device, Tensor};
+use manirep_nn::{Device, Tensor, TensorData};
 use std::fmt;
 use std::str::FromStr;
 
@@ -161,6 +161,20 @@ impl Truth<'_> {
         let per = 3 * h * w;
         let i = b * self.to + t;
         &self.batch.images[c].data[i * per..(i + 1) * per]
+    }
+
+    /// Pictures of camera `c`'s current frame (`back = 0`) or of one before it, for the first
+    /// `count` windows.
+    pub fn pictures(&self, c: usize, back: usize, count: usize) -> Vec<Image> {
+        let [h, w] = self.hw();
+        (0..count)
+            .map(|b| picture::rgb(self.frame(c, b, self.to - 1 - back), h, w, |x| x))
+            .collect()
+    }
+
+    /// A tensor of `shape` on the training device from host values.
+    pub fn tensor<const D: usize>(&self, values: &[f32], shape: [usize; D]) -> Tensor<D> {
+        Tensor::from_data(TensorData::new(values.to_vec(), shape), self.device)
     }
 }
 

@@ -71,6 +71,11 @@ pub fn held_out(pred: &[f32], target: &[f32], weight: &[f32], n: usize, loss: Lo
     )
 }
 
+/// [`held_out`] with every element weighted.
+pub fn held_out_every(pred: &[f32], target: &[f32], n: usize, loss: Loss) -> (f64, f64) {
+    held_out(pred, target, &vec![1.0; target.len()], n, loss)
+}
+
 #[cfg(test)]
 mod tests {
     use super::{Loss, held_out};
