@@ -761,14 +761,12 @@ fn learning_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPlan]) 
         if rows_md.is_empty() {
             continue;
         }
-        if !wrote {
-            let _ = writeln!(md, "## Learning signals\n");
-            let _ = writeln!(
-                md,
-                "Scored at every checkpoint on the held-out demonstrations, with the EMA weights, without rollouts: the validation loss (the training objective, on fixed noise and diffusion steps, so checkpoints and runs compare) and the open-loop action error (MSE of the sampled action chunk against the demonstration's over the prediction horizon, actions normalised to [-1, 1]). Lower is better; means over training seeds, bars their range.\n"
-            );
-            wrote = true;
-        }
+        section_once(
+            md,
+            &mut wrote,
+            "Learning signals",
+            "Scored at every checkpoint on the held-out demonstrations, with the EMA weights, without rollouts: the validation loss (the training objective, on fixed noise and diffusion steps, so checkpoints and runs compare) and the open-loop action error (MSE of the sampled action chunk against the demonstration's over the prediction horizon, actions normalised to [-1, 1]). Lower is better; means over training seeds, bars their range.\n",
+        );
         let _ = writeln!(
             md,
             "| method | demonstrations | step | validation loss | action error |\n|---|---|---|---|---|\n{rows_md}"
@@ -783,6 +781,14 @@ fn learning_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPlan]) 
         }
     }
     Ok(())
+}
+
+/// A section's heading and introduction, before its first table only.
+fn section_once(md: &mut String, wrote: &mut bool, heading: &str, intro: &str) {
+    if !*wrote {
+        let _ = writeln!(md, "## {heading}\n\n{intro}");
+        *wrote = true;
+    }
 }
 
 fn interference_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPlan]) -> Result<()> {
@@ -814,14 +820,10 @@ fn interference_section(md: &mut String, ctx: &Ctx, out: &Path, plans: &[CellPla
         if series.is_empty() {
             continue;
         }
-        if !wrote {
-            let _ = writeln!(md, "## Gradient interference\n");
-            let _ = writeln!(
-                md,
-                "Cosine between the gradients of L_action and of w * L_aux on the shared encoders, logged during training (`aux.interference_every`), mean over seeds, {k} demonstrations. Negative: the auxiliary task pulls the encoder against the policy.\n"
-            );
-            wrote = true;
-        }
+        let intro = format!(
+            "Cosine between the gradients of L_action and of w * L_aux on the shared encoders, logged during training (`aux.interference_every`), mean over seeds, {k} demonstrations. Negative: the auxiliary task pulls the encoder against the policy.\n"
+        );
+        section_once(md, &mut wrote, "Gradient interference", &intro);
         let name = format!("interference_{}", st.name);
         let _ = writeln!(
             md,
