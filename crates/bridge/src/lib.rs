@@ -31,9 +31,67 @@ pub const ROBOSUITE_TASKS: [&str; 3] = [
     "robosuite:can:clutter-shadow",
 ];
 
+/// MetaWorld v3's 50 tasks (metaworld 3.1.1), as `metaworld:<task>` names them (MetaWorld's
+/// own names without `-v3`).
+pub const METAWORLD_TASKS: [&str; 50] = [
+    "assembly",
+    "basketball",
+    "bin-picking",
+    "box-close",
+    "button-press-topdown",
+    "button-press-topdown-wall",
+    "button-press",
+    "button-press-wall",
+    "coffee-button",
+    "coffee-pull",
+    "coffee-push",
+    "dial-turn",
+    "disassemble",
+    "door-close",
+    "door-lock",
+    "door-open",
+    "door-unlock",
+    "hand-insert",
+    "drawer-close",
+    "drawer-open",
+    "faucet-open",
+    "faucet-close",
+    "hammer",
+    "handle-press-side",
+    "handle-press",
+    "handle-pull-side",
+    "handle-pull",
+    "lever-pull",
+    "pick-place-wall",
+    "pick-out-of-hole",
+    "pick-place",
+    "plate-slide",
+    "plate-slide-side",
+    "plate-slide-back",
+    "plate-slide-back-side",
+    "peg-insert-side",
+    "peg-unplug-side",
+    "soccer",
+    "stick-push",
+    "stick-pull",
+    "push",
+    "push-wall",
+    "push-back",
+    "reach",
+    "reach-wall",
+    "shelf-place",
+    "sweep-into",
+    "sweep",
+    "window-open",
+    "window-close",
+];
+
 /// Whether `task` runs in a worker.
 pub fn is_remote(task: &str) -> bool {
-    task.starts_with("robosuite:") || task == "toy" || task.starts_with("toy:")
+    task.starts_with("robosuite:")
+        || task.starts_with("metaworld:")
+        || task == "toy"
+        || task.starts_with("toy:")
 }
 
 /// The worker configuration for a remote task name, with default timeouts, on the
@@ -42,23 +100,43 @@ pub fn remote_config(task: &str) -> Result<RemoteConfig, String> {
     if task == "toy" || task.starts_with("toy:") {
         return Ok(remote_config_on(task, python::plain_python()));
     }
-    if !is_robosuite_task(task) {
+    if task.starts_with("metaworld:") && !is_metaworld_task(task) {
+        return Err(format!(
+            "unknown task '{task}' (metaworld:<task>, optionally :SIZE for SIZE x SIZE renders, 16-512; tasks: {})",
+            METAWORLD_TASKS.join(", ")
+        ));
+    }
+    if !is_robosuite_task(task) && !is_metaworld_task(task) {
         return Err(format!(
             "unknown task '{task}' (robosuite tasks: {}, each optionally :SIZE for SIZE x SIZE renders, 16-512)",
             ROBOSUITE_TASKS.join(", ")
         ));
     }
+    // MetaWorld runs in the robosuite worker's environment (one set of pins, mujoco 3.3.0).
     Ok(remote_config_on(task, python::robosuite_python()?))
+}
+
+/// A name and an optional render size `:SIZE` (16-512) after it.
+fn sized(task: &str, known: impl Fn(&str) -> bool) -> bool {
+    let base = task.rsplit_once(':').and_then(|(base, size)| {
+        let size: usize = size.parse().ok()?;
+        (16..=512).contains(&size).then_some(base)
+    });
+    known(task) || base.is_some_and(known)
+}
+
+/// `metaworld:<task>` for one of [`METAWORLD_TASKS`], optionally with a render size.
+pub fn is_metaworld_task(task: &str) -> bool {
+    sized(task, |t| {
+        t.strip_prefix("metaworld:")
+            .is_some_and(|name| METAWORLD_TASKS.contains(&name))
+    })
 }
 
 /// One of [`ROBOSUITE_TASKS`], optionally with a render size (`robosuite:square:48`: both
 /// cameras rendered at 48 x 48 instead of seed 000's 84 x 84).
 pub fn is_robosuite_task(task: &str) -> bool {
-    let sized = task.rsplit_once(':').and_then(|(base, size)| {
-        let size: usize = size.parse().ok()?;
-        (16..=512).contains(&size).then_some(base)
-    });
-    ROBOSUITE_TASKS.contains(&task) || sized.is_some_and(|b| ROBOSUITE_TASKS.contains(&b))
+    sized(task, |t| ROBOSUITE_TASKS.contains(&t))
 }
 
 /// [`remote_config`] on a given interpreter.
@@ -112,7 +190,27 @@ pub fn check_task(task: &str) -> Result<(), String> {
 
 #[cfg(test)]
 mod tests {
-    use super::is_robosuite_task;
+    use super::{is_metaworld_task, is_robosuite_task};
+
+    #[test]
+    fn metaworld_task_names_are_its_fifty_tasks_with_an_optional_size() {
+        for ok in [
+            "metaworld:button-press",
+            "metaworld:pick-place:224",
+            "metaworld:window-close",
+        ] {
+            assert!(is_metaworld_task(ok), "{ok}");
+        }
+        for bad in [
+            "metaworld:button-press-v3",
+            "metaworld:pick-place:8",
+            "metaworld:",
+            "metaworld:fly",
+            "robosuite:square",
+        ] {
+            assert!(!is_metaworld_task(bad), "{bad}");
+        }
+    }
 
     #[test]
     fn robosuite_task_names_take_an_optional_render_size() {

@@ -32,6 +32,14 @@ const PACKAGE: &[(&str, &str)] = &[
         include_str!("../python/manirep_worker/robosuite_expert.py"),
     ),
     (
+        "metaworld_env.py",
+        include_str!("../python/manirep_worker/metaworld_env.py"),
+    ),
+    (
+        "rigid_flow.py",
+        include_str!("../python/manirep_worker/rigid_flow.py"),
+    ),
+    (
         "robomimic_file.py",
         include_str!("../python/manirep_worker/robomimic_file.py"),
     ),

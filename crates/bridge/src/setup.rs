@@ -7,10 +7,13 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-/// The packages a robosuite worker needs. mujoco 3.3.0 is the version robosuite 1.5.2 runs
-/// unpatched with and that metaworld 3.1.1 pins (REFERENCE.md §3): mujoco 4 breaks robosuite.
-pub const ROBOSUITE_PINS: [&str; 5] = [
+/// The packages the worker environment needs (robosuite and MetaWorld in one interpreter).
+/// mujoco 3.3.0 is the version robosuite 1.5.2 runs unpatched with and that metaworld 3.1.1
+/// pins: mujoco 4 breaks robosuite. `import metaworld` needs `packaging`.
+pub const ROBOSUITE_PINS: [&str; 7] = [
     "robosuite==1.5.2",
+    "metaworld==3.1.1",
+    "packaging==26.4",
     "mujoco==3.3.0",
     "numpy==1.26.4",
     "opencv-python==4.11.0.86",
@@ -74,15 +77,20 @@ fn create_venv(dir: &Path) -> Result<PathBuf, String> {
     Ok(py)
 }
 
-/// Makes every robosuite task in a worker on `interpreter`, resets it and steps it once.
+/// Makes every robosuite task and one MetaWorld task in a worker on `interpreter`, resets
+/// each and steps it once.
 pub fn check(interpreter: &Path) -> Result<(), String> {
-    for task in ROBOSUITE_TASKS {
+    for task in ROBOSUITE_TASKS
+        .into_iter()
+        .chain(["metaworld:button-press"])
+    {
         let start = Instant::now();
         let mut config = remote_config_on(task, interpreter.to_path_buf());
         config.max_restarts = 0;
         let mut env = RemoteEnv::start(config).map_err(|e| format!("{task}: {e}"))?;
         env.try_reset(0).map_err(|e| format!("{task}: {e}"))?;
-        env.try_step(&[0.0; 7], true)
+        let zeros = vec![0.0; manirep_sim::Env::spec(&env).action_dim];
+        env.try_step(&zeros, true)
             .map_err(|e| format!("{task}: {e}"))?;
         let versions = env.hello().get("python").cloned().unwrap_or_default();
         eprintln!(

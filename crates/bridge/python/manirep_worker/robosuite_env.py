@@ -11,6 +11,7 @@ K @ inv(extrinsic) maps a world point to (column, row) of the top-down image.
 import numpy as np
 
 from .protocol import Array
+from .rigid_flow import rigid_flow
 
 CAMERAS = ["agentview", "robot0_eye_in_hand"]
 # Seed 000's render size; a task name may end in another (`robosuite:square:48`), rendered
@@ -279,10 +280,8 @@ class RobosuiteEnv:
         raise ValueError(f"robosuite: unknown call '{name}'")
 
     def rigid_flow(self, state_from, state_to, cameras):
-        """Exact optical flow of every pixel from state `from` to state `to` (the next frame):
-        each pixel's surface point (depth, back-projected through the camera) moves with the
-        geom the element segmentation puts there; pixels on no geom are static world points.
-        The camera may move too (eye-in-hand). (du, dv) in top-down pixel coordinates."""
+        """Exact optical flow of every pixel from state `from` to state `to` (the next frame),
+        (du, dv) in top-down pixel coordinates ([`rigid_flow`])."""
         from robosuite.utils import camera_utils
         import mujoco
 
@@ -300,26 +299,11 @@ class RobosuiteEnv:
             seen[cam] = (depth, geom, self._camera(cam))
         self.model._model.light_castshadow[:] = shadows
         d = self.sim.data
-        pos_a, rot_a = np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3)
+        geoms_a = (np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3))
         self.set_state(state_to, False)
-        pos_b, rot_b = np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3)
-        out = {}
-        v, u = np.mgrid[0:self.size, 0:self.size].astype(np.float64)
-        for cam in cams:
-            depth, geom, (k, pose_a) = seen[cam]
-            k_b, pose_b = self._camera(cam)
-            rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(k).T
-            x_cam = rays * depth[..., None]
-            x = x_cam @ pose_a[:3, :3].T + pose_a[:3, 3]
-            g = geom.clip(0)
-            local = np.einsum("hwji,hwj->hwi", rot_a[g], x - pos_a[g])
-            moved = np.einsum("hwij,hwj->hwi", rot_b[g], local) + pos_b[g]
-            x_b = np.where((geom >= 0)[..., None], moved, x)
-            c = (x_b - pose_b[:3, 3]) @ pose_b[:3, :3]
-            p = c @ k_b.T
-            flow = np.stack([p[..., 0] / p[..., 2] - u, p[..., 1] / p[..., 2] - v], -1)
-            out[f"flow/{cam}"] = np.ascontiguousarray(flow, dtype=np.float32)
-        return out
+        geoms_b = (np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3))
+        cameras_b = {cam: self._camera(cam) for cam in cams}
+        return rigid_flow(seen, geoms_a, geoms_b, cameras_b, (self.size, self.size))
 
     def _camera(self, cam):
         """(intrinsics, camera pose in the world with OpenCV axes) as camera_matrices sends."""

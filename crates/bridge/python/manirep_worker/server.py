@@ -19,6 +19,36 @@ WORKER_VERSION = "0.1.0"
 ENV_COMMANDS = {"reset", "step", "get_state", "set_state", "render", "camera_matrices", "expert", "call"}
 
 
+class Faults:
+    """Fault injection for tests of manirep's recovery, in any environment's options: exit the
+    process (`crash_at_step`) or hang (`hang_at_step`) before the step of that index in an
+    episode; with a `marker` file, only the first time (the marker is created then), so that a
+    restarted worker goes on."""
+
+    def __init__(self, options):
+        self.crash_at = options.get("crash_at_step")
+        self.hang_at = options.get("hang_at_step")
+        self.marker = options.get("marker")
+        self.t = 0
+
+    def _first_time(self):
+        if self.marker is None:
+            return True
+        if os.path.exists(self.marker):
+            return False
+        open(self.marker, "w").close()
+        return True
+
+    def before_step(self):
+        if self.crash_at is not None and self.t == int(self.crash_at) and self._first_time():
+            sys.stderr.write(f"manirep_worker: crash_at_step {self.t}\n")
+            sys.stderr.flush()
+            os._exit(7)
+        if self.hang_at is not None and self.t == int(self.hang_at) and self._first_time():
+            time.sleep(3600)
+        self.t += 1
+
+
 def _make(task, options):
     family = task.split(":", 1)[0]
     if family == "toy":
@@ -29,13 +59,18 @@ def _make(task, options):
         from .robosuite_env import RobosuiteEnv
 
         return RobosuiteEnv(task, options)
-    raise ValueError(f"unknown worker task '{task}' (worker tasks: toy, robosuite:square, robosuite:square:shadow, robosuite:can:clutter-shadow)")
+    if family == "metaworld":
+        from .metaworld_env import MetaWorldEnv
+
+        return MetaWorldEnv(task, options)
+    raise ValueError(f"unknown worker task '{task}' (worker tasks: toy, robosuite:square, robosuite:square:shadow, robosuite:can:clutter-shadow, metaworld:<task>)")
 
 
 class Server:
     def __init__(self, out):
         self.out = out
         self.env = None
+        self.faults = Faults({})
         self.hdf5 = None
 
     def robomimic(self, path):
@@ -70,6 +105,7 @@ class Server:
             if self.env is not None:
                 self.env.close()
             self.env = _make(header["task"], header.get("options", {}))
+            self.faults = Faults(header.get("options", {}))
             return {"ok": True, "spec": self.env.spec()}, {}
         if cmd == "robomimic_info":
             return {"ok": True, "info": self.robomimic(header["path"]).info()}, {}
@@ -80,8 +116,10 @@ class Server:
         env = self.need_env()
         if cmd == "reset":
             obs = env.reset(int(header["seed"]))
+            self.faults.t = 0
             return {"ok": True}, obs
         if cmd == "step":
+            self.faults.before_step()
             action = arrays["action"]
             obs, reward, success, done = env.step(action.values(), bool(header.get("render", True)))
             return {"ok": True, "reward": reward, "success": success, "done": done}, obs

@@ -16,11 +16,6 @@ class ToyEnv:
         self.task = task
         self.size = int(options.get("size", 8))
         self.max_steps = int(options.get("max_steps", 50))
-        # Testing hooks: crash (exit the process) or hang at a given step; with a marker file,
-        # only the first time (the marker is created then), so that a restarted worker goes on.
-        self.crash_at = options.get("crash_at_step")
-        self.hang_at = options.get("hang_at_step")
-        self.marker = options.get("marker")
         self.pos = [0.5, 0.5]
         self.target = [0.5, 0.5]
         self.t = 0
@@ -78,28 +73,7 @@ class ToyEnv:
         self.t = 0
         return self.observation()
 
-    def _first_time(self):
-        if self.marker is None:
-            return True
-        import os
-
-        if os.path.exists(self.marker):
-            return False
-        open(self.marker, "w").close()
-        return True
-
     def step(self, action, render):
-        if self.crash_at is not None and self.t == int(self.crash_at) and self._first_time():
-            import os
-            import sys
-
-            sys.stderr.write(f"toy: crash_at_step {self.t}\n")
-            sys.stderr.flush()
-            os._exit(7)
-        if self.hang_at is not None and self.t == int(self.hang_at) and self._first_time():
-            import time
-
-            time.sleep(3600)
         for i in range(2):
             a = max(-0.1, min(0.1, float(action[i])))
             self.pos[i] = max(0.0, min(1.0, self.pos[i] + a))

@@ -1,0 +1,177 @@
+//! Against the real MetaWorld 3.1.1, in the worker environment robosuite's tests use (CI
+//! installs it; locally `manirep setup robosuite` or `MANIREP_ROBOSUITE_PYTHON`). These fail,
+//! with the command that fixes it, when no such interpreter is found.
+
+use manirep_bridge::{RemoteEnv, remote_config};
+use manirep_data::annotate::project;
+use serde_json::json;
+
+fn start(task: &str, options: serde_json::Value) -> RemoteEnv {
+    let mut config = remote_config(task).unwrap_or_else(|e| panic!("{e}"));
+    config.options = options;
+    RemoteEnv::start(config).unwrap_or_else(|e| panic!("{task}: {e}"))
+}
+
+fn body(env: &RemoteEnv, name: &str) -> i32 {
+    let names = manirep_sim::Env::describe(env)["instances"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    let i = names.iter().position(|n| n.as_str() == Some(name));
+    i.unwrap_or_else(|| panic!("no body '{name}' in {names:?}")) as i32 + 1
+}
+
+fn images(obs: &manirep_data::Observation) -> Vec<Vec<u8>> {
+    obs.images.iter().map(|i| i.data.clone()).collect()
+}
+
+/// The same seed gives the same scenario, another seed another; a restored state renders the
+/// same pictures; the hand, projected through the served camera matrices, lands on the
+/// gripper's pixels in every fixed view, those turned by 180 degrees to stand upright included.
+#[test]
+fn pick_place_seeds_renders_restores_and_projects() {
+    let cams = ["corner2", "gripperPOV", "topview", "corner"];
+    let mut env = start("metaworld:pick-place", json!({ "cameras": cams }));
+    let spec = manirep_sim::Env::spec(&env).clone();
+    assert_eq!(spec.cameras, cams);
+    assert_eq!(
+        (spec.image_size, spec.action_dim, spec.low_dim),
+        ((84, 84), 4, 4)
+    );
+    let describe = manirep_sim::Env::describe(&env);
+    assert_eq!(describe["active_instances"], json!(["obj"]));
+    let first = env.try_reset(5).unwrap();
+    let other = env.try_reset(6).unwrap();
+    let again = env.try_reset(5).unwrap();
+    assert_eq!(images(&first), images(&again), "seed 5 twice");
+    assert_eq!(first.low_dim, again.low_dim);
+    assert_ne!(
+        images(&first),
+        images(&other),
+        "seeds 5 and 6 look the same"
+    );
+    for image in &first.images {
+        let distinct: std::collections::BTreeSet<u8> = image.data.iter().copied().collect();
+        assert!(distinct.len() > 20, "a flat image");
+    }
+
+    let mut saved = None;
+    for t in 0..12 {
+        let a = env.try_expert_action().unwrap();
+        let step = env.try_step(&a, true).unwrap();
+        if t == 6 {
+            saved = Some((env.get_state().unwrap(), step.obs.clone()));
+        }
+    }
+    let (state, then) = saved.unwrap();
+    let restored = env.set_state(&state, true).unwrap();
+    assert_eq!(
+        images(&restored),
+        images(&then),
+        "restored state renders differently"
+    );
+    assert_eq!(restored.low_dim, then.low_dim);
+
+    let hand = [
+        f64::from(restored.low_dim[0]),
+        f64::from(restored.low_dim[1]),
+        f64::from(restored.low_dim[2]),
+    ];
+    // The hand and its fingers, and the wrist links that hide them from above.
+    let gripper: Vec<i32> = [
+        "hand",
+        "rightclaw",
+        "rightpad",
+        "leftclaw",
+        "leftpad",
+        "right_hand",
+        "right_l6",
+        "right_l5",
+    ]
+    .iter()
+    .map(|n| body(&env, n))
+    .collect();
+    let matrices = env.cameras().unwrap();
+    let r = env.render(&[], true, false).unwrap();
+    for cam in ["corner2", "topview", "corner"] {
+        let seg = r
+            .array(&format!("segmentation/{cam}"))
+            .and_then(|a| a.to_i32())
+            .unwrap();
+        let c = matrices.iter().find(|c| c.name == cam).unwrap();
+        let [u, v] = project(&[hand], &c.world_to_cam, &c.intrinsics)[0];
+        let pixels: Vec<(f64, f64)> = (0..84 * 84)
+            .filter(|&i| gripper.contains(&seg[i]))
+            .map(|i| ((i / 84) as f64, (i % 84) as f64))
+            .collect();
+        assert!(!pixels.is_empty(), "{cam}: gripper not visible");
+        let near = pixels
+            .iter()
+            .map(|(row, col)| (row - v).abs().max((col - u).abs()))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            near <= 3.0,
+            "{cam}: the hand projects to (row {v:.1}, col {u:.1}), {near:.1} px from the gripper's nearest pixel"
+        );
+    }
+}
+
+#[test]
+fn the_shipped_expert_presses_the_button() {
+    let mut env = start("metaworld:button-press", json!({}));
+    env.try_reset(0).unwrap();
+    let mut solved = false;
+    for _ in 0..500 {
+        let a = env.try_expert_action().unwrap();
+        let step = env.try_step(&a, false).unwrap();
+        if step.done {
+            solved = step.success;
+            break;
+        }
+    }
+    assert!(
+        solved,
+        "MetaWorld's expert did not press the button (seed 0)"
+    );
+}
+
+/// A worker that dies mid-episode is restarted and the episode replayed: the trajectory is the
+/// one an uninterrupted worker gives.
+#[test]
+fn a_crash_mid_episode_gives_the_same_trajectory() {
+    let rollout = |env: &mut RemoteEnv| {
+        let mut lows = vec![env.try_reset(3).unwrap().low_dim];
+        for _ in 0..8 {
+            let a = env.try_expert_action().unwrap();
+            lows.push(env.try_step(&a, false).unwrap().obs.low_dim);
+        }
+        lows
+    };
+    let clean = rollout(&mut start("metaworld:reach", json!({})));
+    let dir = tempfile::tempdir().unwrap();
+    let marker = dir.path().join("crashed");
+    let mut env = start(
+        "metaworld:reach",
+        json!({ "crash_at_step": 4, "marker": marker }),
+    );
+    let got = rollout(&mut env);
+    assert!(marker.exists(), "the worker did not crash");
+    assert_eq!(env.restarts(), 1);
+    assert_eq!(got, clean, "the replayed episode diverged");
+}
+
+#[test]
+fn unknown_names_and_cameras_are_refused_in_one_line() {
+    let e = remote_config("metaworld:fly").unwrap_err();
+    assert!(
+        e.contains("metaworld:fly") && e.contains("button-press"),
+        "{e}"
+    );
+    let mut config = remote_config("metaworld:reach").unwrap();
+    config.options = json!({ "cameras": ["nowhere"] });
+    let e = RemoteEnv::start(config)
+        .err()
+        .expect("an unknown camera")
+        .to_string();
+    assert!(e.contains("nowhere") && e.contains("corner2"), "{e}");
+}

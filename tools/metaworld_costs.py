@@ -1,0 +1,48 @@
+"""Step and render cost of `metaworld:<task>` in manirep's worker environment: milliseconds per
+step without rendering and with one camera rendered at each size (median of rounds).
+
+    MUJOCO_GL=egl .venv-robosuite/bin/python tools/metaworld_costs.py TASK ... --sizes 84 224
+"""
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "crates", "bridge", "python"))
+
+from manirep_worker.metaworld_env import MetaWorldEnv  # noqa: E402
+
+
+def per_step(env, render, steps):
+    env.reset(0)
+    t = time.perf_counter()
+    for _ in range(steps):
+        env.step(env.expert_action(), render)
+    return (time.perf_counter() - t) * 1e3 / steps
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("tasks", nargs="+")
+    p.add_argument("--sizes", type=int, nargs="+", default=[84, 224])
+    p.add_argument("--camera", default="corner2")
+    p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--rounds", type=int, default=3)
+    a = p.parse_args()
+    for name in a.tasks:
+        row = dict(task=name, camera=a.camera)
+        for size in a.sizes:
+            env = MetaWorldEnv(f"metaworld:{name}:{size}", {"cameras": [a.camera]})
+            if size == a.sizes[0]:
+                row["no_render_ms"] = statistics.median(per_step(env, False, a.steps) for _ in range(a.rounds))
+            row[f"render_{size}_ms"] = statistics.median(per_step(env, True, a.steps) for _ in range(a.rounds))
+            env.close()
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
