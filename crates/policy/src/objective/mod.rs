@@ -2,7 +2,7 @@
 //! latents besides the actions. An objective owns its ground-truth kind, its head, its loss,
 //! its held-out score against the best constant prediction and its picture; the joint loss,
 //! the loader, `annotate`, a study's preparation and the checkpoint report reach every one of
-//! them through [`Objective`] and the registry at the bottom of this file.
+//! them through [`Objective`] and the registry (`objectives!` below).
 //!
 //! Adding one: a module here implementing [`Objective`] and a line in `objectives!`. One that
 //! needs ground truth the store does not have yet also needs its kind in
@@ -48,12 +48,8 @@ pub trait Objective {
     /// A fresh head.
     fn head(spec: &HeadSpec, device: &Device) -> Self::Head;
     /// The head's prediction for camera `c`.
-    fn predict(
-        head: &Self::Head,
-        spec: &AuxConfig,
-        latents: &Latents,
-        c: usize,
-    ) -> Self::Prediction;
+    fn predict(head: &Self::Head, cfg: &AuxConfig, latents: &Latents, c: usize)
+    -> Self::Prediction;
     /// The training loss (a scalar) of camera `c`.
     fn loss(pred: Self::Prediction, truth: &Truth, c: usize) -> Tensor<1>;
     /// The held-out loss of camera `c` over the whole batch, and that of the best constant

@@ -227,61 +227,54 @@ pub fn render_into(scene: &Scene, camera: &Camera, frame: &mut Frame) {
     ids.fill(0);
     let grid = Grid { w, h };
 
-    let flat = scene.items.iter().filter(|item| !raised(item));
-    for item in flat {
-        draw_item(
-            item,
-            camera,
-            grid,
-            scene.intensity,
-            rgb,
-            ids,
-            points,
-            edges,
-            mask,
-        );
-    }
-    if let Some(light) = &scene.light {
-        let strength = light.shadow.clamp(0.0, 1.0);
-        if strength > 0.0 {
-            let mut sink = ShadowSum { mask, w };
-            for item in scene.items.iter().filter(|item| raised(item)) {
-                let place = Placement::new(&item.pose, camera);
-                for shape in &item.shapes {
-                    let caster = Caster {
-                        place: &place,
-                        height: item.height,
-                        light,
-                        camera,
-                    };
-                    cast_shadow(shape, &caster, grid, points, outline, edges, &mut sink);
+    // Items on the floor, then the shadows of the raised items over them, then those items.
+    for raised_pass in [false, true] {
+        if raised_pass && let Some(light) = &scene.light {
+            let strength = light.shadow.clamp(0.0, 1.0);
+            if strength > 0.0 {
+                let mut sink = ShadowSum { mask, w };
+                for item in scene.items.iter().filter(|item| raised(item)) {
+                    let place = Placement::new(&item.pose, camera);
+                    for shape in &item.shapes {
+                        let caster = Caster {
+                            place: &place,
+                            height: item.height,
+                            light,
+                            camera,
+                        };
+                        cast_shadow(shape, &caster, grid, points, outline, edges, &mut sink);
+                    }
                 }
+                // Most shadow pixels are fully inside: reuse the factor while the value repeats.
+                let mut last = (1.0, 256);
+                mask.drain(|k, m| {
+                    if m != last.0 {
+                        last = (m, weight(1.0 - strength * m.min(1.0)));
+                    }
+                    let f = last.1;
+                    for c in &mut rgb[3 * k..3 * k + 3] {
+                        *c = ((*c as u32 * f + 128) >> 8) as u8;
+                    }
+                });
             }
-            // Most shadow pixels are fully inside: reuse the factor while the value repeats.
-            let mut last = (1.0, 256);
-            mask.drain(|k, m| {
-                if m != last.0 {
-                    last = (m, weight(1.0 - strength * m.min(1.0)));
-                }
-                let f = last.1;
-                for c in &mut rgb[3 * k..3 * k + 3] {
-                    *c = ((*c as u32 * f + 128) >> 8) as u8;
-                }
-            });
         }
-    }
-    for item in scene.items.iter().filter(|item| raised(item)) {
-        draw_item(
-            item,
-            camera,
-            grid,
-            scene.intensity,
-            rgb,
-            ids,
-            points,
-            edges,
-            mask,
-        );
+        for item in scene
+            .items
+            .iter()
+            .filter(|item| raised(item) == raised_pass)
+        {
+            draw_item(
+                item,
+                camera,
+                grid,
+                scene.intensity,
+                rgb,
+                ids,
+                points,
+                edges,
+                mask,
+            );
+        }
     }
 }
 
