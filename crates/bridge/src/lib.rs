@@ -102,7 +102,8 @@ pub fn remote_config(task: &str) -> Result<RemoteConfig, String> {
     }
     if task.starts_with("metaworld:") && !is_metaworld_task(task) {
         return Err(format!(
-            "unknown task '{task}' (metaworld:<task>, optionally :SIZE for SIZE x SIZE renders, 16-512; tasks: {})",
+            "unknown task '{task}' (metaworld:<task>, optionally :<camera>+<camera>... and :SIZE for SIZE x SIZE renders, 16-512; cameras: {}; tasks: {})",
+            METAWORLD_CAMERAS.join(", "),
             METAWORLD_TASKS.join(", ")
         ));
     }
@@ -125,11 +126,27 @@ fn sized(task: &str, known: impl Fn(&str) -> bool) -> bool {
     known(task) || base.is_some_and(known)
 }
 
-/// `metaworld:<task>` for one of [`METAWORLD_TASKS`], optionally with a render size.
+/// MetaWorld's cameras, as `metaworld:<task>:<camera>+<camera>` names them.
+pub const METAWORLD_CAMERAS: [&str; 7] = [
+    "topview",
+    "corner",
+    "corner2",
+    "corner3",
+    "corner4",
+    "behindGripper",
+    "gripperPOV",
+];
+
+/// `metaworld:<task>` for one of [`METAWORLD_TASKS`], optionally with its views
+/// (`:<camera>+<camera>...` of [`METAWORLD_CAMERAS`]) and a render size.
 pub fn is_metaworld_task(task: &str) -> bool {
     sized(task, |t| {
-        t.strip_prefix("metaworld:")
-            .is_some_and(|name| METAWORLD_TASKS.contains(&name))
+        let Some(rest) = t.strip_prefix("metaworld:") else {
+            return false;
+        };
+        let (name, cameras) = rest.split_once(':').unwrap_or((rest, "corner2"));
+        METAWORLD_TASKS.contains(&name)
+            && cameras.split('+').all(|c| METAWORLD_CAMERAS.contains(&c))
     })
 }
 
@@ -198,6 +215,8 @@ mod tests {
             "metaworld:button-press",
             "metaworld:pick-place:224",
             "metaworld:window-close",
+            "metaworld:pick-place:topview+gripperPOV",
+            "metaworld:pick-place:corner3:128",
         ] {
             assert!(is_metaworld_task(ok), "{ok}");
         }
@@ -206,6 +225,8 @@ mod tests {
             "metaworld:pick-place:8",
             "metaworld:",
             "metaworld:fly",
+            "metaworld:pick-place:nowhere",
+            "metaworld:pick-place:topview+",
             "robosuite:square",
         ] {
             assert!(!is_metaworld_task(bad), "{bad}");

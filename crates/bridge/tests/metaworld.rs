@@ -31,7 +31,10 @@ fn images(obs: &manirep_data::Observation) -> Vec<Vec<u8>> {
 #[test]
 fn pick_place_seeds_renders_restores_and_projects() {
     let cams = ["corner2", "gripperPOV", "topview", "corner"];
-    let mut env = start("metaworld:pick-place", json!({ "cameras": cams }));
+    let mut env = start(
+        "metaworld:pick-place:corner2+gripperPOV+topview+corner",
+        json!({}),
+    );
     let spec = manirep_sim::Env::spec(&env).clone();
     assert_eq!(spec.cameras, cams);
     assert_eq!(

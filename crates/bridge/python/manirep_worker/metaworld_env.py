@@ -1,7 +1,8 @@
 """MetaWorld v3's tasks (metaworld 3.1.1), one scenario per seed, rendered for manirep.
 
-Task names: `metaworld:<task>` (`metaworld:button-press` is MetaWorld's `button-press-v3`),
-optionally `:SIZE` for SIZE x SIZE renders (default 84).
+Task names: `metaworld:<task>[:<camera>+<camera>...][:SIZE]` (`metaworld:button-press` is
+MetaWorld's `button-press-v3` seen by the default cameras at 84 x 84;
+`metaworld:pick-place:topview+gripperPOV:224` two other views at 224 x 224).
 
 Seeding: MetaWorld's benchmarks pre-sample 50 goal and initial configurations and ignore
 `reset(seed=)`. Here the task's own environment class draws its configuration from its reset
@@ -42,15 +43,21 @@ def task_names():
 
 
 def parse_task(task):
-    """(MetaWorld environment name, render size) of `metaworld:<task>[:SIZE]`."""
+    """(MetaWorld environment name, cameras or None for the default, render size) of
+    `metaworld:<task>[:<camera>+...][:SIZE]`."""
     parts = task.split(":")
-    size = SIZE
-    if len(parts) == 3 and parts[2].isdigit():
-        size = int(parts[2])
-        parts = parts[:2]
-    if len(parts) != 2 or parts[0] != "metaworld" or parts[1] not in task_names() or not 16 <= size <= 512:
-        raise ValueError(f"unknown metaworld task '{task}' (metaworld:<task>[:SIZE], SIZE 16-512; tasks: {', '.join(task_names())})")
-    return parts[1] + "-v3", size
+    size, cameras = SIZE, None
+    if len(parts) > 2 and parts[-1].isdigit():
+        size = int(parts.pop())
+    if len(parts) == 3:
+        cameras = parts.pop().split("+")
+    bad_cameras = cameras is not None and not all(c in CAMERAS for c in cameras)
+    if len(parts) != 2 or parts[0] != "metaworld" or parts[1] not in task_names() or bad_cameras or not 16 <= size <= 512:
+        raise ValueError(
+            f"unknown metaworld task '{task}' (metaworld:<task>[:<camera>+...][:SIZE], SIZE 16-512; "
+            f"cameras: {', '.join(CAMERAS)}; tasks: {', '.join(task_names())})"
+        )
+    return parts[1] + "-v3", cameras, size
 
 
 class MetaWorldEnv:
@@ -60,8 +67,8 @@ class MetaWorldEnv:
         from metaworld.policies import ENV_POLICY_MAP
 
         self.task = task
-        self.name, self.size = parse_task(task)
-        self.cameras = list(options.get("cameras", DEFAULT_CAMERAS))
+        self.name, named, self.size = parse_task(task)
+        self.cameras = list(named or options.get("cameras", DEFAULT_CAMERAS))
         unknown = [c for c in self.cameras if c not in CAMERAS]
         if unknown or not self.cameras:
             raise ValueError(f"metaworld: unknown cameras {unknown} (cameras: {', '.join(CAMERAS)})")
