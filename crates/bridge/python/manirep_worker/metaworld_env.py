@@ -20,6 +20,7 @@ mapped to its body, ids = body index (0 = world and background).
 
 import numpy as np
 
+from . import package_versions
 from .rigid_flow import rigid_flow
 
 CAMERAS = ["topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV"]
@@ -197,7 +198,7 @@ class MetaWorldEnv:
                     "epsilon": 0.02,
                 },
                 "rendering": "MuJoCo Renderer, shadows off, no multisampling; corner, corner2, corner4 turned upright",
-                "versions": _versions(),
+                "versions": package_versions("metaworld", "mujoco", "numpy"),
             },
         }
 
@@ -296,14 +297,3 @@ class MetaWorldEnv:
         self.renderer.close()
         self.env.close()
 
-
-def _versions():
-    import importlib.metadata as md
-
-    out = {}
-    for pkg in ("metaworld", "mujoco", "numpy"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            pass
-    return out

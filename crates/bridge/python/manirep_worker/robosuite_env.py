@@ -10,6 +10,7 @@ K @ inv(extrinsic) maps a world point to (column, row) of the top-down image.
 
 import numpy as np
 
+from . import package_versions
 from .protocol import Array
 from .rigid_flow import rigid_flow
 
@@ -195,7 +196,7 @@ class RobosuiteEnv:
                     "position": {"key": "agent_pos", "columns": [0, 3]},
                     "epsilon": 0.001,
                 },
-                "versions": _versions(),
+                "versions": package_versions("robosuite", "mujoco", "numpy"),
             },
         }
 
@@ -317,14 +318,3 @@ class RobosuiteEnv:
     def close(self):
         self.env.close()
 
-
-def _versions():
-    import importlib.metadata as md
-
-    out = {}
-    for pkg in ("robosuite", "mujoco", "numpy"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            pass
-    return out
