@@ -86,10 +86,23 @@ pub const METAWORLD_TASKS: [&str; 50] = [
     "window-close",
 ];
 
+/// Fetch's tasks (gymnasium-robotics 1.4.2), as `fetch:<task>` names them.
+pub const FETCH_TASKS: [&str; 2] = ["push", "pick-and-place"];
+
+/// Fetch's views: the model's cameras and `default`, the view of Fetch's own `render()`.
+pub const FETCH_CAMERAS: [&str; 5] = [
+    "default",
+    "head_camera_rgb",
+    "gripper_camera_rgb",
+    "lidar",
+    "external_camera_0",
+];
+
 /// Whether `task` runs in a worker.
 pub fn is_remote(task: &str) -> bool {
     task.starts_with("robosuite:")
         || task.starts_with("metaworld:")
+        || task.starts_with("fetch:")
         || task == "toy"
         || task.starts_with("toy:")
 }
@@ -107,13 +120,21 @@ pub fn remote_config(task: &str) -> Result<RemoteConfig, String> {
             METAWORLD_TASKS.join(", ")
         ));
     }
-    if !is_robosuite_task(task) && !is_metaworld_task(task) {
+    if task.starts_with("fetch:") && !is_fetch_task(task) {
+        return Err(format!(
+            "unknown task '{task}' (fetch:<task>, optionally :<view>+<view>... and :SIZE for SIZE x SIZE renders, 16-512; tasks: {}; views: {})",
+            FETCH_TASKS.join(", "),
+            FETCH_CAMERAS.join(", ")
+        ));
+    }
+    if !is_robosuite_task(task) && !is_metaworld_task(task) && !is_fetch_task(task) {
         return Err(format!(
             "unknown task '{task}' (robosuite tasks: {}, each optionally :SIZE for SIZE x SIZE renders, 16-512)",
             ROBOSUITE_TASKS.join(", ")
         ));
     }
-    // MetaWorld runs in the robosuite worker's environment (one set of pins, mujoco 3.3.0).
+    // MetaWorld and Fetch run in the robosuite worker's environment (one set of pins, mujoco
+    // 3.3.0).
     Ok(remote_config_on(task, python::robosuite_python()?))
 }
 
@@ -124,6 +145,27 @@ fn sized(task: &str, known: impl Fn(&str) -> bool) -> bool {
         (16..=512).contains(&size).then_some(base)
     });
     known(task) || base.is_some_and(known)
+}
+
+/// `<family>:<task>[:<view>+<view>...]` for one of `tasks` and views among `views` (the
+/// render size already taken off).
+fn named_task(t: &str, family: &str, tasks: &[&str], views: &[&str]) -> bool {
+    let Some(rest) = t.strip_prefix(family).and_then(|r| r.strip_prefix(':')) else {
+        return false;
+    };
+    let (name, cameras) = match rest.split_once(':') {
+        Some((name, cameras)) => (name, Some(cameras)),
+        None => (rest, None),
+    };
+    tasks.contains(&name) && cameras.is_none_or(|c| c.split('+').all(|v| views.contains(&v)))
+}
+
+/// `fetch:<task>` for one of [`FETCH_TASKS`], optionally with its views (`:<view>+<view>...`
+/// of [`FETCH_CAMERAS`]) and a render size.
+pub fn is_fetch_task(task: &str) -> bool {
+    sized(task, |t| {
+        named_task(t, "fetch", &FETCH_TASKS, &FETCH_CAMERAS)
+    })
 }
 
 /// MetaWorld's cameras, as `metaworld:<task>:<camera>+<camera>` names them.
@@ -141,12 +183,7 @@ pub const METAWORLD_CAMERAS: [&str; 7] = [
 /// (`:<camera>+<camera>...` of [`METAWORLD_CAMERAS`]) and a render size.
 pub fn is_metaworld_task(task: &str) -> bool {
     sized(task, |t| {
-        let Some(rest) = t.strip_prefix("metaworld:") else {
-            return false;
-        };
-        let (name, cameras) = rest.split_once(':').unwrap_or((rest, "corner2"));
-        METAWORLD_TASKS.contains(&name)
-            && cameras.split('+').all(|c| METAWORLD_CAMERAS.contains(&c))
+        named_task(t, "metaworld", &METAWORLD_TASKS, &METAWORLD_CAMERAS)
     })
 }
 
@@ -207,7 +244,26 @@ pub fn check_task(task: &str) -> Result<(), String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{is_metaworld_task, is_robosuite_task};
+    use super::{is_fetch_task, is_metaworld_task, is_robosuite_task};
+
+    #[test]
+    fn fetch_task_names_take_views_and_a_size() {
+        for ok in [
+            "fetch:push",
+            "fetch:pick-and-place:128",
+            "fetch:push:default+external_camera_0",
+        ] {
+            assert!(is_fetch_task(ok), "{ok}");
+        }
+        for bad in [
+            "fetch:slide",
+            "fetch:push:nowhere",
+            "fetch:",
+            "fetch:push:8",
+        ] {
+            assert!(!is_fetch_task(bad), "{bad}");
+        }
+    }
 
     #[test]
     fn metaworld_task_names_are_its_fifty_tasks_with_an_optional_size() {

@@ -32,6 +32,14 @@ const PACKAGE: &[(&str, &str)] = &[
         include_str!("../python/manirep_worker/robosuite_expert.py"),
     ),
     (
+        "fetch_env.py",
+        include_str!("../python/manirep_worker/fetch_env.py"),
+    ),
+    (
+        "mujoco_views.py",
+        include_str!("../python/manirep_worker/mujoco_views.py"),
+    ),
+    (
         "metaworld_env.py",
         include_str!("../python/manirep_worker/metaworld_env.py"),
     ),

@@ -7,12 +7,14 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-/// The packages the worker environment needs (robosuite and MetaWorld in one interpreter).
+/// The packages the worker environment needs (robosuite, MetaWorld and gymnasium-robotics in
+/// one interpreter).
 /// mujoco 3.3.0 is the version robosuite 1.5.2 runs unpatched with and that metaworld 3.1.1
 /// pins: mujoco 4 breaks robosuite. `import metaworld` needs `packaging`.
-pub const ROBOSUITE_PINS: [&str; 7] = [
+pub const ROBOSUITE_PINS: [&str; 8] = [
     "robosuite==1.5.2",
     "metaworld==3.1.1",
+    "gymnasium-robotics==1.4.2",
     "packaging==26.4",
     "mujoco==3.3.0",
     "numpy==1.26.4",
@@ -77,13 +79,11 @@ fn create_venv(dir: &Path) -> Result<PathBuf, String> {
     Ok(py)
 }
 
-/// Makes every robosuite task and one MetaWorld task in a worker on `interpreter`, resets
-/// each and steps it once.
+/// Makes every robosuite task and one task of each other suite in a worker on `interpreter`,
+/// resets each and steps it once.
 pub fn check(interpreter: &Path) -> Result<(), String> {
-    for task in ROBOSUITE_TASKS
-        .into_iter()
-        .chain(["metaworld:button-press"])
-    {
+    let suites = ["metaworld:button-press", "fetch:push"];
+    for task in ROBOSUITE_TASKS.into_iter().chain(suites) {
         let start = Instant::now();
         let mut config = remote_config_on(task, interpreter.to_path_buf());
         config.max_restarts = 0;

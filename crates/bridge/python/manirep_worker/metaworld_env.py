@@ -10,18 +10,15 @@ space with the environment's generator re-seeded by the scenario's seed, so ever
 scenario of its own and the same seed gives the same goal and initial state. The goal is
 observable (39-D observations), as MetaWorld's scripted experts need.
 
-Rendering: MuJoCo's `Renderer` on the task's model, shadows and multisampling off (shadows are
-most of the cost). MetaWorld's corner, corner2 and corner4 cameras look at the table upside
-down; their images are turned by 180 degrees (and their camera matrices with them), so every
-view is upright. Camera matrices follow OpenCV's axes: K @ inv(pose) maps a world point to
-(column, row) of the image as served. Instance ids: MuJoCo's segmentation, each geom (or site)
-mapped to its body, ids = body index (0 = world and background).
+Rendering, body ids, camera matrices and exact flow: [`Views`]. MetaWorld's corner, corner2 and
+corner4 cameras look at the table upside down; they are served turned by 180 degrees (their
+camera matrices with them), so every view is upright.
 """
 
 import numpy as np
 
 from . import package_versions
-from .rigid_flow import rigid_flow
+from .mujoco_views import Views
 
 CAMERAS = ["topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV"]
 # Rendered upside down by MuJoCo: served turned by 180 degrees.
@@ -63,7 +60,6 @@ def parse_task(task):
 
 class MetaWorldEnv:
     def __init__(self, task, options):
-        import mujoco
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
         from metaworld.policies import ENV_POLICY_MAP
 
@@ -82,13 +78,8 @@ class MetaWorldEnv:
         env._set_task_called = True
         self.env = env
         self.model, self.data = env.model, env.data
-        m = self.model
-        m.light_castshadow[:] = 0
-        m.vis.quality.offsamples = 0
-        m.vis.global_.offwidth = max(m.vis.global_.offwidth, self.size)
-        m.vis.global_.offheight = max(m.vis.global_.offheight, self.size)
-        self.renderer = mujoco.Renderer(m, self.size, self.size)
-        self.bodies = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}" for i in range(m.nbody)]
+        self.views = Views(self.model, self.data, self.size, turned=TURNED)
+        self.bodies = self.views.bodies
         self.policy = ENV_POLICY_MAP[self.name]()
         self.obs = None
         self.t = 0
@@ -106,52 +97,6 @@ class MetaWorldEnv:
                 out.append(name)
         return out
 
-    def _camera(self, cam):
-        """(intrinsics, camera pose in the world with OpenCV axes) of the image as served."""
-        import mujoco
-
-        m, d = self.model, self.data
-        i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, cam)
-        f = 0.5 * self.size / np.tan(np.deg2rad(m.cam_fovy[i]) / 2)
-        k = np.array([[f, 0, self.size / 2], [0, f, self.size / 2], [0, 0, 1.0]])
-        # MuJoCo's camera looks down -z with y up; OpenCV's down +z with y down. A turned
-        # image also turns the camera's x and y.
-        axes = np.diag([-1.0, 1.0, -1.0]) if cam in TURNED else np.diag([1.0, -1.0, -1.0])
-        pose = np.eye(4)
-        pose[:3, :3] = d.cam_xmat[i].reshape(3, 3) @ axes
-        pose[:3, 3] = d.cam_xpos[i]
-        return k, pose
-
-    def _served(self, img, cam):
-        return np.ascontiguousarray(img[::-1, ::-1] if cam in TURNED else img)
-
-    def _render(self, cam, kind="rgb"):
-        r = self.renderer
-        if kind == "segmentation":
-            r.enable_segmentation_rendering()
-        elif kind == "depth":
-            r.enable_depth_rendering()
-        try:
-            r.update_scene(self.data, camera=cam)
-            out = r.render()
-        finally:
-            r.disable_segmentation_rendering()
-            r.disable_depth_rendering()
-        return self._served(out, cam)
-
-    def _instances(self, seg):
-        """Body index per pixel (0 background) and geom id per pixel (-1 where none)."""
-        import mujoco
-
-        m = self.model
-        obj, typ = seg[..., 0], seg[..., 1]
-        geom = typ == int(mujoco.mjtObj.mjOBJ_GEOM)
-        site = typ == int(mujoco.mjtObj.mjOBJ_SITE)
-        body = np.zeros(obj.shape, dtype=np.int32)
-        body[geom] = m.geom_bodyid[obj[geom]]
-        body[site] = m.site_bodyid[obj[site]]
-        return body, np.where(geom, obj, -1).astype(np.int32)
-
     # --- observation ---------------------------------------------------------------------
 
     def observation(self, render=True):
@@ -164,7 +109,7 @@ class MetaWorldEnv:
         }
         if render:
             for cam in self.cameras:
-                out[f"image/{cam}"] = self._render(cam)
+                out[f"image/{cam}"] = self.views.render(cam)
         return out
 
     def spec(self):
@@ -249,23 +194,10 @@ class MetaWorldEnv:
         return self.observation(render)
 
     def render(self, cameras, segmentation, depth):
-        out = {}
-        for cam in cameras or self.cameras:
-            out[f"image/{cam}"] = self._render(cam)
-            if segmentation:
-                body, geom = self._instances(self._render(cam, "segmentation"))
-                out[f"segmentation/{cam}"] = np.ascontiguousarray(body)
-                out[f"geoms/{cam}"] = np.ascontiguousarray(geom)
-            if depth:
-                out[f"depth/{cam}"] = self._render(cam, "depth").astype(np.float32)
-        return out
+        return self.views.served(cameras or self.cameras, segmentation, depth)
 
     def camera_matrices(self, cameras):
-        out = {}
-        for cam in cameras or self.cameras:
-            k, pose = self._camera(cam)
-            out[f"intrinsics/{cam}"], out[f"extrinsics/{cam}"] = k, pose
-        return out
+        return self.views.matrices(cameras or self.cameras)
 
     def expert_action(self):
         return np.asarray(self.policy.get_action(self.obs), dtype=np.float32)
@@ -279,21 +211,11 @@ class MetaWorldEnv:
         raise ValueError(f"metaworld: unknown call '{name}'")
 
     def rigid_flow(self, state_from, state_to, cameras):
-        """Exact optical flow from state `from` to state `to` ([`rigid_flow`])."""
-        cams = cameras or self.cameras
-        d = self.data
-        self.set_state(state_from, False)
-        seen = {}
-        for cam in cams:
-            _, geom = self._instances(self._render(cam, "segmentation"))
-            seen[cam] = (self._render(cam, "depth").astype(np.float64), geom, self._camera(cam))
-        geoms_a = (np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3))
-        self.set_state(state_to, False)
-        geoms_b = (np.array(d.geom_xpos), np.array(d.geom_xmat).reshape(-1, 3, 3))
-        cameras_b = {cam: self._camera(cam) for cam in cams}
-        return rigid_flow(seen, geoms_a, geoms_b, cameras_b, (self.size, self.size))
+        return self.views.rigid_flow(
+            lambda state: self.set_state(state, False), state_from, state_to, cameras or self.cameras
+        )
 
     def close(self):
-        self.renderer.close()
+        self.views.close()
         self.env.close()
 

@@ -59,11 +59,15 @@ def _make(task, options):
         from .robosuite_env import RobosuiteEnv
 
         return RobosuiteEnv(task, options)
+    if family == "fetch":
+        from .fetch_env import FetchEnv
+
+        return FetchEnv(task, options)
     if family == "metaworld":
         from .metaworld_env import MetaWorldEnv
 
         return MetaWorldEnv(task, options)
-    raise ValueError(f"unknown worker task '{task}' (worker tasks: toy, robosuite:square, robosuite:square:shadow, robosuite:can:clutter-shadow, metaworld:<task>)")
+    raise ValueError(f"unknown worker task '{task}' (worker tasks: toy, robosuite:square, robosuite:square:shadow, robosuite:can:clutter-shadow, metaworld:<task>, fetch:push, fetch:pick-and-place)")
 
 
 class Server:

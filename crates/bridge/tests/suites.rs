@@ -1,6 +1,7 @@
-//! Against the real MetaWorld 3.1.1, in the worker environment robosuite's tests use (CI
-//! installs it; locally `manirep setup robosuite` or `MANIREP_ROBOSUITE_PYTHON`). These fail,
-//! with the command that fixes it, when no such interpreter is found.
+//! Against the real MetaWorld 3.1.1 and gymnasium-robotics 1.4.2 (Fetch), in the worker
+//! environment robosuite's tests use (CI installs it; locally `manirep setup robosuite` or
+//! `MANIREP_ROBOSUITE_PYTHON`). These fail, with the command that fixes it, when no such
+//! interpreter is found.
 
 use manirep_bridge::{RemoteEnv, remote_config};
 use manirep_data::annotate::project;
@@ -177,4 +178,86 @@ fn unknown_names_and_cameras_are_refused_in_one_line() {
         .expect("an unknown camera")
         .to_string();
     assert!(e.contains("nowhere") && e.contains("corner2"), "{e}");
+}
+
+/// The expert solves the scenario within the episode's limit.
+fn expert_solves(task: &str, seed: u64) -> bool {
+    let mut env = start(task, json!({}));
+    env.try_reset(seed).unwrap();
+    let limit = manirep_sim::Env::spec(&env).max_steps;
+    for _ in 0..limit {
+        let a = env.try_expert_action().unwrap();
+        let step = env.try_step(&a, false).unwrap();
+        if step.done {
+            return step.success;
+        }
+    }
+    false
+}
+
+#[test]
+fn fetch_seeds_renders_restores_and_projects_the_object() {
+    let mut env = start("fetch:pick-and-place", json!({}));
+    let spec = manirep_sim::Env::spec(&env).clone();
+    assert_eq!(spec.cameras, ["default", "external_camera_0"]);
+    assert_eq!(
+        (spec.image_size, spec.action_dim, spec.low_dim),
+        ((84, 84), 4, 5)
+    );
+    let first = env.try_reset(5).unwrap();
+    let other = env.try_reset(6).unwrap();
+    let again = env.try_reset(5).unwrap();
+    assert_eq!(images(&first), images(&again), "seed 5 twice");
+    assert_ne!(
+        images(&first),
+        images(&other),
+        "seeds 5 and 6 look the same"
+    );
+    let mut saved = None;
+    for t in 0..10 {
+        let a = env.try_expert_action().unwrap();
+        let step = env.try_step(&a, true).unwrap();
+        if t == 5 {
+            saved = Some((env.get_state().unwrap(), step.obs.clone()));
+        }
+    }
+    let (state, then) = saved.unwrap();
+    let restored = env.set_state(&state, true).unwrap();
+    assert_eq!(
+        images(&restored),
+        images(&then),
+        "restored state renders differently"
+    );
+
+    // The object's position (privileged state 3..6), projected, lands on its pixels.
+    let object = body(&env, "object0");
+    let r = env.render(&[], true, false).unwrap();
+    let p = manirep_sim::Env::state(&env);
+    let at = [f64::from(p[3]), f64::from(p[4]), f64::from(p[5])];
+    let matrices = env.cameras().unwrap();
+    for cam in ["default", "external_camera_0"] {
+        let seg = r
+            .array(&format!("segmentation/{cam}"))
+            .and_then(|a| a.to_i32())
+            .unwrap();
+        let c = matrices.iter().find(|c| c.name == cam).unwrap();
+        let [u, v] = project(&[at], &c.world_to_cam, &c.intrinsics)[0];
+        let near = (0..84 * 84)
+            .filter(|&i| seg[i] == object)
+            .map(|i| ((i / 84) as f64 - v).abs().max(((i % 84) as f64 - u).abs()))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            near <= 2.0,
+            "{cam}: the object projects to (row {v:.1}, col {u:.1}), {near:.1} px from its pixels"
+        );
+    }
+}
+
+#[test]
+fn the_scripted_fetch_experts_push_and_place() {
+    assert!(expert_solves("fetch:push", 0), "push, seed 0");
+    assert!(
+        expert_solves("fetch:pick-and-place", 0),
+        "pick-and-place, seed 0"
+    );
 }

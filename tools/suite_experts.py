@@ -1,8 +1,8 @@
-"""Success of MetaWorld's shipped scripted experts through manirep's worker environment
-(the same seeding, observation and success test as `manirep demos --task metaworld:<task>`),
-without rendering.
+"""Success of a suite's experts through manirep's worker environment (the same seeding,
+observation and success test as `manirep demos --task <task>`), without rendering, in-process.
+Without task names: every MetaWorld task.
 
-    MUJOCO_GL=egl .venv-robosuite/bin/python tools/metaworld_experts.py --seeds 50 TASK ...
+    MUJOCO_GL=egl .venv-robosuite/bin/python tools/suite_experts.py --seeds 50 [metaworld:button-press fetch:push ...]
 """
 
 import argparse
@@ -13,17 +13,18 @@ import sys
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "crates", "bridge", "python"))
 
-from manirep_worker.metaworld_env import MetaWorldEnv, task_names  # noqa: E402
+from manirep_worker.metaworld_env import task_names  # noqa: E402
+from manirep_worker.server import _make  # noqa: E402
 
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("tasks", nargs="*", help="task names without metaworld: (default: all 50)")
+    p.add_argument("tasks", nargs="*", help="full task names (default: the 50 MetaWorld tasks)")
     p.add_argument("--seeds", type=int, default=50)
     a = p.parse_args()
     rows = []
-    for name in a.tasks or task_names():
-        env = MetaWorldEnv(f"metaworld:{name}", {})
+    for name in a.tasks or [f"metaworld:{t}" for t in task_names()]:
+        env = _make(name, {})
         solved, lengths = 0, []
         for seed in range(a.seeds):
             env.reset(seed)

@@ -1,7 +1,8 @@
-"""Step and render cost of `metaworld:<task>` in manirep's worker environment: milliseconds per
-step without rendering and with one camera rendered at each size (median of rounds).
+"""Step and render cost of a suite's task in manirep's worker environment (`metaworld:<task>`,
+`fetch:<task>`): milliseconds per step without rendering and with one view rendered at each
+size (median of rounds), in-process.
 
-    MUJOCO_GL=egl .venv-robosuite/bin/python tools/metaworld_costs.py TASK ... --sizes 84 224
+    MUJOCO_GL=egl .venv-robosuite/bin/python tools/suite_costs.py TASK ... --sizes 84 224 --camera VIEW
 """
 
 import argparse
@@ -14,7 +15,7 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "crates", "bridge", "python"))
 
-from manirep_worker.metaworld_env import MetaWorldEnv  # noqa: E402
+from manirep_worker.server import _make  # noqa: E402
 
 
 def per_step(env, render, steps):
@@ -27,7 +28,7 @@ def per_step(env, render, steps):
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("tasks", nargs="+")
+    p.add_argument("tasks", nargs="+", help="full task names without views or size (metaworld:button-press)")
     p.add_argument("--sizes", type=int, nargs="+", default=[84, 224])
     p.add_argument("--camera", default="corner2")
     p.add_argument("--steps", type=int, default=40)
@@ -36,7 +37,7 @@ def main():
     for name in a.tasks:
         row = dict(task=name, camera=a.camera)
         for size in a.sizes:
-            env = MetaWorldEnv(f"metaworld:{name}:{size}", {"cameras": [a.camera]})
+            env = _make(f"{name}:{a.camera}:{size}", {})
             if size == a.sizes[0]:
                 row["no_render_ms"] = statistics.median(per_step(env, False, a.steps) for _ in range(a.rounds))
             row[f"render_{size}_ms"] = statistics.median(per_step(env, True, a.steps) for _ in range(a.rounds))

@@ -1,0 +1,245 @@
+"""Fetch's Push and PickAndPlace (gymnasium-robotics 1.4.2), rendered for manirep, with scripted
+experts from privileged state.
+
+Task names: `fetch:push`, `fetch:pick-and-place`, optionally `:<view>+<view>...` and `:SIZE`
+(default 84). Scenarios: gymnasium-robotics' own seeding (`reset(seed=)` reproduces the object's
+start and the goal). Views: the model's cameras and `default`, the free camera Fetch's own
+`render()` shows; rendering, body ids, camera matrices and exact flow: [`Views`]. Episodes end
+at success (the object within 5 cm of the goal) or after 50 steps, gymnasium-robotics' limit.
+"""
+
+import numpy as np
+
+from . import package_versions
+from .mujoco_views import Views
+
+TASKS = {"push": "FetchPush-v4", "pick-and-place": "FetchPickAndPlace-v4"}
+# The view of gymnasium-robotics' `render()` for Fetch (its DEFAULT_CAMERA_CONFIG).
+FREE = {"default": {"lookat": [1.3, 0.75, 0.55], "distance": 2.5, "azimuth": 132.0, "elevation": -14.0}}
+# The gripper camera of the model faces away from the table: not a default view.
+DEFAULT_CAMERAS = ["default", "external_camera_0"]
+SIZE = 84
+MAX_STEPS = 50
+
+
+def parse_task(task, cameras):
+    """(gymnasium id, views or None for the default, render size) of
+    `fetch:<task>[:<view>+...][:SIZE]`; `cameras` lists the views there are."""
+    parts = task.split(":")
+    size, views = SIZE, None
+    if len(parts) > 2 and parts[-1].isdigit():
+        size = int(parts.pop())
+    if len(parts) == 3:
+        views = parts.pop().split("+")
+    bad = views is not None and not all(v in cameras for v in views)
+    if len(parts) != 2 or parts[0] != "fetch" or parts[1] not in TASKS or bad or not 16 <= size <= 512:
+        raise ValueError(
+            f"unknown fetch task '{task}' (fetch:<task>[:<view>+...][:SIZE], SIZE 16-512; "
+            f"tasks: {', '.join(TASKS)}; views: {', '.join(cameras)})"
+        )
+    return TASKS[parts[1]], views, size
+
+
+class FetchEnv:
+    def __init__(self, task, options):
+        import gymnasium as gym
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        self.task = task
+        family = task.split(":")[1] if ":" in task else ""
+        gym_id = TASKS.get(family, "FetchPush-v4")
+        self.env = gym.make(gym_id).unwrapped
+        self.model, self.data = self.env.model, self.env.data
+        probe = Views(self.model, self.data, 16, free=FREE)
+        names = probe.names()
+        probe.close()
+        gym_id, named, self.size = parse_task(task, names)
+        self.cameras = list(named or options.get("cameras", DEFAULT_CAMERAS))
+        unknown = [c for c in self.cameras if c not in names]
+        if unknown or not self.cameras:
+            raise ValueError(f"fetch: unknown views {unknown} (views: {', '.join(names)})")
+        self.pick = gym_id == TASKS["pick-and-place"]
+        self.views = Views(self.model, self.data, self.size, free=FREE)
+        self.bodies = self.views.bodies
+        self.max_steps = min(int(options.get("max_steps", MAX_STEPS)), 200)
+        self.expert = PickAndPlaceExpert() if self.pick else PushExpert()
+        self.obs = None
+        self.t = 0
+        self.reset(0)
+
+    # --- observation ---------------------------------------------------------------------
+
+    def _privileged(self):
+        o = self.obs
+        return np.concatenate([o["observation"], o["desired_goal"]]).astype(np.float32)
+
+    def observation(self, render=True):
+        o = self.obs["observation"]
+        out = {
+            # Gripper position and its two finger joints.
+            "low_dim": np.concatenate([o[0:3], o[9:11]]).astype(np.float32),
+            "privileged": self._privileged(),
+            "extra/sim_state": self.get_state(),
+        }
+        if render:
+            self.env._render_callback()  # places the goal marker
+            for cam in self.cameras:
+                out[f"image/{cam}"] = self.views.render(cam)
+        return out
+
+    def success(self):
+        o = self.obs
+        return bool(np.linalg.norm(o["achieved_goal"] - o["desired_goal"]) < self.env.distance_threshold)
+
+    def spec(self):
+        low = -np.ones(4)
+        active = ["object0"]
+        return {
+            "task": self.task,
+            "cameras": self.cameras,
+            "image_size": [self.size, self.size],
+            "low_dim": 5,
+            "action_dim": 4,
+            "action_low": low.tolist(),
+            "action_high": (-low).tolist(),
+            "max_steps": self.max_steps,
+            "describe": {
+                "family": "fetch",
+                "env": "FetchPickAndPlace-v4" if self.pick else "FetchPush-v4",
+                "robot": "Fetch",
+                "low_dim": ["grip_pos(3)", "finger_joints(2)"],
+                "privileged": "Fetch's 25-D observation, then the goal (3)",
+                "privileged_width": 28,
+                "reward": "1 on success (object within 5 cm of the goal), else 0",
+                "instances": self.bodies[1:],
+                "active_instances": active,
+                "active_ids": [self.bodies.index(n) for n in active],
+                "cameras": {cam: {"model": "pinhole", "size": [self.size, self.size]} for cam in self.cameras},
+                # Algorithm 2 on the finger joints (agent_pos[3:5]) at the gripper (agent_pos[0:3]).
+                "keypoints": {
+                    "trace": {"key": "agent_pos", "columns": [3, 5]},
+                    "position": {"key": "agent_pos", "columns": [0, 3]},
+                    "epsilon": 0.001,
+                },
+                "rendering": "MuJoCo Renderer, shadows off, no multisampling; `default` is Fetch's own render view",
+                "versions": package_versions("gymnasium-robotics", "gymnasium", "mujoco", "numpy"),
+            },
+        }
+
+    # --- commands ------------------------------------------------------------------------
+
+    def reset(self, seed):
+        self.obs, _ = self.env.reset(seed=int(seed))
+        self.expert.reset()
+        self.t = 0
+        return self.observation()
+
+    def step(self, action, render):
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.obs, _, _, _, _ = self.env.step(a)
+        self.t += 1
+        success = self.success()
+        done = success or self.t >= self.max_steps
+        return self.observation(render), 1.0 if success else 0.0, success, done
+
+    def get_state(self):
+        """qpos, qvel, mocap pose, the goal and the step count."""
+        d = self.data
+        return np.concatenate(
+            [d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(), self.env.goal, [float(self.t)]]
+        ).astype(np.float64)
+
+    def set_state(self, state, render):
+        import mujoco
+
+        s = state.numpy() if hasattr(state, "numpy") else np.asarray(state)
+        s = np.asarray(s, dtype=np.float64)
+        m, d = self.model, self.data
+        cut = np.cumsum([m.nq, m.nv, d.mocap_pos.size, d.mocap_quat.size, 3])
+        if len(s) != cut[-1] + 1:
+            raise ValueError(f"fetch: state of {len(s)} values, {self.task} has {cut[-1] + 1}")
+        qpos, qvel, mpos, mquat, goal = np.split(s[: cut[-1]], cut[:-1])
+        d.qpos[:], d.qvel[:] = qpos, qvel
+        d.mocap_pos[:] = mpos.reshape(d.mocap_pos.shape)
+        d.mocap_quat[:] = mquat.reshape(d.mocap_quat.shape)
+        self.env.goal = goal
+        self.t = int(s[-1])
+        mujoco.mj_forward(m, d)
+        self.obs = self.env._get_obs()
+        return self.observation(render)
+
+    def render(self, cameras, segmentation, depth):
+        self.env._render_callback()
+        return self.views.served(cameras or self.cameras, segmentation, depth)
+
+    def camera_matrices(self, cameras):
+        return self.views.matrices(cameras or self.cameras)
+
+    def expert_action(self):
+        o = self.obs
+        return np.asarray(self.expert.act(o["observation"], o["desired_goal"]), dtype=np.float32)
+
+    def call(self, name, args, arrays):
+        if name == "active_ids":
+            return {"ids": [self.bodies.index("object0")], "names": ["object0"]}, {}
+        if name == "flow":
+            cams = args.get("cameras") or self.cameras
+            return {}, self.views.rigid_flow(lambda s: self.set_state(s, False), arrays["from"], arrays["to"], cams)
+        raise ValueError(f"fetch: unknown call '{name}'")
+
+    def close(self):
+        self.views.close()
+        self.env.close()
+
+
+def toward(grip, target, gain=10.0):
+    """A position action moving the gripper toward `target` (Fetch scales actions by 5 cm)."""
+    return np.clip((np.asarray(target) - grip) * gain, -1.0, 1.0)
+
+
+class PickAndPlaceExpert:
+    """Above the object with the fingers open, down, close, then to the goal."""
+
+    def reset(self):
+        self.closed_for = 0
+
+    def act(self, o, goal):
+        grip, obj = o[0:3], o[3:6]
+        above = obj + np.array([0.0, 0.0, 0.05])
+        if self.closed_for == 0:
+            if np.linalg.norm(grip[:2] - obj[:2]) > 0.01 and grip[2] < above[2] - 0.01:
+                return np.append(toward(grip, [grip[0], grip[1], above[2]]), 1.0)
+            if np.linalg.norm(grip[:2] - obj[:2]) > 0.01:
+                return np.append(toward(grip, above), 1.0)
+            if grip[2] - obj[2] > 0.01:
+                return np.append(toward(grip, obj), 1.0)
+        if self.closed_for < 3:
+            self.closed_for += 1
+            return np.array([0.0, 0.0, 0.0, -1.0])
+        return np.append(toward(grip, goal), -1.0)
+
+
+class PushExpert:
+    """Behind the object (seen from the goal), down to its height, then through it to the goal."""
+
+    def reset(self):
+        self.pushing = False
+
+    def act(self, o, goal):
+        grip, obj = o[0:3], o[3:6]
+        d = goal[:2] - obj[:2]
+        n = np.linalg.norm(d)
+        u = d / n if n > 1e-6 else np.array([1.0, 0.0])
+        behind = np.array([*(obj[:2] - 0.06 * u), obj[2]])
+        if not self.pushing:
+            if np.linalg.norm(grip[:2] - behind[:2]) > 0.015:
+                lift = max(grip[2], obj[2] + 0.08)
+                if abs(grip[2] - lift) > 0.01 and np.linalg.norm(grip[:2] - behind[:2]) > 0.05:
+                    return np.append(toward(grip, [grip[0], grip[1], lift]), -1.0)
+                return np.append(toward(grip, [behind[0], behind[1], lift]), -1.0)
+            if grip[2] - obj[2] > 0.01:
+                return np.append(toward(grip, behind), -1.0)
+            self.pushing = True
+        target = np.array([*(goal[:2] - 0.02 * u), obj[2]])
+        return np.append(toward(grip, target, gain=6.0), -1.0)
