@@ -115,14 +115,14 @@ pub fn remote_config(task: &str) -> Result<RemoteConfig, String> {
     }
     if task.starts_with("metaworld:") && !is_metaworld_task(task) {
         return Err(format!(
-            "unknown task '{task}' (metaworld:<task>, optionally :<camera>+<camera>... and :SIZE for SIZE x SIZE renders, 16-512; cameras: {}; tasks: {})",
+            "unknown task '{task}' (metaworld:<task>, optionally :<camera>+<camera>..., :ood-object, :ood-light and :SIZE for SIZE x SIZE renders, 16-512; cameras: {}; tasks: {})",
             METAWORLD_CAMERAS.join(", "),
             METAWORLD_TASKS.join(", ")
         ));
     }
     if task.starts_with("fetch:") && !is_fetch_task(task) {
         return Err(format!(
-            "unknown task '{task}' (fetch:<task>, optionally :<view>+<view>... and :SIZE for SIZE x SIZE renders, 16-512; tasks: {}; views: {})",
+            "unknown task '{task}' (fetch:<task>, optionally :<view>+<view>..., :ood-object, :ood-light and :SIZE for SIZE x SIZE renders, 16-512; tasks: {}; views: {})",
             FETCH_TASKS.join(", "),
             FETCH_CAMERAS.join(", ")
         ));
@@ -147,15 +147,26 @@ fn sized(task: &str, known: impl Fn(&str) -> bool) -> bool {
     known(task) || base.is_some_and(known)
 }
 
-/// `<family>:<task>[:<view>+<view>...]` for one of `tasks` and views among `views` (the
-/// render size already taken off).
+/// The out-of-distribution knobs of the MuJoCo suites, as task suffixes: a nuisance object at a
+/// random place and the light's intensity, drawn per scenario (`docs/SUITES.md`).
+pub const OOD_KNOBS: [&str; 2] = ["ood-object", "ood-light"];
+
+/// `<family>:<task>[:<view>+<view>...][:ood-...]` for one of `tasks` and views among `views`
+/// (the render size already taken off).
 fn named_task(t: &str, family: &str, tasks: &[&str], views: &[&str]) -> bool {
     let Some(rest) = t.strip_prefix(family).and_then(|r| r.strip_prefix(':')) else {
         return false;
     };
-    let (name, cameras) = match rest.split_once(':') {
-        Some((name, cameras)) => (name, Some(cameras)),
-        None => (rest, None),
+    let mut parts = rest.split(':');
+    let name = parts.next().unwrap_or_default();
+    let mut rest: Vec<&str> = parts.collect();
+    while rest.last().is_some_and(|p| OOD_KNOBS.contains(p)) {
+        rest.pop();
+    }
+    let cameras = match rest[..] {
+        [] => None,
+        [views] => Some(views),
+        _ => return false,
     };
     tasks.contains(&name) && cameras.is_none_or(|c| c.split('+').all(|v| views.contains(&v)))
 }
@@ -252,6 +263,8 @@ mod tests {
             "fetch:push",
             "fetch:pick-and-place:128",
             "fetch:push:default+external_camera_0",
+            "fetch:push:ood-object:ood-light:128",
+            "fetch:pick-and-place:default:ood-light",
         ] {
             assert!(is_fetch_task(ok), "{ok}");
         }
@@ -260,6 +273,8 @@ mod tests {
             "fetch:push:nowhere",
             "fetch:",
             "fetch:push:8",
+            "fetch:push:ood-dark",
+            "fetch:push:ood-light:default",
         ] {
             assert!(!is_fetch_task(bad), "{bad}");
         }
@@ -273,6 +288,8 @@ mod tests {
             "metaworld:window-close",
             "metaworld:pick-place:topview+gripperPOV",
             "metaworld:pick-place:corner3:128",
+            "metaworld:reach:ood-object",
+            "metaworld:reach:topview:ood-object:ood-light:224",
         ] {
             assert!(is_metaworld_task(ok), "{ok}");
         }

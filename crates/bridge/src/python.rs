@@ -35,6 +35,7 @@ const PACKAGE: &[(&str, &str)] = &[
         "fetch_env.py",
         include_str!("../python/manirep_worker/fetch_env.py"),
     ),
+    ("ood.py", include_str!("../python/manirep_worker/ood.py")),
     (
         "mujoco_views.py",
         include_str!("../python/manirep_worker/mujoco_views.py"),

@@ -261,3 +261,34 @@ fn the_scripted_fetch_experts_push_and_place() {
         "pick-and-place, seed 0"
     );
 }
+
+/// The knobs: a scenario with a nuisance object and changed light looks the same every time it
+/// is played and differs between seeds, the nuisance object is in view and in the ids, a state
+/// restores its picture, and the expert still solves the task.
+#[test]
+fn out_of_distribution_knobs_are_drawn_per_scenario() {
+    for task in [
+        "metaworld:reach:ood-object:ood-light",
+        "fetch:push:ood-object:ood-light",
+    ] {
+        let mut env = start(task, json!({}));
+        let nuisance = body(&env, "manirep_nuisance");
+        let first = env.try_reset(2).unwrap();
+        let other = env.try_reset(3).unwrap();
+        let again = env.try_reset(2).unwrap();
+        assert_eq!(images(&first), images(&again), "{task}: seed 2 twice");
+        assert_ne!(images(&first), images(&other), "{task}: seeds 2 and 3");
+        let r = env.render(&[], true, false).unwrap();
+        let cam = &manirep_sim::Env::spec(&env).cameras[0];
+        let seg = r
+            .array(&format!("segmentation/{cam}"))
+            .and_then(|a| a.to_i32())
+            .unwrap();
+        assert!(seg.contains(&nuisance), "{task}: no nuisance in {cam}");
+        let state = env.get_state().unwrap();
+        env.try_reset(5).unwrap();
+        let restored = env.set_state(&state, true).unwrap();
+        assert_eq!(images(&restored), images(&again), "{task}: restored");
+        assert!(expert_solves(task, 2), "{task}: the expert failed seed 2");
+    }
+}

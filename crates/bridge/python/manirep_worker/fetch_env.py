@@ -1,8 +1,8 @@
 """Fetch's Push and PickAndPlace (gymnasium-robotics 1.4.2), rendered for manirep, with scripted
 experts from privileged state.
 
-Task names: `fetch:push`, `fetch:pick-and-place`, optionally `:<view>+<view>...` and `:SIZE`
-(default 84). Scenarios: gymnasium-robotics' own seeding (`reset(seed=)` reproduces the object's
+Task names: `fetch:push`, `fetch:pick-and-place`, optionally `:<view>+<view>...`, the `ood-`
+knobs ([`ood`]) and `:SIZE` (default 84). Scenarios: gymnasium-robotics' own seeding (`reset(seed=)` reproduces the object's
 start and the goal). Views: the model's cameras and `default`, the free camera Fetch's own
 `render()` shows; rendering, body ids, camera matrices and exact flow: [`Views`]. Episodes end
 at success (the object within 5 cm of the goal) or after 50 steps, gymnasium-robotics' limit.
@@ -12,6 +12,7 @@ import numpy as np
 
 from . import package_versions
 from .mujoco_views import Views
+from .ood import Knobs, compile_with_nuisance, split_flags
 
 TASKS = {"push": "FetchPush-v4", "pick-and-place": "FetchPickAndPlace-v4"}
 # The view of gymnasium-robotics' `render()` for Fetch (its DEFAULT_CAMERA_CONFIG).
@@ -20,12 +21,14 @@ FREE = {"default": {"lookat": [1.3, 0.75, 0.55], "distance": 2.5, "azimuth": 132
 DEFAULT_CAMERAS = ["default", "external_camera_0"]
 SIZE = 84
 MAX_STEPS = 50
+# Where a nuisance object may stand: (x, y) bounds on the table, the table's height.
+TABLE = ((1.05, 0.45), (1.55, 1.05), 0.4)
 
 
 def parse_task(task, cameras):
-    """(gymnasium id, views or None for the default, render size) of
-    `fetch:<task>[:<view>+...][:SIZE]`; `cameras` lists the views there are."""
-    parts = task.split(":")
+    """(gymnasium id, views or None for the default, render size, knobs) of
+    `fetch:<task>[:<view>+...][:ood-...][:SIZE]`; `cameras` lists the views there are."""
+    parts, flags = split_flags(task.split(":"))
     size, views = SIZE, None
     if len(parts) > 2 and parts[-1].isdigit():
         size = int(parts.pop())
@@ -34,10 +37,45 @@ def parse_task(task, cameras):
     bad = views is not None and not all(v in cameras for v in views)
     if len(parts) != 2 or parts[0] != "fetch" or parts[1] not in TASKS or bad or not 16 <= size <= 512:
         raise ValueError(
-            f"unknown fetch task '{task}' (fetch:<task>[:<view>+...][:SIZE], SIZE 16-512; "
+            f"unknown fetch task '{task}' (fetch:<task>[:<view>+...][:ood-object][:ood-light][:SIZE], SIZE 16-512; "
             f"tasks: {', '.join(TASKS)}; views: {', '.join(cameras)})"
         )
-    return TASKS[parts[1]], views, size
+    return TASKS[parts[1]], views, size, flags
+
+
+class _Compiling:
+    """The mujoco module, but loading models with the nuisance object appended."""
+
+    def __init__(self, mujoco):
+        self._mujoco = mujoco
+
+    class MjModel:
+        from_xml_path = staticmethod(compile_with_nuisance)
+
+    def __getattr__(self, name):
+        return getattr(self._mujoco, name)
+
+
+def make_fetch(gym_id, nuisance):
+    """The unwrapped gymnasium-robotics environment, its model compiled with the nuisance object
+    appended when asked (gymnasium-robotics loads its model through `self._mujoco`)."""
+    import gymnasium as gym
+
+    spec = gym.spec(gym_id)
+    if not nuisance:
+        return gym.make(gym_id).unwrapped
+    cls = gym.envs.registration.load_env_creator(spec.entry_point)
+
+    class WithNuisance(cls):
+        def _initialize_simulation(self):
+            real = self._mujoco
+            self._mujoco = _Compiling(real)
+            try:
+                super()._initialize_simulation()
+            finally:
+                self._mujoco = real
+
+    return WithNuisance(**spec.kwargs)
 
 
 class FetchEnv:
@@ -49,12 +87,13 @@ class FetchEnv:
         self.task = task
         family = task.split(":")[1] if ":" in task else ""
         gym_id = TASKS.get(family, "FetchPush-v4")
-        self.env = gym.make(gym_id).unwrapped
+        flags = split_flags(task.split(":"))[1]
+        self.env = make_fetch(gym_id, "ood-object" in flags)
         self.model, self.data = self.env.model, self.env.data
         probe = Views(self.model, self.data, 16, free=FREE)
         names = probe.names()
         probe.close()
-        gym_id, named, self.size = parse_task(task, names)
+        gym_id, named, self.size, flags = parse_task(task, names)
         self.cameras = list(named or options.get("cameras", DEFAULT_CAMERAS))
         unknown = [c for c in self.cameras if c not in names]
         if unknown or not self.cameras:
@@ -62,6 +101,8 @@ class FetchEnv:
         self.pick = gym_id == TASKS["pick-and-place"]
         self.views = Views(self.model, self.data, self.size, free=FREE)
         self.bodies = self.views.bodies
+        self.knobs = Knobs(self.model, flags, TABLE)
+        self.seed = 0
         self.max_steps = min(int(options.get("max_steps", MAX_STEPS)), 200)
         self.expert = PickAndPlaceExpert() if self.pick else PushExpert()
         self.obs = None
@@ -123,6 +164,7 @@ class FetchEnv:
                     "epsilon": 0.001,
                 },
                 "rendering": "MuJoCo Renderer, shadows off, no multisampling; `default` is Fetch's own render view",
+                "ood": self.knobs.describe(),
                 "versions": package_versions("gymnasium-robotics", "gymnasium", "mujoco", "numpy"),
             },
         }
@@ -130,7 +172,9 @@ class FetchEnv:
     # --- commands ------------------------------------------------------------------------
 
     def reset(self, seed):
-        self.obs, _ = self.env.reset(seed=int(seed))
+        self.seed = int(seed)
+        self.knobs.apply(self.seed)
+        self.obs, _ = self.env.reset(seed=self.seed)
         self.expert.reset()
         self.t = 0
         return self.observation()
@@ -144,10 +188,12 @@ class FetchEnv:
         return self.observation(render), 1.0 if success else 0.0, success, done
 
     def get_state(self):
-        """qpos, qvel, mocap pose, the goal and the step count."""
+        """qpos, qvel, mocap pose, the goal, the step count and the scenario's seed (the knobs'
+        draws)."""
         d = self.data
         return np.concatenate(
-            [d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(), self.env.goal, [float(self.t)]]
+            [d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(), self.env.goal,
+             [float(self.t), float(self.seed)]]
         ).astype(np.float64)
 
     def set_state(self, state, render):
@@ -157,14 +203,15 @@ class FetchEnv:
         s = np.asarray(s, dtype=np.float64)
         m, d = self.model, self.data
         cut = np.cumsum([m.nq, m.nv, d.mocap_pos.size, d.mocap_quat.size, 3])
-        if len(s) != cut[-1] + 1:
-            raise ValueError(f"fetch: state of {len(s)} values, {self.task} has {cut[-1] + 1}")
+        if len(s) != cut[-1] + 2:
+            raise ValueError(f"fetch: state of {len(s)} values, {self.task} has {cut[-1] + 2}")
         qpos, qvel, mpos, mquat, goal = np.split(s[: cut[-1]], cut[:-1])
         d.qpos[:], d.qvel[:] = qpos, qvel
         d.mocap_pos[:] = mpos.reshape(d.mocap_pos.shape)
         d.mocap_quat[:] = mquat.reshape(d.mocap_quat.shape)
         self.env.goal = goal
-        self.t = int(s[-1])
+        self.t, self.seed = int(s[-2]), int(s[-1])
+        self.knobs.apply(self.seed)
         mujoco.mj_forward(m, d)
         self.obs = self.env._get_obs()
         return self.observation(render)

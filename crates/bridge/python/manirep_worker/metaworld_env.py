@@ -1,8 +1,9 @@
 """MetaWorld v3's tasks (metaworld 3.1.1), one scenario per seed, rendered for manirep.
 
-Task names: `metaworld:<task>[:<camera>+<camera>...][:SIZE]` (`metaworld:button-press` is
-MetaWorld's `button-press-v3` seen by the default cameras at 84 x 84;
-`metaworld:pick-place:topview+gripperPOV:224` two other views at 224 x 224).
+Task names: `metaworld:<task>[:<camera>+<camera>...][:ood-object][:ood-light][:SIZE]`
+(`metaworld:button-press` is MetaWorld's `button-press-v3` seen by the default cameras at 84 x
+84; `metaworld:pick-place:topview+gripperPOV:224` two other views at 224 x 224; the `ood-`
+knobs: [`ood`]).
 
 Seeding: MetaWorld's benchmarks pre-sample 50 goal and initial configurations and ignore
 `reset(seed=)`. Here the task's own environment class draws its configuration from its reset
@@ -19,6 +20,7 @@ import numpy as np
 
 from . import package_versions
 from .mujoco_views import Views
+from .ood import Knobs, compile_with_nuisance, split_flags
 
 CAMERAS = ["topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV"]
 # Rendered upside down by MuJoCo: served turned by 180 degrees.
@@ -26,6 +28,8 @@ TURNED = {"corner", "corner2", "corner4"}
 # A fixed view of the table and one that moves with the gripper, like robosuite's pair.
 DEFAULT_CAMERAS = ["corner2", "gripperPOV"]
 SIZE = 84
+# Where a nuisance object may stand: (x, y) bounds on the table, the table's height.
+TABLE = ((-0.35, 0.45), (0.35, 0.85), 0.0)
 # MetaWorld truncates every episode at 500 steps (stepping past it raises).
 MAX_STEPS = 500
 # The robot's bodies (Sawyer) and fixtures; every other body with a joint is a task object.
@@ -41,9 +45,9 @@ def task_names():
 
 
 def parse_task(task):
-    """(MetaWorld environment name, cameras or None for the default, render size) of
-    `metaworld:<task>[:<camera>+...][:SIZE]`."""
-    parts = task.split(":")
+    """(MetaWorld environment name, cameras or None for the default, render size, knobs) of
+    `metaworld:<task>[:<camera>+...][:ood-...][:SIZE]`."""
+    parts, flags = split_flags(task.split(":"))
     size, cameras = SIZE, None
     if len(parts) > 2 and parts[-1].isdigit():
         size = int(parts.pop())
@@ -52,10 +56,24 @@ def parse_task(task):
     bad_cameras = cameras is not None and not all(c in CAMERAS for c in cameras)
     if len(parts) != 2 or parts[0] != "metaworld" or parts[1] not in task_names() or bad_cameras or not 16 <= size <= 512:
         raise ValueError(
-            f"unknown metaworld task '{task}' (metaworld:<task>[:<camera>+...][:SIZE], SIZE 16-512; "
+            f"unknown metaworld task '{task}' (metaworld:<task>[:<camera>+...][:ood-object][:ood-light][:SIZE], SIZE 16-512; "
             f"cameras: {', '.join(CAMERAS)}; tasks: {', '.join(task_names())})"
         )
-    return parts[1] + "-v3", cameras, size
+    return parts[1] + "-v3", cameras, size, flags
+
+
+def with_nuisance(cls):
+    """`cls` compiling its model with the nuisance object appended."""
+    import mujoco
+
+    class WithNuisance(cls):
+        def _initialize_simulation(self):
+            model = compile_with_nuisance(self.fullpath)
+            model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
+            model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
+            return model, mujoco.MjData(model)
+
+    return WithNuisance
 
 
 class MetaWorldEnv:
@@ -64,13 +82,14 @@ class MetaWorldEnv:
         from metaworld.policies import ENV_POLICY_MAP
 
         self.task = task
-        self.name, named, self.size = parse_task(task)
+        self.name, named, self.size, flags = parse_task(task)
         self.cameras = list(named or options.get("cameras", DEFAULT_CAMERAS))
         unknown = [c for c in self.cameras if c not in CAMERAS]
         if unknown or not self.cameras:
             raise ValueError(f"metaworld: unknown cameras {unknown} (cameras: {', '.join(CAMERAS)})")
         self.max_steps = min(int(options.get("max_steps", MAX_STEPS)), MAX_STEPS)
-        env = ALL_V3_ENVIRONMENTS[self.name]()
+        cls = ALL_V3_ENVIRONMENTS[self.name]
+        env = (with_nuisance(cls) if "ood-object" in flags else cls)()
         env._partially_observable = False
         del env.sawyer_observation_space  # a cached property of the observability
         env._freeze_rand_vec = False
@@ -79,6 +98,8 @@ class MetaWorldEnv:
         self.env = env
         self.model, self.data = env.model, env.data
         self.views = Views(self.model, self.data, self.size, turned=TURNED)
+        self.knobs = Knobs(self.model, flags, TABLE)
+        self.seed = 0
         self.bodies = self.views.bodies
         self.policy = ENV_POLICY_MAP[self.name]()
         self.obs = None
@@ -143,6 +164,7 @@ class MetaWorldEnv:
                     "epsilon": 0.02,
                 },
                 "rendering": "MuJoCo Renderer, shadows off, no multisampling; corner, corner2, corner4 turned upright",
+                "ood": self.knobs.describe(),
                 "versions": package_versions("metaworld", "mujoco", "numpy"),
             },
         }
@@ -150,7 +172,9 @@ class MetaWorldEnv:
     # --- commands ------------------------------------------------------------------------
 
     def reset(self, seed):
-        self.env.seed(int(seed))
+        self.seed = int(seed)
+        self.knobs.apply(self.seed)
+        self.env.seed(self.seed)
         self.obs, _ = self.env.reset()
         self.t = 0
         return self.observation()
@@ -164,12 +188,17 @@ class MetaWorldEnv:
         return self.observation(render), 1.0 if success else 0.0, success, done
 
     def get_state(self):
-        """qpos, qvel, mocap pose, the model's site positions (the goal is a site), the goal,
-        the previous hand observation MetaWorld stacks, and the step count."""
+        """qpos, qvel, mocap pose, the model's body poses and site positions (tasks place
+        fixtures and the goal there), the sites' world positions (MetaWorld writes its targets'
+        after each step), the goal,
+        the previous hand observation MetaWorld stacks, the step counts and the scenario's seed
+        (the knobs' draws)."""
         env, d, m = self.env, self.data, self.model
         return np.concatenate([
-            d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(), m.site_pos.ravel(),
-            env._target_pos, env._prev_obs, [float(env.curr_path_length), float(self.t)],
+            d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(),
+            m.body_pos.ravel(), m.body_quat.ravel(), m.site_pos.ravel(), d.site_xpos.ravel(),
+            env._target_pos, env._prev_obs,
+            [float(env.curr_path_length), float(self.t), float(self.seed)],
         ]).astype(np.float64)
 
     def set_state(self, state, render):
@@ -178,18 +207,24 @@ class MetaWorldEnv:
         s = state.numpy() if hasattr(state, "numpy") else np.asarray(state)
         s = np.asarray(s, dtype=np.float64)
         env, d, m = self.env, self.data, self.model
-        cut = np.cumsum([m.nq, m.nv, d.mocap_pos.size, d.mocap_quat.size, m.site_pos.size, 3, 18])
-        if len(s) != cut[-1] + 2:
-            raise ValueError(f"metaworld: state of {len(s)} values, {self.name} has {cut[-1] + 2}")
-        qpos, qvel, mpos, mquat, sites, goal, prev = np.split(s[: cut[-1]], cut[:-1])
+        sizes = [m.nq, m.nv, d.mocap_pos.size, d.mocap_quat.size, m.body_pos.size, m.body_quat.size]
+        cut = np.cumsum(sizes + [m.site_pos.size, d.site_xpos.size, 3, 18])
+        if len(s) != cut[-1] + 3:
+            raise ValueError(f"metaworld: state of {len(s)} values, {self.name} has {cut[-1] + 3}")
+        qpos, qvel, mpos, mquat, bpos, bquat, sites, site_xpos, goal, prev = np.split(s[: cut[-1]], cut[:-1])
         d.qpos[:], d.qvel[:] = qpos, qvel
         d.mocap_pos[:] = mpos.reshape(d.mocap_pos.shape)
         d.mocap_quat[:] = mquat.reshape(d.mocap_quat.shape)
+        m.body_pos[:] = bpos.reshape(m.body_pos.shape)
+        m.body_quat[:] = bquat.reshape(m.body_quat.shape)
         m.site_pos[:] = sites.reshape(m.site_pos.shape)
         env._target_pos = goal
         env._prev_obs = prev
-        env.curr_path_length, self.t = int(s[-2]), int(s[-1])
+        env.curr_path_length, self.t, self.seed = int(s[-3]), int(s[-2]), int(s[-1])
+        self.knobs.apply(self.seed)
         mujoco.mj_forward(m, d)
+        # MetaWorld writes its target sites' world positions after each simulation step.
+        d.site_xpos[:] = site_xpos.reshape(d.site_xpos.shape)
         self.obs = env._get_obs()
         return self.observation(render)
 
