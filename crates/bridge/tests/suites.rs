@@ -26,6 +26,55 @@ fn images(obs: &manirep_data::Observation) -> Vec<Vec<u8>> {
     obs.images.iter().map(|i| i.data.clone()).collect()
 }
 
+/// Seed `seed` twice gives the same pictures and seed `seed + 1` others; returns the first.
+fn a_scenario_per_seed(env: &mut RemoteEnv, seed: u64, what: &str) -> manirep_data::Observation {
+    let first = env.try_reset(seed).unwrap();
+    let other = env.try_reset(seed + 1).unwrap();
+    let again = env.try_reset(seed).unwrap();
+    assert_eq!(images(&first), images(&again), "{what}: seed {seed} twice");
+    assert_eq!(first.low_dim, again.low_dim, "{what}: seed {seed} twice");
+    assert_ne!(
+        images(&first),
+        images(&other),
+        "{what}: seeds {seed} and {}",
+        seed + 1
+    );
+    first
+}
+
+/// `steps` expert steps, the state after step `at` saved and restored at the end: the restored
+/// state renders what it rendered then. Returns (restored, then).
+fn restores_midway(
+    env: &mut RemoteEnv,
+    steps: usize,
+    at: usize,
+) -> (manirep_data::Observation, manirep_data::Observation) {
+    let mut saved = None;
+    for t in 0..steps {
+        let a = env.try_expert_action().unwrap();
+        let step = env.try_step(&a, true).unwrap();
+        if t == at {
+            saved = Some((env.get_state().unwrap(), step.obs.clone()));
+        }
+    }
+    let (state, then) = saved.unwrap();
+    let restored = env.set_state(&state, true).unwrap();
+    assert_eq!(
+        images(&restored),
+        images(&then),
+        "restored state renders differently"
+    );
+    (restored, then)
+}
+
+/// Camera `cam`'s body ids in a render reply.
+fn seg(reply: &manirep_bridge::protocol::Message, cam: &str) -> Vec<i32> {
+    reply
+        .array(&format!("segmentation/{cam}"))
+        .and_then(|a| a.to_i32())
+        .expect("segmentation")
+}
+
 /// The same seed gives the same scenario, another seed another; a restored state renders the
 /// same pictures; the hand, projected through the served camera matrices, lands on the
 /// gripper's pixels in every fixed view, those turned by 180 degrees to stand upright included.
@@ -44,36 +93,12 @@ fn pick_place_seeds_renders_restores_and_projects() {
     );
     let describe = manirep_sim::Env::describe(&env);
     assert_eq!(describe["active_instances"], json!(["obj"]));
-    let first = env.try_reset(5).unwrap();
-    let other = env.try_reset(6).unwrap();
-    let again = env.try_reset(5).unwrap();
-    assert_eq!(images(&first), images(&again), "seed 5 twice");
-    assert_eq!(first.low_dim, again.low_dim);
-    assert_ne!(
-        images(&first),
-        images(&other),
-        "seeds 5 and 6 look the same"
-    );
+    let first = a_scenario_per_seed(&mut env, 5, "metaworld:pick-place");
     for image in &first.images {
         let distinct: std::collections::BTreeSet<u8> = image.data.iter().copied().collect();
         assert!(distinct.len() > 20, "a flat image");
     }
-
-    let mut saved = None;
-    for t in 0..12 {
-        let a = env.try_expert_action().unwrap();
-        let step = env.try_step(&a, true).unwrap();
-        if t == 6 {
-            saved = Some((env.get_state().unwrap(), step.obs.clone()));
-        }
-    }
-    let (state, then) = saved.unwrap();
-    let restored = env.set_state(&state, true).unwrap();
-    assert_eq!(
-        images(&restored),
-        images(&then),
-        "restored state renders differently"
-    );
+    let (restored, then) = restores_midway(&mut env, 12, 6);
     assert_eq!(restored.low_dim, then.low_dim);
 
     let hand = [
@@ -98,10 +123,7 @@ fn pick_place_seeds_renders_restores_and_projects() {
     let matrices = env.cameras().unwrap();
     let r = env.render(&[], true, false).unwrap();
     for cam in ["corner2", "topview", "corner"] {
-        let seg = r
-            .array(&format!("segmentation/{cam}"))
-            .and_then(|a| a.to_i32())
-            .unwrap();
+        let seg = seg(&r, cam);
         let c = matrices.iter().find(|c| c.name == cam).unwrap();
         let [u, v] = project(&[hand], &c.world_to_cam, &c.intrinsics)[0];
         let pixels: Vec<(f64, f64)> = (0..84 * 84)
@@ -204,30 +226,8 @@ fn fetch_seeds_renders_restores_and_projects_the_object() {
         (spec.image_size, spec.action_dim, spec.low_dim),
         ((84, 84), 4, 5)
     );
-    let first = env.try_reset(5).unwrap();
-    let other = env.try_reset(6).unwrap();
-    let again = env.try_reset(5).unwrap();
-    assert_eq!(images(&first), images(&again), "seed 5 twice");
-    assert_ne!(
-        images(&first),
-        images(&other),
-        "seeds 5 and 6 look the same"
-    );
-    let mut saved = None;
-    for t in 0..10 {
-        let a = env.try_expert_action().unwrap();
-        let step = env.try_step(&a, true).unwrap();
-        if t == 5 {
-            saved = Some((env.get_state().unwrap(), step.obs.clone()));
-        }
-    }
-    let (state, then) = saved.unwrap();
-    let restored = env.set_state(&state, true).unwrap();
-    assert_eq!(
-        images(&restored),
-        images(&then),
-        "restored state renders differently"
-    );
+    a_scenario_per_seed(&mut env, 5, "fetch:pick-and-place");
+    restores_midway(&mut env, 10, 5);
 
     // The object's position (privileged state 3..6), projected, lands on its pixels.
     let object = body(&env, "object0");
@@ -236,10 +236,7 @@ fn fetch_seeds_renders_restores_and_projects_the_object() {
     let at = [f64::from(p[3]), f64::from(p[4]), f64::from(p[5])];
     let matrices = env.cameras().unwrap();
     for cam in ["default", "external_camera_0"] {
-        let seg = r
-            .array(&format!("segmentation/{cam}"))
-            .and_then(|a| a.to_i32())
-            .unwrap();
+        let seg = seg(&r, cam);
         let c = matrices.iter().find(|c| c.name == cam).unwrap();
         let [u, v] = project(&[at], &c.world_to_cam, &c.intrinsics)[0];
         let near = (0..84 * 84)
@@ -273,17 +270,10 @@ fn out_of_distribution_knobs_are_drawn_per_scenario() {
     ] {
         let mut env = start(task, json!({}));
         let nuisance = body(&env, "manirep_nuisance");
-        let first = env.try_reset(2).unwrap();
-        let other = env.try_reset(3).unwrap();
-        let again = env.try_reset(2).unwrap();
-        assert_eq!(images(&first), images(&again), "{task}: seed 2 twice");
-        assert_ne!(images(&first), images(&other), "{task}: seeds 2 and 3");
+        let again = a_scenario_per_seed(&mut env, 2, task);
         let r = env.render(&[], true, false).unwrap();
         let cam = &manirep_sim::Env::spec(&env).cameras[0];
-        let seg = r
-            .array(&format!("segmentation/{cam}"))
-            .and_then(|a| a.to_i32())
-            .unwrap();
+        let seg = seg(&r, cam);
         assert!(seg.contains(&nuisance), "{task}: no nuisance in {cam}");
         let state = env.get_state().unwrap();
         env.try_reset(5).unwrap();
