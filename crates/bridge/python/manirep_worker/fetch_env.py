@@ -11,7 +11,7 @@ at success (the object within 5 cm of the goal) or after 50 steps, gymnasium-rob
 import numpy as np
 
 from . import package_versions
-from .mujoco_views import Views
+from .mujoco_views import Views, pack, unpack
 from .ood import Knobs, compile_with_nuisance, split_flags
 
 TASKS = {"push": "FetchPush-v4", "pick-and-place": "FetchPickAndPlace-v4"}
@@ -190,29 +190,18 @@ class FetchEnv:
     def get_state(self):
         """qpos, qvel, mocap pose, the goal, the step count and the scenario's seed (the knobs'
         draws)."""
+        return pack(self._state_arrays(), [self.t, self.seed])
+
+    def _state_arrays(self):
         d = self.data
-        return np.concatenate(
-            [d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(), self.env.goal,
-             [float(self.t), float(self.seed)]]
-        ).astype(np.float64)
+        return [d.qpos, d.qvel, d.mocap_pos, d.mocap_quat, self.env.goal]
 
     def set_state(self, state, render):
         import mujoco
 
-        s = state.numpy() if hasattr(state, "numpy") else np.asarray(state)
-        s = np.asarray(s, dtype=np.float64)
-        m, d = self.model, self.data
-        cut = np.cumsum([m.nq, m.nv, d.mocap_pos.size, d.mocap_quat.size, 3])
-        if len(s) != cut[-1] + 2:
-            raise ValueError(f"fetch: state of {len(s)} values, {self.task} has {cut[-1] + 2}")
-        qpos, qvel, mpos, mquat, goal = np.split(s[: cut[-1]], cut[:-1])
-        d.qpos[:], d.qvel[:] = qpos, qvel
-        d.mocap_pos[:] = mpos.reshape(d.mocap_pos.shape)
-        d.mocap_quat[:] = mquat.reshape(d.mocap_quat.shape)
-        self.env.goal = goal
-        self.t, self.seed = int(s[-2]), int(s[-1])
+        self.t, self.seed = unpack(state, self._state_arrays(), 2, self.task)
         self.knobs.apply(self.seed)
-        mujoco.mj_forward(m, d)
+        mujoco.mj_forward(self.model, self.data)
         self.obs = self.env._get_obs()
         return self.observation(render)
 

@@ -19,7 +19,7 @@ camera matrices with them), so every view is upright.
 import numpy as np
 
 from . import package_versions
-from .mujoco_views import Views
+from .mujoco_views import Views, pack, unpack
 from .ood import Knobs, compile_with_nuisance, split_flags
 
 CAMERAS = ["topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV"]
@@ -193,38 +193,24 @@ class MetaWorldEnv:
         after each step), the goal,
         the previous hand observation MetaWorld stacks, the step counts and the scenario's seed
         (the knobs' draws)."""
+        return pack(self._state_arrays(), [self.env.curr_path_length, self.t, self.seed])
+
+    def _state_arrays(self):
         env, d, m = self.env, self.data, self.model
-        return np.concatenate([
-            d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(),
-            m.body_pos.ravel(), m.body_quat.ravel(), m.site_pos.ravel(), d.site_xpos.ravel(),
-            env._target_pos, env._prev_obs,
-            [float(env.curr_path_length), float(self.t), float(self.seed)],
-        ]).astype(np.float64)
+        return [d.qpos, d.qvel, d.mocap_pos, d.mocap_quat, m.body_pos, m.body_quat, m.site_pos,
+                d.site_xpos, env._target_pos, env._prev_obs]
 
     def set_state(self, state, render):
         import mujoco
 
-        s = state.numpy() if hasattr(state, "numpy") else np.asarray(state)
-        s = np.asarray(s, dtype=np.float64)
-        env, d, m = self.env, self.data, self.model
-        sizes = [m.nq, m.nv, d.mocap_pos.size, d.mocap_quat.size, m.body_pos.size, m.body_quat.size]
-        cut = np.cumsum(sizes + [m.site_pos.size, d.site_xpos.size, 3, 18])
-        if len(s) != cut[-1] + 3:
-            raise ValueError(f"metaworld: state of {len(s)} values, {self.name} has {cut[-1] + 3}")
-        qpos, qvel, mpos, mquat, bpos, bquat, sites, site_xpos, goal, prev = np.split(s[: cut[-1]], cut[:-1])
-        d.qpos[:], d.qvel[:] = qpos, qvel
-        d.mocap_pos[:] = mpos.reshape(d.mocap_pos.shape)
-        d.mocap_quat[:] = mquat.reshape(d.mocap_quat.shape)
-        m.body_pos[:] = bpos.reshape(m.body_pos.shape)
-        m.body_quat[:] = bquat.reshape(m.body_quat.shape)
-        m.site_pos[:] = sites.reshape(m.site_pos.shape)
-        env._target_pos = goal
-        env._prev_obs = prev
-        env.curr_path_length, self.t, self.seed = int(s[-3]), int(s[-2]), int(s[-1])
+        env = self.env
+        env.curr_path_length, self.t, self.seed = unpack(state, self._state_arrays(), 3, self.name)
         self.knobs.apply(self.seed)
-        mujoco.mj_forward(m, d)
-        # MetaWorld writes its target sites' world positions after each simulation step.
-        d.site_xpos[:] = site_xpos.reshape(d.site_xpos.shape)
+        # MetaWorld writes its target sites' world positions after each step: kept as saved
+        # through the forward pass.
+        sites = self.data.site_xpos.copy()
+        mujoco.mj_forward(self.model, self.data)
+        self.data.site_xpos[:] = sites
         self.obs = env._get_obs()
         return self.observation(render)
 

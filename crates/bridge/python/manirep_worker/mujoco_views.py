@@ -15,6 +15,26 @@ import numpy as np
 from .rigid_flow import rigid_flow
 
 
+def pack(arrays, tail):
+    """A simulator state vector: the values of `arrays` in order, then the numbers of `tail`."""
+    parts = [np.asarray(a, dtype=np.float64).ravel() for a in arrays]
+    return np.concatenate(parts + [np.asarray(tail, dtype=np.float64)])
+
+
+def unpack(state, arrays, tail, what):
+    """Write a [`pack`]ed `state` back into `arrays` (in place, in order) and return its `tail`
+    numbers as integers; a state of another length is refused naming `what`."""
+    s = np.asarray(state.numpy() if hasattr(state, "numpy") else state, dtype=np.float64)
+    sizes = [np.size(a) for a in arrays]
+    if len(s) != sum(sizes) + tail:
+        raise ValueError(f"{what}: state of {len(s)} values, expected {sum(sizes) + tail}")
+    at = 0
+    for a, n in zip(arrays, sizes):
+        a[...] = s[at : at + n].reshape(np.shape(a))
+        at += n
+    return [int(v) for v in s[at:]]
+
+
 class Views:
     def __init__(self, model, data, size, free=None, turned=()):
         import mujoco
