@@ -98,11 +98,17 @@ pub const FETCH_CAMERAS: [&str; 5] = [
     "external_camera_0",
 ];
 
+/// Franka Kitchen's subtasks (gymnasium-robotics 1.4.2), as `kitchen:<subtask>` names them.
+pub const KITCHEN_SUBTASKS: [&str; 5] = ["sliding-door", "left-door", "light", "microwave", "knob"];
+
+/// Franka Kitchen's views: free cameras from the front (`default`, gymnasium-robotics' own
+/// view), the left and the right, and the model's two cameras.
+pub const KITCHEN_VIEWS: [&str; 5] = ["left", "right", "default", "left_cap", "right_cap"];
+
 /// Whether `task` runs in a worker.
 pub fn is_remote(task: &str) -> bool {
     task.starts_with("robosuite:")
-        || task.starts_with("metaworld:")
-        || task.starts_with("fetch:")
+        || suite_of(task).is_some()
         || task == "toy"
         || task.starts_with("toy:")
 }
@@ -113,28 +119,17 @@ pub fn remote_config(task: &str) -> Result<RemoteConfig, String> {
     if task == "toy" || task.starts_with("toy:") {
         return Ok(remote_config_on(task, python::plain_python()));
     }
-    if task.starts_with("metaworld:") && !is_metaworld_task(task) {
-        return Err(format!(
-            "unknown task '{task}' (metaworld:<task>, optionally :<camera>+<camera>..., :ood-object, :ood-light and :SIZE for SIZE x SIZE renders, 16-512; cameras: {}; tasks: {})",
-            METAWORLD_CAMERAS.join(", "),
-            METAWORLD_TASKS.join(", ")
-        ));
-    }
-    if task.starts_with("fetch:") && !is_fetch_task(task) {
-        return Err(format!(
-            "unknown task '{task}' (fetch:<task>, optionally :<view>+<view>..., :ood-object, :ood-light and :SIZE for SIZE x SIZE renders, 16-512; tasks: {}; views: {})",
-            FETCH_TASKS.join(", "),
-            FETCH_CAMERAS.join(", ")
-        ));
-    }
-    if !is_robosuite_task(task) && !is_metaworld_task(task) && !is_fetch_task(task) {
+    if let Some(suite) = suite_of(task) {
+        if !suite.knows(task) {
+            return Err(suite.unknown(task));
+        }
+    } else if !is_robosuite_task(task) {
         return Err(format!(
             "unknown task '{task}' (robosuite tasks: {}, each optionally :SIZE for SIZE x SIZE renders, 16-512)",
             ROBOSUITE_TASKS.join(", ")
         ));
     }
-    // MetaWorld and Fetch run in the robosuite worker's environment (one set of pins, mujoco
-    // 3.3.0).
+    // The suites run in the robosuite worker's environment (one set of pins, mujoco 3.3.0).
     Ok(remote_config_on(task, python::robosuite_python()?))
 }
 
@@ -171,14 +166,6 @@ fn named_task(t: &str, family: &str, tasks: &[&str], views: &[&str]) -> bool {
     tasks.contains(&name) && cameras.is_none_or(|c| c.split('+').all(|v| views.contains(&v)))
 }
 
-/// `fetch:<task>` for one of [`FETCH_TASKS`], optionally with its views (`:<view>+<view>...`
-/// of [`FETCH_CAMERAS`]) and a render size.
-pub fn is_fetch_task(task: &str) -> bool {
-    sized(task, |t| {
-        named_task(t, "fetch", &FETCH_TASKS, &FETCH_CAMERAS)
-    })
-}
-
 /// MetaWorld's cameras, as `metaworld:<task>:<camera>+<camera>` names them.
 pub const METAWORLD_CAMERAS: [&str; 7] = [
     "topview",
@@ -190,12 +177,65 @@ pub const METAWORLD_CAMERAS: [&str; 7] = [
     "gripperPOV",
 ];
 
-/// `metaworld:<task>` for one of [`METAWORLD_TASKS`], optionally with its views
-/// (`:<camera>+<camera>...` of [`METAWORLD_CAMERAS`]) and a render size.
-pub fn is_metaworld_task(task: &str) -> bool {
-    sized(task, |t| {
-        named_task(t, "metaworld", &METAWORLD_TASKS, &METAWORLD_CAMERAS)
-    })
+/// A benchmark suite of the worker: `<family>:<task>[:<view>+<view>...][:ood-...][:SIZE]`.
+pub struct Suite {
+    pub family: &'static str,
+    /// What a task is called in the names' error message (`task`, `subtask`).
+    pub unit: &'static str,
+    pub tasks: &'static [&'static str],
+    pub views: &'static [&'static str],
+}
+
+/// The MuJoCo suites the worker hosts besides robosuite (`docs/SUITES.md`).
+pub const SUITES: [Suite; 3] = [
+    Suite {
+        family: "metaworld",
+        unit: "task",
+        tasks: &METAWORLD_TASKS,
+        views: &METAWORLD_CAMERAS,
+    },
+    Suite {
+        family: "fetch",
+        unit: "task",
+        tasks: &FETCH_TASKS,
+        views: &FETCH_CAMERAS,
+    },
+    Suite {
+        family: "kitchen",
+        unit: "subtask",
+        tasks: &KITCHEN_SUBTASKS,
+        views: &KITCHEN_VIEWS,
+    },
+];
+
+/// The suite whose family prefixes `task`.
+pub fn suite_of(task: &str) -> Option<&'static Suite> {
+    let family = task.split(':').next()?;
+    SUITES
+        .iter()
+        .find(|s| s.family == family && task.len() > family.len())
+}
+
+impl Suite {
+    /// Whether `task` is one of this suite's tasks, optionally with its views, knobs and a
+    /// render size.
+    pub fn knows(&self, task: &str) -> bool {
+        sized(task, |t| named_task(t, self.family, self.tasks, self.views))
+    }
+
+    fn unknown(&self, task: &str) -> String {
+        let (family, unit) = (self.family, self.unit);
+        format!(
+            "unknown task '{task}' ({family}:<{unit}>, optionally :<view>+<view>..., :ood-object, :ood-light and :SIZE for SIZE x SIZE renders, 16-512; {unit}s: {}; views: {})",
+            self.tasks.join(", "),
+            self.views.join(", ")
+        )
+    }
+}
+
+/// Whether `task` names a task of one of [`SUITES`].
+pub fn is_suite_task(task: &str) -> bool {
+    suite_of(task).is_some_and(|s| s.knows(task))
 }
 
 /// One of [`ROBOSUITE_TASKS`], optionally with a render size (`robosuite:square:48`: both
@@ -255,7 +295,7 @@ pub fn check_task(task: &str) -> Result<(), String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{is_fetch_task, is_metaworld_task, is_robosuite_task};
+    use super::{is_robosuite_task, is_suite_task, remote_config};
 
     #[test]
     fn fetch_task_names_take_views_and_a_size() {
@@ -266,7 +306,7 @@ mod tests {
             "fetch:push:ood-object:ood-light:128",
             "fetch:pick-and-place:default:ood-light",
         ] {
-            assert!(is_fetch_task(ok), "{ok}");
+            assert!(is_suite_task(ok), "{ok}");
         }
         for bad in [
             "fetch:slide",
@@ -276,7 +316,7 @@ mod tests {
             "fetch:push:ood-dark",
             "fetch:push:ood-light:default",
         ] {
-            assert!(!is_fetch_task(bad), "{bad}");
+            assert!(!is_suite_task(bad), "{bad}");
         }
     }
 
@@ -291,7 +331,7 @@ mod tests {
             "metaworld:reach:ood-object",
             "metaworld:reach:topview:ood-object:ood-light:224",
         ] {
-            assert!(is_metaworld_task(ok), "{ok}");
+            assert!(is_suite_task(ok), "{ok}");
         }
         for bad in [
             "metaworld:button-press-v3",
@@ -302,8 +342,34 @@ mod tests {
             "metaworld:pick-place:topview+",
             "robosuite:square",
         ] {
-            assert!(!is_metaworld_task(bad), "{bad}");
+            assert!(!is_suite_task(bad), "{bad}");
         }
+    }
+
+    #[test]
+    fn kitchen_task_names_are_its_five_subtasks() {
+        for ok in [
+            "kitchen:microwave",
+            "kitchen:sliding-door:224",
+            "kitchen:left-door:left+right",
+            "kitchen:knob:default:ood-light",
+            "kitchen:light:left_cap:ood-object:128",
+        ] {
+            assert!(is_suite_task(ok), "{ok}");
+        }
+        for bad in [
+            "kitchen:kettle",
+            "kitchen:",
+            "kitchen:light:top",
+            "kitchen:knob:8",
+        ] {
+            assert!(!is_suite_task(bad), "{bad}");
+        }
+        let message = remote_config("kitchen:kettle").err().unwrap();
+        assert!(
+            message.contains("subtasks: sliding-door, left-door, light, microwave, knob"),
+            "{message}"
+        );
     }
 
     #[test]

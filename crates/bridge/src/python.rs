@@ -35,6 +35,10 @@ const PACKAGE: &[(&str, &str)] = &[
         "fetch_env.py",
         include_str!("../python/manirep_worker/fetch_env.py"),
     ),
+    (
+        "kitchen_env.py",
+        include_str!("../python/manirep_worker/kitchen_env.py"),
+    ),
     ("ood.py", include_str!("../python/manirep_worker/ood.py")),
     (
         "mujoco_views.py",

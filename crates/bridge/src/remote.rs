@@ -48,12 +48,14 @@ impl Camera {
     }
 }
 
-/// What happened since the episode began, to replay on a fresh worker.
+/// What happened since the episode began, to replay on a fresh worker. The expert's queries
+/// are replayed too: a scripted expert may keep memory between them.
 #[derive(Clone, Debug)]
 enum Event {
     Reset(u64),
     SetState(Vec<f64>),
     Step(Vec<f32>),
+    Expert,
 }
 
 /// An environment living in a worker process.
@@ -138,6 +140,7 @@ impl RemoteEnv {
                     .with_array("state", Array::from_f64(vec![s.len()], &s)),
                 Event::Step(a) => Message::command("step", json!({"render": false}))
                     .with_array("action", Array::from_f32(vec![a.len()], &a)),
+                Event::Expert => Message::command("expert", json!({})),
             };
             self.worker.call(&msg, self.config.step_timeout)?;
         }
@@ -300,6 +303,7 @@ impl RemoteEnv {
     /// The scripted expert's next action.
     pub fn try_expert_action(&mut self) -> Result<Vec<f32>, WorkerError> {
         let reply = self.request(&Message::command("expert", json!({})))?;
+        self.history.push(Event::Expert);
         let action = reply
             .array("action")
             .map(|a| a.to_f64_lossy().into_iter().map(|v| v as f32).collect());
@@ -348,7 +352,11 @@ impl RemoteEnv {
             None => return Err(missing(cmd, "array 'low_dim'")),
         };
         self.last = reply;
-        Ok(Observation { images, low_dim })
+        Ok(Observation {
+            images,
+            low_dim,
+            goal: Vec::new(),
+        })
     }
 
     fn fail(&self, e: WorkerError) -> ! {

@@ -1,8 +1,9 @@
-//! `manirep setup robosuite`: a Python environment with the pinned simulator packages, checked
-//! by making every task in a worker, and recorded so that later commands find it.
+//! `manirep setup robosuite` (or `setup suites`): one Python environment with the pinned
+//! simulator packages of robosuite and the other suites, checked by making a task of each in a
+//! worker, and recorded so that later commands find it.
 
 use crate::python;
-use crate::{ROBOSUITE_TASKS, RemoteEnv, remote_config_on};
+use crate::{ROBOSUITE_TASKS, RemoteEnv, SUITES, remote_config_on};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -82,8 +83,11 @@ fn create_venv(dir: &Path) -> Result<PathBuf, String> {
 /// Makes every robosuite task and one task of each other suite in a worker on `interpreter`,
 /// resets each and steps it once.
 pub fn check(interpreter: &Path) -> Result<(), String> {
-    let suites = ["metaworld:button-press", "fetch:push"];
-    for task in ROBOSUITE_TASKS.into_iter().chain(suites) {
+    let suites = SUITES
+        .iter()
+        .map(|s| format!("{}:{}", s.family, s.tasks[0]));
+    for task in ROBOSUITE_TASKS.map(String::from).into_iter().chain(suites) {
+        let task = task.as_str();
         let start = Instant::now();
         let mut config = remote_config_on(task, interpreter.to_path_buf());
         config.max_restarts = 0;

@@ -1,4 +1,4 @@
-//! Against the real MetaWorld 3.1.1 and gymnasium-robotics 1.4.2 (Fetch), in the worker
+//! Against the real MetaWorld 3.1.1 and gymnasium-robotics 1.4.2 (Fetch, Kitchen), in the worker
 //! environment robosuite's tests use (CI installs it; locally `manirep setup robosuite` or
 //! `MANIREP_ROBOSUITE_PYTHON`). These fail, with the command that fixes it, when no such
 //! interpreter is found.
@@ -173,17 +173,16 @@ fn a_crash_mid_episode_gives_the_same_trajectory() {
         }
         lows
     };
-    let clean = rollout(&mut start("metaworld:reach", json!({})));
-    let dir = tempfile::tempdir().unwrap();
-    let marker = dir.path().join("crashed");
-    let mut env = start(
-        "metaworld:reach",
-        json!({ "crash_at_step": 4, "marker": marker }),
-    );
-    let got = rollout(&mut env);
-    assert!(marker.exists(), "the worker did not crash");
-    assert_eq!(env.restarts(), 1);
-    assert_eq!(got, clean, "the replayed episode diverged");
+    for task in ["metaworld:reach", "kitchen:light"] {
+        let clean = rollout(&mut start(task, json!({})));
+        let dir = tempfile::tempdir().unwrap();
+        let marker = dir.path().join("crashed");
+        let mut env = start(task, json!({ "crash_at_step": 4, "marker": marker }));
+        let got = rollout(&mut env);
+        assert!(marker.exists(), "{task}: the worker did not crash");
+        assert_eq!(env.restarts(), 1, "{task}");
+        assert_eq!(got, clean, "{task}: the replayed episode diverged");
+    }
 }
 
 #[test]
@@ -259,6 +258,53 @@ fn the_scripted_fetch_experts_push_and_place() {
     );
 }
 
+/// Kitchen: the seed places the kitchen (the same seed the same pictures), a state restores its
+/// pictures and the rest of the episode (the observation noise's generator is in the state),
+/// the moved part is in the body ids of every view, and the expert turns the light on.
+#[test]
+fn kitchen_seeds_restores_segments_and_its_expert_switches_the_light() {
+    let mut env = start("kitchen:light", json!({}));
+    let spec = manirep_sim::Env::spec(&env).clone();
+    assert_eq!(spec.cameras, ["left", "right"]);
+    assert_eq!(
+        (spec.image_size, spec.action_dim, spec.low_dim),
+        ((84, 84), 9, 12)
+    );
+    let describe = manirep_sim::Env::describe(&env);
+    assert_eq!(describe["active_instances"], json!(["lightswitchroot"]));
+    a_scenario_per_seed(&mut env, 4, "kitchen:light");
+
+    env.try_reset(4).unwrap();
+    let steps = |env: &mut RemoteEnv, n: usize| -> Vec<Vec<f32>> {
+        (0..n)
+            .map(|_| {
+                let a = env.try_expert_action().unwrap();
+                env.try_step(&a, false).unwrap().obs.low_dim
+            })
+            .collect()
+    };
+    steps(&mut env, 5);
+    let state = env.get_state().unwrap();
+    let after = steps(&mut env, 5);
+    env.try_reset(9).unwrap();
+    env.set_state(&state, false).unwrap();
+    assert_eq!(
+        steps(&mut env, 5),
+        after,
+        "the episode diverged after a restore"
+    );
+
+    let switch = body(&env, "lightswitchroot");
+    let r = env.render(&[], true, false).unwrap();
+    for cam in ["left", "right"] {
+        assert!(
+            seg(&r, cam).contains(&switch),
+            "{cam}: the switch is not in view"
+        );
+    }
+    assert!(expert_solves("kitchen:light", 0), "light, seed 0");
+}
+
 /// The knobs: a scenario with a nuisance object and changed light looks the same every time it
 /// is played and differs between seeds, the nuisance object is in view and in the ids, a state
 /// restores its picture, and the expert still solves the task.
@@ -267,6 +313,7 @@ fn out_of_distribution_knobs_are_drawn_per_scenario() {
     for task in [
         "metaworld:reach:ood-object:ood-light",
         "fetch:push:ood-object:ood-light",
+        "kitchen:knob:ood-object:ood-light",
     ] {
         let mut env = start(task, json!({}));
         let nuisance = body(&env, "manirep_nuisance");

@@ -3,7 +3,8 @@
 //! readers (training, pictures, studies) cannot disagree.
 //!
 //! Per-camera arrays are `<kind>_<camera>`: `image_top`, `ids_top`, `mask_top`, `flow_top`,
-//! `keypoints_top`, `keypoints_valid_top`, `camera_top` (per-frame projection matrices). A camera is named by its image key without the
+//! `keypoints_top`, `keypoints_valid_top`, `camera_top` (per-frame projection matrices),
+//! `goal_top` (the episode's goal frame). A camera is named by its image key without the
 //! `image_` prefix (`image_top` -> `top`); an image key of another scheme (an imported store's
 //! `img`) names itself.
 
@@ -35,12 +36,16 @@ pub enum CameraArray {
     /// The camera's 3 x 4 projection `K [R | t]` at each frame (N, 3, 4) f64 (a camera that
     /// moves).
     Projection,
+    /// The episode's goal frame (N, H, W, 3) u8, the same on every frame of an episode: what
+    /// the camera sees in the expert's final state of the episode's scenario (goal-conditioned
+    /// tasks; zstd stores the repeats of a chunk at about the cost of one frame).
+    Goal,
 }
 
 impl CameraArray {
     /// Every kind, those whose prefix extends another's first (so that [`CameraArray::parse`]
     /// reads `keypoints_valid_top` as validity, not as keypoints of camera `valid_top`).
-    pub const ALL: [CameraArray; 7] = [
+    pub const ALL: [CameraArray; 8] = [
         CameraArray::KeypointsValid,
         CameraArray::Keypoints,
         CameraArray::Image,
@@ -48,6 +53,7 @@ impl CameraArray {
         CameraArray::Mask,
         CameraArray::Flow,
         CameraArray::Projection,
+        CameraArray::Goal,
     ];
 
     /// The key's prefix, with its trailing underscore.
@@ -60,6 +66,7 @@ impl CameraArray {
             CameraArray::Keypoints => "keypoints_",
             CameraArray::KeypointsValid => "keypoints_valid_",
             CameraArray::Projection => "camera_",
+            CameraArray::Goal => "goal_",
         }
     }
 

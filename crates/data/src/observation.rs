@@ -24,11 +24,17 @@ impl Image {
     }
 }
 
-/// Camera images (in the task's camera order) plus low-dimensional state (proprioception).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// Camera images (in the task's camera order) plus low-dimensional state (proprioception),
+/// and the scenario's goal frames when the evaluator serves them.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Observation {
     /// One image per camera.
     pub images: Vec<Image>,
     /// Low-dimensional observation, unnormalised.
     pub low_dim: Vec<f32>,
+    /// The scenario's goal frame per camera (what the expert's final state looks like), for a
+    /// policy that asks for it (`manirep_policy::Policy::wants_goal`);
+    /// empty otherwise.
+    #[serde(default)]
+    pub goal: Vec<Image>,
 }

@@ -4,9 +4,9 @@
 //! Owns: the loop between environments and policies. Must not know: how either works inside.
 
 use anyhow::{Context, Result};
-use manirep_data::Observation;
 use manirep_data::keys::{self, CameraArray};
 use manirep_data::store::{ArrayData, Episode, StoreWriter, Values};
+use manirep_data::{Image, Observation};
 use manirep_policy::runner::Runner;
 use manirep_policy::{ChunkPolicy, Policy};
 use manirep_sim::{Env, EnvSpec, FailureMode};
@@ -33,9 +33,39 @@ pub struct EpisodeResult {
     pub trajectory: Vec<Vec<f32>>,
 }
 
-/// Run one episode of `policy` in `env` on scenario `seed`.
-pub fn rollout(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> EpisodeResult {
+/// Whether a task's episodes carry goal frames: the worker suites' descriptions say
+/// `"goal_images": true` (`docs/SUITES.md`).
+pub fn has_goal_images(env: &dyn Env) -> bool {
+    env.describe()["goal_images"] == serde_json::Value::Bool(true)
+}
+
+/// The goal frames of scenario `seed`: one image per camera of the state the expert's episode
+/// on that scenario ends in (its last observation), and whether the expert succeeded.
+pub fn goal_frames(env: &mut dyn Env, seed: u64) -> (Vec<Image>, bool) {
     let mut obs = env.reset(seed);
+    let mut success = false;
+    for _ in 0..env.spec().max_steps {
+        let a = env.expert_action();
+        let step = env.step(&a);
+        obs = step.obs;
+        success |= step.success;
+        if step.done {
+            break;
+        }
+    }
+    (obs.images, success)
+}
+
+/// Run one episode of `policy` in `env` on scenario `seed`; a goal-conditioned policy sees the
+/// scenario's goal frames ([`goal_frames`]) with every observation, where the task has them.
+pub fn rollout(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> EpisodeResult {
+    let goal = if policy.wants_goal() && has_goal_images(env) {
+        goal_frames(env, seed).0
+    } else {
+        Vec::new()
+    };
+    let mut obs = env.reset(seed);
+    obs.goal.clone_from(&goal);
     policy.reset(seed);
     let mut result = EpisodeResult {
         seed,
@@ -53,6 +83,7 @@ pub fn rollout(env: &mut dyn Env, policy: &mut dyn Policy, seed: u64) -> Episode
         result.success |= step.success;
         result.trajectory.push(env.state());
         obs = step.obs;
+        obs.goal.clone_from(&goal);
         if step.done {
             break;
         }
@@ -224,7 +255,8 @@ impl Extras {
 /// Run the expert on scenario `seed` and record the episode, with whether it succeeded. Each
 /// frame holds the observation before the action, the task's ground truth of that frame, and
 /// the ground truth of the step that follows it (optical flow to the next frame). Images are
-/// stored as `image_<camera>`.
+/// stored as `image_<camera>`; where the task has goal images, the episode's last observation
+/// (the state the expert ends in) as `goal_<camera>` on every frame.
 pub fn record_episode(env: &mut dyn Env, seed: u64) -> Result<(Episode, bool)> {
     let cams = env.spec().cameras.clone();
     let mut obs = env.reset(seed);
@@ -249,6 +281,12 @@ pub fn record_episode(env: &mut dyn Env, seed: u64) -> Result<(Episode, bool)> {
     let mut ep = Episode::new();
     for (c, name) in cams.iter().enumerate() {
         ep.insert(CameraArray::Image.key(name), to_frames(&frames, c));
+    }
+    if has_goal_images(env) {
+        let last = vec![obs; frames.len()];
+        for (c, name) in cams.iter().enumerate() {
+            ep.insert(CameraArray::Goal.key(name), to_frames(&last, c));
+        }
     }
     let low: Vec<Vec<f32>> = frames.iter().map(|o| o.low_dim.clone()).collect();
     ep.insert(keys::AGENT_POS, rows(&low));

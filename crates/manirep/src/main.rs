@@ -176,7 +176,7 @@ enum Command {
         /// Cell directory holding plan.json.
         dir: PathBuf,
     },
-    /// Prepare a simulator's Python environment (robosuite) and check it.
+    /// Prepare the simulators' Python environment (robosuite, MetaWorld, Fetch, Kitchen) and check it.
     Setup {
         #[command(subcommand)]
         what: SetupCmd,
@@ -190,8 +190,10 @@ enum Command {
 
 #[derive(Subcommand)]
 enum SetupCmd {
-    /// Create a virtual environment with robosuite 1.5.2 and mujoco 3.3.0 (about 1.3 GB),
-    /// make every robosuite task in a worker, and record the interpreter for later commands.
+    /// Create a virtual environment with robosuite 1.5.2, metaworld 3.1.1, gymnasium-robotics
+    /// 1.4.2 and mujoco 3.3.0 (about 1.5 GB), make every robosuite task and one task of each
+    /// other suite in a worker, and record the interpreter for later commands.
+    #[command(visible_alias = "suites")]
     Robosuite {
         /// Use this existing interpreter (with robosuite installed) instead of creating one.
         #[arg(long)]

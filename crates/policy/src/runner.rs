@@ -23,6 +23,11 @@ pub trait Policy: Send {
     fn reset(&mut self, seed: u64);
     /// The action to execute after observing `obs`.
     fn act(&mut self, obs: &Observation) -> Vec<f32>;
+    /// Whether the policy is goal-conditioned: the evaluator then serves every observation
+    /// with the scenario's goal frames (`Observation::goal`), where the task has them.
+    fn wants_goal(&self) -> bool {
+        false
+    }
 }
 
 /// A trained policy of any class, shareable across evaluation threads: observation histories
@@ -304,6 +309,10 @@ impl Policy for Runner {
                 picked = Observation {
                     images: idx.iter().map(|&i| obs.images[i].clone()).collect(),
                     low_dim: obs.low_dim.clone(),
+                    goal: idx
+                        .iter()
+                        .filter_map(|&i| obs.goal.get(i).cloned())
+                        .collect(),
                 };
                 &picked
             }

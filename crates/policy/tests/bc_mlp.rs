@@ -83,6 +83,7 @@ fn bc_mlp_trains_resumes_bit_for_bit_and_acts() {
     let obs = Observation {
         images: vec![image; cfg.data.cameras.len()],
         low_dim: vec![0.5, 0.5],
+        goal: Vec::new(),
     };
     let to = cfg.policy.n_obs_steps;
     let mut rng = ChaCha8Rng::seed_from_u64(0);

@@ -447,6 +447,7 @@ impl PickPlace {
         Observation {
             images: self.views.images(),
             low_dim: vec![w.gripper[0] as f32, w.gripper[1] as f32, w.opening as f32],
+            goal: Vec::new(),
         }
     }
 

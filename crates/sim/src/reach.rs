@@ -102,6 +102,7 @@ impl Reach {
         Observation {
             images: vec![self.render([0.5, 0.5], 1.0), self.render(self.agent, 0.5)],
             low_dim: self.agent.to_vec(),
+            goal: Vec::new(),
         }
     }
 }

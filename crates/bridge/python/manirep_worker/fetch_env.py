@@ -12,7 +12,7 @@ import numpy as np
 
 from . import package_versions
 from .mujoco_views import Views, pack, unpack
-from .ood import Knobs, compile_with_nuisance, split_flags
+from .ood import Compiling, Knobs, split_flags
 
 TASKS = {"push": "FetchPush-v4", "pick-and-place": "FetchPickAndPlace-v4"}
 # The view of gymnasium-robotics' `render()` for Fetch (its DEFAULT_CAMERA_CONFIG).
@@ -43,19 +43,6 @@ def parse_task(task, cameras):
     return TASKS[parts[1]], views, size, flags
 
 
-class _Compiling:
-    """The mujoco module, but loading models with the nuisance object appended."""
-
-    def __init__(self, mujoco):
-        self._mujoco = mujoco
-
-    class MjModel:
-        from_xml_path = staticmethod(compile_with_nuisance)
-
-    def __getattr__(self, name):
-        return getattr(self._mujoco, name)
-
-
 def make_fetch(gym_id, nuisance):
     """The unwrapped gymnasium-robotics environment, its model compiled with the nuisance object
     appended when asked (gymnasium-robotics loads its model through `self._mujoco`)."""
@@ -69,7 +56,7 @@ def make_fetch(gym_id, nuisance):
     class WithNuisance(cls):
         def _initialize_simulation(self):
             real = self._mujoco
-            self._mujoco = _Compiling(real)
+            self._mujoco = Compiling(real)
             try:
                 super()._initialize_simulation()
             finally:
@@ -164,6 +151,9 @@ class FetchEnv:
                     "epsilon": 0.001,
                 },
                 "rendering": "MuJoCo Renderer, shadows off, no multisampling; `default` is Fetch's own render view",
+                # Episodes carry the expert's final frame of their scenario (goal-conditioned
+                # policies and the frozen-encoder protocol).
+                "goal_images": True,
                 "ood": self.knobs.describe(),
                 "versions": package_versions("gymnasium-robotics", "gymnasium", "mujoco", "numpy"),
             },

@@ -164,6 +164,9 @@ class MetaWorldEnv:
                     "epsilon": 0.02,
                 },
                 "rendering": "MuJoCo Renderer, shadows off, no multisampling; corner, corner2, corner4 turned upright",
+                # Episodes carry the expert's final frame of their scenario (goal-conditioned
+                # policies and the frozen-encoder protocol).
+                "goal_images": True,
                 "ood": self.knobs.describe(),
                 "versions": package_versions("metaworld", "mujoco", "numpy"),
             },

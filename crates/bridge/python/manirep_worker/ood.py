@@ -43,6 +43,20 @@ def compile_with_nuisance(path):
     return spec.compile()
 
 
+class Compiling:
+    """The mujoco module, but loading models with the nuisance object appended: for simulators
+    that load their model through a module reference."""
+
+    def __init__(self, mujoco):
+        self._mujoco = mujoco
+
+    class MjModel:
+        from_xml_path = staticmethod(compile_with_nuisance)
+
+    def __getattr__(self, name):
+        return getattr(self._mujoco, name)
+
+
 class Knobs:
     """The knobs of one environment: `region` = ((x, y) low, (x, y) high, table height) where the
     nuisance object may stand."""

@@ -63,11 +63,15 @@ def _make(task, options):
         from .fetch_env import FetchEnv
 
         return FetchEnv(task, options)
+    if family == "kitchen":
+        from .kitchen_env import KitchenEnv
+
+        return KitchenEnv(task, options)
     if family == "metaworld":
         from .metaworld_env import MetaWorldEnv
 
         return MetaWorldEnv(task, options)
-    raise ValueError(f"unknown worker task '{task}' (worker tasks: toy, robosuite:square, robosuite:square:shadow, robosuite:can:clutter-shadow, metaworld:<task>, fetch:push, fetch:pick-and-place)")
+    raise ValueError(f"unknown worker task '{task}' (worker tasks: toy, robosuite:square, robosuite:square:shadow, robosuite:can:clutter-shadow, metaworld:<task>, fetch:push, fetch:pick-and-place, kitchen:<subtask>)")
 
 
 class Server:

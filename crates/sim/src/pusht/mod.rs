@@ -274,6 +274,7 @@ impl PushT {
         Observation {
             images: self.views.images(),
             low_dim: vec![a[0] as f32, a[1] as f32],
+            goal: Vec::new(),
         }
     }
 }

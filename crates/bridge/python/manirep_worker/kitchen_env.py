@@ -1,0 +1,425 @@
+"""Franka Kitchen's single subtasks (gymnasium-robotics 1.4.2, `FrankaKitchen-v1`), rendered for
+manirep, with a scripted expert from privileged state.
+
+Task names: `kitchen:<subtask>[:<view>+<view>...][:ood-object][:ood-light][:SIZE]` (default 84)
+for the five subtasks of the multi-task fine-tuning paper, each one of gymnasium-robotics'
+tasks with its own success test (the subtask's joints within 0.3 of their goal):
+
+| subtask        | gymnasium-robotics task | joint moved           | handle site        |
+|----------------|-------------------------|-----------------------|--------------------|
+| `sliding-door` | slide cabinet           | slide_cabinet         | slide_site         |
+| `left-door`    | hinge cabinet           | right_hinge_cabinet   | hinge_site2        |
+| `light`        | light switch            | light_switch          | light_site         |
+| `microwave`    | microwave               | microwave             | microhandle_site   |
+| `knob`         | bottom burner           | knob_Joint_2          | knob2_site         |
+
+(`left-door` is the door of the hinged cabinet that gymnasium-robotics' task opens: the left
+one of the two as the robot faces them is a fixed panel in that task.)
+
+Scenarios: gymnasium-robotics starts every episode from one arm pose and kitchen; its seed only
+draws observation noise. Here the scenario's seed also places the whole kitchen (every fixture
+moves together) within +-SHIFT metres of its default in x and y, so scenarios differ in what
+the cameras see, as the paper's randomised kitchens do. Views: free cameras looking at the
+kitchen from the front (`default`, gymnasium-robotics' own `render()` view), the left and the
+right, and the model's `left_cap` / `right_cap`.
+"""
+
+import numpy as np
+
+from . import package_versions
+from .mujoco_views import Views, pack, unpack
+from .ood import Compiling, Knobs, split_flags
+
+# subtask: (gymnasium-robotics task, joint, handle site, grasp offset from the site).
+SUBTASKS = {
+    "sliding-door": ("slide cabinet", "slide_cabinet", "slide_site", (0.0, 0.0, -0.07)),
+    "left-door": ("hinge cabinet", "right_hinge_cabinet", "hinge_site2", (0.0, 0.0, -0.07)),
+    "light": ("light switch", "light_switch", "light_site", (0.0, 0.0, 0.0)),
+    "microwave": ("microwave", "microwave", "microhandle_site", (0.0, 0.0, 0.0)),
+    "knob": ("bottom burner", "knob_Joint_2", "knob2_site", (0.0, -0.025, 0.0)),
+}
+LOOK = [-0.2, 0.5, 2.0]
+FREE = {
+    "default": {"lookat": LOOK, "distance": 2.2, "azimuth": 70.0, "elevation": -35.0},
+    # From the robot's left (-x) and right (+x) of the front view.
+    "left": {"lookat": LOOK, "distance": 2.2, "azimuth": 45.0, "elevation": -30.0},
+    "right": {"lookat": LOOK, "distance": 2.2, "azimuth": 110.0, "elevation": -30.0},
+}
+DEFAULT_CAMERAS = ["left", "right"]
+SIZE = 84
+# gymnasium-robotics' episode limit for the kitchen.
+MAX_STEPS = 280
+# How far the kitchen moves per scenario (metres, x and y).
+SHIFT = 0.02
+# Where a nuisance object may stand: the counter in front of the robot.
+COUNTER = ((-0.55, 0.25), (0.15, 0.4), 1.6)
+ROBOT_DOFS = 9
+
+
+def parse_task(task, views):
+    """(subtask, views or None for the default, render size, knobs) of
+    `kitchen:<subtask>[:<view>+...][:ood-...][:SIZE]`; `views` lists the views there are."""
+    parts, flags = split_flags(task.split(":"))
+    size, named = SIZE, None
+    if len(parts) > 2 and parts[-1].isdigit():
+        size = int(parts.pop())
+    if len(parts) == 3:
+        named = parts.pop().split("+")
+    bad = named is not None and not all(v in views for v in named)
+    if len(parts) != 2 or parts[0] != "kitchen" or parts[1] not in SUBTASKS or bad or not 16 <= size <= 512:
+        raise ValueError(
+            f"unknown kitchen task '{task}' (kitchen:<subtask>[:<view>+...][:ood-object][:ood-light][:SIZE], SIZE 16-512; "
+            f"subtasks: {', '.join(SUBTASKS)}; views: {', '.join(views)})"
+        )
+    return parts[1], named, size, flags
+
+
+def make_kitchen(gym_task, nuisance):
+    """The unwrapped kitchen for one gymnasium-robotics task, its model compiled with the
+    nuisance object appended when asked (gymnasium's MuJoCo base class loads the model through
+    its module's `mujoco`)."""
+    import gymnasium as gym
+    import gymnasium.envs.mujoco.mujoco_env as base
+
+    real = base.mujoco
+    if nuisance:
+        base.mujoco = Compiling(real)
+    try:
+        return gym.make("FrankaKitchen-v1", tasks_to_complete=[gym_task]).unwrapped
+    finally:
+        base.mujoco = real
+
+
+class KitchenEnv:
+    def __init__(self, task, options):
+        import gymnasium as gym
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        self.task = task
+        parts, flags = split_flags(task.split(":"))
+        sub = parts[1] if len(parts) > 1 and parts[1] in SUBTASKS else "microwave"
+        self.env = make_kitchen(SUBTASKS[sub][0], "ood-object" in flags)
+        self.robot = self.env.robot_env
+        self.model, self.data = self.env.model, self.env.data
+        probe = Views(self.model, self.data, 16, free=FREE)
+        names = probe.names()
+        probe.close()
+        self.subtask, named, self.size, flags = parse_task(task, names)
+        self.cameras = list(named or options.get("cameras", DEFAULT_CAMERAS))
+        unknown = [c for c in self.cameras if c not in names]
+        if unknown or not self.cameras:
+            raise ValueError(f"kitchen: unknown views {unknown} (views: {', '.join(names)})")
+        self.gym_task, joint, site, grasp = SUBTASKS[self.subtask]
+        self.views = Views(self.model, self.data, self.size, free=FREE)
+        self.bodies = self.views.bodies
+        self.knobs = Knobs(self.model, flags, COUNTER)
+        self.desk = self.bodies.index("desk")
+        self.desk_home = np.array(self.model.body_pos[self.desk])
+        self.max_steps = min(int(options.get("max_steps", MAX_STEPS)), MAX_STEPS)
+        self.expert = ArticulationExpert(self.model, self.data, joint, site, grasp, self.goal_of(joint), self.robot)
+        self.active = [self.bodies[self.model.jnt_bodyid[self.model.joint(joint).id]]]
+        self.seed = 0
+        self.t = 0
+        self.obs = None
+        self.reset(0)
+
+    def goal_of(self, joint):
+        """The goal angle (or position) of `joint` in its gymnasium-robotics task."""
+        from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+        qpos = self.model.jnt_qposadr[self.model.joint(joint).id]
+        where = list(OBS_ELEMENT_INDICES[self.gym_task]).index(qpos)
+        return float(OBS_ELEMENT_GOALS[self.gym_task][where])
+
+    # --- observation ---------------------------------------------------------------------
+
+    def _hand(self):
+        return self.data.site_xpos[self.model.site("end_effector").id]
+
+    def observation(self, render=True):
+        q = self.data.qpos
+        out = {
+            # End-effector position, the two finger joints, the seven arm joints.
+            "low_dim": np.concatenate([self._hand(), q[7:9], q[:7]]).astype(np.float32),
+            # gymnasium-robotics' observation without its noise (drawing it here would move
+            # the episode's noise and the joint positions the next action integrates from).
+            "privileged": np.concatenate([q[:9], self.data.qvel[:9], q[9:], self.data.qvel[9:]]).astype(np.float32),
+            "extra/sim_state": self.get_state(),
+        }
+        if render:
+            for cam in self.cameras:
+                out[f"image/{cam}"] = self.views.render(cam)
+        return out
+
+    def success(self):
+        from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
+
+        where = OBS_ELEMENT_INDICES[self.gym_task]
+        return bool(np.linalg.norm(self.data.qpos[where] - OBS_ELEMENT_GOALS[self.gym_task]) < BONUS_THRESH)
+
+    def spec(self):
+        low = -np.ones(9)
+        return {
+            "task": self.task,
+            "cameras": self.cameras,
+            "image_size": [self.size, self.size],
+            "low_dim": 12,
+            "action_dim": 9,
+            "action_low": low.tolist(),
+            "action_high": (-low).tolist(),
+            "max_steps": self.max_steps,
+            "describe": {
+                "family": "kitchen",
+                "env": f"FrankaKitchen-v1 ({self.gym_task})",
+                "robot": "Franka Panda (joint velocities, 9-D: 7 arm joints and 2 fingers, scaled to [-1, 1])",
+                "low_dim": ["hand_pos(3)", "finger_joints(2)", "arm_joints(7)"],
+                "privileged": "gymnasium-robotics' 59-D kitchen observation without its noise (robot and object joint positions and velocities)",
+                "privileged_width": 59,
+                "reward": "1 on success (the subtask's joints within 0.3 of their goal), else 0",
+                "instances": self.bodies[1:],
+                "active_instances": self.active,
+                "active_ids": [self.bodies.index(n) for n in self.active],
+                "cameras": {cam: {"model": "pinhole", "size": [self.size, self.size]} for cam in self.cameras},
+                # Algorithm 2 on the finger joints (agent_pos[3:5]) at the hand (agent_pos[0:3]).
+                "keypoints": {
+                    "trace": {"key": "agent_pos", "columns": [3, 5]},
+                    "position": {"key": "agent_pos", "columns": [0, 3]},
+                    "epsilon": 0.001,
+                },
+                "scenario": f"the kitchen shifted by up to {SHIFT} m in x and y, drawn from the seed",
+                "rendering": "MuJoCo Renderer, shadows off, no multisampling; default, left, right are free cameras",
+                # Episodes carry the expert's final frame of their scenario (goal-conditioned
+                # policies and the frozen-encoder protocol).
+                "goal_images": True,
+                "ood": self.knobs.describe(),
+                "versions": package_versions("gymnasium-robotics", "gymnasium", "mujoco", "numpy"),
+            },
+        }
+
+    # --- commands ------------------------------------------------------------------------
+
+    def place_kitchen(self):
+        rng = np.random.default_rng([self.seed, 0x4B])
+        shift = rng.uniform(-SHIFT, SHIFT, size=2)
+        self.model.body_pos[self.desk] = self.desk_home + [shift[0], shift[1], 0.0]
+
+    def reset(self, seed):
+        self.seed = int(seed)
+        self.knobs.apply(self.seed)
+        self.place_kitchen()
+        self.env.reset(seed=self.seed)
+        self.expert.reset()
+        self.t = 0
+        return self.observation()
+
+    def step(self, action, render):
+        import mujoco
+
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.env.step(a)
+        # Positions, Jacobians and renders of the state the step ended in (MuJoCo's step leaves
+        # them one substep behind), as a restored state has them; the dynamics are unchanged.
+        warm = np.array(self.data.qacc_warmstart)
+        mujoco.mj_forward(self.model, self.data)
+        self.data.qacc_warmstart[:] = warm
+        self.t += 1
+        success = self.success()
+        done = success or self.t >= self.max_steps
+        return self.observation(render), 1.0 if success else 0.0, success, done
+
+    def get_state(self):
+        """qpos, qvel, actuator targets, the constraint solver's warm start, the joint positions the next action integrates from
+        (gymnasium-robotics' observed, noisy ones), the noise generator's state, the expert's
+        memory, the step count and the scenario's seed (the kitchen's place and the knobs'
+        draws)."""
+        return pack(self._state_arrays() + [_generator_words(self.robot.np_random), self.expert.memory()],
+                    [self.t, self.seed])
+
+    def _state_arrays(self):
+        d = self.data
+        return [d.qpos, d.qvel, d.ctrl, d.qacc_warmstart, self.robot._last_robot_qpos]
+
+    def set_state(self, state, render):
+        import mujoco
+
+        words, memory = np.zeros(8), np.zeros(ArticulationExpert.MEMORY)
+        self.t, self.seed = unpack(state, self._state_arrays() + [words, memory], 2, self.task)
+        _set_generator_words(self.robot.np_random, words)
+        self.expert.set_memory(memory)
+        self.knobs.apply(self.seed)
+        self.place_kitchen()
+        warm = np.array(self.data.qacc_warmstart)
+        mujoco.mj_forward(self.model, self.data)
+        self.data.qacc_warmstart[:] = warm
+        return self.observation(render)
+
+    def render(self, cameras, segmentation, depth):
+        return self.views.served(cameras or self.cameras, segmentation, depth)
+
+    def camera_matrices(self, cameras):
+        return self.views.matrices(cameras or self.cameras)
+
+    def expert_action(self):
+        return np.asarray(self.expert.act(), dtype=np.float32)
+
+    def call(self, name, args, arrays):
+        if name == "active_ids":
+            return {"ids": [self.bodies.index(n) for n in self.active], "names": self.active}, {}
+        if name == "flow":
+            cams = args.get("cameras") or self.cameras
+            return {}, self.views.rigid_flow(lambda s: self.set_state(s, False), arrays["from"], arrays["to"], cams)
+        raise ValueError(f"kitchen: unknown call '{name}'")
+
+    def close(self):
+        self.views.close()
+        self.env.close()
+
+
+def _generator_words(rng):
+    """A PCG64 generator's 128-bit state and increment as eight 32-bit words (exact in f64)."""
+    s = rng.bit_generator.state["state"]
+    return np.array([(v >> (32 * i)) & 0xFFFFFFFF for v in (s["state"], s["inc"]) for i in range(4)], dtype=np.float64)
+
+
+def _set_generator_words(rng, words):
+    w = [int(x) for x in words]
+    state, inc = (sum(w[j + 4 * k] << (32 * j) for j in range(4)) for k in (0, 1))
+    full = rng.bit_generator.state
+    full["state"] = {"state": state, "inc": inc}
+    rng.bit_generator.state = full
+
+
+def _skew(a):
+    return np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+
+
+class ArticulationExpert:
+    """Grasps the subtask's handle and moves it along its joint until the goal.
+
+    Phases: in front of the handle (8 cm toward the robot) with the fingers open, onto it,
+    close, then move the hand with the handle (and from the start again when it slips): the
+    handle's velocity for a chosen joint rate is the joint's column of the handle site's
+    Jacobian (translation for doors, drawers and the switch; rotation for the knob), and the
+    hand turns with a hinged handle. The hand's twist becomes joint velocities by damped least
+    squares over the arm's joints that are not at a limit, with a pull toward a nominal pose in
+    the null space; the action steps toward an integrated joint target, since the kitchen's
+    position servos sag under gravity and a plain velocity command stalls.
+
+    Its memory (phase, joint target, the grasp's pose) is part of the environment's state
+    ([`memory`], [`set_memory`]), so that a restored episode continues as it went on.
+    """
+
+    APPROACH = np.array([0.0, -0.08, 0.0])
+    SPEED = 0.25  # handle speed, m/s
+    LOST = 0.04  # the hand this far from the handle has lost it, m
+    MEMORY = 2 + 7 + 7 + 9 + 9 + 1  # phase, closing, target, rest, start and grasp orientation, grasp angle
+
+    def __init__(self, model, data, joint, site, grasp, goal, robot):
+        self.m, self.d, self.robot = model, data, robot
+        j = model.joint(joint).id
+        self.dof, self.qadr = model.jnt_dofadr[j], model.jnt_qposadr[j]
+        self.site, self.hand = model.site(site).id, model.site("end_effector").id
+        self.grasp, self.goal = np.asarray(grasp), goal
+        self.lo, self.hi = model.jnt_range[:7, 0] + 0.05, model.jnt_range[:7, 1] - 0.05
+
+    def reset(self):
+        self.phase, self.closing = 0, 0
+        self.rest = np.array(self.robot.init_qpos[:7])
+        self.upright = self.d.site_xmat[self.hand].reshape(3, 3).copy()
+        self.target = np.array(self.d.qpos[:7])
+        self.held = None
+
+    def memory(self):
+        held = self.held or (np.full((3, 3), np.nan), np.nan)
+        return np.concatenate([[self.phase, self.closing], self.target, self.rest, self.upright.ravel(),
+                               held[0].ravel(), [held[1]]])
+
+    def set_memory(self, v):
+        self.phase, self.closing = int(v[0]), int(v[1])
+        self.target, self.rest = np.array(v[2:9]), np.array(v[9:16])
+        self.upright = np.array(v[16:25]).reshape(3, 3)
+        self.held = None if np.isnan(v[34]) else (np.array(v[25:34]).reshape(3, 3), float(v[34]))
+
+    def _jacobian(self, site):
+        import mujoco
+
+        jp, jr = np.zeros((3, self.m.nv)), np.zeros((3, self.m.nv))
+        mujoco.mj_jacSite(self.m, self.d, jp, jr, site)
+        return jp, jr
+
+    @staticmethod
+    def _rotation_error(want, have):
+        import mujoco
+
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, (want @ have.T).ravel())
+        return 4.0 * q[1:] * np.sign(q[0])
+
+    def act(self):
+        d = self.d
+        hand, frame = d.site_xpos[self.hand], d.site_xmat[self.hand].reshape(3, 3)
+        handle = d.site_xpos[self.site] + self.grasp
+        fingers, turn = 1.0, np.zeros(3)
+        if self.phase == 0:
+            v = 4.0 * (handle + self.APPROACH - hand)
+            self.phase += np.linalg.norm(handle + self.APPROACH - hand) < 0.02
+        elif self.phase == 1:
+            v = 4.0 * (handle - hand)
+            self.phase += np.linalg.norm(handle - hand) < 0.02
+        elif self.phase == 2:
+            v, fingers = 4.0 * (handle - hand), -1.0
+            self.closing += 1
+            self.phase += self.closing > 6
+        elif np.linalg.norm(handle - hand) > self.LOST:
+            # The handle slipped out of the fingers: open them and grasp it again.
+            self.phase, self.closing, self.held = 0, 0, None
+            v = 4.0 * (handle + self.APPROACH - hand)
+        else:
+            v, turn, fingers = self._follow(hand, frame, handle)
+        if self.phase < 3:
+            turn = self._rotation_error(self.upright, frame)
+        action = np.zeros(9)
+        action[:7] = self._joint_step(np.clip(v, -0.4, 0.4), turn)
+        action[7:] = fingers
+        return action
+
+    def _follow(self, hand, frame, handle):
+        d = self.d
+        if self.held is None:
+            self.held = (frame.copy(), float(d.qpos[self.qadr]))
+            self.rest = d.qpos[:7].copy()
+        jp, jr = self._jacobian(self.site)
+        move, spin = jp[:, self.dof], jr[:, self.dof]
+        reach = np.linalg.norm(move)
+        rate = np.sign(self.goal - d.qpos[self.qadr]) * (self.SPEED / reach if reach > 0.05 else 0.6)
+        v = 4.0 * (handle - hand) + move * rate
+        want = self.held[0]
+        if np.linalg.norm(spin) > 1e-6:
+            axis = _skew(spin / np.linalg.norm(spin))
+            angle = d.qpos[self.qadr] - self.held[1]
+            want = (np.eye(3) + np.sin(angle) * axis + (1 - np.cos(angle)) * axis @ axis) @ want
+        return v, spin * rate + self._rotation_error(want, frame), -1.0
+
+    def _joint_step(self, v, w):
+        d = self.d
+        jp, jr = self._jacobian(self.hand)
+        full = np.vstack([jp[:, :7], jr[:, :7]])
+        twist = np.concatenate([v, w])
+        q = d.qpos[:7]
+        free = np.ones(7, dtype=bool)
+        for _ in range(3):
+            jac = full * free
+            qd = jac.T @ np.linalg.solve(jac @ jac.T + 1e-3 * np.eye(6), twist)
+            stuck = ((q <= self.lo) & (qd < 0)) | ((q >= self.hi) & (qd > 0))
+            if not stuck.any():
+                break
+            free &= ~stuck
+        jac = full * free
+        qd += (np.eye(7) - np.linalg.pinv(jac) @ jac) @ (self.rest - q)
+        qd *= free
+        dt = self.robot.dt
+        self.target = np.clip(self.target + qd * dt, self.lo, self.hi)
+        self.target = q + np.clip(self.target - q, -0.15, 0.15)
+        # gymnasium-robotics scales actions by 2 rad/s.
+        return np.clip((self.target - q) / dt / 2.0, -1.0, 1.0)
