@@ -99,7 +99,8 @@ pub const FETCH_CAMERAS: [&str; 5] = [
 ];
 
 /// Franka Kitchen's subtasks (gymnasium-robotics 1.4.2), as `kitchen:<subtask>` names them.
-pub const KITCHEN_SUBTASKS: [&str; 5] = ["sliding-door", "left-door", "light", "microwave", "knob"];
+pub const KITCHEN_SUBTASKS: [&str; 5] =
+    ["sliding-door", "hinge-door", "light", "microwave", "knob"];
 
 /// Franka Kitchen's views: free cameras from the front (`default`, gymnasium-robotics' own
 /// view), the left and the right, and the model's two cameras.
@@ -351,7 +352,7 @@ mod tests {
         for ok in [
             "kitchen:microwave",
             "kitchen:sliding-door:224",
-            "kitchen:left-door:left+right",
+            "kitchen:hinge-door:left+right",
             "kitchen:knob:default:ood-light",
             "kitchen:light:left_cap:ood-object:128",
         ] {
@@ -367,7 +368,7 @@ mod tests {
         }
         let message = remote_config("kitchen:kettle").err().unwrap();
         assert!(
-            message.contains("subtasks: sliding-door, left-door, light, microwave, knob"),
+            message.contains("subtasks: sliding-door, hinge-door, light, microwave, knob"),
             "{message}"
         );
     }

@@ -263,7 +263,11 @@ pub fn run(dir: &Path, log: &mut dyn FnMut(&str)) -> Result<CellDone> {
             .filter(|_| cfg.policy.kind.samples())
             .map(|s| s.parse().map_err(anyhow::Error::msg))
             .transpose()?;
-        let policy = load_policy(&sidecar, true, sampler, &device)?;
+        let inference = manirep_policy::Inference {
+            sampler,
+            action_steps: None,
+        };
+        let policy = load_policy(&sidecar, true, inference, &device)?;
         let results = evaluate_trained(policy, &plan.task, &seeds, plan.threads)?;
         let (s, r) = manirep_eval::summarize(&results);
         log(&format!(

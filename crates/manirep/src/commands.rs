@@ -197,12 +197,17 @@ pub fn eval(
     seed: u64,
     threads: usize,
     sampler: Option<&str>,
+    action_steps: Option<usize>,
     out: &Path,
 ) -> Result<Vec<EpisodeResult>> {
     let sampler = sampler
         .map(|s| s.parse().map_err(anyhow::Error::msg))
         .transpose()?;
-    let policy = load_policy(ckpt, true, sampler, &cpu()?)?;
+    let inference = manirep_policy::Inference {
+        sampler,
+        action_steps,
+    };
+    let policy = load_policy(ckpt, true, inference, &cpu()?)?;
     evaluate_policy(policy, task, episodes, seed, threads, out)
 }
 

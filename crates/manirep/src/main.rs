@@ -96,6 +96,10 @@ enum Command {
         /// Sampler override, e.g. ddim-16 or ddpm-100.
         #[arg(long)]
         sampler: Option<String>,
+        /// Actions executed per predicted chunk, instead of the checkpoint's
+        /// `policy.n_action_steps` (re-plan more or less often).
+        #[arg(long)]
+        action_steps: Option<usize>,
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
@@ -288,6 +292,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             threads,
             sampler,
+            action_steps,
             out,
         } => commands::eval(
             &checkpoint,
@@ -296,6 +301,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             threads,
             sampler.as_deref(),
+            action_steps,
             &out,
         )
         .map(|_| ()),

@@ -181,6 +181,34 @@ fn demos_train_info_eval() {
     );
     let rows = std::fs::read_to_string(dir.path().join("eval/results.jsonl")).unwrap();
     assert_eq!(rows.lines().count(), 3);
+    // Re-planning after every action: the same scenarios, other trajectories; more actions
+    // per chunk than the chunk holds are refused.
+    let eval_with = |steps: &str, out: &str| {
+        manirep(&[
+            "eval",
+            "--checkpoint",
+            &run,
+            "--task",
+            "reach",
+            "--episodes",
+            "3",
+            "--action-steps",
+            steps,
+            "--out",
+            out,
+        ])
+    };
+    let out = eval_with("1", &p("eval-1"));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let replanned = std::fs::read_to_string(dir.path().join("eval-1/results.jsonl")).unwrap();
+    assert_eq!(replanned.lines().count(), 3);
+    assert_ne!(replanned, rows, "--action-steps 1 changed nothing");
+    let e = one_line_error(&eval_with("999", &p("eval-999")));
+    assert!(e.contains("999 action steps"), "{e}");
     // A policy trained on one of the task's two cameras is fed that camera alone.
     let one = p("one-camera");
     let mut args = vec![

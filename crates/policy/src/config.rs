@@ -344,6 +344,7 @@ pub const PRESETS: &[(&str, &str)] = &[
         include_str!("../../../configs/pusht-flow.toml"),
     ),
     ("pusht-gpu", include_str!("../../../configs/pusht-gpu.toml")),
+    ("pusht-2h", include_str!("../../../configs/pusht-2h.toml")),
     (
         "pickplace-baseline",
         include_str!("../../../configs/pickplace-baseline.toml"),

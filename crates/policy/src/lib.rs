@@ -21,4 +21,4 @@ pub mod validation;
 
 pub use class::{PolicyKind, PolicyNet};
 pub use config::RunConfig;
-pub use runner::{ChunkPolicy, DiffusionPolicy, LoadedPolicy, Policy, load_policy};
+pub use runner::{ChunkPolicy, DiffusionPolicy, Inference, LoadedPolicy, Policy, load_policy};

@@ -103,6 +103,16 @@ impl<M: PolicyNet> LoadedPolicy<M> {
         Ok(())
     }
 
+    /// Execute `n` actions of each predicted chunk instead of the configured number.
+    pub fn set_action_steps(&mut self, n: usize) -> Result<()> {
+        let mut cfg = self.config.clone();
+        cfg.policy.n_action_steps = n;
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("{n} action steps: {e}"))?;
+        self.config = cfg;
+        Ok(())
+    }
+
     /// The histories' images (one (B * To, 3, h, w) tensor per camera, centre-cropped) and
     /// normalised low-dim state (B * To, S).
     fn inputs(&self, histories: &[Vec<Observation>]) -> Result<(Vec<Tensor<4>>, Tensor<2>)> {
@@ -205,11 +215,29 @@ impl<M: PolicyNet> ChunkPolicy for LoadedPolicy<M> {
     }
 }
 
+/// What evaluation may change of a trained policy without retraining it.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Inference {
+    /// The sampler, instead of the configured one (classes that sample).
+    pub sampler: Option<Sampler>,
+    /// Actions executed per predicted chunk (`policy.n_action_steps`), instead of the
+    /// configured number: re-planning more or less often.
+    pub action_steps: Option<usize>,
+}
+
+impl Inference {
+    /// The checkpoint's own settings.
+    pub const AS_TRAINED: Inference = Inference {
+        sampler: None,
+        action_steps: None,
+    };
+}
+
 struct Load<'a> {
     side_path: PathBuf,
     side: Sidecar,
     ema: bool,
-    sampler: Option<Sampler>,
+    inference: Inference,
     device: &'a Device,
 }
 
@@ -218,19 +246,22 @@ impl ClassVisitor for Load<'_> {
     fn visit<M: PolicyNet>(self) -> Self::Output {
         let mut policy =
             LoadedPolicy::<M>::load_sidecar(&self.side_path, self.side, self.ema, self.device)?;
-        if let Some(s) = self.sampler {
+        if let Some(s) = self.inference.sampler {
             policy.set_sampler(s)?;
+        }
+        if let Some(n) = self.inference.action_steps {
+            policy.set_action_steps(n)?;
         }
         Ok(Arc::new(policy))
     }
 }
 
-/// Load a checkpoint of any class: its EMA weights (raw with `ema = false`), with `sampler`
-/// replacing the configured one when given.
+/// Load a checkpoint of any class: its EMA weights (raw with `ema = false`), with the
+/// inference settings of `inference` replacing the configured ones where given.
 pub fn load_policy(
     path: &Path,
     ema: bool,
-    sampler: Option<Sampler>,
+    inference: Inference,
     device: &Device,
 ) -> Result<Arc<dyn ChunkPolicy>> {
     let side_path = checkpoint::resolve(path)?;
@@ -239,7 +270,7 @@ pub fn load_policy(
         side_path,
         side,
         ema,
-        sampler,
+        inference,
         device,
     })
 }

@@ -9,7 +9,7 @@ use manirep_nn::backend;
 use manirep_policy::checkpoint;
 use manirep_policy::train::{TrainOptions, metrics, train};
 use manirep_policy::validation::validate_checkpoint;
-use manirep_policy::{PolicyKind, load_policy};
+use manirep_policy::{Inference, PolicyKind, load_policy};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::Path;
@@ -74,7 +74,7 @@ fn bc_mlp_trains_resumes_bit_for_bit_and_acts() {
 
     // Inference: To frames in, Ta actions out, within the demonstrations' range; no sampler.
     let device = backend::device(cfg.device).unwrap();
-    let policy = load_policy(&whole, true, None, &device).unwrap();
+    let policy = load_policy(&whole, true, Inference::AS_TRAINED, &device).unwrap();
     let image = Image {
         height: 24,
         width: 24,
@@ -90,9 +90,17 @@ fn bc_mlp_trains_resumes_bit_for_bit_and_acts() {
     let chunk = policy.predict(&[vec![obs; to]], &mut rng).unwrap();
     assert_eq!(chunk[0].len(), cfg.policy.n_action_steps);
     assert!(chunk[0].iter().flatten().all(|a| a.is_finite()));
-    let e = load_policy(&whole, true, Some("ddim-4".parse().unwrap()), &device)
-        .err()
-        .expect("a BC policy has no sampler");
+    let e = load_policy(
+        &whole,
+        true,
+        Inference {
+            sampler: Some("ddim-4".parse().unwrap()),
+            action_steps: None,
+        },
+        &device,
+    )
+    .err()
+    .expect("a BC policy has no sampler");
     assert!(e.to_string().contains("bc-mlp"), "{e}");
 }
 

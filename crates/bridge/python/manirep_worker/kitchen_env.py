@@ -2,24 +2,14 @@
 manirep, with a scripted expert from privileged state.
 
 Task names: `kitchen:<subtask>[:<view>+<view>...][:ood-object][:ood-light][:SIZE]` (default 84)
-for the five subtasks of the multi-task fine-tuning paper, each one of gymnasium-robotics'
-tasks with its own success test (the subtask's joints within 0.3 of their goal):
-
-| subtask        | gymnasium-robotics task | joint moved           | handle site        |
-|----------------|-------------------------|-----------------------|--------------------|
-| `sliding-door` | slide cabinet           | slide_cabinet         | slide_site         |
-| `left-door`    | hinge cabinet           | right_hinge_cabinet   | hinge_site2        |
-| `light`        | light switch            | light_switch          | light_site         |
-| `microwave`    | microwave               | microwave             | microhandle_site   |
-| `knob`         | bottom burner           | knob_Joint_2          | knob2_site         |
-
-(`left-door` is the door of the hinged cabinet that gymnasium-robotics' task opens: the left
-one of the two as the robot faces them is a fixed panel in that task.)
+for the five subtasks of the multi-task fine-tuning paper ([`SUBTASKS`]: the joints that decide
+success, their goals and the handle the expert grasps). A subtask is done when its joints are
+within 0.3 of their goals, gymnasium-robotics' test.
 
 Scenarios: gymnasium-robotics starts every episode from one arm pose and kitchen; its seed only
 draws observation noise. Here the scenario's seed also places the whole kitchen (every fixture
 moves together) within +-SHIFT metres of its default in x and y, so scenarios differ in what
-the cameras see, as the paper's randomised kitchens do. Views: free cameras looking at the
+the cameras see and where the handles are. Views: free cameras looking at the
 kitchen from the front (`default`, gymnasium-robotics' own `render()` view), the left and the
 right, and the model's `left_cap` / `right_cap`.
 """
@@ -30,14 +20,22 @@ from . import package_versions
 from .mujoco_views import Views, pack, unpack
 from .ood import Compiling, Knobs, split_flags
 
-# subtask: (gymnasium-robotics task, joint, handle site, grasp offset from the site).
+# subtask: (the gymnasium-robotics task the environment is made for, the joints that decide
+# success and their goals, the handle site, the grasp point's offset from the site). Goals are
+# gymnasium-robotics'. The paper's left door (R3M's kitchen opens the cabinet's left door to
+# -1.25 rad) is out of the arm's reach in gymnasium-robotics' kitchen (the hand stops 9 cm short
+# of its handle, the elbow at its limit): `hinge-door` is gymnasium-robotics' hinge-cabinet task,
+# the right door, in its place.
 SUBTASKS = {
-    "sliding-door": ("slide cabinet", "slide_cabinet", "slide_site", (0.0, 0.0, -0.07)),
-    "left-door": ("hinge cabinet", "right_hinge_cabinet", "hinge_site2", (0.0, 0.0, -0.07)),
-    "light": ("light switch", "light_switch", "light_site", (0.0, 0.0, 0.0)),
-    "microwave": ("microwave", "microwave", "microhandle_site", (0.0, 0.0, 0.0)),
-    "knob": ("bottom burner", "knob_Joint_2", "knob2_site", (0.0, -0.025, 0.0)),
+    "sliding-door": ("slide cabinet", {"slide_cabinet": 0.37}, "slide_site", (0.0, 0.0, -0.07)),
+    "hinge-door": ("hinge cabinet", {"left_hinge_cabinet": 0.0, "right_hinge_cabinet": 1.45}, "hinge_site2",
+                   (0.0, 0.0, -0.07)),
+    "light": ("light switch", {"light_switch": -0.69, "light_joint": -0.05}, "light_site", (0.0, 0.0, 0.0)),
+    "microwave": ("microwave", {"microwave": -0.75}, "microhandle_site", (0.0, 0.0, 0.0)),
+    "knob": ("bottom burner", {"knob_Joint_2": -0.88, "bottom_left_burner": -0.01}, "knob2_site", (0.0, -0.025, 0.0)),
 }
+# A subtask is done when its joints are this close to their goals (gymnasium-robotics').
+DONE_WITHIN = 0.3
 LOOK = [-0.2, 0.5, 2.0]
 FREE = {
     "default": {"lookat": LOOK, "distance": 2.2, "azimuth": 70.0, "elevation": -35.0},
@@ -110,27 +108,24 @@ class KitchenEnv:
         unknown = [c for c in self.cameras if c not in names]
         if unknown or not self.cameras:
             raise ValueError(f"kitchen: unknown views {unknown} (views: {', '.join(names)})")
-        self.gym_task, joint, site, grasp = SUBTASKS[self.subtask]
+        self.gym_task, goals, site, grasp = SUBTASKS[self.subtask]
+        m = self.model
+        self.goal_qpos = [int(m.jnt_qposadr[m.joint(j).id]) for j in goals]
+        self.goal = np.array(list(goals.values()))
+        # The expert moves the joint whose goal is furthest from its start.
+        joint = max(goals, key=lambda j: abs(goals[j] - m.qpos0[m.jnt_qposadr[m.joint(j).id]]))
         self.views = Views(self.model, self.data, self.size, free=FREE)
         self.bodies = self.views.bodies
         self.knobs = Knobs(self.model, flags, COUNTER)
         self.desk = self.bodies.index("desk")
         self.desk_home = np.array(self.model.body_pos[self.desk])
         self.max_steps = min(int(options.get("max_steps", MAX_STEPS)), MAX_STEPS)
-        self.expert = ArticulationExpert(self.model, self.data, joint, site, grasp, self.goal_of(joint), self.robot)
+        self.expert = ArticulationExpert(self.model, self.data, joint, site, grasp, goals[joint], self.robot)
         self.active = [self.bodies[self.model.jnt_bodyid[self.model.joint(joint).id]]]
         self.seed = 0
         self.t = 0
         self.obs = None
         self.reset(0)
-
-    def goal_of(self, joint):
-        """The goal angle (or position) of `joint` in its gymnasium-robotics task."""
-        from gymnasium_robotics.envs.franka_kitchen.kitchen_env import OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
-
-        qpos = self.model.jnt_qposadr[self.model.joint(joint).id]
-        where = list(OBS_ELEMENT_INDICES[self.gym_task]).index(qpos)
-        return float(OBS_ELEMENT_GOALS[self.gym_task][where])
 
     # --- observation ---------------------------------------------------------------------
 
@@ -153,10 +148,7 @@ class KitchenEnv:
         return out
 
     def success(self):
-        from gymnasium_robotics.envs.franka_kitchen.kitchen_env import BONUS_THRESH, OBS_ELEMENT_GOALS, OBS_ELEMENT_INDICES
-
-        where = OBS_ELEMENT_INDICES[self.gym_task]
-        return bool(np.linalg.norm(self.data.qpos[where] - OBS_ELEMENT_GOALS[self.gym_task]) < BONUS_THRESH)
+        return bool(np.linalg.norm(self.data.qpos[self.goal_qpos] - self.goal) < DONE_WITHIN)
 
     def spec(self):
         low = -np.ones(9)
@@ -171,12 +163,13 @@ class KitchenEnv:
             "max_steps": self.max_steps,
             "describe": {
                 "family": "kitchen",
-                "env": f"FrankaKitchen-v1 ({self.gym_task})",
+                "env": "FrankaKitchen-v1",
+                "goal_joints": dict(zip(SUBTASKS[self.subtask][1], self.goal.tolist())),
                 "robot": "Franka Panda (joint velocities, 9-D: 7 arm joints and 2 fingers, scaled to [-1, 1])",
                 "low_dim": ["hand_pos(3)", "finger_joints(2)", "arm_joints(7)"],
                 "privileged": "gymnasium-robotics' 59-D kitchen observation without its noise (robot and object joint positions and velocities)",
                 "privileged_width": 59,
-                "reward": "1 on success (the subtask's joints within 0.3 of their goal), else 0",
+                "reward": f"1 on success (the goal joints within {DONE_WITHIN} of their goals, Euclidean), else 0",
                 "instances": self.bodies[1:],
                 "active_instances": self.active,
                 "active_ids": [self.bodies.index(n) for n in self.active],
@@ -377,10 +370,14 @@ class ArticulationExpert:
             v = 4.0 * (handle + self.APPROACH - hand)
         else:
             v, turn, fingers = self._follow(hand, frame, handle)
+        free_axis = None
         if self.phase < 3:
             turn = self._rotation_error(self.upright, frame)
+            # Free to pitch about the fingers' axis (they close the same way around a
+            # vertical bar), which reaches the high handles.
+            free_axis = frame[:, 1]
         action = np.zeros(9)
-        action[:7] = self._joint_step(np.clip(v, -0.4, 0.4), turn)
+        action[:7] = self._joint_step(np.clip(v, -0.4, 0.4), turn, free_axis)
         action[7:] = fingers
         return action
 
@@ -401,11 +398,12 @@ class ArticulationExpert:
             want = (np.eye(3) + np.sin(angle) * axis + (1 - np.cos(angle)) * axis @ axis) @ want
         return v, spin * rate + self._rotation_error(want, frame), -1.0
 
-    def _joint_step(self, v, w):
+    def _joint_step(self, v, w, free_axis=None):
         d = self.d
         jp, jr = self._jacobian(self.hand)
-        full = np.vstack([jp[:, :7], jr[:, :7]])
-        twist = np.concatenate([v, w])
+        rot = np.eye(3) if free_axis is None else np.eye(3) - np.outer(free_axis, free_axis)
+        full = np.vstack([jp[:, :7], rot @ jr[:, :7]])
+        twist = np.concatenate([v, rot @ w])
         q = d.qpos[:7]
         free = np.ones(7, dtype=bool)
         for _ in range(3):
