@@ -106,6 +106,22 @@ pub const KITCHEN_SUBTASKS: [&str; 5] =
 /// view), the left and the right, and the model's two cameras.
 pub const KITCHEN_VIEWS: [&str; 5] = ["left", "right", "default", "left_cap", "right_cap"];
 
+/// Adroit's hand tasks (gymnasium-robotics 1.4.2), as `adroit:<task>` names them.
+pub const ADROIT_TASKS: [&str; 4] = ["door", "hammer", "pen", "relocate"];
+
+/// Adroit's views: the model's cameras (`view_1`..`view_5` are the pen's) and `default`, the
+/// view of gymnasium-robotics' own `render()`.
+pub const ADROIT_VIEWS: [&str; 8] = [
+    "fixed",
+    "vil_camera",
+    "default",
+    "view_1",
+    "view_2",
+    "view_3",
+    "view_4",
+    "view_5",
+];
+
 /// Whether `task` runs in a worker.
 pub fn is_remote(task: &str) -> bool {
     task.starts_with("robosuite:")
@@ -188,7 +204,7 @@ pub struct Suite {
 }
 
 /// The MuJoCo suites the worker hosts besides robosuite (`docs/SUITES.md`).
-pub const SUITES: [Suite; 3] = [
+pub const SUITES: [Suite; 4] = [
     Suite {
         family: "metaworld",
         unit: "task",
@@ -206,6 +222,12 @@ pub const SUITES: [Suite; 3] = [
         unit: "subtask",
         tasks: &KITCHEN_SUBTASKS,
         views: &KITCHEN_VIEWS,
+    },
+    Suite {
+        family: "adroit",
+        unit: "task",
+        tasks: &ADROIT_TASKS,
+        views: &ADROIT_VIEWS,
     },
 ];
 
@@ -348,7 +370,7 @@ mod tests {
     }
 
     #[test]
-    fn kitchen_task_names_are_its_five_subtasks() {
+    fn kitchen_and_adroit_task_names() {
         for ok in [
             "kitchen:microwave",
             "kitchen:sliding-door:224",

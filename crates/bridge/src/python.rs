@@ -36,6 +36,10 @@ const PACKAGE: &[(&str, &str)] = &[
         include_str!("../python/manirep_worker/fetch_env.py"),
     ),
     (
+        "adroit_env.py",
+        include_str!("../python/manirep_worker/adroit_env.py"),
+    ),
+    (
         "kitchen_env.py",
         include_str!("../python/manirep_worker/kitchen_env.py"),
     ),

@@ -305,6 +305,41 @@ fn kitchen_seeds_restores_segments_and_its_expert_switches_the_light() {
     assert!(expert_solves("kitchen:light", 0), "light, seed 0");
 }
 
+/// Adroit: seeded scenarios, restored states, the moved objects in the ids of both views, the
+/// hand's proprioception; no expert, said in one line.
+#[test]
+fn adroit_seeds_restores_and_has_no_expert_yet() {
+    let mut env = start("adroit:relocate", json!({}));
+    let spec = manirep_sim::Env::spec(&env).clone();
+    assert_eq!(spec.cameras, ["fixed", "vil_camera"]);
+    assert_eq!(
+        (spec.action_dim, spec.low_dim, spec.max_steps),
+        (30, 30, 200)
+    );
+    a_scenario_per_seed(&mut env, 2, "adroit:relocate");
+    env.try_reset(2).unwrap();
+    let mut saved = None;
+    for t in 0..6 {
+        let a: Vec<f32> = (0..30).map(|i| ((i + t) % 7) as f32 / 7.0 - 0.5).collect();
+        let step = env.try_step(&a, true).unwrap();
+        if t == 3 {
+            saved = Some((env.get_state().unwrap(), step.obs));
+        }
+    }
+    let (state, then) = saved.unwrap();
+    assert_eq!(images(&env.set_state(&state, true).unwrap()), images(&then));
+    let ball = body(&env, "Object");
+    let r = env.render(&[], true, false).unwrap();
+    for cam in ["fixed", "vil_camera"] {
+        assert!(
+            seg(&r, cam).contains(&ball),
+            "{cam}: the ball is not in view"
+        );
+    }
+    let e = env.try_expert_action().unwrap_err().to_string();
+    assert!(e.contains("no expert for Adroit yet"), "{e}");
+}
+
 /// The knobs: a scenario with a nuisance object and changed light looks the same every time it
 /// is played and differs between seeds, the nuisance object is in view and in the ids, a state
 /// restores its picture, and the expert still solves the task.

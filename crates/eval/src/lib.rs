@@ -39,6 +39,12 @@ pub fn has_goal_images(env: &dyn Env) -> bool {
     env.describe()["goal_images"] == serde_json::Value::Bool(true)
 }
 
+/// Whether a task has a scripted expert: every task but those whose description says
+/// `"expert": false` (Adroit's, until one is trained).
+pub fn has_expert(env: &dyn Env) -> bool {
+    env.describe()["expert"] != serde_json::Value::Bool(false)
+}
+
 /// The goal frames of scenario `seed`: one image per camera of the state the expert's episode
 /// on that scenario ends in (its last observation), and whether the expert succeeded.
 pub fn goal_frames(env: &mut dyn Env, seed: u64) -> (Vec<Image>, bool) {

@@ -459,7 +459,11 @@ fn env_rate(task: &str, steps: usize, threads: usize) -> f64 {
 
 /// The expert's success rate on seeds 0..episodes, `threads` workers or environments at once.
 fn expert_bench(task: &str, episodes: usize, threads: usize) -> Result<serde_json::Value> {
-    manirep_bridge::check_task(task).map_err(anyhow::Error::msg)?;
+    let env = manirep_bridge::make(task).map_err(anyhow::Error::msg)?;
+    if !manirep_eval::has_expert(env.as_ref()) {
+        anyhow::bail!("{task}: the task has no expert to measure (docs/SUITES.md)");
+    }
+    drop(env);
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results = std::sync::Mutex::new(Vec::new());
     let start = Instant::now();

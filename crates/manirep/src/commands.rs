@@ -22,6 +22,9 @@ pub fn demos(
     progress: bool,
 ) -> Result<()> {
     let env = manirep_bridge::make(task).map_err(anyhow::Error::msg)?;
+    if !manirep_eval::has_expert(env.as_ref()) {
+        bail!("{task}: the task has no expert to demonstrate it (docs/SUITES.md)");
+    }
     let (mut writer, have, from) = if out.join("zarr.json").exists() {
         let w = StoreWriter::open_append(out)?;
         let same = |k: &str, v: serde_json::Value| w.attrs().get(k) == Some(&v);

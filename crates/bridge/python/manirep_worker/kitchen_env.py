@@ -17,7 +17,7 @@ right, and the model's `left_cap` / `right_cap`.
 import numpy as np
 
 from . import package_versions
-from .mujoco_views import Views, pack, unpack
+from .mujoco_views import Views, pack, settle, unpack
 from .ood import Compiling, Knobs, split_flags
 
 # subtask: (the gymnasium-robotics task the environment is made for, the joints that decide
@@ -207,15 +207,10 @@ class KitchenEnv:
         return self.observation()
 
     def step(self, action, render):
-        import mujoco
-
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         self.env.step(a)
-        # Positions, Jacobians and renders of the state the step ended in (MuJoCo's step leaves
-        # them one substep behind), as a restored state has them; the dynamics are unchanged.
-        warm = np.array(self.data.qacc_warmstart)
-        mujoco.mj_forward(self.model, self.data)
-        self.data.qacc_warmstart[:] = warm
+        # The expert and the renders read the state the step ended in, as after a restore.
+        settle(self.model, self.data)
         self.t += 1
         success = self.success()
         done = success or self.t >= self.max_steps
@@ -234,17 +229,13 @@ class KitchenEnv:
         return [d.qpos, d.qvel, d.ctrl, d.qacc_warmstart, self.robot._last_robot_qpos]
 
     def set_state(self, state, render):
-        import mujoco
-
         words, memory = np.zeros(8), np.zeros(ArticulationExpert.MEMORY)
         self.t, self.seed = unpack(state, self._state_arrays() + [words, memory], 2, self.task)
         _set_generator_words(self.robot.np_random, words)
         self.expert.set_memory(memory)
         self.knobs.apply(self.seed)
         self.place_kitchen()
-        warm = np.array(self.data.qacc_warmstart)
-        mujoco.mj_forward(self.model, self.data)
-        self.data.qacc_warmstart[:] = warm
+        settle(self.model, self.data)
         return self.observation(render)
 
     def render(self, cameras, segmentation, depth):
@@ -306,7 +297,8 @@ class ArticulationExpert:
     APPROACH = np.array([0.0, -0.08, 0.0])
     SPEED = 0.25  # handle speed, m/s
     LOST = 0.04  # the hand this far from the handle has lost it, m
-    MEMORY = 2 + 7 + 7 + 9 + 9 + 1  # phase, closing, target, rest, start and grasp orientation, grasp angle
+    # phase, closing, target, rest, start orientation, whether holding, the grasp's orientation and angle
+    MEMORY = 2 + 7 + 7 + 9 + 1 + 9 + 1
 
     def __init__(self, model, data, joint, site, grasp, goal, robot):
         self.m, self.d, self.robot = model, data, robot
@@ -324,15 +316,15 @@ class ArticulationExpert:
         self.held = None
 
     def memory(self):
-        held = self.held or (np.full((3, 3), np.nan), np.nan)
+        held, frame, angle = (1.0, *self.held) if self.held else (0.0, np.zeros((3, 3)), 0.0)
         return np.concatenate([[self.phase, self.closing], self.target, self.rest, self.upright.ravel(),
-                               held[0].ravel(), [held[1]]])
+                               [held], frame.ravel(), [angle]])
 
     def set_memory(self, v):
         self.phase, self.closing = int(v[0]), int(v[1])
         self.target, self.rest = np.array(v[2:9]), np.array(v[9:16])
         self.upright = np.array(v[16:25]).reshape(3, 3)
-        self.held = None if np.isnan(v[34]) else (np.array(v[25:34]).reshape(3, 3), float(v[34]))
+        self.held = (np.array(v[26:35]).reshape(3, 3), float(v[35])) if v[25] else None
 
     def _jacobian(self, site):
         import mujoco

@@ -35,6 +35,17 @@ def unpack(state, arrays, tail, what):
     return [int(v) for v in s[at:]]
 
 
+def settle(model, data):
+    """Positions, Jacobians and renders of the state `data` holds (MuJoCo's step leaves them one
+    substep behind; a restored state needs them computed): a forward pass that keeps the
+    constraint solver's warm start, so the dynamics that follow are unchanged."""
+    import mujoco
+
+    warm = np.array(data.qacc_warmstart)
+    mujoco.mj_forward(model, data)
+    data.qacc_warmstart[:] = warm
+
+
 class Views:
     def __init__(self, model, data, size, free=None, turned=()):
         import mujoco

@@ -63,6 +63,10 @@ def _make(task, options):
         from .fetch_env import FetchEnv
 
         return FetchEnv(task, options)
+    if family == "adroit":
+        from .adroit_env import AdroitEnv
+
+        return AdroitEnv(task, options)
     if family == "kitchen":
         from .kitchen_env import KitchenEnv
 
@@ -71,7 +75,7 @@ def _make(task, options):
         from .metaworld_env import MetaWorldEnv
 
         return MetaWorldEnv(task, options)
-    raise ValueError(f"unknown worker task '{task}' (worker tasks: toy, robosuite:square, robosuite:square:shadow, robosuite:can:clutter-shadow, metaworld:<task>, fetch:push, fetch:pick-and-place, kitchen:<subtask>)")
+    raise ValueError(f"unknown worker task '{task}' (worker tasks: toy, robosuite:square, robosuite:square:shadow, robosuite:can:clutter-shadow, metaworld:<task>, fetch:push, fetch:pick-and-place, kitchen:<subtask>, adroit:<task>)")
 
 
 class Server:
