@@ -192,6 +192,20 @@ pub fn train(
     Ok(s)
 }
 
+/// The evaluation-time overrides of `manirep eval`'s flags.
+pub fn inference(
+    sampler: Option<&str>,
+    action_steps: Option<usize>,
+) -> Result<manirep_policy::Inference> {
+    let sampler = sampler
+        .map(|s| s.parse().map_err(anyhow::Error::msg))
+        .transpose()?;
+    Ok(manirep_policy::Inference {
+        sampler,
+        action_steps,
+    })
+}
+
 /// `manirep eval`.
 pub fn eval(
     ckpt: &Path,
@@ -199,17 +213,9 @@ pub fn eval(
     episodes: usize,
     seed: u64,
     threads: usize,
-    sampler: Option<&str>,
-    action_steps: Option<usize>,
+    inference: manirep_policy::Inference,
     out: &Path,
 ) -> Result<Vec<EpisodeResult>> {
-    let sampler = sampler
-        .map(|s| s.parse().map_err(anyhow::Error::msg))
-        .transpose()?;
-    let inference = manirep_policy::Inference {
-        sampler,
-        action_steps,
-    };
     let policy = load_policy(ckpt, true, inference, &cpu()?)?;
     evaluate_policy(policy, task, episodes, seed, threads, out)
 }

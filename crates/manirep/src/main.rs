@@ -300,8 +300,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             episodes,
             seed,
             threads,
-            sampler.as_deref(),
-            action_steps,
+            commands::inference(sampler.as_deref(), action_steps)?,
             &out,
         )
         .map(|_| ()),
