@@ -57,6 +57,10 @@ const PACKAGE: &[(&str, &str)] = &[
         include_str!("../python/manirep_worker/rigid_flow.py"),
     ),
     (
+        "task_names.py",
+        include_str!("../python/manirep_worker/task_names.py"),
+    ),
+    (
         "robomimic_file.py",
         include_str!("../python/manirep_worker/robomimic_file.py"),
     ),

@@ -173,7 +173,7 @@ fn a_crash_mid_episode_gives_the_same_trajectory() {
         }
         lows
     };
-    for task in ["metaworld:reach", "kitchen:light"] {
+    for task in ["metaworld:reach", "fetch:push", "kitchen:light"] {
         let clean = rollout(&mut start(task, json!({})));
         let dir = tempfile::tempdir().unwrap();
         let marker = dir.path().join("crashed");

@@ -17,12 +17,12 @@ experts of the frozen-encoder protocol are trained on state (`docs/SUITES.md`).
 import numpy as np
 
 from . import package_versions
-from .mujoco_views import Views, pack, settle, unpack
-from .ood import Compiling, Knobs, split_flags
+from .mujoco_views import SuiteCommands, Views, pack, settle, unpack
+from .ood import Knobs, gymnasium_make, split_flags
+from .task_names import choose_views
 
 TASKS = {"door": "Door", "hammer": "Hammer", "pen": "Pen", "relocate": "Relocate"}
 DEFAULT_CAMERAS = ["fixed", "vil_camera"]
-SIZE = 84
 # Where a nuisance object may stand: the table in front of the hand.
 TABLE = ((-0.3, -0.25), (0.3, 0.1), 0.0)
 
@@ -39,39 +39,9 @@ def free_view(env):
                         "azimuth": float(cfg.get("azimuth", 90.0)), "elevation": float(cfg.get("elevation", -45.0))}}
 
 
-def parse_task(task, views):
-    """(task, views or None for the default, render size, knobs) of `adroit:<task>[:...]`."""
-    parts, flags = split_flags(task.split(":"))
-    size, named = SIZE, None
-    if len(parts) > 2 and parts[-1].isdigit():
-        size = int(parts.pop())
-    if len(parts) == 3:
-        named = parts.pop().split("+")
-    bad = named is not None and not all(v in views for v in named)
-    if len(parts) != 2 or parts[0] != "adroit" or parts[1] not in TASKS or bad or not 16 <= size <= 512:
-        raise ValueError(
-            f"unknown adroit task '{task}' (adroit:<task>[:<view>+...][:ood-object][:ood-light][:SIZE], SIZE 16-512; "
-            f"tasks: {', '.join(TASKS)}; views: {', '.join(views)})"
-        )
-    return parts[1], named, size, flags
+class AdroitEnv(SuiteCommands):
+    family = "adroit"
 
-
-def make_adroit(task, nuisance):
-    """The unwrapped environment, its model compiled with the nuisance object appended when
-    asked (gymnasium's MuJoCo base class loads the model through its module's `mujoco`)."""
-    import gymnasium as gym
-    import gymnasium.envs.mujoco.mujoco_env as base
-
-    real = base.mujoco
-    if nuisance:
-        base.mujoco = Compiling(real)
-    try:
-        return gym.make(gym_id(task)).unwrapped
-    finally:
-        base.mujoco = real
-
-
-class AdroitEnv:
     def __init__(self, task, options):
         import gymnasium as gym
         import gymnasium_robotics
@@ -80,17 +50,12 @@ class AdroitEnv:
         self.task = task
         parts, flags = split_flags(task.split(":"))
         name = parts[1] if len(parts) > 1 and parts[1] in TASKS else "door"
-        self.env = make_adroit(name, "ood-object" in flags)
+        self.env = gymnasium_make(gym_id(name), "ood-object" in flags)
         self.model, self.data = self.env.model, self.env.data
         self.free = free_view(self.env)
-        probe = Views(self.model, self.data, 16, free=self.free)
-        names = probe.names()
-        probe.close()
-        self.name, named, self.size, flags = parse_task(task, names)
-        self.cameras = list(named or options.get("cameras", DEFAULT_CAMERAS))
-        unknown = [c for c in self.cameras if c not in names]
-        if unknown or not self.cameras:
-            raise ValueError(f"adroit: unknown views {unknown} (views: {', '.join(names)})")
+        self.name, self.cameras, self.size, flags = choose_views(
+            task, "adroit", TASKS, self.model, self.data, self.free, options, DEFAULT_CAMERAS
+        )
         self.views = Views(self.model, self.data, self.size, free=self.free)
         self.bodies = self.views.bodies
         self.knobs = Knobs(self.model, flags, TABLE)
@@ -191,25 +156,8 @@ class AdroitEnv:
         self.obs = self.env._get_obs()
         return self.observation(render)
 
-    def render(self, cameras, segmentation, depth):
-        return self.views.served(cameras or self.cameras, segmentation, depth)
-
-    def camera_matrices(self, cameras):
-        return self.views.matrices(cameras or self.cameras)
-
     def expert_action(self):
         raise ValueError(
             f"{self.task}: no expert for Adroit yet (a hand controller must be trained on state; docs/SUITES.md)"
         )
 
-    def call(self, name, args, arrays):
-        if name == "active_ids":
-            return {"ids": [self.bodies.index(n) for n in self.active], "names": self.active}, {}
-        if name == "flow":
-            cams = args.get("cameras") or self.cameras
-            return {}, self.views.rigid_flow(lambda s: self.set_state(s, False), arrays["from"], arrays["to"], cams)
-        raise ValueError(f"adroit: unknown call '{name}'")
-
-    def close(self):
-        self.views.close()
-        self.env.close()

@@ -11,36 +11,18 @@ at success (the object within 5 cm of the goal) or after 50 steps, gymnasium-rob
 import numpy as np
 
 from . import package_versions
-from .mujoco_views import Views, pack, unpack
+from .mujoco_views import SuiteCommands, Views, pack, unpack
 from .ood import Compiling, Knobs, split_flags
+from .task_names import choose_views
 
 TASKS = {"push": "FetchPush-v4", "pick-and-place": "FetchPickAndPlace-v4"}
 # The view of gymnasium-robotics' `render()` for Fetch (its DEFAULT_CAMERA_CONFIG).
 FREE = {"default": {"lookat": [1.3, 0.75, 0.55], "distance": 2.5, "azimuth": 132.0, "elevation": -14.0}}
 # The gripper camera of the model faces away from the table: not a default view.
 DEFAULT_CAMERAS = ["default", "external_camera_0"]
-SIZE = 84
 MAX_STEPS = 50
 # Where a nuisance object may stand: (x, y) bounds on the table, the table's height.
 TABLE = ((1.05, 0.45), (1.55, 1.05), 0.4)
-
-
-def parse_task(task, cameras):
-    """(gymnasium id, views or None for the default, render size, knobs) of
-    `fetch:<task>[:<view>+...][:ood-...][:SIZE]`; `cameras` lists the views there are."""
-    parts, flags = split_flags(task.split(":"))
-    size, views = SIZE, None
-    if len(parts) > 2 and parts[-1].isdigit():
-        size = int(parts.pop())
-    if len(parts) == 3:
-        views = parts.pop().split("+")
-    bad = views is not None and not all(v in cameras for v in views)
-    if len(parts) != 2 or parts[0] != "fetch" or parts[1] not in TASKS or bad or not 16 <= size <= 512:
-        raise ValueError(
-            f"unknown fetch task '{task}' (fetch:<task>[:<view>+...][:ood-object][:ood-light][:SIZE], SIZE 16-512; "
-            f"tasks: {', '.join(TASKS)}; views: {', '.join(cameras)})"
-        )
-    return TASKS[parts[1]], views, size, flags
 
 
 def make_fetch(gym_id, nuisance):
@@ -65,7 +47,9 @@ def make_fetch(gym_id, nuisance):
     return WithNuisance(**spec.kwargs)
 
 
-class FetchEnv:
+class FetchEnv(SuiteCommands):
+    family = "fetch"
+
     def __init__(self, task, options):
         import gymnasium as gym
         import gymnasium_robotics
@@ -77,17 +61,14 @@ class FetchEnv:
         flags = split_flags(task.split(":"))[1]
         self.env = make_fetch(gym_id, "ood-object" in flags)
         self.model, self.data = self.env.model, self.env.data
-        probe = Views(self.model, self.data, 16, free=FREE)
-        names = probe.names()
-        probe.close()
-        gym_id, named, self.size, flags = parse_task(task, names)
-        self.cameras = list(named or options.get("cameras", DEFAULT_CAMERAS))
-        unknown = [c for c in self.cameras if c not in names]
-        if unknown or not self.cameras:
-            raise ValueError(f"fetch: unknown views {unknown} (views: {', '.join(names)})")
+        family, self.cameras, self.size, flags = choose_views(
+            task, "fetch", TASKS, self.model, self.data, FREE, options, DEFAULT_CAMERAS
+        )
+        gym_id = TASKS[family]
         self.pick = gym_id == TASKS["pick-and-place"]
         self.views = Views(self.model, self.data, self.size, free=FREE)
         self.bodies = self.views.bodies
+        self.active = ["object0"]
         self.knobs = Knobs(self.model, flags, TABLE)
         self.seed = 0
         self.max_steps = min(int(options.get("max_steps", MAX_STEPS)), 200)
@@ -122,7 +103,7 @@ class FetchEnv:
 
     def spec(self):
         low = -np.ones(4)
-        active = ["object0"]
+        active = self.active
         return {
             "task": self.task,
             "cameras": self.cameras,
@@ -196,28 +177,12 @@ class FetchEnv:
         return self.observation(render)
 
     def render(self, cameras, segmentation, depth):
-        self.env._render_callback()
-        return self.views.served(cameras or self.cameras, segmentation, depth)
-
-    def camera_matrices(self, cameras):
-        return self.views.matrices(cameras or self.cameras)
+        self.env._render_callback()  # places the goal marker
+        return super().render(cameras, segmentation, depth)
 
     def expert_action(self):
         o = self.obs
         return np.asarray(self.expert.act(o["observation"], o["desired_goal"]), dtype=np.float32)
-
-    def call(self, name, args, arrays):
-        if name == "active_ids":
-            return {"ids": [self.bodies.index("object0")], "names": ["object0"]}, {}
-        if name == "flow":
-            cams = args.get("cameras") or self.cameras
-            return {}, self.views.rigid_flow(lambda s: self.set_state(s, False), arrays["from"], arrays["to"], cams)
-        raise ValueError(f"fetch: unknown call '{name}'")
-
-    def close(self):
-        self.views.close()
-        self.env.close()
-
 
 def toward(grip, target, gain=10.0):
     """A position action moving the gripper toward `target` (Fetch scales actions by 5 cm)."""

@@ -17,8 +17,9 @@ right, and the model's `left_cap` / `right_cap`.
 import numpy as np
 
 from . import package_versions
-from .mujoco_views import Views, pack, settle, unpack
-from .ood import Compiling, Knobs, split_flags
+from .mujoco_views import SuiteCommands, Views, pack, settle, unpack
+from .ood import Knobs, gymnasium_make, split_flags
+from .task_names import choose_views
 
 # subtask: (the gymnasium-robotics task the environment is made for, the joints that decide
 # success and their goals, the handle site, the grasp point's offset from the site). Goals are
@@ -44,51 +45,17 @@ FREE = {
     "right": {"lookat": LOOK, "distance": 2.2, "azimuth": 110.0, "elevation": -30.0},
 }
 DEFAULT_CAMERAS = ["left", "right"]
-SIZE = 84
 # gymnasium-robotics' episode limit for the kitchen.
 MAX_STEPS = 280
 # How far the kitchen moves per scenario (metres, x and y).
 SHIFT = 0.02
 # Where a nuisance object may stand: the counter in front of the robot.
 COUNTER = ((-0.55, 0.25), (0.15, 0.4), 1.6)
-ROBOT_DOFS = 9
 
 
-def parse_task(task, views):
-    """(subtask, views or None for the default, render size, knobs) of
-    `kitchen:<subtask>[:<view>+...][:ood-...][:SIZE]`; `views` lists the views there are."""
-    parts, flags = split_flags(task.split(":"))
-    size, named = SIZE, None
-    if len(parts) > 2 and parts[-1].isdigit():
-        size = int(parts.pop())
-    if len(parts) == 3:
-        named = parts.pop().split("+")
-    bad = named is not None and not all(v in views for v in named)
-    if len(parts) != 2 or parts[0] != "kitchen" or parts[1] not in SUBTASKS or bad or not 16 <= size <= 512:
-        raise ValueError(
-            f"unknown kitchen task '{task}' (kitchen:<subtask>[:<view>+...][:ood-object][:ood-light][:SIZE], SIZE 16-512; "
-            f"subtasks: {', '.join(SUBTASKS)}; views: {', '.join(views)})"
-        )
-    return parts[1], named, size, flags
+class KitchenEnv(SuiteCommands):
+    family = "kitchen"
 
-
-def make_kitchen(gym_task, nuisance):
-    """The unwrapped kitchen for one gymnasium-robotics task, its model compiled with the
-    nuisance object appended when asked (gymnasium's MuJoCo base class loads the model through
-    its module's `mujoco`)."""
-    import gymnasium as gym
-    import gymnasium.envs.mujoco.mujoco_env as base
-
-    real = base.mujoco
-    if nuisance:
-        base.mujoco = Compiling(real)
-    try:
-        return gym.make("FrankaKitchen-v1", tasks_to_complete=[gym_task]).unwrapped
-    finally:
-        base.mujoco = real
-
-
-class KitchenEnv:
     def __init__(self, task, options):
         import gymnasium as gym
         import gymnasium_robotics
@@ -97,17 +64,12 @@ class KitchenEnv:
         self.task = task
         parts, flags = split_flags(task.split(":"))
         sub = parts[1] if len(parts) > 1 and parts[1] in SUBTASKS else "microwave"
-        self.env = make_kitchen(SUBTASKS[sub][0], "ood-object" in flags)
+        self.env = gymnasium_make("FrankaKitchen-v1", "ood-object" in flags, tasks_to_complete=[SUBTASKS[sub][0]])
         self.robot = self.env.robot_env
         self.model, self.data = self.env.model, self.env.data
-        probe = Views(self.model, self.data, 16, free=FREE)
-        names = probe.names()
-        probe.close()
-        self.subtask, named, self.size, flags = parse_task(task, names)
-        self.cameras = list(named or options.get("cameras", DEFAULT_CAMERAS))
-        unknown = [c for c in self.cameras if c not in names]
-        if unknown or not self.cameras:
-            raise ValueError(f"kitchen: unknown views {unknown} (views: {', '.join(names)})")
+        self.subtask, self.cameras, self.size, flags = choose_views(
+            task, "kitchen", SUBTASKS, self.model, self.data, FREE, options, DEFAULT_CAMERAS, unit="subtask"
+        )
         self.gym_task, goals, site, grasp = SUBTASKS[self.subtask]
         m = self.model
         self.goal_qpos = [int(m.jnt_qposadr[m.joint(j).id]) for j in goals]
@@ -238,27 +200,8 @@ class KitchenEnv:
         settle(self.model, self.data)
         return self.observation(render)
 
-    def render(self, cameras, segmentation, depth):
-        return self.views.served(cameras or self.cameras, segmentation, depth)
-
-    def camera_matrices(self, cameras):
-        return self.views.matrices(cameras or self.cameras)
-
     def expert_action(self):
         return np.asarray(self.expert.act(), dtype=np.float32)
-
-    def call(self, name, args, arrays):
-        if name == "active_ids":
-            return {"ids": [self.bodies.index(n) for n in self.active], "names": self.active}, {}
-        if name == "flow":
-            cams = args.get("cameras") or self.cameras
-            return {}, self.views.rigid_flow(lambda s: self.set_state(s, False), arrays["from"], arrays["to"], cams)
-        raise ValueError(f"kitchen: unknown call '{name}'")
-
-    def close(self):
-        self.views.close()
-        self.env.close()
-
 
 def _generator_words(rng):
     """A PCG64 generator's 128-bit state and increment as eight 32-bit words (exact in f64)."""

@@ -19,15 +19,15 @@ camera matrices with them), so every view is upright.
 import numpy as np
 
 from . import package_versions
-from .mujoco_views import Views, pack, unpack
-from .ood import Knobs, compile_with_nuisance, split_flags
+from .mujoco_views import SuiteCommands, Views, pack, unpack
+from .ood import Knobs, compile_with_nuisance
+from .task_names import parse_task as parse_names
 
 CAMERAS = ["topview", "corner", "corner2", "corner3", "corner4", "behindGripper", "gripperPOV"]
 # Rendered upside down by MuJoCo: served turned by 180 degrees.
 TURNED = {"corner", "corner2", "corner4"}
 # A fixed view of the table and one that moves with the gripper, like robosuite's pair.
 DEFAULT_CAMERAS = ["corner2", "gripperPOV"]
-SIZE = 84
 # Where a nuisance object may stand: (x, y) bounds on the table, the table's height.
 TABLE = ((-0.35, 0.45), (0.35, 0.85), 0.0)
 # MetaWorld truncates every episode at 500 steps (stepping past it raises).
@@ -47,19 +47,8 @@ def task_names():
 def parse_task(task):
     """(MetaWorld environment name, cameras or None for the default, render size, knobs) of
     `metaworld:<task>[:<camera>+...][:ood-...][:SIZE]`."""
-    parts, flags = split_flags(task.split(":"))
-    size, cameras = SIZE, None
-    if len(parts) > 2 and parts[-1].isdigit():
-        size = int(parts.pop())
-    if len(parts) == 3:
-        cameras = parts.pop().split("+")
-    bad_cameras = cameras is not None and not all(c in CAMERAS for c in cameras)
-    if len(parts) != 2 or parts[0] != "metaworld" or parts[1] not in task_names() or bad_cameras or not 16 <= size <= 512:
-        raise ValueError(
-            f"unknown metaworld task '{task}' (metaworld:<task>[:<camera>+...][:ood-object][:ood-light][:SIZE], SIZE 16-512; "
-            f"cameras: {', '.join(CAMERAS)}; tasks: {', '.join(task_names())})"
-        )
-    return parts[1] + "-v3", cameras, size, flags
+    name, cameras, size, flags = parse_names(task, "metaworld", task_names(), CAMERAS)
+    return name + "-v3", cameras, size, flags
 
 
 def with_nuisance(cls):
@@ -76,7 +65,9 @@ def with_nuisance(cls):
     return WithNuisance
 
 
-class MetaWorldEnv:
+class MetaWorldEnv(SuiteCommands):
+    family = "metaworld"
+
     def __init__(self, task, options):
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
         from metaworld.policies import ENV_POLICY_MAP
@@ -101,6 +92,7 @@ class MetaWorldEnv:
         self.knobs = Knobs(self.model, flags, TABLE)
         self.seed = 0
         self.bodies = self.views.bodies
+        self.active = self.active_instances()
         self.policy = ENV_POLICY_MAP[self.name]()
         self.obs = None
         self.t = 0
@@ -135,7 +127,7 @@ class MetaWorldEnv:
 
     def spec(self):
         low = -np.ones(4)
-        active = self.active_instances()
+        active = self.active
         return {
             "task": self.task,
             "cameras": self.cameras,
@@ -217,29 +209,6 @@ class MetaWorldEnv:
         self.obs = env._get_obs()
         return self.observation(render)
 
-    def render(self, cameras, segmentation, depth):
-        return self.views.served(cameras or self.cameras, segmentation, depth)
-
-    def camera_matrices(self, cameras):
-        return self.views.matrices(cameras or self.cameras)
-
     def expert_action(self):
         return np.asarray(self.policy.get_action(self.obs), dtype=np.float32)
-
-    def call(self, name, args, arrays):
-        if name == "active_ids":
-            names = self.active_instances()
-            return {"ids": [self.bodies.index(n) for n in names], "names": names}, {}
-        if name == "flow":
-            return {}, self.rigid_flow(arrays["from"], arrays["to"], args.get("cameras"))
-        raise ValueError(f"metaworld: unknown call '{name}'")
-
-    def rigid_flow(self, state_from, state_to, cameras):
-        return self.views.rigid_flow(
-            lambda state: self.set_state(state, False), state_from, state_to, cameras or self.cameras
-        )
-
-    def close(self):
-        self.views.close()
-        self.env.close()
 

@@ -170,3 +170,27 @@ class Views:
 
     def close(self):
         self.renderer.close()
+
+
+class SuiteCommands:
+    """The worker commands every MuJoCo suite answers alike, for an environment with `family`,
+    `views`, `cameras`, `bodies`, `active` (the active objects' body names), `env` and
+    `set_state`."""
+
+    def render(self, cameras, segmentation, depth):
+        return self.views.served(cameras or self.cameras, segmentation, depth)
+
+    def camera_matrices(self, cameras):
+        return self.views.matrices(cameras or self.cameras)
+
+    def call(self, name, args, arrays):
+        if name == "active_ids":
+            return {"ids": [self.bodies.index(n) for n in self.active], "names": self.active}, {}
+        if name == "flow":
+            cams = args.get("cameras") or self.cameras
+            return {}, self.views.rigid_flow(lambda s: self.set_state(s, False), arrays["from"], arrays["to"], cams)
+        raise ValueError(f"{self.family}: unknown call '{name}'")
+
+    def close(self):
+        self.views.close()
+        self.env.close()

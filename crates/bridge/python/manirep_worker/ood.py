@@ -57,6 +57,22 @@ class Compiling:
         return getattr(self._mujoco, name)
 
 
+def gymnasium_make(gym_id, nuisance, **kwargs):
+    """The unwrapped gymnasium environment `gym_id`, its model compiled with the nuisance object
+    appended when asked (gymnasium's MuJoCo base class loads its model through its module's
+    `mujoco`)."""
+    import gymnasium as gym
+    import gymnasium.envs.mujoco.mujoco_env as base
+
+    real = base.mujoco
+    if nuisance:
+        base.mujoco = Compiling(real)
+    try:
+        return gym.make(gym_id, **kwargs).unwrapped
+    finally:
+        base.mujoco = real
+
+
 class Knobs:
     """The knobs of one environment: `region` = ((x, y) low, (x, y) high, table height) where the
     nuisance object may stand."""
