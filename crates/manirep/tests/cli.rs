@@ -163,17 +163,14 @@ fn demos_train_info_eval() {
         (logged - again).abs() <= 1e-6 * logged,
         "trainer logged {logged}, policy validate gives {again}"
     );
-    let out = manirep(&[
-        "eval",
-        "--checkpoint",
-        &run,
-        "--task",
-        "reach",
-        "--episodes",
-        "3",
-        "--out",
-        &p("eval"),
-    ]);
+    // Three scenarios with the checkpoint's settings, then with `extra` flags.
+    let eval_with = |extra: &[&str], out: &str| {
+        let mut args = vec!["eval", "--checkpoint", &run, "--task", "reach"];
+        args.extend(["--episodes", "3", "--out", out]);
+        args.extend(extra);
+        manirep(&args)
+    };
+    let out = eval_with(&[], &p("eval"));
     assert!(
         out.status.success(),
         "{}",
@@ -183,22 +180,7 @@ fn demos_train_info_eval() {
     assert_eq!(rows.lines().count(), 3);
     // Re-planning after every action: the same scenarios, other trajectories; more actions
     // per chunk than the chunk holds are refused.
-    let eval_with = |steps: &str, out: &str| {
-        manirep(&[
-            "eval",
-            "--checkpoint",
-            &run,
-            "--task",
-            "reach",
-            "--episodes",
-            "3",
-            "--action-steps",
-            steps,
-            "--out",
-            out,
-        ])
-    };
-    let out = eval_with("1", &p("eval-1"));
+    let out = eval_with(&["--action-steps", "1"], &p("eval-1"));
     assert!(
         out.status.success(),
         "{}",
@@ -207,7 +189,7 @@ fn demos_train_info_eval() {
     let replanned = std::fs::read_to_string(dir.path().join("eval-1/results.jsonl")).unwrap();
     assert_eq!(replanned.lines().count(), 3);
     assert_ne!(replanned, rows, "--action-steps 1 changed nothing");
-    let e = one_line_error(&eval_with("999", &p("eval-999")));
+    let e = one_line_error(&eval_with(&["--action-steps", "999"], &p("eval-999")));
     assert!(e.contains("999 action steps"), "{e}");
     // A policy trained on one of the task's two cameras is fed that camera alone.
     let one = p("one-camera");
