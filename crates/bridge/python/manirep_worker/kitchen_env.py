@@ -2,8 +2,9 @@
 manirep, with a scripted expert from privileged state.
 
 Task names: `kitchen:<subtask>[:<view>+<view>...][:ood-object][:ood-light][:SIZE]` (default 84)
-for the five subtasks of the multi-task fine-tuning paper ([`SUBTASKS`]: the joints that decide
-success, their goals and the handle the expert grasps). A subtask is done when its joints are
+for five single subtasks, the multi-task fine-tuning paper's with the hinge cabinet's door in
+place of its left door ([`SUBTASKS`]: the joints that decide success, their goals and the handle
+the expert grasps). A subtask is done when its joints are
 within 0.3 of their goals, gymnasium-robotics' test.
 
 Scenarios: gymnasium-robotics starts every episode from one arm pose and kitchen; its seed only
