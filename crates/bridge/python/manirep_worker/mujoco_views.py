@@ -1,6 +1,7 @@
 """Views of a MuJoCo scene for a worker environment: RGB, body ids, depth, camera matrices and
-exact flow, by camera name, with MuJoCo's `Renderer` (shadows and multisampling off: shadows
-are most of the cost).
+exact flow, by camera name, with MuJoCo's `Renderer` with shadows, multisampling, reflections
+and the skybox off: shadows are most of the cost, reflections (which draw the scene twice) and
+the skybox most of the rest (`docs/SUITES.md`). The background is then black.
 
 A view is a named camera of the model, or a free camera given by its look-at point, distance,
 azimuth and elevation (the view a suite's own `render()` shows). Views listed as turned are
@@ -58,6 +59,8 @@ class Views:
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
         model.vis.global_.offheight = max(model.vis.global_.offheight, size)
         self.renderer = mujoco.Renderer(model, size, size)
+        for flag in (mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
+            self.renderer.scene.flags[flag] = 0
         self.bodies = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) or f"body{i}" for i in range(model.nbody)]
 
     def names(self):
