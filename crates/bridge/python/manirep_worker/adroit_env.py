@@ -74,15 +74,7 @@ class AdroitEnv(SuiteCommands):
     # --- observation ---------------------------------------------------------------------
 
     def observation(self, render=True):
-        out = {
-            "low_dim": self.data.qpos[self.actuated].astype(np.float32),
-            "privileged": np.asarray(self.obs, dtype=np.float32),
-            "extra/sim_state": self.get_state(),
-        }
-        if render:
-            for cam in self.cameras:
-                out[f"image/{cam}"] = self.views.render(cam)
-        return out
+        return self.observed(self.data.qpos[self.actuated], self.obs, render)
 
     def spec(self):
         m = self.model
@@ -107,7 +99,7 @@ class AdroitEnv(SuiteCommands):
                 "active_instances": self.active,
                 "active_ids": [self.bodies.index(n) for n in self.active],
                 "cameras": {cam: {"model": "pinhole", "size": [self.size, self.size]} for cam in self.cameras},
-                "rendering": "MuJoCo Renderer, shadows off, no multisampling; `default` is gymnasium-robotics' render view",
+                "rendering": Views.SETTINGS + "; `default` is gymnasium-robotics' render view",
                 "goal_images": False,
                 # No expert yet: `manirep demos` refuses the task before it writes anything.
                 "expert": False,

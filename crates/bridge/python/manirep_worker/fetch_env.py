@@ -85,17 +85,10 @@ class FetchEnv(SuiteCommands):
 
     def observation(self, render=True):
         o = self.obs["observation"]
-        out = {
-            # Gripper position and its two finger joints.
-            "low_dim": np.concatenate([o[0:3], o[9:11]]).astype(np.float32),
-            "privileged": self._privileged(),
-            "extra/sim_state": self.get_state(),
-        }
         if render:
             self.env._render_callback()  # places the goal marker
-            for cam in self.cameras:
-                out[f"image/{cam}"] = self.views.render(cam)
-        return out
+        # Gripper position and its two finger joints.
+        return self.observed(np.concatenate([o[0:3], o[9:11]]), self._privileged(), render)
 
     def success(self):
         o = self.obs
@@ -131,7 +124,7 @@ class FetchEnv(SuiteCommands):
                     "position": {"key": "agent_pos", "columns": [0, 3]},
                     "epsilon": 0.001,
                 },
-                "rendering": "MuJoCo Renderer, shadows off, no multisampling; `default` is Fetch's own render view",
+                "rendering": Views.SETTINGS + "; `default` is Fetch's own render view",
                 # Episodes carry the expert's final frame of their scenario (goal-conditioned
                 # policies and the frozen-encoder protocol).
                 "goal_images": True,

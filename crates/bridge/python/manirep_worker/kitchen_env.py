@@ -96,19 +96,13 @@ class KitchenEnv(SuiteCommands):
         return self.data.site_xpos[self.model.site("end_effector").id]
 
     def observation(self, render=True):
-        q = self.data.qpos
-        out = {
-            # End-effector position, the two finger joints, the seven arm joints.
-            "low_dim": np.concatenate([self._hand(), q[7:9], q[:7]]).astype(np.float32),
-            # gymnasium-robotics' observation without its noise (drawing it here would move
-            # the episode's noise and the joint positions the next action integrates from).
-            "privileged": np.concatenate([q[:9], self.data.qvel[:9], q[9:], self.data.qvel[9:]]).astype(np.float32),
-            "extra/sim_state": self.get_state(),
-        }
-        if render:
-            for cam in self.cameras:
-                out[f"image/{cam}"] = self.views.render(cam)
-        return out
+        q, v = self.data.qpos, self.data.qvel
+        # End-effector position, the two finger joints, the seven arm joints.
+        low = np.concatenate([self._hand(), q[7:9], q[:7]])
+        # gymnasium-robotics' observation without its noise (drawing it here would move the
+        # episode's noise and the joint positions the next action integrates from).
+        privileged = np.concatenate([q[:9], v[:9], q[9:], v[9:]])
+        return self.observed(low, privileged, render)
 
     def success(self):
         return bool(np.linalg.norm(self.data.qpos[self.goal_qpos] - self.goal) < DONE_WITHIN)
@@ -144,7 +138,7 @@ class KitchenEnv(SuiteCommands):
                     "epsilon": 0.001,
                 },
                 "scenario": f"the kitchen shifted by up to {SHIFT} m in x and y, drawn from the seed",
-                "rendering": "MuJoCo Renderer, shadows off, no multisampling; default, left, right are free cameras",
+                "rendering": Views.SETTINGS + "; default, left, right are free cameras",
                 # Episodes carry the expert's final frame of their scenario (goal-conditioned
                 # policies and the frozen-encoder protocol).
                 "goal_images": True,

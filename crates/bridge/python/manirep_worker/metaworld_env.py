@@ -113,17 +113,8 @@ class MetaWorldEnv(SuiteCommands):
     # --- observation ---------------------------------------------------------------------
 
     def observation(self, render=True):
-        o = self.obs
-        out = {
-            # Hand position and gripper opening (MetaWorld's first four observation values).
-            "low_dim": np.asarray(o[:4], dtype=np.float32),
-            "privileged": np.asarray(o, dtype=np.float32),
-            "extra/sim_state": self.get_state(),
-        }
-        if render:
-            for cam in self.cameras:
-                out[f"image/{cam}"] = self.views.render(cam)
-        return out
+        # Hand position and gripper opening (MetaWorld's first four observation values).
+        return self.observed(self.obs[:4], self.obs, render)
 
     def spec(self):
         low = -np.ones(4)
@@ -155,7 +146,7 @@ class MetaWorldEnv(SuiteCommands):
                     "position": {"key": "agent_pos", "columns": [0, 3]},
                     "epsilon": 0.02,
                 },
-                "rendering": "MuJoCo Renderer, shadows off, no multisampling; corner, corner2, corner4 turned upright",
+                "rendering": Views.SETTINGS + "; corner, corner2, corner4 turned upright",
                 # Episodes carry the expert's final frame of their scenario (goal-conditioned
                 # policies and the frozen-encoder protocol).
                 "goal_images": True,

@@ -48,6 +48,9 @@ def settle(model, data):
 
 
 class Views:
+    # What a suite's description says of its rendering.
+    SETTINGS = "MuJoCo Renderer; shadows, multisampling, reflections and the skybox off"
+
     def __init__(self, model, data, size, free=None, turned=()):
         import mujoco
 
@@ -177,8 +180,21 @@ class Views:
 
 class SuiteCommands:
     """The worker commands every MuJoCo suite answers alike, for an environment with `family`,
-    `views`, `cameras`, `bodies`, `active` (the active objects' body names), `env` and
-    `set_state`."""
+    `views`, `cameras`, `bodies`, `active` (the active objects' body names), `env`,
+    `get_state` and `set_state`."""
+
+    def observed(self, low_dim, privileged, render):
+        """The worker's observation: `low_dim`, `privileged`, the simulator state and, when
+        asked, every camera's image."""
+        out = {
+            "low_dim": np.asarray(low_dim, dtype=np.float32),
+            "privileged": np.asarray(privileged, dtype=np.float32),
+            "extra/sim_state": self.get_state(),
+        }
+        if render:
+            for cam in self.cameras:
+                out[f"image/{cam}"] = self.views.render(cam)
+        return out
 
     def render(self, cameras, segmentation, depth):
         return self.views.served(cameras or self.cameras, segmentation, depth)
