@@ -7,6 +7,7 @@
 
 pub mod annotate;
 pub mod ground_truth;
+pub mod image_metrics;
 pub mod keys;
 pub mod loader;
 pub mod normalizer;

@@ -10,6 +10,7 @@
 
 pub mod aggregate;
 pub mod cell;
+pub mod correlation;
 pub mod report;
 pub mod schedule;
 pub mod spec;
