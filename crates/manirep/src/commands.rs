@@ -463,3 +463,62 @@ pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) ->
     println!("{report}");
     Ok(())
 }
+
+/// `manirep encoder ...`.
+pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<()> {
+    use crate::EncoderCmd;
+    use manirep_nn::Device;
+    use manirep_policy::zoo::{self, Architecture, Origin};
+    let zoo_dir = zoo.unwrap_or_else(|| manirep_bridge::python::data_dir().join("encoders"));
+    let summary = |c: &zoo::Card| {
+        let arch = match &c.architecture {
+            Architecture::Imagenet { depth } => depth.name().to_string(),
+            Architecture::Manirep { config } => {
+                format!("manirep {:?}/{:?}", config.trunk, config.pool).to_lowercase()
+            }
+        };
+        let origin = match &c.origin {
+            Origin::Import { source, .. } => format!("import ({source})"),
+            Origin::Extract {
+                checkpoint,
+                step,
+                camera,
+                ..
+            } => format!("extract {checkpoint} step {step} camera {camera}"),
+        };
+        format!(
+            "{}\t{arch}\t{}-d\t{origin}\t{}",
+            c.name, c.embedding_dim, c.id
+        )
+    };
+    match what {
+        EncoderCmd::List => {
+            let cards = zoo::list(&zoo_dir)?;
+            if cards.is_empty() {
+                eprintln!("no encoders in {}", zoo_dir.display());
+            }
+            for c in &cards {
+                println!("{}", summary(c));
+            }
+        }
+        EncoderCmd::Info { name } => {
+            let card = zoo::read_card(&zoo::resolve(&zoo_dir, &name))?;
+            println!("{}", serde_json::to_string_pretty(&card)?);
+        }
+        EncoderCmd::Import { file, name } => {
+            let device = Device::flex();
+            let card = zoo::import(&file, &zoo_dir, &name, &device)?;
+            println!("{}", summary(&card));
+        }
+        EncoderCmd::Extract {
+            checkpoint,
+            camera,
+            raw,
+            name,
+        } => {
+            let card = zoo::extract(&checkpoint, camera.as_deref(), raw, &zoo_dir, &name)?;
+            println!("{}", summary(&card));
+        }
+    }
+    Ok(())
+}

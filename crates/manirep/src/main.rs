@@ -180,6 +180,15 @@ enum Command {
         /// Cell directory holding plan.json.
         dir: PathBuf,
     },
+    /// The encoder zoo: visual encoders imported from PyTorch or extracted from policy
+    /// checkpoints, each with its preprocessing and identity.
+    Encoder {
+        #[command(subcommand)]
+        what: EncoderCmd,
+        /// Zoo directory (default: the data directory's `encoders`).
+        #[arg(long, global = true)]
+        zoo: Option<PathBuf>,
+    },
     /// Prepare the simulators' Python environment (robosuite, MetaWorld, Fetch, Kitchen) and check it.
     Setup {
         #[command(subcommand)]
@@ -205,6 +214,40 @@ enum SetupCmd {
         /// Where to create the environment (default: ~/.local/share/manirep/venv-robosuite).
         #[arg(long, conflicts_with = "python")]
         venv: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+pub(crate) enum EncoderCmd {
+    /// One line per encoder of the zoo: name, architecture, embedding width, origin, identity.
+    List,
+    /// Print an encoder's card (JSON).
+    Info {
+        /// Encoder name in the zoo, or an encoder directory.
+        name: String,
+    },
+    /// Add a torchvision-layout ResNet converted by `tools/convert_encoder.py` (torchvision,
+    /// R3M, VIP, MoCo-v3 checkpoints).
+    Import {
+        /// The converted .safetensors file.
+        file: PathBuf,
+        /// Name in the zoo.
+        #[arg(long)]
+        name: String,
+    },
+    /// Add one camera's encoder of a policy checkpoint.
+    Extract {
+        /// Checkpoint sidecar, tensor file, or run directory.
+        checkpoint: PathBuf,
+        /// Camera name (default: the checkpoint's first).
+        #[arg(long)]
+        camera: Option<String>,
+        /// The raw training weights instead of the EMA weights.
+        #[arg(long)]
+        raw: bool,
+        /// Name in the zoo.
+        #[arg(long)]
+        name: String,
     },
 }
 
@@ -384,6 +427,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("robosuite worker Python: {}", py.display());
             Ok(())
         }
+        Command::Encoder { what, zoo } => commands::encoder(what, zoo),
         Command::Bench { what } => bench::run(what),
     }
 }

@@ -17,6 +17,7 @@ pub mod conv;
 pub mod cpu;
 pub mod decoders;
 mod flex;
+pub mod imagenet;
 pub mod norm;
 pub mod obs;
 pub mod optim_kernels;

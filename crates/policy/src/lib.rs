@@ -18,6 +18,7 @@ pub mod runner;
 pub mod scheduler;
 pub mod train;
 pub mod validation;
+pub mod zoo;
 
 pub use class::{PolicyKind, PolicyNet};
 pub use config::RunConfig;

@@ -1,0 +1,520 @@
+//! Encoders as artefacts: a directory per encoder in a zoo, its weights
+//! (`encoder.safetensors`) beside a card (`encoder.json`) that says what it is, where it came
+//! from, what input it expects and its identity (a hash of the weights, which keys every
+//! cache of its embeddings).
+//!
+//! Encoders enter the zoo by [`import`] (a torchvision-layout ResNet converted from PyTorch by
+//! `tools/convert_encoder.py`: torchvision's own, R3M, VIP, MoCo-v3) or [`extract`] (one
+//! camera's encoder of any manirep policy checkpoint). [`Encoder::open`] loads one and
+//! [`Encoder::embed`] maps frames in [0, 1] to embeddings with the encoder's own
+//! preprocessing: the centre crop the policy was trained with, or the resize to 224 x 224 and
+//! ImageNet normalisation the ImageNet networks expect.
+
+use crate::checkpoint::{self, TensorMap};
+use anyhow::{Context, Result, bail};
+use manirep_nn::imagenet::{ImagenetResnet, ResnetDepth, fold_batch_norm};
+use manirep_nn::vision::{EncoderConfig, VisionEncoder};
+use manirep_nn::{Device, Tensor, TensorData, params};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::{Path, PathBuf};
+
+/// The card's file name in an encoder's directory.
+pub const CARD: &str = "encoder.json";
+/// The weights' file name in an encoder's directory.
+pub const WEIGHTS: &str = "encoder.safetensors";
+/// The card format this build writes and reads.
+const FORMAT: u32 = 1;
+/// The prefix of every tensor in an encoder's weights.
+const PREFIX: &str = "encoder";
+/// torchvision's BatchNorm epsilon.
+const BN_EPS: f64 = 1e-5;
+/// ImageNet's channel means and standard deviations, as torchvision normalises.
+const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// The network of an encoder.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum Architecture {
+    /// A torchvision ResNet with BatchNorm folded ([`ImagenetResnet`]).
+    Imagenet { depth: ResnetDepth },
+    /// A manirep camera encoder (trunk and pooling head of `policy.encoder`).
+    Manirep { config: EncoderConfig },
+}
+
+/// What an encoder does to frames in [0, 1] before its network: centre crop, bilinear resize
+/// (half-pixel centres, no antialiasing, as PyTorch's `interpolate`), then per-channel
+/// `(x - mean) / std`.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Preprocess {
+    /// Centre crop (height, width), before any resize.
+    pub center_crop: Option<[usize; 2]>,
+    /// Resize to (height, width).
+    pub resize: Option<[usize; 2]>,
+    /// Channel means subtracted.
+    pub mean: [f32; 3],
+    /// Channel standard deviations divided by.
+    pub std: [f32; 3],
+}
+
+impl Preprocess {
+    /// torchvision's ImageNet evaluation input for square frames: 224 x 224, normalised.
+    pub fn imagenet() -> Self {
+        Self {
+            center_crop: None,
+            resize: Some([224, 224]),
+            mean: IMAGENET_MEAN,
+            std: IMAGENET_STD,
+        }
+    }
+
+    /// Frames (B, 3, H, W) in [0, 1] to the network's input, and its height and width.
+    pub fn apply(
+        &self,
+        frames: &[f32],
+        b: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<(Vec<f32>, [usize; 2])> {
+        if frames.len() != b * 3 * h * w {
+            bail!(
+                "encoder input: {} values for {b} frames of 3 x {h} x {w}",
+                frames.len()
+            );
+        }
+        let (mut x, mut size) = (frames.to_vec(), [h, w]);
+        if let Some([ch, cw]) = self.center_crop {
+            if ch > h || cw > w {
+                bail!(
+                    "encoder input: {h} x {w} frames are smaller than the encoder's {ch} x {cw} crop"
+                );
+            }
+            x = crop(&x, b * 3, size, [(h - ch) / 2, (w - cw) / 2], [ch, cw]);
+            size = [ch, cw];
+        }
+        if let Some(out) = self.resize
+            && out != size
+        {
+            x = resize_bilinear(&x, b * 3, size, out);
+            size = out;
+        }
+        let plane = size[0] * size[1];
+        for (i, v) in x.iter_mut().enumerate() {
+            let c = (i / plane) % 3;
+            *v = (*v - self.mean[c]) / self.std[c];
+        }
+        Ok((x, size))
+    }
+}
+
+/// Cut `[top, left] + size` out of each of `planes` planes of `from`.
+fn crop(
+    x: &[f32],
+    planes: usize,
+    [h, w]: [usize; 2],
+    [top, left]: [usize; 2],
+    [ch, cw]: [usize; 2],
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(planes * ch * cw);
+    for p in 0..planes {
+        for y in 0..ch {
+            let row = p * h * w + (top + y) * w + left;
+            out.extend_from_slice(&x[row..row + cw]);
+        }
+    }
+    out
+}
+
+/// Source index and weight of the next pixel for each output index, with half-pixel centres
+/// and the top / left edge clamped (PyTorch's bilinear, `align_corners=False`).
+fn taps(input: usize, output: usize) -> Vec<(usize, usize, f32)> {
+    let scale = input as f64 / output as f64;
+    (0..output)
+        .map(|o| {
+            let src = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
+            let i0 = (src.floor() as usize).min(input - 1);
+            let i1 = (i0 + 1).min(input - 1);
+            (i0, i1, (src - i0 as f64) as f32)
+        })
+        .collect()
+}
+
+/// Bilinear resize of each of `planes` planes from `[h, w]` to `[oh, ow]`.
+fn resize_bilinear(x: &[f32], planes: usize, [h, w]: [usize; 2], [oh, ow]: [usize; 2]) -> Vec<f32> {
+    let (ty, tx) = (taps(h, oh), taps(w, ow));
+    let mut out = Vec::with_capacity(planes * oh * ow);
+    for p in 0..planes {
+        let plane = &x[p * h * w..(p + 1) * h * w];
+        for &(y0, y1, ly) in &ty {
+            for &(x0, x1, lx) in &tx {
+                let top = plane[y0 * w + x0] * (1.0 - lx) + plane[y0 * w + x1] * lx;
+                let bottom = plane[y1 * w + x0] * (1.0 - lx) + plane[y1 * w + x1] * lx;
+                out.push(top * (1.0 - ly) + bottom * ly);
+            }
+        }
+    }
+    out
+}
+
+/// Where an encoder came from.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum Origin {
+    /// Converted PyTorch weights.
+    Import {
+        /// The converted file, as given.
+        file: String,
+        /// The checkpoint family the converter named (torchvision, r3m, vip, mocov3).
+        source: String,
+    },
+    /// One camera of a manirep policy checkpoint.
+    Extract {
+        /// The checkpoint's sidecar.
+        checkpoint: String,
+        /// Its training step.
+        step: usize,
+        /// The camera whose encoder this is.
+        camera: String,
+        /// "ema" or "model": which of the checkpoint's weights.
+        weights: String,
+    },
+}
+
+/// An encoder's card.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Card {
+    /// Card format.
+    pub format: u32,
+    /// The encoder's name in its zoo (its directory's name).
+    pub name: String,
+    /// The network.
+    pub architecture: Architecture,
+    /// Its input.
+    pub preprocess: Preprocess,
+    /// Values per embedding.
+    pub embedding_dim: usize,
+    /// Where it came from.
+    pub origin: Origin,
+    /// The first 16 hex digits of the SHA-256 of its weights file: the identity caches use.
+    pub id: String,
+    /// manirep version that wrote it.
+    pub manirep_version: String,
+}
+
+// One per loaded encoder: the size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
+enum Net {
+    Imagenet(ImagenetResnet),
+    Manirep(VisionEncoder),
+}
+
+/// A loaded encoder.
+pub struct Encoder {
+    /// Its card.
+    pub card: Card,
+    net: Net,
+    device: Device,
+}
+
+impl Encoder {
+    /// Load the encoder of directory `dir`.
+    pub fn open(dir: &Path, device: &Device) -> Result<Self> {
+        let card = read_card(dir)?;
+        let weights = dir.join(WEIGHTS);
+        let tensors = checkpoint::read_safetensors(&weights)?;
+        let net = match &card.architecture {
+            Architecture::Imagenet { depth } => Net::Imagenet(checkpoint::load_module(
+                ImagenetResnet::new(*depth, device),
+                &tensors,
+                PREFIX,
+                device,
+                &weights,
+            )?),
+            Architecture::Manirep { config } => Net::Manirep(checkpoint::load_module(
+                config.init(device),
+                &tensors,
+                PREFIX,
+                device,
+                &weights,
+            )?),
+        };
+        Ok(Self {
+            card,
+            net,
+            device: device.clone(),
+        })
+    }
+
+    /// Embeddings (B, embedding_dim), row-major, of frames (B, 3, H, W) in [0, 1].
+    pub fn embed(&self, frames: &[f32], b: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+        let (x, [ih, iw]) = self.card.preprocess.apply(frames, b, h, w)?;
+        let x = Tensor::<4>::from_data(TensorData::new(x, [b, 3, ih, iw]), &self.device);
+        let e = match &self.net {
+            Net::Imagenet(n) => n.forward(x),
+            Net::Manirep(n) => n.forward(x),
+        };
+        Ok(params::to_vec(&e))
+    }
+}
+
+/// Read and check the card of directory `dir`.
+pub fn read_card(dir: &Path) -> Result<Card> {
+    let path = dir.join(CARD);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!(
+            "encoder {}: no {CARD} (not an encoder directory?)",
+            dir.display()
+        )
+    })?;
+    let card: Card =
+        serde_json::from_str(&text).with_context(|| format!("encoder card {}", path.display()))?;
+    if card.format != FORMAT {
+        bail!(
+            "encoder card {}: format {} (this build reads {FORMAT})",
+            path.display(),
+            card.format
+        );
+    }
+    Ok(card)
+}
+
+/// The directory of encoder `name` in `zoo`, or `name` itself when it is a directory path.
+pub fn resolve(zoo: &Path, name: &str) -> PathBuf {
+    let direct = Path::new(name);
+    if direct.join(CARD).is_file() {
+        direct.to_path_buf()
+    } else {
+        zoo.join(name)
+    }
+}
+
+/// Every encoder of `zoo` by name; a directory without a readable card is an error naming it.
+pub fn list(zoo: &Path) -> Result<Vec<Card>> {
+    let mut cards = Vec::new();
+    let Ok(entries) = std::fs::read_dir(zoo) else {
+        return Ok(cards);
+    };
+    for e in entries {
+        let path = e?.path();
+        let hidden = path
+            .file_name()
+            .is_some_and(|n| n.to_string_lossy().starts_with('.'));
+        if path.is_dir() && !hidden {
+            cards.push(read_card(&path)?);
+        }
+    }
+    cards.sort_by(|a, b| a.name.cmp(&b.name));
+    Ok(cards)
+}
+
+fn check_name(name: &str) -> Result<()> {
+    let ok = !name.is_empty()
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || "._-".contains(c));
+    if !ok {
+        bail!("encoder name '{name}': use letters, digits, '.', '_' and '-'");
+    }
+    Ok(())
+}
+
+/// Write an encoder into `zoo/name` whole or not at all (a hidden staging directory renamed
+/// into place); an existing encoder of that name is an error.
+fn write_entry(zoo: &Path, card: Card, tensors: &TensorMap) -> Result<Card> {
+    check_name(&card.name)?;
+    let dest = zoo.join(&card.name);
+    if dest.exists() {
+        bail!(
+            "encoder '{}' already exists in {} (pick another --name)",
+            card.name,
+            zoo.display()
+        );
+    }
+    let staging = zoo.join(format!(".{}.tmp{}", card.name, std::process::id()));
+    let _ = std::fs::remove_dir_all(&staging);
+    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
+    let bytes = checkpoint::to_safetensors(tensors)?;
+    let digest = Sha256::digest(&bytes);
+    let card = Card {
+        id: digest.iter().take(8).map(|b| format!("{b:02x}")).collect(),
+        ..card
+    };
+    checkpoint::write_atomic(&staging.join(WEIGHTS), &bytes)?;
+    checkpoint::write_atomic(
+        &staging.join(CARD),
+        serde_json::to_string_pretty(&card)?.as_bytes(),
+    )?;
+    std::fs::rename(&staging, &dest)
+        .with_context(|| format!("moving {} to {}", staging.display(), dest.display()))?;
+    Ok(card)
+}
+
+/// The architecture named in a converted file's metadata.
+fn converted_metadata(file: &Path) -> Result<(ResnetDepth, String)> {
+    let bytes =
+        std::fs::read(file).with_context(|| format!("encoder weights {}", file.display()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("encoder weights {}: not a safetensors file", file.display()))?;
+    let get = |k: &str| meta.metadata().as_ref().and_then(|m| m.get(k)).cloned();
+    let arch = get("arch").with_context(|| {
+        format!("encoder weights {}: no 'arch' in its metadata (convert it with tools/convert_encoder.py)", file.display())
+    })?;
+    let depth = match arch.as_str() {
+        "resnet18" => ResnetDepth::Resnet18,
+        "resnet50" => ResnetDepth::Resnet50,
+        other => bail!(
+            "encoder weights {}: architecture '{other}' is not one manirep imports (resnet18, resnet50)",
+            file.display()
+        ),
+    };
+    Ok((depth, get("source").unwrap_or_else(|| "torchvision".into())))
+}
+
+/// Import a converted torchvision-layout ResNet as encoder `name` of `zoo`.
+pub fn import(file: &Path, zoo: &Path, name: &str, device: &Device) -> Result<Card> {
+    check_name(name)?;
+    let (depth, source) = converted_metadata(file)?;
+    let torch = checkpoint::read_safetensors(file)?;
+    let get = |key: &str| -> Result<&(Vec<usize>, Vec<f32>)> {
+        torch
+            .get(key)
+            .with_context(|| format!("encoder weights {}: no tensor '{key}'", file.display()))
+    };
+    let mut tensors = TensorMap::new();
+    for (path, kernel, bn) in ImagenetResnet::torch_names(depth) {
+        let (shape, k) = get(&kernel)?;
+        let stats: Vec<&[f32]> = ["weight", "bias", "running_mean", "running_var"]
+            .iter()
+            .map(|s| get(&format!("{bn}.{s}")).map(|t| t.1.as_slice()))
+            .collect::<Result<_>>()?;
+        if stats.iter().any(|s| s.len() != shape[0]) {
+            bail!(
+                "encoder weights {}: '{bn}' does not match '{kernel}' ({} channels)",
+                file.display(),
+                shape[0]
+            );
+        }
+        let (w, b) = fold_batch_norm(k, [stats[0], stats[1], stats[2], stats[3]], BN_EPS);
+        tensors.insert(format!("{PREFIX}/{path}.weight"), (shape.clone(), w));
+        tensors.insert(format!("{PREFIX}/{path}.bias"), (vec![shape[0]], b));
+    }
+    // Loading checks every shape before anything is written.
+    checkpoint::load_module(
+        ImagenetResnet::new(depth, device),
+        &tensors,
+        PREFIX,
+        device,
+        file,
+    )?;
+    write_entry(
+        zoo,
+        Card {
+            format: FORMAT,
+            name: name.into(),
+            architecture: Architecture::Imagenet { depth },
+            preprocess: Preprocess::imagenet(),
+            embedding_dim: depth.features(),
+            origin: Origin::Import {
+                file: file.display().to_string(),
+                source,
+            },
+            id: String::new(),
+            manirep_version: env!("CARGO_PKG_VERSION").into(),
+        },
+        &tensors,
+    )
+}
+
+/// Extract camera `camera` (default: the first) of a policy checkpoint as encoder `name` of
+/// `zoo`, from its EMA weights unless `raw`.
+pub fn extract(
+    ckpt: &Path,
+    camera: Option<&str>,
+    raw: bool,
+    zoo: &Path,
+    name: &str,
+) -> Result<Card> {
+    check_name(name)?;
+    let side_path = checkpoint::resolve(ckpt)?;
+    let side = checkpoint::read_sidecar(&side_path)?;
+    let cams = &side.config.data.cameras;
+    let index = match camera {
+        None => 0,
+        Some(c) => cams.iter().position(|n| n == c).with_context(|| {
+            format!(
+                "checkpoint {}: no camera '{c}' (it has {})",
+                side_path.display(),
+                cams.join(", ")
+            )
+        })?,
+    };
+    let camera = cams.get(index).cloned().unwrap_or_else(|| "camera0".into());
+    let weights = if raw { "model" } else { "ema" };
+    let all = checkpoint::read_safetensors(&side_path.with_file_name(&side.tensors))?;
+    let from = format!("{weights}/obs_encoder.cameras.{index}.");
+    let tensors: TensorMap = all
+        .into_iter()
+        .filter_map(|(k, v)| {
+            k.strip_prefix(&from)
+                .map(|rest| (format!("{PREFIX}/{rest}"), v))
+        })
+        .collect();
+    if tensors.is_empty() {
+        bail!(
+            "checkpoint {}: no tensors under '{from}'",
+            side_path.display()
+        );
+    }
+    let config = side.config.policy.encoder.clone();
+    let out_dim = config.out_dim;
+    write_entry(
+        zoo,
+        Card {
+            format: FORMAT,
+            name: name.into(),
+            architecture: Architecture::Manirep { config },
+            preprocess: Preprocess {
+                center_crop: side.config.policy.crop,
+                resize: None,
+                mean: [0.0; 3],
+                std: [1.0; 3],
+            },
+            embedding_dim: out_dim,
+            origin: Origin::Extract {
+                checkpoint: side_path.display().to_string(),
+                step: side.step,
+                camera,
+                weights: weights.into(),
+            },
+            id: String::new(),
+            manirep_version: env!("CARGO_PKG_VERSION").into(),
+        },
+        &tensors,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bilinear_matches_half_pixel_centres() {
+        // 2 -> 4: PyTorch gives [a, 0.75a + 0.25b, 0.25a + 0.75b, b].
+        let out = resize_bilinear(&[0.0, 1.0], 1, [1, 2], [1, 4]);
+        assert_eq!(out, vec![0.0, 0.25, 0.75, 1.0]);
+        let same = resize_bilinear(&[0.1, 0.2, 0.3, 0.4], 1, [2, 2], [2, 2]);
+        assert_eq!(same, vec![0.1, 0.2, 0.3, 0.4]);
+    }
+
+    #[test]
+    fn names_are_checked() {
+        assert!(check_name("r3m-resnet50_v1.2").is_ok());
+        for bad in ["", ".hidden", "a/b", "x y"] {
+            assert!(check_name(bad).is_err(), "{bad}");
+        }
+    }
+}
