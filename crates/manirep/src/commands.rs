@@ -510,6 +510,21 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
             let card = zoo::import(&file, &zoo_dir, &name, &device)?;
             println!("{}", summary(&card));
         }
+        EncoderCmd::Embed {
+            store,
+            encoder,
+            cameras,
+            quiet,
+        } => {
+            let enc = zoo::Encoder::open(&zoo::resolve(&zoo_dir, &encoder), &Device::flex())?;
+            let cams: Option<Vec<String>> =
+                cameras.map(|c| c.split(',').map(|s| s.trim().to_string()).collect());
+            for done in
+                manirep_policy::embedding::embed_store(&store, &enc, cams.as_deref(), !quiet)?
+            {
+                println!("{}", serde_json::to_string(&done)?);
+            }
+        }
         EncoderCmd::Extract {
             checkpoint,
             camera,

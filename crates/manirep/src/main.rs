@@ -235,6 +235,21 @@ pub(crate) enum EncoderCmd {
         #[arg(long)]
         name: String,
     },
+    /// Encode every frame (and goal frame) of a store once with an encoder, into the store
+    /// (`embed_<id>_<camera>`); resumable, and a second run skips what is there.
+    Embed {
+        /// Store path.
+        store: PathBuf,
+        /// Encoder name in the zoo, or an encoder directory.
+        #[arg(long)]
+        encoder: String,
+        /// Comma-separated cameras (default: every camera's frames and goal frames).
+        #[arg(long)]
+        cameras: Option<String>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Add one camera's encoder of a policy checkpoint.
     Extract {
         /// Checkpoint sidecar, tensor file, or run directory.
