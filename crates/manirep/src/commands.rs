@@ -469,12 +469,15 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
     use crate::EncoderCmd;
     use manirep_nn::Device;
     use manirep_policy::zoo::{self, Architecture, Origin};
-    let zoo_dir = zoo.unwrap_or_else(|| manirep_bridge::python::data_dir().join("encoders"));
+    use serde_json::json;
+    let zoo_dir = zoo_dir(zoo);
     let summary = |c: &zoo::Card| {
         let arch = match &c.architecture {
             Architecture::Imagenet { depth } => depth.name().to_string(),
             Architecture::Manirep { config } => {
-                format!("manirep {:?}/{:?}", config.trunk, config.pool).to_lowercase()
+                let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
+                let (trunk, pool) = (json!(config.trunk), json!(config.pool));
+                format!("manirep {}/{}", name(trunk), name(pool))
             }
         };
         let origin = match &c.origin {
@@ -535,5 +538,47 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
             println!("{}", summary(&card));
         }
     }
+    Ok(())
+}
+
+/// The zoo directory: `--zoo`, else the data directory's `encoders`.
+fn zoo_dir(zoo: Option<PathBuf>) -> PathBuf {
+    zoo.unwrap_or_else(|| manirep_bridge::python::data_dir().join("encoders"))
+}
+
+/// `manirep frozen ...`.
+pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
+    use manirep_policy::frozen_bc::{self, TrainSpec};
+    let crate::FrozenCmd::Bc {
+        store,
+        encoder,
+        zoo,
+        out,
+        cameras,
+        no_goal,
+        demos,
+        steps,
+        seed,
+    } = what;
+    let mut spec = TrainSpec {
+        cameras: cameras.map(|c| c.split(',').map(|s| s.trim().to_string()).collect()),
+        goal: no_goal.then_some(false),
+        demos,
+        ..TrainSpec::default()
+    };
+    spec.head.steps = steps;
+    spec.head.seed = seed;
+    let dir = manirep_policy::zoo::resolve(&zoo_dir(zoo), &encoder);
+    let t0 = std::time::Instant::now();
+    let card = frozen_bc::train(&store, &dir, &out, &spec, &manirep_nn::Device::flex())?;
+    let last = card.curve.last().expect("at least one curve point");
+    println!(
+        "{}",
+        serde_json::json!({
+            "out": out, "encoder": card.encoder_name, "train_episodes": card.train_episodes,
+            "val_episodes": card.val_episodes, "steps": last.step, "train_loss": last.train_loss,
+            "val_loss": last.val_loss, "seconds": t0.elapsed().as_secs_f64(),
+        })
+    );
     Ok(())
 }

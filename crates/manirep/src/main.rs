@@ -189,6 +189,11 @@ enum Command {
         #[arg(long, global = true)]
         zoo: Option<PathBuf>,
     },
+    /// Heads on a frozen encoder's cached embeddings (seed 003): behaviour cloning and probes.
+    Frozen {
+        #[command(subcommand)]
+        what: FrozenCmd,
+    },
     /// Prepare the simulators' Python environment (robosuite, MetaWorld, Fetch, Kitchen) and check it.
     Setup {
         #[command(subcommand)]
@@ -263,6 +268,41 @@ pub(crate) enum EncoderCmd {
         /// Name in the zoo.
         #[arg(long)]
         name: String,
+    },
+}
+
+#[derive(Subcommand)]
+pub(crate) enum FrozenCmd {
+    /// Behaviour cloning: an MLP [256, 128, 64] from the scene (and goal) embeddings to the
+    /// action, 10,000 steps of 256 frames at lr 8e-4; `manirep eval --checkpoint OUT` rolls it out.
+    Bc {
+        /// Store whose frames `manirep encoder embed` encoded.
+        #[arg(long)]
+        store: PathBuf,
+        /// Encoder name in the zoo, or an encoder directory.
+        #[arg(long)]
+        encoder: String,
+        /// Zoo directory (default: the data directory's `encoders`).
+        #[arg(long)]
+        zoo: Option<PathBuf>,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Comma-separated cameras (default: every camera with embeddings).
+        #[arg(long)]
+        cameras: Option<String>,
+        /// Ignore the store's goal frames.
+        #[arg(long)]
+        no_goal: bool,
+        /// Training episodes kept after the validation split (5, 10, 40 in seed 003).
+        #[arg(long)]
+        demos: Option<usize>,
+        /// Gradient steps.
+        #[arg(long, default_value_t = 10_000)]
+        steps: usize,
+        /// Seed of the split, initialisation and batches.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
 }
 
@@ -443,6 +483,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Encoder { what, zoo } => commands::encoder(what, zoo),
+        Command::Frozen { what } => commands::frozen(what),
         Command::Bench { what } => bench::run(what),
     }
 }

@@ -12,6 +12,8 @@ pub mod checkpoint;
 pub mod class;
 pub mod config;
 pub mod embedding;
+pub mod frozen;
+pub mod frozen_bc;
 pub mod model;
 pub mod objective;
 pub mod optim;

@@ -42,6 +42,10 @@ pub trait ChunkPolicy: Send + Sync {
         histories: &[Vec<Observation>],
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<Vec<f32>>>>;
+    /// Whether it reads the scenario's goal frames (`Observation::goal`).
+    fn wants_goal(&self) -> bool {
+        false
+    }
 }
 
 /// A trained policy network with what inference needs besides its weights.
@@ -264,6 +268,11 @@ pub fn load_policy(
     inference: Inference,
     device: &Device,
 ) -> Result<Arc<dyn ChunkPolicy>> {
+    if crate::frozen_bc::is_frozen_bc(path) {
+        return Ok(Arc::new(crate::frozen_bc::FrozenBcPolicy::load(
+            path, device,
+        )?));
+    }
     let side_path = checkpoint::resolve(path)?;
     let side = checkpoint::read_sidecar(&side_path)?;
     side.config.policy.kind.visit(Load {
@@ -327,6 +336,10 @@ impl Runner {
 }
 
 impl Policy for Runner {
+    fn wants_goal(&self) -> bool {
+        self.policy.wants_goal()
+    }
+
     fn reset(&mut self, seed: u64) {
         self.history.clear();
         self.queue.clear();
