@@ -482,6 +482,7 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
         };
         let origin = match &c.origin {
             Origin::Import { source, .. } => format!("import ({source})"),
+            Origin::Random { seed } => format!("random (seed {seed})"),
             Origin::Extract {
                 checkpoint,
                 step,
@@ -528,6 +529,20 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
                 println!("{}", serde_json::to_string(&done)?);
             }
         }
+        EncoderCmd::Init {
+            config,
+            crop,
+            seed,
+            name,
+        } => {
+            let cfg = RunConfig::load(&config, &[]).map_err(anyhow::Error::msg)?;
+            let crop = match crop {
+                Some(c) => Some(parse_hw(&c)?),
+                None => cfg.policy.crop,
+            };
+            let card = zoo::init_random(&cfg.policy.encoder, crop, seed, &zoo_dir, &name)?;
+            println!("{}", summary(&card));
+        }
         EncoderCmd::Extract {
             checkpoint,
             camera,
@@ -546,31 +561,84 @@ fn zoo_dir(zoo: Option<PathBuf>) -> PathBuf {
     zoo.unwrap_or_else(|| manirep_bridge::python::data_dir().join("encoders"))
 }
 
+/// "HxW" as [height, width].
+fn parse_hw(text: &str) -> Result<[usize; 2]> {
+    let parse = |s: &str| s.trim().parse::<usize>().ok().filter(|&v| v > 0);
+    match text.split_once('x').map(|(h, w)| (parse(h), parse(w))) {
+        Some((Some(h), Some(w))) => Ok([h, w]),
+        _ => bail!("'{text}': expected HxW, e.g. 40x40"),
+    }
+}
+
 /// `manirep frozen ...`.
 pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
-    use manirep_policy::frozen_bc::{self, TrainSpec};
-    let crate::FrozenCmd::Bc {
-        store,
-        encoder,
-        zoo,
-        out,
-        cameras,
-        no_goal,
-        demos,
-        steps,
-        seed,
-    } = what;
-    let mut spec = TrainSpec {
-        cameras: cameras.map(|c| c.split(',').map(|s| s.trim().to_string()).collect()),
-        goal: no_goal.then_some(false),
-        demos,
-        ..TrainSpec::default()
-    };
-    spec.head.steps = steps;
-    spec.head.seed = seed;
-    let dir = manirep_policy::zoo::resolve(&zoo_dir(zoo), &encoder);
+    match what {
+        crate::FrozenCmd::Probe {
+            store,
+            encoder,
+            zoo,
+            camera,
+            steps,
+            seed,
+        } => frozen_probe(&store, &zoo_dir(zoo), &encoder, &camera, steps, seed),
+        crate::FrozenCmd::Bc {
+            store,
+            encoder,
+            zoo,
+            out,
+            cameras,
+            no_goal,
+            demos,
+            steps,
+            seed,
+        } => {
+            let mut spec = manirep_policy::frozen_bc::TrainSpec {
+                cameras: cameras.map(|c| c.split(',').map(|s| s.trim().to_string()).collect()),
+                goal: no_goal.then_some(false),
+                demos,
+                ..Default::default()
+            };
+            (spec.head.steps, spec.head.seed) = (steps, seed);
+            frozen_bc(&store, &zoo_dir(zoo), &encoder, &out, &spec)
+        }
+    }
+}
+
+/// `manirep frozen probe`: one JSON line per target.
+fn frozen_probe(
+    store: &Path,
+    zoo: &Path,
+    encoder: &str,
+    camera: &str,
+    steps: usize,
+    seed: u64,
+) -> Result<()> {
+    use manirep_policy::{frozen::HeadConfig, probe, zoo as z};
+    let card = z::read_card(&z::resolve(zoo, encoder))?;
+    let reader = manirep_data::store::EpisodeStore::open(store)?;
+    let mut cfg = HeadConfig::linear_probe();
+    (cfg.steps, cfg.seed) = (steps, seed);
+    let device = manirep_nn::Device::flex();
+    for s in probe::keypoint_probes(&reader, &card.id, camera, 0.1, &cfg, &device)? {
+        let mut line = serde_json::to_value(&s)?;
+        line["encoder"] = card.name.clone().into();
+        println!("{line}");
+    }
+    Ok(())
+}
+
+/// `manirep frozen bc`: trains, then one JSON line with the last curve point.
+fn frozen_bc(
+    store: &Path,
+    zoo: &Path,
+    encoder: &str,
+    out: &Path,
+    spec: &manirep_policy::frozen_bc::TrainSpec,
+) -> Result<()> {
+    let dir = manirep_policy::zoo::resolve(zoo, encoder);
     let t0 = std::time::Instant::now();
-    let card = frozen_bc::train(&store, &dir, &out, &spec, &manirep_nn::Device::flex())?;
+    let card =
+        manirep_policy::frozen_bc::train(store, &dir, out, spec, &manirep_nn::Device::flex())?;
     let last = card.curve.last().expect("at least one curve point");
     println!(
         "{}",

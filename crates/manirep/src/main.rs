@@ -255,6 +255,21 @@ pub(crate) enum EncoderCmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Add a manirep encoder with freshly drawn weights (the random-initialisation baseline).
+    Init {
+        /// The architecture: a preset's `policy.encoder` (cpu-small, paper, ...) or a config file.
+        #[arg(long, default_value = "cpu-small")]
+        config: String,
+        /// Centre crop HxW the encoder reads (default: the config's `policy.crop`).
+        #[arg(long)]
+        crop: Option<String>,
+        /// Initialisation seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Name in the zoo.
+        #[arg(long)]
+        name: String,
+    },
     /// Add one camera's encoder of a policy checkpoint.
     Extract {
         /// Checkpoint sidecar, tensor file, or run directory.
@@ -273,6 +288,28 @@ pub(crate) enum EncoderCmd {
 
 #[derive(Subcommand)]
 pub(crate) enum FrozenCmd {
+    /// Linear keypoint probes: agent, object, object rotation and goal from one camera's
+    /// cached embeddings, scored by validation loss (one JSON line per target).
+    Probe {
+        /// Store whose frames `manirep encoder embed` encoded.
+        #[arg(long)]
+        store: PathBuf,
+        /// Encoder name in the zoo, or an encoder directory.
+        #[arg(long)]
+        encoder: String,
+        /// Zoo directory (default: the data directory's `encoders`).
+        #[arg(long)]
+        zoo: Option<PathBuf>,
+        /// Camera whose embeddings the probes read.
+        #[arg(long)]
+        camera: String,
+        /// Gradient steps per probe.
+        #[arg(long, default_value_t = 10_000)]
+        steps: usize,
+        /// Seed of the split, initialisation and batches.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Behaviour cloning: an MLP [256, 128, 64] from the scene (and goal) embeddings to the
     /// action, 10,000 steps of 256 frames at lr 8e-4; `manirep eval --checkpoint OUT` rolls it out.
     Bc {

@@ -17,6 +17,7 @@ pub mod frozen_bc;
 pub mod model;
 pub mod objective;
 pub mod optim;
+pub mod probe;
 pub mod runner;
 pub mod scheduler;
 pub mod train;

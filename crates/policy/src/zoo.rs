@@ -4,8 +4,8 @@
 //! cache of its embeddings).
 //!
 //! Encoders enter the zoo by [`import`] (a torchvision-layout ResNet converted from PyTorch by
-//! `tools/convert_encoder.py`: torchvision's own, R3M, VIP, MoCo-v3) or [`extract`] (one
-//! camera's encoder of any manirep policy checkpoint). [`Encoder::open`] loads one and
+//! `tools/convert_encoder.py`: torchvision's own, R3M, VIP, MoCo-v3), [`extract`] (one
+//! camera's encoder of any manirep policy checkpoint) or [`init_random`] (the random baseline). [`Encoder::open`] loads one and
 //! [`Encoder::embed`] maps frames in [0, 1] to embeddings with the encoder's own
 //! preprocessing: the centre crop the policy was trained with, or the resize to 224 x 224 and
 //! ImageNet normalisation the ImageNet networks expect.
@@ -168,6 +168,11 @@ pub enum Origin {
         file: String,
         /// The checkpoint family the converter named (torchvision, r3m, vip, mocov3).
         source: String,
+    },
+    /// Freshly drawn weights: the random-initialisation baseline.
+    Random {
+        /// The initialisation seed.
+        seed: u64,
     },
     /// One camera of a manirep policy checkpoint.
     Extract {
@@ -422,6 +427,43 @@ pub fn import(file: &Path, zoo: &Path, name: &str, device: &Device) -> Result<Ca
                 file: file.display().to_string(),
                 source,
             },
+            id: String::new(),
+            manirep_version: env!("CARGO_PKG_VERSION").into(),
+        },
+        &tensors,
+    )
+}
+
+/// A manirep camera encoder of `config` with weights drawn from `seed` (the random-init
+/// encoder every diagnostics study compares against), reading the centre `crop` of a frame.
+pub fn init_random(
+    config: &EncoderConfig,
+    crop: Option<[usize; 2]>,
+    seed: u64,
+    zoo: &Path,
+    name: &str,
+) -> Result<Card> {
+    check_name(name)?;
+    let device = Device::flex();
+    let enc = manirep_nn::backend::seeded_module(&device, seed, || config.init(&device));
+    let mut tensors = TensorMap::new();
+    checkpoint::add_module(&mut tensors, PREFIX, &enc);
+    write_entry(
+        zoo,
+        Card {
+            format: FORMAT,
+            name: name.into(),
+            architecture: Architecture::Manirep {
+                config: config.clone(),
+            },
+            preprocess: Preprocess {
+                center_crop: crop,
+                resize: None,
+                mean: [0.0; 3],
+                std: [1.0; 3],
+            },
+            embedding_dim: config.out_dim,
+            origin: Origin::Random { seed },
             id: String::new(),
             manirep_version: env!("CARGO_PKG_VERSION").into(),
         },

@@ -173,3 +173,27 @@ fn an_extracted_camera_embeds_as_the_policy_does() {
     let want = params::to_vec(&policy.model.obs_encoder.camera(1).forward(x));
     assert_eq!(got, want);
 }
+
+#[test]
+fn random_encoders_are_reproducible_by_seed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let zoo_dir = tmp.path().join("zoo");
+    let config = manirep_nn::vision::EncoderConfig::cpu_small();
+    let a = zoo::init_random(&config, Some([40, 40]), 3, &zoo_dir, "a").unwrap();
+    let b = zoo::init_random(&config, Some([40, 40]), 3, &zoo_dir, "b").unwrap();
+    let c = zoo::init_random(&config, Some([40, 40]), 4, &zoo_dir, "c").unwrap();
+    assert_eq!(a.id, b.id, "same seed, same weights");
+    assert_ne!(a.id, c.id);
+    assert!(matches!(a.origin, Origin::Random { seed: 3 }));
+    let enc = Encoder::open(&zoo_dir.join("a"), &Device::flex()).unwrap();
+    assert_eq!(
+        enc.embed(&vec![0.5; 3 * 48 * 48], 1, 48, 48).unwrap().len(),
+        64
+    );
+    assert!(
+        enc.embed(&vec![0.5; 3 * 32 * 32], 1, 32, 32)
+            .unwrap_err()
+            .to_string()
+            .contains("40 x 40 crop")
+    );
+}
