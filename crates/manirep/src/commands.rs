@@ -581,25 +581,15 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
             steps,
             seed,
         } => frozen_probe(&store, &zoo_dir(zoo), &encoder, &camera, steps, seed),
-        crate::FrozenCmd::Bc {
-            store,
-            encoder,
-            zoo,
-            out,
-            cameras,
-            no_goal,
-            demos,
-            steps,
-            seed,
-        } => {
-            let mut spec = manirep_policy::frozen_bc::TrainSpec {
-                cameras: cameras.map(|c| c.split(',').map(|s| s.trim().to_string()).collect()),
-                goal: no_goal.then_some(false),
-                demos,
-                ..Default::default()
-            };
-            (spec.head.steps, spec.head.seed) = (steps, seed);
-            frozen_bc(&store, &zoo_dir(zoo), &encoder, &out, &spec)
+        crate::FrozenCmd::Bc(args) => {
+            let mut cfg = manirep_policy::frozen::HeadConfig::bc();
+            (cfg.steps, cfg.seed) = (args.steps, args.seed);
+            frozen_train(args, manirep_policy::frozen_policy::Method::Bc(cfg))
+        }
+        crate::FrozenCmd::Iql(args) => {
+            let mut cfg = manirep_policy::iql::IqlConfig::default();
+            (cfg.steps, cfg.seed) = (args.steps, args.seed);
+            frozen_train(args, manirep_policy::frozen_policy::Method::Iql(cfg))
         }
     }
 }
@@ -627,25 +617,37 @@ fn frozen_probe(
     Ok(())
 }
 
-/// `manirep frozen bc`: trains, then one JSON line with the last curve point.
-fn frozen_bc(
-    store: &Path,
-    zoo: &Path,
-    encoder: &str,
-    out: &Path,
-    spec: &manirep_policy::frozen_bc::TrainSpec,
+/// `manirep frozen bc` / `iql`: trains, then one JSON line with the last curve point.
+fn frozen_train(
+    args: crate::FrozenTrainArgs,
+    method: manirep_policy::frozen_policy::Method,
 ) -> Result<()> {
-    let dir = manirep_policy::zoo::resolve(zoo, encoder);
+    let spec = manirep_policy::frozen_policy::TrainSpec {
+        cameras: args
+            .cameras
+            .map(|c| c.split(',').map(|s| s.trim().to_string()).collect()),
+        goal: args.no_goal.then_some(false),
+        demos: args.demos,
+        method,
+        ..Default::default()
+    };
+    let dir = manirep_policy::zoo::resolve(&zoo_dir(args.zoo), &args.encoder);
     let t0 = std::time::Instant::now();
-    let card =
-        manirep_policy::frozen_bc::train(store, &dir, out, spec, &manirep_nn::Device::flex())?;
+    let card = manirep_policy::frozen_policy::train(
+        &args.store,
+        &dir,
+        &args.out,
+        &spec,
+        &manirep_nn::Device::flex(),
+    )?;
     let last = card.curve.last().expect("at least one curve point");
     println!(
         "{}",
         serde_json::json!({
-            "out": out, "encoder": card.encoder_name, "train_episodes": card.train_episodes,
-            "val_episodes": card.val_episodes, "steps": last.step, "train_loss": last.train_loss,
-            "val_loss": last.val_loss, "seconds": t0.elapsed().as_secs_f64(),
+            "out": args.out, "encoder": card.encoder_name, "method": card.method.name(),
+            "train_episodes": card.train_episodes, "val_episodes": card.val_episodes,
+            "steps": last.step, "train_loss": last.train_loss, "val_loss": last.val_loss,
+            "seconds": t0.elapsed().as_secs_f64(),
         })
     );
     Ok(())

@@ -312,35 +312,42 @@ pub(crate) enum FrozenCmd {
     },
     /// Behaviour cloning: an MLP [256, 128, 64] from the scene (and goal) embeddings to the
     /// action, 10,000 steps of 256 frames at lr 8e-4; `manirep eval --checkpoint OUT` rolls it out.
-    Bc {
-        /// Store whose frames `manirep encoder embed` encoded.
-        #[arg(long)]
-        store: PathBuf,
-        /// Encoder name in the zoo, or an encoder directory.
-        #[arg(long)]
-        encoder: String,
-        /// Zoo directory (default: the data directory's `encoders`).
-        #[arg(long)]
-        zoo: Option<PathBuf>,
-        /// Output directory.
-        #[arg(long)]
-        out: PathBuf,
-        /// Comma-separated cameras (default: every camera with embeddings).
-        #[arg(long)]
-        cameras: Option<String>,
-        /// Ignore the store's goal frames.
-        #[arg(long)]
-        no_goal: bool,
-        /// Training episodes kept after the validation split (5, 10, 40 in seed 003).
-        #[arg(long)]
-        demos: Option<usize>,
-        /// Gradient steps.
-        #[arg(long, default_value_t = 10_000)]
-        steps: usize,
-        /// Seed of the split, initialisation and batches.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-    },
+    Bc(FrozenTrainArgs),
+    /// Reward-free IQL: critics by IQ-Learn from the expert transitions, V by expectile 0.7,
+    /// an advantage-weighted actor (beta 3), 10,000 steps of 256; evaluated like `bc`.
+    Iql(FrozenTrainArgs),
+}
+
+/// What `manirep frozen bc` and `frozen iql` read and write.
+#[derive(clap::Args)]
+pub(crate) struct FrozenTrainArgs {
+    /// Store whose frames `manirep encoder embed` encoded.
+    #[arg(long)]
+    pub store: PathBuf,
+    /// Encoder name in the zoo, or an encoder directory.
+    #[arg(long)]
+    pub encoder: String,
+    /// Zoo directory (default: the data directory's `encoders`).
+    #[arg(long)]
+    pub zoo: Option<PathBuf>,
+    /// Output directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Comma-separated cameras (default: every camera with embeddings).
+    #[arg(long)]
+    pub cameras: Option<String>,
+    /// Ignore the store's goal frames.
+    #[arg(long)]
+    pub no_goal: bool,
+    /// Training episodes kept after the validation split (5, 10, 40 in seed 003).
+    #[arg(long)]
+    pub demos: Option<usize>,
+    /// Gradient steps.
+    #[arg(long, default_value_t = 10_000)]
+    pub steps: usize,
+    /// Seed of the split, initialisation and batches.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 #[derive(Subcommand)]

@@ -268,8 +268,8 @@ pub fn load_policy(
     inference: Inference,
     device: &Device,
 ) -> Result<Arc<dyn ChunkPolicy>> {
-    if crate::frozen_bc::is_frozen_bc(path) {
-        return Ok(Arc::new(crate::frozen_bc::FrozenBcPolicy::load(
+    if crate::frozen_policy::is_frozen_policy(path) {
+        return Ok(Arc::new(crate::frozen_policy::FrozenPolicy::load(
             path, device,
         )?));
     }

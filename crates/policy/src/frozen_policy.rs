@@ -1,14 +1,16 @@
-//! Behaviour cloning on a frozen encoder (seed 003's BC): trained from a store's cached
-//! embeddings, saved as a directory (`frozen_bc.json` + `head.safetensors`) that names its
-//! encoder by zoo directory and identity, and evaluated like any policy: `manirep eval
-//! --checkpoint DIR` embeds each observation (and the scenario's goal frames) with that
-//! encoder and regresses the next action.
+//! Policies on a frozen encoder (seed 003): behaviour cloning ([`crate::frozen`]) or
+//! reward-free IQL ([`crate::iql`]), trained from a store's cached embeddings, saved as a
+//! directory (`frozen_policy.json` + `head.safetensors`, the actor) that names its encoder by
+//! zoo directory and identity, and evaluated like any policy: `manirep eval --checkpoint DIR`
+//! embeds each observation (and the scenario's goal frames) with that encoder and maps it to
+//! the next action.
 
 use crate::checkpoint::{self, write_atomic};
 use crate::config::RunConfig;
 use crate::frozen::{
     self, CurvePoint, HeadConfig, Inputs, Mlp, Rows, Standardizer, pick, read_f32,
 };
+use crate::iql::{self, IqlConfig, Transitions};
 use crate::runner::ChunkPolicy;
 use crate::zoo::{self, Encoder};
 use anyhow::{Context, Result, bail};
@@ -23,11 +25,47 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
-/// The card of a frozen-encoder BC policy.
-pub const CARD: &str = "frozen_bc.json";
+/// The card of a frozen-encoder policy.
+pub const CARD: &str = "frozen_policy.json";
 const HEAD: &str = "head.safetensors";
 
-/// What `manirep frozen train` was asked to do.
+/// How the actor learns from the embeddings.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum Method {
+    /// Behaviour cloning.
+    Bc(HeadConfig),
+    /// Reward-free implicit Q-learning.
+    Iql(IqlConfig),
+}
+
+impl Method {
+    /// Its name in reports.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Method::Bc(_) => "bc",
+            Method::Iql(_) => "iql",
+        }
+    }
+
+    /// The actor's hidden widths.
+    fn hidden(&self) -> &[usize] {
+        match self {
+            Method::Bc(h) => &h.hidden,
+            Method::Iql(c) => &c.hidden,
+        }
+    }
+
+    /// The seed of the split, the initialisation and the batches.
+    pub fn seed(&self) -> u64 {
+        match self {
+            Method::Bc(h) => h.seed,
+            Method::Iql(c) => c.seed,
+        }
+    }
+}
+
+/// What `manirep frozen bc` / `frozen iql` was asked to do.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct TrainSpec {
     /// Cameras (default: every camera whose frames the encoder embedded).
@@ -38,8 +76,8 @@ pub struct TrainSpec {
     pub demos: Option<usize>,
     /// Episodes held out for the validation loss.
     pub val_ratio: f64,
-    /// The head's training.
-    pub head: HeadConfig,
+    /// How the actor learns.
+    pub method: Method,
 }
 
 impl Default for TrainSpec {
@@ -49,12 +87,12 @@ impl Default for TrainSpec {
             goal: None,
             demos: None,
             val_ratio: 0.1,
-            head: HeadConfig::bc(),
+            method: Method::Bc(HeadConfig::bc()),
         }
     }
 }
 
-/// A trained frozen-encoder BC policy's card.
+/// A trained frozen-encoder policy's card.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Card {
     /// The encoder's directory (a zoo entry).
@@ -67,8 +105,8 @@ pub struct Card {
     pub input_std: Standardizer,
     /// Action normalisation.
     pub actions: MinMax,
-    /// The head's training.
-    pub head: HeadConfig,
+    /// How the actor learned.
+    pub method: Method,
     /// The store it trained on.
     pub store: PathBuf,
     /// Training and validation episodes.
@@ -144,7 +182,7 @@ pub fn train(
     let (train_eps, val_eps) = manirep_data::sampler::split_episodes(
         store.num_episodes(),
         spec.val_ratio,
-        spec.head.seed,
+        spec.method.seed(),
         spec.demos,
     );
     let frames = |eps: &[usize]| -> Vec<usize> {
@@ -165,7 +203,18 @@ pub fn train(
         input_std.apply(&mut rows.x);
         actions.normalize(&mut rows.y);
     }
-    let (head, curve) = frozen::fit(&train_rows, &val_rows, [din, dout], &spec.head, device)?;
+    let (head, curve) = match &spec.method {
+        Method::Bc(cfg) => frozen::fit(&train_rows, &val_rows, [din, dout], cfg, device)?,
+        Method::Iql(cfg) => {
+            let next = transitions(&store, &train_eps, &x, din, &input_std);
+            let tr = Transitions {
+                rows: train_rows,
+                next: next.0,
+                done: next.1,
+            };
+            iql::fit(&tr, &val_rows, [din, dout], cfg, device)?
+        }
+    };
     let card = Card {
         encoder_dir: std::fs::canonicalize(encoder_dir)
             .unwrap_or_else(|_| encoder_dir.to_path_buf()),
@@ -173,7 +222,7 @@ pub fn train(
         inputs,
         input_std,
         actions,
-        head: spec.head.clone(),
+        method: spec.method.clone(),
         store: store_path.to_path_buf(),
         train_episodes: train_eps.len(),
         val_episodes: val_eps.len(),
@@ -192,13 +241,36 @@ pub fn train(
     Ok(card)
 }
 
+/// The standardised next state of every frame of `episodes` (in their frame order) and
+/// whether it is its episode's last (whose next state is itself).
+fn transitions(
+    store: &EpisodeStore,
+    episodes: &[usize],
+    x: &[f32],
+    din: usize,
+    std: &Standardizer,
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut next, mut done) = (Vec::new(), Vec::new());
+    for &e in episodes {
+        let r = store.episode_range(e);
+        for f in r.clone() {
+            let last = f + 1 == r.end;
+            let g = if last { f } else { f + 1 };
+            next.extend_from_slice(&x[g * din..(g + 1) * din]);
+            done.push(if last { 1.0 } else { 0.0 });
+        }
+    }
+    std.apply(&mut next);
+    (next, done)
+}
+
 /// Whether `path` is a frozen-encoder BC policy directory.
-pub fn is_frozen_bc(path: &Path) -> bool {
+pub fn is_frozen_policy(path: &Path) -> bool {
     path.join(CARD).is_file()
 }
 
 /// A loaded frozen-encoder BC policy.
-pub struct FrozenBcPolicy {
+pub struct FrozenPolicy {
     card: Card,
     config: RunConfig,
     encoder: Encoder,
@@ -209,7 +281,7 @@ pub struct FrozenBcPolicy {
     goals: Mutex<HashMap<u64, Vec<f32>>>,
 }
 
-impl FrozenBcPolicy {
+impl FrozenPolicy {
     /// Load the policy of directory `dir`.
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
         let card_path = dir.join(CARD);
@@ -231,14 +303,14 @@ impl FrozenBcPolicy {
         let din = card.input_std.mean.len();
         let tensors = checkpoint::read_safetensors(&dir.join(HEAD))?;
         let head = checkpoint::load_module(
-            Mlp::new(din, &card.head.hidden, card.actions.dim(), device),
+            Mlp::new(din, card.method.hidden(), card.actions.dim(), device),
             &tensors,
             "head",
             device,
             &dir.join(HEAD),
         )?;
         let mut config = RunConfig::load("cpu-small", &[]).map_err(anyhow::Error::msg)?;
-        config.name = "frozen-bc".into();
+        config.name = format!("frozen-{}", card.method.name());
         config.data.cameras = card
             .inputs
             .cameras
@@ -318,7 +390,7 @@ impl FrozenBcPolicy {
     }
 }
 
-impl ChunkPolicy for FrozenBcPolicy {
+impl ChunkPolicy for FrozenPolicy {
     fn config(&self) -> &RunConfig {
         &self.config
     }

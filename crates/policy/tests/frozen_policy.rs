@@ -1,4 +1,4 @@
-//! Behaviour cloning on a frozen encoder: trained from a store's cached embeddings, it learns
+//! Behaviour cloning and reward-free IQL on a frozen encoder: trained from a store's cached embeddings, it learns
 //! actions that depend on the frame, and the saved policy, run on observations the way
 //! `manirep eval` runs it, acts as the trained head does on the cached embeddings.
 
@@ -7,7 +7,9 @@ use manirep_data::{Image, Observation};
 use manirep_nn::Device;
 use manirep_policy::ChunkPolicy;
 use manirep_policy::embedding::embed_store;
-use manirep_policy::frozen_bc::{FrozenBcPolicy, TrainSpec, train};
+use manirep_policy::frozen::HeadConfig;
+use manirep_policy::frozen_policy::{FrozenPolicy, Method, TrainSpec, train};
+use manirep_policy::iql::IqlConfig;
 use manirep_policy::zoo::{self, Encoder};
 use rand::SeedableRng;
 use std::path::Path;
@@ -28,8 +30,35 @@ fn frame(e: usize, t: usize) -> (Vec<u8>, [f32; 2]) {
     (px, [col as f32, (e % 3) as f32])
 }
 
+fn bc() -> Method {
+    Method::Bc(HeadConfig {
+        steps: 600,
+        eval_every: 300,
+        ..HeadConfig::bc()
+    })
+}
+
+fn iql() -> Method {
+    Method::Iql(IqlConfig {
+        steps: 800,
+        eval_every: 400,
+        ..IqlConfig::default()
+    })
+}
+
 #[test]
 fn frozen_bc_learns_and_acts_as_trained() {
+    learns_and_acts_as_trained(bc());
+}
+
+#[test]
+fn frozen_iql_learns_and_acts_as_trained() {
+    learns_and_acts_as_trained(iql());
+}
+
+/// Train `method` on a store whose action is the column of a square in the frame, then run
+/// the saved policy on observations.
+fn learns_and_acts_as_trained(method: Method) {
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("s.zarr");
     let mut w = StoreWriter::create(&store, Default::default()).unwrap();
@@ -55,12 +84,11 @@ fn frozen_bc_learns_and_acts_as_trained() {
     let enc = Encoder::open(&zoo_dir.join("dp"), &device).unwrap();
 
     let out = tmp.path().join("bc");
-    let mut spec = TrainSpec {
+    let spec = TrainSpec {
         val_ratio: 0.25,
+        method,
         ..TrainSpec::default()
     };
-    spec.head.steps = 600;
-    spec.head.eval_every = 300;
     let err = train(&store, &zoo_dir.join("dp"), &out, &spec, &device)
         .unwrap_err()
         .to_string();
@@ -73,7 +101,8 @@ fn frozen_bc_learns_and_acts_as_trained() {
     let last = card.curve.last().unwrap();
     assert!(
         last.val_loss < 0.1,
-        "validation loss {} after {} steps",
+        "{}: validation loss {} after {} steps",
+        card.method.name(),
         last.val_loss,
         last.step
     );
@@ -82,7 +111,7 @@ fn frozen_bc_learns_and_acts_as_trained() {
         "refuses to overwrite"
     );
 
-    let policy = FrozenBcPolicy::load(&out, &device).unwrap();
+    let policy = FrozenPolicy::load(&out, &device).unwrap();
     assert_eq!(policy.config().data.cameras, vec!["image_top"]);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let (mut err_sum, mut n) = (0.0, 0);
@@ -107,7 +136,8 @@ fn frozen_bc_learns_and_acts_as_trained() {
     // Columns span 4..40 pixels: the policy places the square within a few.
     assert!(
         err_sum / (n as f32) < 4.0,
-        "mean column error {}",
+        "{}: mean column error {}",
+        card.method.name(),
         err_sum / n as f32
     );
 }
