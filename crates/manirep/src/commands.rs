@@ -581,6 +581,43 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
             steps,
             seed,
         } => frozen_probe(&store, &zoo_dir(zoo), &encoder, &camera, steps, seed),
+        crate::FrozenCmd::Recon {
+            store,
+            encoder,
+            zoo,
+            camera,
+            offsets,
+            steps,
+            seed,
+        } => {
+            use manirep_policy::{recon_probe, zoo as z};
+            let card = z::read_card(&z::resolve(&zoo_dir(zoo), &encoder))?;
+            let reader = manirep_data::store::EpisodeStore::open(&store)?;
+            for o in offsets.split(',') {
+                let offset = o
+                    .trim()
+                    .parse()
+                    .with_context(|| format!("--offsets: '{o}' is not a frame count"))?;
+                let cfg = recon_probe::ReconConfig {
+                    offset,
+                    steps,
+                    seed,
+                    ..Default::default()
+                };
+                let score = recon_probe::reconstruction_probe(
+                    &reader,
+                    &card.id,
+                    &camera,
+                    0.1,
+                    &cfg,
+                    &manirep_nn::Device::flex(),
+                )?;
+                let mut line = serde_json::to_value(&score)?;
+                line["encoder"] = card.name.clone().into();
+                println!("{line}");
+            }
+            Ok(())
+        }
         crate::FrozenCmd::Bc(args) => {
             let mut cfg = manirep_policy::frozen::HeadConfig::bc();
             (cfg.steps, cfg.seed) = (args.steps, args.seed);

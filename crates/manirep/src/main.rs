@@ -310,6 +310,32 @@ pub(crate) enum FrozenCmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Reconstruction probes: four transposed convolutions draw the frame `offset` steps
+    /// ahead from one camera's cached embedding; pixel MSE, Sobel-edge MSE and edge SSIM on
+    /// held-out episodes (one JSON line per offset).
+    Recon {
+        /// Store whose frames `manirep encoder embed` encoded.
+        #[arg(long)]
+        store: PathBuf,
+        /// Encoder name in the zoo, or an encoder directory.
+        #[arg(long)]
+        encoder: String,
+        /// Zoo directory (default: the data directory's `encoders`).
+        #[arg(long)]
+        zoo: Option<PathBuf>,
+        /// Camera whose embeddings and frames the probes read.
+        #[arg(long)]
+        camera: String,
+        /// Comma-separated frame offsets (the seed's 0, 5 and 20).
+        #[arg(long, default_value = "0,5,20")]
+        offsets: String,
+        /// Gradient steps per probe.
+        #[arg(long, default_value_t = 3_000)]
+        steps: usize,
+        /// Seed of the split, initialisation and batches.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Behaviour cloning: an MLP [256, 128, 64] from the scene (and goal) embeddings to the
     /// action, 10,000 steps of 256 frames at lr 8e-4; `manirep eval --checkpoint OUT` rolls it out.
     Bc(FrozenTrainArgs),

@@ -1,4 +1,5 @@
-//! Seed 000's auxiliary-task decoders and their losses.
+//! The representation objectives' decoders (seed 000's auxiliary tasks, seed 003's reconstruction
+//! probe) and their losses.
 //!
 //! * [`MapDecoder`]: a DCGAN-style generator for dense maps (image reconstruction, mask logits,
 //!   optical flow). The latent is projected by one linear layer to a `channels x H' x W'` map,
@@ -11,6 +12,7 @@
 //!   and 84 rather than 96 resized down). [`stages_to`] is the stage count that just reaches
 //!   a target; with fewer stages a bilinear resize brings the head's output up to it.
 //! * [`KeypointDecoder`]: an MLP latent -> 128 -> 64 -> 4 x 2.
+//! * [`ReconDecoder`]: seed 003's reconstruction probe, four transposed convolutions.
 //! * Losses: [`mse`], [`masked_mse`] (keypoints with a validity mask), [`bce_with_logits`]
 //!   (the paper's sigmoid + BCE in its stable form) and [`UncertaintyWeights`], learnable
 //!   homoscedastic-uncertainty weights over several task losses.
@@ -21,6 +23,7 @@ use crate::conv::Conv2d;
 use crate::norm::group_norm_relu;
 use crate::profile::{OpShape, linear, note};
 use burn::module::{Module, Param};
+use burn::nn::conv::{ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::module::interpolate;
@@ -277,6 +280,64 @@ impl MapDecoder {
     /// Resolution of the head's output for a `target`-sized map (before any final resize).
     pub fn head_hw(&self, target: [usize; 2]) -> [usize; 2] {
         head_hw(self.grid, self.stages.len(), target)
+    }
+}
+
+/// Seed 003's reconstruction probe (§5.2): the embedding projected by one linear layer to a
+/// `channels x ceil(H / 16) x ceil(W / 16)` map, then four 4 x 4 transposed convolutions of
+/// stride 2 (ReLU between, channels halving, 3 at the end and a sigmoid: pixels in [0, 1]),
+/// then a bilinear resize where 16 does not divide the frame.
+#[derive(Module, Debug)]
+pub struct ReconDecoder {
+    project: Linear,
+    ups: Vec<ConvTranspose2d>,
+    #[module(skip)]
+    channels: usize,
+}
+
+/// Transposed-convolution layers of a [`ReconDecoder`].
+pub const RECON_LAYERS: usize = 4;
+
+impl ReconDecoder {
+    /// A decoder from `latent` values to `out_hw` frames, starting at `channels`.
+    pub fn new(latent: usize, channels: usize, out_hw: [usize; 2], device: &Device) -> Self {
+        let [gh, gw] = out_hw.map(|v| v.div_ceil(1 << RECON_LAYERS));
+        let widths: Vec<usize> = (0..RECON_LAYERS)
+            .map(|i| (channels >> i).max(8))
+            .chain(std::iter::once(3))
+            .collect();
+        Self {
+            project: LinearConfig::new(latent, channels * gh * gw).init(device),
+            ups: widths
+                .windows(2)
+                .map(|w| {
+                    ConvTranspose2dConfig::new([w[0], w[1]], [4, 4])
+                        .with_stride([2, 2])
+                        .with_padding([1, 1])
+                        .init(device)
+                })
+                .collect(),
+            channels,
+        }
+    }
+
+    /// Embeddings (B, latent) -> frames (B, 3, H, W) in [0, 1], `[H, W] = out_hw`.
+    pub fn forward(&self, latent: Tensor<2>, out_hw: [usize; 2]) -> Tensor<4> {
+        let [b, _] = latent.dims();
+        let [gh, gw] = out_hw.map(|v| v.div_ceil(1 << RECON_LAYERS));
+        let mut x = linear(&self.project, latent).reshape([b, self.channels, gh, gw]);
+        let last = self.ups.len() - 1;
+        for (i, up) in self.ups.iter().enumerate() {
+            x = up.forward(x);
+            if i < last {
+                x = relu(x);
+            }
+        }
+        let [_, _, h, w] = x.dims();
+        if [h, w] != out_hw {
+            x = resize(x, out_hw, InterpolateMode::Bilinear);
+        }
+        burn::tensor::activation::sigmoid(x)
     }
 }
 

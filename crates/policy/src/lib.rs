@@ -19,6 +19,7 @@ pub mod model;
 pub mod objective;
 pub mod optim;
 pub mod probe;
+pub mod recon_probe;
 pub mod runner;
 pub mod scheduler;
 pub mod train;
