@@ -557,7 +557,7 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
 }
 
 /// The zoo directory: `--zoo`, else the data directory's `encoders`.
-fn zoo_dir(zoo: Option<PathBuf>) -> PathBuf {
+pub(crate) fn zoo_dir(zoo: Option<PathBuf>) -> PathBuf {
     zoo.unwrap_or_else(|| manirep_bridge::python::data_dir().join("encoders"))
 }
 

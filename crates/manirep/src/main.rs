@@ -189,6 +189,46 @@ enum Command {
         #[arg(long, global = true)]
         zoo: Option<PathBuf>,
     },
+    /// Pretrain an encoder by representation objectives alone (the action loss weighted 0),
+    /// then add its camera encoder to the zoo: image (holistic reconstruction), mask and
+    /// keypoints (supervised from the simulator's ground truth; `manirep annotate` first).
+    Pretrain {
+        /// Comma-separated objectives: image, mask, keypoints, flow.
+        #[arg(long)]
+        objective: String,
+        /// Episode store of the frames (and their ground truth).
+        #[arg(long)]
+        store: PathBuf,
+        /// The network and training recipe: a preset or TOML file (its policy.encoder is the
+        /// encoder trained) [default: the objective's PushT preset, `pusht-<objective>`, with
+        /// its CPU-sized decoders].
+        #[arg(long)]
+        config: Option<String>,
+        /// The camera whose encoder enters the zoo (default: the config's first).
+        #[arg(long)]
+        camera: Option<String>,
+        /// Optimisation steps.
+        #[arg(long, default_value_t = 5_000)]
+        steps: usize,
+        /// Training seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Run directory (a rerun resumes it).
+        #[arg(long)]
+        out: PathBuf,
+        /// Name in the zoo.
+        #[arg(long)]
+        name: String,
+        /// Zoo directory (default: the data directory's `encoders`).
+        #[arg(long)]
+        zoo: Option<PathBuf>,
+        /// Further `section.key=value` overrides.
+        #[arg(long)]
+        set: Vec<String>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Heads on a frozen encoder's cached embeddings (seed 003): behaviour cloning and probes.
     Frozen {
         #[command(subcommand)]
@@ -554,6 +594,40 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Encoder { what, zoo } => commands::encoder(what, zoo),
         Command::Frozen { what } => commands::frozen(what),
+        Command::Pretrain {
+            objective,
+            store,
+            config,
+            camera,
+            steps,
+            seed,
+            out,
+            name,
+            zoo,
+            set,
+            quiet,
+        } => {
+            let mut set = set;
+            set.extend([
+                format!("aux.tasks=[{objective}]"),
+                "aux.action_weight=0".into(),
+                "aux.weight=1".into(),
+                format!("train.steps={steps}"),
+                format!("train.seed={seed}"),
+            ]);
+            let resume = out.join("checkpoints").join("latest.json").is_file();
+            let config = config.unwrap_or_else(|| format!("pusht-{objective}"));
+            commands::train(&config, Some(store), &out, &set, resume, !quiet)?;
+            let card = manirep_policy::zoo::extract(
+                &out,
+                camera.as_deref(),
+                false,
+                &commands::zoo_dir(zoo),
+                &name,
+            )?;
+            println!("{}\t{}-d\t{}", card.name, card.embedding_dim, card.id);
+            Ok(())
+        }
         Command::Bench { what } => bench::run(what),
     }
 }

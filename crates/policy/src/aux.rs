@@ -1,5 +1,6 @@
 //! Joint training with representation objectives (the auxiliary-task paper): the joint
-//! objective L = w * L_aux + L_action on the policy's own per-camera encoder latents, the
+//! objective L = w * L_aux + L_action (L_action times `aux.action_weight`: 0 pretrains the
+//! encoder by the tasks alone) on the policy's own per-camera encoder latents, the
 //! cosine between the two objectives' gradients on the shared encoders, PCGrad, and what a
 //! checkpoint shows of its heads. The objectives themselves are in [`crate::objective`].
 //!
@@ -155,7 +156,13 @@ impl<M: PolicyNet> StepPass<'_, M> {
         if p.encoder.frozen {
             feats = feats.detach();
         }
-        let action = model.action_loss(feats.clone(), self.batch, self.cfg, self.dims, &mut rng);
+        // Pretraining by the tasks alone skips the action head's passes: its loss would be
+        // weighted 0 and its gradients never applied.
+        let action = if self.cfg.aux.action_weight == 0.0 {
+            Tensor::<1>::zeros([1], self.device)
+        } else {
+            model.action_loss(feats.clone(), self.batch, self.cfg, self.dims, &mut rng)
+        };
         let action_v = action.clone().into_scalar::<f32>() as f64;
         let Some(heads) = model.aux_heads() else {
             return JointLoss {
@@ -182,8 +189,9 @@ impl<M: PolicyNet> StepPass<'_, M> {
             .map(|(t, v)| (*t, v.clone().into_scalar::<f32>() as f64))
             .collect();
         let weighted = l.total * self.cfg.aux.weight as f32;
+        let action_part = action.clone() * self.cfg.aux.action_weight as f32;
         JointLoss {
-            total: weighted.clone() + action.clone(),
+            total: weighted.clone() + action_part,
             action: action_v,
             aux,
             weighted_aux: Some(weighted),

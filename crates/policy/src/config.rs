@@ -202,6 +202,10 @@ pub struct AuxConfig {
     /// w in L_total = w * L_aux + L_action (the seed uses 0.2, and 0.5 where 0.2 learns poorly).
     #[serde(default = "d_aux_weight")]
     pub weight: f64,
+    /// The action loss's weight in L_total (1); 0 trains the encoder by the tasks alone, the
+    /// in-house pretraining of `manirep pretrain`.
+    #[serde(default = "d_one", skip_serializing_if = "is_one")]
+    pub action_weight: f64,
     /// How several task losses are combined.
     #[serde(default)]
     pub weighting: AuxWeighting,
@@ -238,6 +242,7 @@ impl Default for AuxConfig {
         Self {
             tasks: Vec::new(),
             weight: d_aux_weight(),
+            action_weight: 1.0,
             weighting: AuxWeighting::default(),
             gradients: GradientRule::default(),
             decoder_channels: d_dec_channels(),
@@ -253,6 +258,12 @@ impl Default for AuxConfig {
 
 fn d_aux_weight() -> f64 {
     0.2
+}
+fn d_one() -> f64 {
+    1.0
+}
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 fn d_dec_channels() -> usize {
     512
@@ -555,6 +566,15 @@ impl RunConfig {
             return Err("aux: decoder_stages and decoder_min_channels must be positive and decoder_channels >= decoder_min_channels".into());
         }
         p.kind.check_config(self)?;
+        if !a.action_weight.is_finite() || a.action_weight < 0.0 {
+            return Err(format!(
+                "aux.action_weight = {} must be finite and >= 0",
+                a.action_weight
+            ));
+        }
+        if a.action_weight == 0.0 && (a.tasks.is_empty() || a.gradients == GradientRule::Pcgrad) {
+            return Err("aux.action_weight = 0 trains the encoder by the auxiliary tasks alone: give aux.tasks, with aux.gradients = \"sum\"".into());
+        }
         if p.encoder.frozen && !a.tasks.is_empty() && a.gradients == GradientRule::Pcgrad {
             return Err("policy.encoder.frozen: PCGrad acts on the encoder's gradients, a frozen one has none; set aux.gradients = \"sum\"".into());
         }

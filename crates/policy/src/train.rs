@@ -700,6 +700,8 @@ pub fn optimisation_step<M: PolicyNet>(
     };
     // The interference passes run before the step's own forward pass: each backward pass
     // frees its graph, and the step's graph must not share nodes with theirs.
+    // Without an action loss (pretraining) there is no interference to measure.
+    let measure = measure && cfg.aux.action_weight > 0.0;
     let mut interference = (measure && !pc).then(|| pass.interference());
     let parts = pass.loss();
     let loss: f32 = parts.total.clone().into_scalar();
