@@ -574,25 +574,20 @@ fn parse_hw(text: &str) -> Result<[usize; 2]> {
 pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
     match what {
         crate::FrozenCmd::Probe {
-            store,
-            encoder,
-            zoo,
+            on,
             camera,
             steps,
             seed,
-        } => frozen_probe(&store, &zoo_dir(zoo), &encoder, &camera, steps, seed),
+        } => frozen_probe(&on, &camera, steps, seed),
         crate::FrozenCmd::Recon {
-            store,
-            encoder,
-            zoo,
+            on,
             camera,
             offsets,
             steps,
             seed,
         } => {
-            use manirep_policy::{recon_probe, zoo as z};
-            let card = z::read_card(&z::resolve(&zoo_dir(zoo), &encoder))?;
-            let reader = manirep_data::store::EpisodeStore::open(&store)?;
+            use manirep_policy::recon_probe;
+            let (card, reader) = open_embeddings(&on)?;
             for o in offsets.split(',') {
                 let offset = o
                     .trim()
@@ -631,18 +626,21 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
     }
 }
 
+/// The encoder's card and the store of a frozen head's arguments.
+fn open_embeddings(
+    on: &crate::EmbeddingsArgs,
+) -> Result<(manirep_policy::zoo::Card, manirep_data::store::EpisodeStore)> {
+    let dir = manirep_policy::zoo::resolve(&zoo_dir(on.zoo.clone()), &on.encoder);
+    Ok((
+        manirep_policy::zoo::read_card(&dir)?,
+        manirep_data::store::EpisodeStore::open(&on.store)?,
+    ))
+}
+
 /// `manirep frozen probe`: one JSON line per target.
-fn frozen_probe(
-    store: &Path,
-    zoo: &Path,
-    encoder: &str,
-    camera: &str,
-    steps: usize,
-    seed: u64,
-) -> Result<()> {
-    use manirep_policy::{frozen::HeadConfig, probe, zoo as z};
-    let card = z::read_card(&z::resolve(zoo, encoder))?;
-    let reader = manirep_data::store::EpisodeStore::open(store)?;
+fn frozen_probe(on: &crate::EmbeddingsArgs, camera: &str, steps: usize, seed: u64) -> Result<()> {
+    use manirep_policy::{frozen::HeadConfig, probe};
+    let (card, reader) = open_embeddings(on)?;
     let mut cfg = HeadConfig::linear_probe();
     (cfg.steps, cfg.seed) = (steps, seed);
     let device = manirep_nn::Device::flex();
@@ -668,10 +666,10 @@ fn frozen_train(
         method,
         ..Default::default()
     };
-    let dir = manirep_policy::zoo::resolve(&zoo_dir(args.zoo), &args.encoder);
+    let dir = manirep_policy::zoo::resolve(&zoo_dir(args.on.zoo.clone()), &args.on.encoder);
     let t0 = std::time::Instant::now();
     let card = manirep_policy::frozen_policy::train(
-        &args.store,
+        &args.on.store,
         &dir,
         &args.out,
         &spec,

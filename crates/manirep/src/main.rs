@@ -331,15 +331,8 @@ pub(crate) enum FrozenCmd {
     /// Linear keypoint probes: agent, object, object rotation and goal from one camera's
     /// cached embeddings, scored by validation loss (one JSON line per target).
     Probe {
-        /// Store whose frames `manirep encoder embed` encoded.
-        #[arg(long)]
-        store: PathBuf,
-        /// Encoder name in the zoo, or an encoder directory.
-        #[arg(long)]
-        encoder: String,
-        /// Zoo directory (default: the data directory's `encoders`).
-        #[arg(long)]
-        zoo: Option<PathBuf>,
+        #[command(flatten)]
+        on: EmbeddingsArgs,
         /// Camera whose embeddings the probes read.
         #[arg(long)]
         camera: String,
@@ -354,15 +347,8 @@ pub(crate) enum FrozenCmd {
     /// ahead from one camera's cached embedding; pixel MSE, Sobel-edge MSE and edge SSIM on
     /// held-out episodes (one JSON line per offset).
     Recon {
-        /// Store whose frames `manirep encoder embed` encoded.
-        #[arg(long)]
-        store: PathBuf,
-        /// Encoder name in the zoo, or an encoder directory.
-        #[arg(long)]
-        encoder: String,
-        /// Zoo directory (default: the data directory's `encoders`).
-        #[arg(long)]
-        zoo: Option<PathBuf>,
+        #[command(flatten)]
+        on: EmbeddingsArgs,
         /// Camera whose embeddings and frames the probes read.
         #[arg(long)]
         camera: String,
@@ -384,9 +370,9 @@ pub(crate) enum FrozenCmd {
     Iql(FrozenTrainArgs),
 }
 
-/// What `manirep frozen bc` and `frozen iql` read and write.
+/// The store and encoder whose cached embeddings a frozen head reads.
 #[derive(clap::Args)]
-pub(crate) struct FrozenTrainArgs {
+pub(crate) struct EmbeddingsArgs {
     /// Store whose frames `manirep encoder embed` encoded.
     #[arg(long)]
     pub store: PathBuf,
@@ -396,6 +382,13 @@ pub(crate) struct FrozenTrainArgs {
     /// Zoo directory (default: the data directory's `encoders`).
     #[arg(long)]
     pub zoo: Option<PathBuf>,
+}
+
+/// What `manirep frozen bc` and `frozen iql` read and write.
+#[derive(clap::Args)]
+pub(crate) struct FrozenTrainArgs {
+    #[command(flatten)]
+    pub on: EmbeddingsArgs,
     /// Output directory.
     #[arg(long)]
     pub out: PathBuf,
