@@ -191,9 +191,10 @@ enum Command {
     },
     /// Pretrain an encoder by representation objectives alone (the action loss weighted 0),
     /// then add its camera encoder to the zoo: image (holistic reconstruction), mask and
-    /// keypoints (supervised from the simulator's ground truth; `manirep annotate` first).
+    /// keypoints (supervised from the simulator's ground truth; `manirep annotate` first),
+    /// time-contrastive (a window's consecutive frames as positives).
     Pretrain {
-        /// Comma-separated objectives: image, mask, keypoints, flow.
+        /// Comma-separated objectives: image, mask, keypoints, flow, time-contrastive.
         #[arg(long)]
         objective: String,
         /// Episode store of the frames (and their ground truth).
@@ -201,7 +202,7 @@ enum Command {
         store: PathBuf,
         /// The network and training recipe: a preset or TOML file (its policy.encoder is the
         /// encoder trained) [default: the objective's PushT preset, `pusht-<objective>`, with
-        /// its CPU-sized decoders].
+        /// its CPU-sized decoders, where there is one; else `pusht-baseline`].
         #[arg(long)]
         config: Option<String>,
         /// The camera whose encoder enters the zoo (default: the config's first).
@@ -609,7 +610,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 format!("train.seed={seed}"),
             ]);
             let resume = out.join("checkpoints").join("latest.json").is_file();
-            let config = config.unwrap_or_else(|| format!("pusht-{objective}"));
+            let config = config.unwrap_or_else(|| {
+                let own = format!("pusht-{objective}");
+                let shipped = manirep_policy::config::PRESETS
+                    .iter()
+                    .any(|(n, _)| *n == own);
+                if shipped {
+                    own
+                } else {
+                    "pusht-baseline".into()
+                }
+            });
             commands::train(&config, Some(store), &out, &set, resume, !quiet)?;
             let card = manirep_policy::zoo::extract(
                 &out,

@@ -13,6 +13,7 @@
 //!   a target; with fewer stages a bilinear resize brings the head's output up to it.
 //! * [`KeypointDecoder`]: an MLP latent -> 128 -> 64 -> 4 x 2.
 //! * [`ReconDecoder`]: seed 003's reconstruction probe, four transposed convolutions.
+//! * [`ProjectionHead`] and [`info_nce`]: contrastive objectives' head and loss.
 //! * Losses: [`mse`], [`masked_mse`] (keypoints with a validity mask), [`bce_with_logits`]
 //!   (the paper's sigmoid + BCE in its stable form) and [`UncertaintyWeights`], learnable
 //!   homoscedastic-uncertainty weights over several task losses.
@@ -339,6 +340,45 @@ impl ReconDecoder {
         }
         burn::tensor::activation::sigmoid(x)
     }
+}
+
+/// A contrastive objective's projection head: latent -> 128 -> ReLU -> 64, L2-normalised
+/// (SimCLR's and R3M's practice of comparing projections rather than the latents themselves).
+#[derive(Module, Debug)]
+pub struct ProjectionHead {
+    hidden: Linear,
+    out: Linear,
+}
+
+impl ProjectionHead {
+    /// A head reading `latent` values.
+    pub fn new(latent: usize, device: &Device) -> Self {
+        Self {
+            hidden: LinearConfig::new(latent, 128).init(device),
+            out: LinearConfig::new(128, 64).init(device),
+        }
+    }
+
+    /// Latents (B, latent) -> unit-length projections (B, 64).
+    pub fn forward(&self, latent: Tensor<2>) -> Tensor<2> {
+        let z = linear(&self.out, relu(linear(&self.hidden, latent)));
+        let norm = z.clone().powi_scalar(2).sum_dim(1).sqrt().clamp_min(1e-8);
+        z / norm
+    }
+}
+
+/// InfoNCE between two batches of unit projections (B, d): row i of `a` and row i of `b` are a
+/// positive pair, every other row of the other batch a negative; cross-entropy of the cosine
+/// similarities over `temperature`, averaged over both directions.
+pub fn info_nce(a: Tensor<2>, b: Tensor<2>, temperature: f64) -> Tensor<1> {
+    let [n, _] = a.dims();
+    let logits = a.matmul(b.transpose()).div_scalar(temperature);
+    let eye = Tensor::<2>::eye(n, &logits.device());
+    let ce = |l: Tensor<2>| {
+        let logp = burn::tensor::activation::log_softmax(l, 1);
+        (logp * eye.clone()).sum().div_scalar(n as f64).neg()
+    };
+    (ce(logits.clone()) + ce(logits.transpose())).div_scalar(2.0)
 }
 
 /// Keypoints predicted per image.

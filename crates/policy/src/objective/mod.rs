@@ -15,6 +15,7 @@ pub mod keypoints;
 pub mod mask;
 pub mod picture;
 pub mod score;
+pub mod time_contrastive;
 
 use crate::config::{AuxConfig, AuxWeighting};
 use manirep_data::Image;
@@ -251,6 +252,7 @@ objectives! {
     mask: Mask => mask::MaskExtraction,
     keypoints: Keypoints => keypoints::KeypointPrediction,
     flow: Flow => flow::OpticalFlow,
+    time_contrastive: TimeContrastive => time_contrastive::TimeContrastive,
 }
 
 impl AuxHeads {
