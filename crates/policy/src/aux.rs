@@ -17,7 +17,9 @@ use crate::objective::{self, AuxHeads, AuxTask, Latents, Truth};
 use manirep_data::keys::camera_name;
 use manirep_data::loader::Batch;
 use manirep_nn::params::{self, Named};
-use manirep_nn::{Device, Tensor};
+use manirep_nn::{Device, Tensor, TensorData};
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
 
 /// One batch's auxiliary losses.
@@ -146,13 +148,63 @@ fn encoder_cosine(ga: &[Named], gx: &[Named]) -> (f64, f64, f64) {
     gradient_cosine(&enc(ga), &enc(gx))
 }
 
+/// Separates the input masks' random stream from the step's other draws.
+const MASK_STREAM: u64 = 0x4D41_534B;
+
+/// Zero a random `ratio` of each frame's `patch` x `patch` cells (the same cells in every
+/// channel), MAE-style: images (N, 3, h, w) per camera.
+pub fn mask_patches(
+    images: &[Tensor<4>],
+    ratio: f64,
+    patch: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Tensor<4>> {
+    images
+        .iter()
+        .map(|img| {
+            let [n, c, h, w] = img.dims();
+            let (gh, gw) = (h.div_ceil(patch), w.div_ceil(patch));
+            let masked = ((gh * gw) as f64 * ratio).round() as usize;
+            let mut keep = Vec::with_capacity(n * c * h * w);
+            for _ in 0..n {
+                let mut cells: Vec<usize> = (0..gh * gw).collect();
+                cells.shuffle(rng);
+                let mut hidden = vec![false; gh * gw];
+                for &cell in &cells[..masked] {
+                    hidden[cell] = true;
+                }
+                let plane: Vec<f32> = (0..h * w)
+                    .map(|i| {
+                        if hidden[(i / w / patch) * gw + (i % w) / patch] {
+                            0.0
+                        } else {
+                            1.0
+                        }
+                    })
+                    .collect();
+                for _ in 0..c {
+                    keep.extend_from_slice(&plane);
+                }
+            }
+            img.clone() * Tensor::<4>::from_data(TensorData::new(keep, [n, c, h, w]), &img.device())
+        })
+        .collect()
+}
+
 impl<M: PolicyNet> StepPass<'_, M> {
     /// L_total = w * L_aux + L_action of the batch.
     pub fn loss(&self) -> JointLoss {
         let (model, p) = (self.model, &self.cfg.policy);
         let mut rng = step_rng(self.cfg.train.seed, self.batch.step);
         let (images, low_dim) = batch_inputs(self.batch, self.dims, self.device);
-        let mut feats = model.features(images.clone(), low_dim);
+        let a = &self.cfg.aux;
+        let inputs = if a.mask_input > 0.0 {
+            let mut rng = step_rng(self.cfg.train.seed ^ MASK_STREAM, self.batch.step);
+            mask_patches(&images, a.mask_input, a.mask_patch, &mut rng)
+        } else {
+            images.clone()
+        };
+        let mut feats = model.features(inputs, low_dim);
         if p.encoder.frozen {
             feats = feats.detach();
         }
@@ -322,4 +374,40 @@ pub fn write_checkpoint_report<M: PolicyNet>(
         json.as_bytes(),
     )?;
     Ok(scores)
+}
+
+#[cfg(test)]
+mod mask_tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn masks_hide_whole_cells_in_every_channel() {
+        let device = Device::flex();
+        let ones = Tensor::<4>::ones([2, 3, 16, 24], &device);
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let out = params::to_vec(&mask_patches(&[ones], 0.75, 8, &mut rng)[0]);
+        // 2 x 3 cells of 8 x 8 per frame; round(0.75 * 6) = 5 hidden.
+        for f in 0..2 {
+            let plane = |c: usize| &out[(f * 3 + c) * 16 * 24..(f * 3 + c + 1) * 16 * 24];
+            assert_eq!(plane(0), plane(2), "every channel hides the same cells");
+            let hidden: Vec<bool> = (0..6)
+                .map(|cell| plane(0)[(cell / 3) * 8 * 24 + (cell % 3) * 8] == 0.0)
+                .collect();
+            assert_eq!(hidden.iter().filter(|&&h| h).count(), 5);
+            for (i, &v) in plane(1).iter().enumerate() {
+                let cell = (i / 24 / 8) * 3 + (i % 24) / 8;
+                assert_eq!(v == 0.0, hidden[cell], "pixel {i} follows its cell");
+            }
+        }
+        let again = params::to_vec(
+            &mask_patches(
+                &[Tensor::<4>::ones([2, 3, 16, 24], &device)],
+                0.75,
+                8,
+                &mut ChaCha8Rng::seed_from_u64(5),
+            )[0],
+        );
+        assert_eq!(out, again, "the same stream masks the same cells");
+    }
 }

@@ -206,6 +206,14 @@ pub struct AuxConfig {
     /// in-house pretraining of `manirep pretrain`.
     #[serde(default = "d_one", skip_serializing_if = "is_one")]
     pub action_weight: f64,
+    /// Fraction of each frame's `mask_patch` x `mask_patch` cells zeroed before the encoder
+    /// (MAE-style masked input, 0.75 in MAE; 0 = off); the objectives' targets stay whole, so
+    /// `image` then reconstructs what it cannot see.
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub mask_input: f64,
+    /// Side of the masked cells in pixels.
+    #[serde(default = "d_mask_patch")]
+    pub mask_patch: usize,
     /// How several task losses are combined.
     #[serde(default)]
     pub weighting: AuxWeighting,
@@ -243,6 +251,8 @@ impl Default for AuxConfig {
             tasks: Vec::new(),
             weight: d_aux_weight(),
             action_weight: 1.0,
+            mask_input: 0.0,
+            mask_patch: d_mask_patch(),
             weighting: AuxWeighting::default(),
             gradients: GradientRule::default(),
             decoder_channels: d_dec_channels(),
@@ -264,6 +274,12 @@ fn d_one() -> f64 {
 }
 fn is_one(v: &f64) -> bool {
     *v == 1.0
+}
+fn is_zero_f64(v: &f64) -> bool {
+    *v == 0.0
+}
+fn d_mask_patch() -> usize {
+    8
 }
 fn d_dec_channels() -> usize {
     512
@@ -566,6 +582,12 @@ impl RunConfig {
             return Err("aux: decoder_stages and decoder_min_channels must be positive and decoder_channels >= decoder_min_channels".into());
         }
         p.kind.check_config(self)?;
+        if !(0.0..1.0).contains(&a.mask_input) || a.mask_patch == 0 {
+            return Err(format!(
+                "aux.mask_input = {} must be in [0, 1) and aux.mask_patch ({}) positive",
+                a.mask_input, a.mask_patch
+            ));
+        }
         if !a.action_weight.is_finite() || a.action_weight < 0.0 {
             return Err(format!(
                 "aux.action_weight = {} must be finite and >= 0",
