@@ -583,6 +583,7 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
             on,
             camera,
             offsets,
+            pictures,
             steps,
             seed,
         } => {
@@ -599,7 +600,7 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
                     seed,
                     ..Default::default()
                 };
-                let score = recon_probe::reconstruction_probe(
+                let (score, rows) = recon_probe::reconstruction_probe(
                     &reader,
                     &card.id,
                     &camera,
@@ -607,6 +608,16 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
                     &cfg,
                     &manirep_nn::Device::flex(),
                 )?;
+                if let Some(dir) = &pictures {
+                    let title = format!(
+                        "{} {camera} +{offset}: pixel MSE {:.4}, edge SSIM {:.3}",
+                        card.name, score.probe.pixel_mse, score.probe.edge_ssim
+                    );
+                    let path = dir.join(format!("recon_{}_{camera}_{offset}.png", card.name));
+                    std::fs::create_dir_all(dir)
+                        .with_context(|| format!("creating {}", dir.display()))?;
+                    manirep_viz::write_png(&path, &manirep_viz::grid(&title, &rows, 3))?;
+                }
                 let mut line = serde_json::to_value(&score)?;
                 line["encoder"] = card.name.clone().into();
                 println!("{line}");

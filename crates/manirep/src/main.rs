@@ -356,6 +356,10 @@ pub(crate) enum FrozenCmd {
         /// Comma-separated frame offsets (the seed's 0, 5 and 20).
         #[arg(long, default_value = "0,5,20")]
         offsets: String,
+        /// Write each offset's picture (frames, reconstructions, error and edge maps) here as
+        /// `recon_<encoder>_<camera>_<offset>.png`.
+        #[arg(long)]
+        pictures: Option<PathBuf>,
         /// Gradient steps per probe.
         #[arg(long, default_value_t = 3_000)]
         steps: usize,

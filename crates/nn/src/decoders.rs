@@ -286,8 +286,10 @@ impl MapDecoder {
 
 /// Seed 003's reconstruction probe (§5.2): the embedding projected by one linear layer to a
 /// `channels x ceil(H / 16) x ceil(W / 16)` map, then four 4 x 4 transposed convolutions of
-/// stride 2 (ReLU between, channels halving, 3 at the end and a sigmoid: pixels in [0, 1]),
-/// then a bilinear resize where 16 does not divide the frame.
+/// stride 2 (ReLU between, channels halving, 3 at the end), then a bilinear resize where 16
+/// does not divide the frame. The output is linear (pixels in [0, 1] once clamped): a final
+/// sigmoid saturates on the mostly white frames of the simulators and the probe then stalls on
+/// a blank frame.
 #[derive(Module, Debug)]
 pub struct ReconDecoder {
     project: Linear,
@@ -322,7 +324,7 @@ impl ReconDecoder {
         }
     }
 
-    /// Embeddings (B, latent) -> frames (B, 3, H, W) in [0, 1], `[H, W] = out_hw`.
+    /// Embeddings (B, latent) -> frames (B, 3, H, W), `[H, W] = out_hw`, unclamped.
     pub fn forward(&self, latent: Tensor<2>, out_hw: [usize; 2]) -> Tensor<4> {
         let [b, _] = latent.dims();
         let [gh, gw] = out_hw.map(|v| v.div_ceil(1 << RECON_LAYERS));
@@ -338,7 +340,7 @@ impl ReconDecoder {
         if [h, w] != out_hw {
             x = resize(x, out_hw, InterpolateMode::Bilinear);
         }
-        burn::tensor::activation::sigmoid(x)
+        x
     }
 }
 

@@ -3,6 +3,8 @@
 //! from a frozen embedding; scored on held-out episodes by pixel MSE, and by the MSE and SSIM
 //! of the Sobel edge maps ([`manirep_data::image_metrics`]).
 //!
+//! Its picture is the seed's Fig. 9: frames, reconstructions, error maps and Sobel edges.
+//!
 //! The loss is pixel MSE. The seed trains these probes with a VGG perceptual loss as well; that
 //! needs VGG-16 weights a user imports, which manirep does not read yet, so scores here are
 //! the MSE-trained probe's.
@@ -11,6 +13,7 @@ use crate::embedding::read_embeddings;
 use crate::frozen::{Standardizer, pick, split_frames};
 use crate::optim::{AdamState, OptimConfig, adamw_step};
 use anyhow::{Result, bail};
+use manirep_data::Image;
 use manirep_data::image_metrics::edge_scores;
 use manirep_data::keys::CameraArray;
 use manirep_data::store::{EpisodeStore, Values};
@@ -128,7 +131,59 @@ fn mean_frame(px: &[u8], idx: &[usize], hw: [usize; 2]) -> Vec<f32> {
     sum.iter().map(|s| (s / n as f64) as f32).collect()
 }
 
-/// Train and score a reconstruction probe of camera `camera`'s embeddings by `encoder_id`.
+/// Frames shown in a probe's picture.
+const SHOWN: usize = 8;
+
+/// Seed 003's Fig. 9 for the first held-out frames scored: each frame, its reconstruction,
+/// the absolute error (x4, gray) and both Sobel edge maps (x2, gray); planar frames.
+fn picture_rows(truth: &[f32], pred: &[f32], [h, w]: [usize; 2]) -> Vec<(String, Vec<Image>)> {
+    use crate::objective::picture::{gray as gray_picture, rgb};
+    use manirep_data::image_metrics::{gray, sobel};
+    let plane = 3 * h * w;
+    let n = (truth.len() / plane).min(SHOWN);
+    let frame = |v: &[f32], i: usize| v[i * plane..(i + 1) * plane].to_vec();
+    let edges = |v: &[f32]| -> Vec<f32> {
+        sobel(&gray(v, h, w), h, w)
+            .iter()
+            .map(|e| (2.0 * e).min(1.0))
+            .collect()
+    };
+    let row = |f: &dyn Fn(usize) -> Image| (0..n).map(f).collect::<Vec<_>>();
+    vec![
+        ("frame".into(), row(&|i| rgb(&frame(truth, i), h, w, |x| x))),
+        (
+            "reconstruction".into(),
+            row(&|i| rgb(&frame(pred, i), h, w, |x| x)),
+        ),
+        (
+            "error x4".into(),
+            row(&|i| {
+                let (t, p) = (frame(truth, i), frame(pred, i));
+                let err: Vec<f32> = (0..h * w)
+                    .map(|k| {
+                        (0..3)
+                            .map(|c| (t[c * h * w + k] - p[c * h * w + k]).abs())
+                            .sum::<f32>()
+                            / 3.0
+                            * 4.0
+                    })
+                    .collect();
+                gray_picture(&err, h, w)
+            }),
+        ),
+        (
+            "edges".into(),
+            row(&|i| gray_picture(&edges(&frame(truth, i)), h, w)),
+        ),
+        (
+            "edges (recon.)".into(),
+            row(&|i| gray_picture(&edges(&frame(pred, i)), h, w)),
+        ),
+    ]
+}
+
+/// Train and score a reconstruction probe of camera `camera`'s embeddings by `encoder_id`;
+/// also the rows of its picture ([`picture_rows`]).
 pub fn reconstruction_probe(
     store: &EpisodeStore,
     encoder_id: &str,
@@ -136,7 +191,7 @@ pub fn reconstruction_probe(
     val_ratio: f64,
     cfg: &ReconConfig,
     device: &Device,
-) -> Result<ReconScore> {
+) -> Result<(ReconScore, Vec<(String, Vec<Image>)>)> {
     let key = CameraArray::Image.key(camera);
     let info = store
         .key(&key)
@@ -197,8 +252,9 @@ pub fn reconstruction_probe(
     let plane = 3 * hw[0] * hw[1];
     let mean = mean_frame(&px, &tf, hw);
     let (mut probe, mut mean_image) = (MeanScores::default(), MeanScores::default());
+    let mut rows = Vec::new();
     for chunk in scored.chunks(64) {
-        let pred = params::to_vec(&decoder.forward(embed(chunk, dev), hw));
+        let pred = params::to_vec(&decoder.forward(embed(chunk, dev), hw).clamp(0.0, 1.0));
         let goal: Vec<usize> = chunk.iter().map(|&f| target[f]).collect();
         let truth = frames(&px, &goal, hw);
         for i in 0..chunk.len() {
@@ -207,12 +263,16 @@ pub fn reconstruction_probe(
             probe.add(edge_scores(t, p, hw[0], hw[1]), n);
             mean_image.add(edge_scores(t, &mean, hw[0], hw[1]), n);
         }
+        if rows.is_empty() {
+            rows = picture_rows(&truth, &pred, hw);
+        }
     }
-    Ok(ReconScore {
+    let score = ReconScore {
         offset: cfg.offset,
         probe,
         mean_image,
         train_loss: last_loss,
         frames: n,
-    })
+    };
+    Ok((score, rows))
 }

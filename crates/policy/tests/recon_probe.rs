@@ -67,8 +67,15 @@ fn the_probe_draws_what_the_embedding_encodes() {
         ..Default::default()
     };
     let device = Device::flex();
-    let good = reconstruction_probe(&s, "1111111111111111", "top", 0.25, &cfg, &device).unwrap();
-    let blind = reconstruction_probe(&s, "2222222222222222", "top", 0.25, &cfg, &device).unwrap();
+    let (good, rows) =
+        reconstruction_probe(&s, "1111111111111111", "top", 0.25, &cfg, &device).unwrap();
+    let (blind, _) =
+        reconstruction_probe(&s, "2222222222222222", "top", 0.25, &cfg, &device).unwrap();
+    assert_eq!(rows.len(), 5);
+    assert!(
+        rows.iter()
+            .all(|(_, r)| r.len() == 8 && r[0].height == SIDE && r[0].width == SIDE)
+    );
     assert!(
         good.probe.pixel_mse < 0.5 * good.mean_image.pixel_mse,
         "informative: {:?} vs mean image {:?}",
