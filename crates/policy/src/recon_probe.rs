@@ -131,12 +131,15 @@ fn mean_frame(px: &[u8], idx: &[usize], hw: [usize; 2]) -> Vec<f32> {
     sum.iter().map(|s| (s / n as f64) as f32).collect()
 }
 
+/// Labelled rows of a picture ([`manirep_viz::grid`] draws them).
+pub type PictureRows = Vec<(String, Vec<Image>)>;
+
 /// Frames shown in a probe's picture.
 const SHOWN: usize = 8;
 
 /// Seed 003's Fig. 9 for the first held-out frames scored: each frame, its reconstruction,
 /// the absolute error (x4, gray) and both Sobel edge maps (x2, gray); planar frames.
-fn picture_rows(truth: &[f32], pred: &[f32], [h, w]: [usize; 2]) -> Vec<(String, Vec<Image>)> {
+fn picture_rows(truth: &[f32], pred: &[f32], [h, w]: [usize; 2]) -> PictureRows {
     use crate::objective::picture::{gray as gray_picture, rgb};
     use manirep_data::image_metrics::{gray, sobel};
     let plane = 3 * h * w;
@@ -191,7 +194,7 @@ pub fn reconstruction_probe(
     val_ratio: f64,
     cfg: &ReconConfig,
     device: &Device,
-) -> Result<(ReconScore, Vec<(String, Vec<Image>)>)> {
+) -> Result<(ReconScore, PictureRows)> {
     let key = CameraArray::Image.key(camera);
     let info = store
         .key(&key)
