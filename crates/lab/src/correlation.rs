@@ -219,6 +219,99 @@ pub fn associate(x: &[f64], y: &[f64]) -> Association {
     }
 }
 
+/// One column of a table of encoders correlated with the outcome column.
+#[derive(Clone, Debug, Serialize)]
+pub struct ColumnAssociation {
+    /// The score's column.
+    pub score: String,
+    /// The outcome's column.
+    pub outcome: String,
+    /// Encoders, in table order, with both values finite.
+    pub encoders: Vec<String>,
+    /// The association.
+    #[serde(flatten)]
+    pub association: Association,
+}
+
+/// Correlate every numeric column of `rows` (one JSON object per encoder, named by its
+/// `"encoder"` field) with column `outcome`; a row without a finite value in a column is left
+/// out of that column's association.
+pub fn associate_columns(
+    rows: &[serde_json::Value],
+    outcome: &str,
+) -> Result<Vec<ColumnAssociation>, String> {
+    let name = |i: usize, r: &serde_json::Value| {
+        r.get("encoder")
+            .and_then(|e| e.as_str())
+            .map(String::from)
+            .unwrap_or_else(|| format!("row {i}"))
+    };
+    let value =
+        |r: &serde_json::Value, k: &str| r.get(k).and_then(|v| v.as_f64()).unwrap_or(f64::NAN);
+    if !rows.iter().any(|r| value(r, outcome).is_finite()) {
+        return Err(format!("no row has a numeric '{outcome}'"));
+    }
+    let mut columns: Vec<String> = rows
+        .iter()
+        .filter_map(|r| r.as_object())
+        .flat_map(|o| {
+            o.iter()
+                .filter(|(_, v)| v.is_number())
+                .map(|(k, _)| k.clone())
+        })
+        .filter(|k| k != outcome)
+        .collect();
+    columns.sort();
+    columns.dedup();
+    Ok(columns
+        .into_iter()
+        .map(|score| {
+            let kept: Vec<(String, f64, f64)> = rows
+                .iter()
+                .enumerate()
+                .map(|(i, r)| (name(i, r), value(r, &score), value(r, outcome)))
+                .filter(|(_, x, y)| x.is_finite() && y.is_finite())
+                .collect();
+            let (xs, ys): (Vec<f64>, Vec<f64>) = kept.iter().map(|(_, x, y)| (*x, *y)).unzip();
+            ColumnAssociation {
+                outcome: outcome.to_string(),
+                encoders: kept.into_iter().map(|(n, _, _)| n).collect(),
+                association: associate(&xs, &ys),
+                score,
+            }
+        })
+        .collect())
+}
+
+/// A Markdown table of associations: r and rho with p-values, n, and the encoder whose removal
+/// moves the slope most (its DFBETAS).
+pub fn markdown(cols: &[ColumnAssociation]) -> String {
+    let mut out = String::from(
+        "| score | vs | n | Pearson r (p) | Spearman rho (p) | most influential (DFBETAS slope) |\n| --- | --- | --- | --- | --- | --- |\n",
+    );
+    for c in cols {
+        let a = &c.association;
+        let top = a.influence.as_ref().and_then(|inf| {
+            inf.iter()
+                .enumerate()
+                .max_by(|x, y| x.1.dfbetas[1].abs().total_cmp(&y.1.dfbetas[1].abs()))
+                .map(|(i, p)| format!("{} ({:+.2})", c.encoders[i], p.dfbetas[1]))
+        });
+        out.push_str(&format!(
+            "| {} | {} | {} | {:+.3} ({:.3}) | {:+.3} ({:.3}) | {} |\n",
+            c.score,
+            c.outcome,
+            a.pearson.n,
+            a.pearson.r,
+            a.pearson.p,
+            a.spearman.r,
+            a.spearman.p,
+            top.unwrap_or_else(|| "-".into())
+        ));
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -226,6 +319,24 @@ mod tests {
     #[test]
     fn ranks_share_ties() {
         assert_eq!(ranks(&[3.0, 1.0, 3.0, 2.0]), vec![3.5, 1.0, 3.5, 2.0]);
+    }
+
+    #[test]
+    fn columns_against_an_outcome() {
+        let rows: Vec<serde_json::Value> = serde_json::from_str(
+            r#"[{"encoder": "a", "edge": 0.1, "kp": 3, "success": 0.9},
+                {"encoder": "b", "edge": 0.2, "kp": 1, "success": 0.7},
+                {"encoder": "c", "edge": 0.3, "success": 0.4},
+                {"encoder": "d", "edge": 0.4, "kp": 2, "success": 0.1}]"#,
+        )
+        .unwrap();
+        let cols = associate_columns(&rows, "success").unwrap();
+        let names: Vec<&str> = cols.iter().map(|c| c.score.as_str()).collect();
+        assert_eq!(names, vec!["edge", "kp"]);
+        assert!(cols[0].association.pearson.r < -0.99);
+        assert_eq!(cols[1].encoders, vec!["a", "b", "d"], "c has no kp");
+        assert!(markdown(&cols).contains("| edge | success | 4 |"));
+        assert!(associate_columns(&rows, "nope").is_err());
     }
 
     #[test]

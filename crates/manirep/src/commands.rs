@@ -624,6 +624,11 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
             }
             Ok(())
         }
+        crate::FrozenCmd::Correlate {
+            table,
+            outcome,
+            out,
+        } => correlate(&table, &outcome, out.as_deref()),
         crate::FrozenCmd::Bc(args) => {
             let mut cfg = manirep_policy::frozen::HeadConfig::bc();
             (cfg.steps, cfg.seed) = (args.steps, args.seed);
@@ -696,5 +701,28 @@ fn frozen_train(
             "seconds": t0.elapsed().as_secs_f64(),
         })
     );
+    Ok(())
+}
+
+/// `manirep frozen correlate`.
+fn correlate(table: &Path, outcome: &str, out: Option<&Path>) -> Result<()> {
+    use manirep_lab::correlation::{associate_columns, markdown};
+    let text =
+        std::fs::read_to_string(table).with_context(|| format!("table {}", table.display()))?;
+    let rows: Vec<serde_json::Value> = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("table {} line {}: not JSON", table.display(), i + 1))
+        })
+        .collect::<Result<_>>()?;
+    let cols = associate_columns(&rows, outcome)
+        .map_err(|e| anyhow::anyhow!("table {}: {e}", table.display()))?;
+    print!("{}", markdown(&cols));
+    if let Some(path) = out {
+        checkpoint::write_atomic(path, serde_json::to_string_pretty(&cols)?.as_bytes())?;
+    }
     Ok(())
 }

@@ -367,6 +367,19 @@ pub(crate) enum FrozenCmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Correlate every score of a table of encoders (JSON lines, one object per encoder with an
+    /// `encoder` name and numeric columns) with an outcome column: Pearson and Spearman with
+    /// p-values, the fitted line, leave-one-out and DFBETAS; a Markdown table on stdout.
+    Correlate {
+        /// The table (JSON lines).
+        table: PathBuf,
+        /// The outcome column (e.g. a success rate).
+        #[arg(long)]
+        outcome: String,
+        /// Also write every association with its influence rows here (JSON).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Behaviour cloning: an MLP [256, 128, 64] from the scene (and goal) embeddings to the
     /// action, 10,000 steps of 256 frames at lr 8e-4; `manirep eval --checkpoint OUT` rolls it out.
     Bc(FrozenTrainArgs),
