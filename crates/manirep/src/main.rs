@@ -192,9 +192,11 @@ enum Command {
     /// Pretrain an encoder by representation objectives alone (the action loss weighted 0),
     /// then add its camera encoder to the zoo: image (holistic reconstruction), mask and
     /// keypoints (supervised from the simulator's ground truth; `manirep annotate` first),
-    /// time-contrastive (a window's consecutive frames as positives).
+    /// time-contrastive (a window's consecutive frames as positives), contrastive (a frame
+    /// and an augmented copy as positives).
     Pretrain {
-        /// Comma-separated objectives: image, mask, keypoints, flow, time-contrastive.
+        /// Comma-separated objectives: image, mask, keypoints, flow, time-contrastive,
+        /// contrastive.
         #[arg(long)]
         objective: String,
         /// Episode store of the frames (and their ground truth).

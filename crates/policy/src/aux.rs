@@ -31,12 +31,14 @@ pub struct AuxLosses {
 }
 
 /// The auxiliary losses of one batch. `images` are the encoder's inputs (B * To, 3, h, w) in
-/// [0, 1] per camera, `feats` the per-frame features.
+/// [0, 1] per camera, `feats` the per-frame features, `second` those of [`second_view`] when an
+/// objective reads it.
 #[allow(clippy::too_many_arguments)]
 pub fn aux_losses(
     heads: &AuxHeads,
     cfg: &AuxConfig,
     feats: &Tensor<2>,
+    second: Option<&Tensor<2>>,
     images: &[Tensor<4>],
     batch: &Batch,
     width: usize,
@@ -46,6 +48,7 @@ pub fn aux_losses(
     let [_, _, h, w] = images[0].dims();
     let latents = Latents {
         feats,
+        second,
         width,
         batch: batch.size,
         to,
@@ -150,6 +153,50 @@ fn encoder_cosine(ga: &[Named], gx: &[Named]) -> (f64, f64, f64) {
 
 /// Separates the input masks' random stream from the step's other draws.
 const MASK_STREAM: u64 = 0x4D41_534B;
+/// Separates the second view's random stream from the step's other draws.
+const VIEW_STREAM: u64 = 0x5649_4557;
+
+/// Whether an objective of `cfg` reads a second view of the frames.
+fn needs_second_view(cfg: &AuxConfig) -> bool {
+    cfg.tasks.iter().any(|t| t.second_view())
+}
+
+/// Largest shift of the second view, pixels.
+const MAX_SHIFT: i64 = 4;
+
+/// A second view of every frame of `batch` for instance contrast: shifted by up to
+/// [`MAX_SHIFT`] pixels each way (edges repeated, as a random crop with replicate padding),
+/// brightness and contrast each scaled by a factor in [0.8, 1.2], per frame.
+pub fn second_view(batch: &Batch, device: &Device, rng: &mut ChaCha8Rng) -> Vec<Tensor<4>> {
+    use rand::Rng;
+    batch
+        .images
+        .iter()
+        .map(|ib| {
+            let (h, w) = (ib.height, ib.width);
+            let mut out = Vec::with_capacity(ib.data.len());
+            for f in 0..ib.n {
+                let dy = rng.random_range(-MAX_SHIFT..=MAX_SHIFT);
+                let dx = rng.random_range(-MAX_SHIFT..=MAX_SHIFT);
+                let brightness: f32 = rng.random_range(0.8..1.2);
+                let contrast: f32 = rng.random_range(0.8..1.2);
+                let frame = &ib.data[f * 3 * h * w..(f + 1) * 3 * h * w];
+                let mean = frame.iter().sum::<f32>() / frame.len() as f32;
+                for c in 0..3 {
+                    for y in 0..h as i64 {
+                        let sy = (y + dy).clamp(0, h as i64 - 1) as usize;
+                        for x in 0..w as i64 {
+                            let sx = (x + dx).clamp(0, w as i64 - 1) as usize;
+                            let v = frame[c * h * w + sy * w + sx];
+                            out.push((((v - mean) * contrast + mean) * brightness).clamp(0.0, 1.0));
+                        }
+                    }
+                }
+            }
+            Tensor::<4>::from_data(TensorData::new(out, [ib.n, 3, h, w]), device)
+        })
+        .collect()
+}
 
 /// Zero a random `ratio` of each frame's `patch` x `patch` cells (the same cells in every
 /// channel), MAE-style: images (N, 3, h, w) per camera.
@@ -225,10 +272,17 @@ impl<M: PolicyNet> StepPass<'_, M> {
                 action_tensor: action,
             };
         };
+        let second = needs_second_view(&self.cfg.aux).then(|| {
+            let mut rng = step_rng(self.cfg.train.seed ^ VIEW_STREAM, self.batch.step);
+            let (_, low_dim) = batch_inputs(self.batch, self.dims, self.device);
+            let f = model.features(second_view(self.batch, self.device, &mut rng), low_dim);
+            if p.encoder.frozen { f.detach() } else { f }
+        });
         let l = aux_losses(
             heads,
             &self.cfg.aux,
             &feats,
+            second.as_ref(),
             &images,
             self.batch,
             p.encoder.out_dim,
@@ -324,11 +378,16 @@ pub fn write_checkpoint_report<M: PolicyNet>(
         return Ok(Vec::new());
     };
     let (images, low_dim) = batch_inputs(batch, dims, device);
-    let feats = model.features(images.clone(), low_dim);
+    let feats = model.features(images.clone(), low_dim.clone());
+    let second = needs_second_view(&cfg.aux).then(|| {
+        let mut rng = step_rng(cfg.train.seed ^ VIEW_STREAM, step);
+        model.features(second_view(batch, device, &mut rng), low_dim)
+    });
     let to = cfg.policy.n_obs_steps;
     let hw = [batch.images[0].height, batch.images[0].width];
     let latents = Latents {
         feats: &feats,
+        second: second.as_ref(),
         width: cfg.policy.encoder.out_dim,
         batch: batch.size,
         to,
@@ -409,5 +468,44 @@ mod mask_tests {
             )[0],
         );
         assert_eq!(out, again, "the same stream masks the same cells");
+    }
+
+    #[test]
+    fn the_second_view_shifts_and_rescales_within_bounds() {
+        use manirep_data::loader::ImageBatch;
+        // One 12 x 12 frame, dark left half, bright right half: the edge at column 6.
+        let (h, w) = (12, 12);
+        let data: Vec<f32> = (0..3 * h * w)
+            .map(|i| if i % w < 6 { 0.2 } else { 0.7 })
+            .collect();
+        let batch = Batch {
+            step: 0,
+            size: 1,
+            images: vec![ImageBatch {
+                n: 1,
+                height: h,
+                width: w,
+                data,
+            }],
+            low_dim: vec![],
+            actions: vec![],
+            aux: vec![],
+        };
+        for seed in 0..20 {
+            let v = params::to_vec(
+                &second_view(
+                    &batch,
+                    &Device::flex(),
+                    &mut ChaCha8Rng::seed_from_u64(seed),
+                )[0],
+            );
+            let row = &v[..w];
+            let edge = (1..w).find(|&x| row[x] > row[x - 1] + 0.1).unwrap_or(0);
+            assert!(
+                (2..=10).contains(&edge),
+                "seed {seed}: edge at {edge}, a shift beyond 4: {row:?}"
+            );
+            assert!(row[0] < row[w - 1] && v.iter().all(|&x| (0.0..=1.0).contains(&x)));
+        }
     }
 }

@@ -11,6 +11,7 @@
 
 pub mod flow;
 pub mod image;
+pub mod instance_contrastive;
 pub mod keypoints;
 pub mod mask;
 pub mod picture;
@@ -41,6 +42,9 @@ pub trait Objective {
     const RELATIVE_COST: usize;
     /// Observations per window its head reads (flow reads the previous one too).
     const MIN_OBS_STEPS: usize = 1;
+    /// Whether it reads the latents of a second, augmented view of every frame
+    /// ([`Latents::second`]; instance contrast).
+    const SECOND_VIEW: bool = false;
     /// Its head on one camera's latents.
     type Head: Module;
     /// What the head predicts for a batch.
@@ -107,6 +111,9 @@ pub fn decoder_grid(crop: [usize; 2], downsampling: usize) -> [usize; 2] {
 /// camera and frame.
 pub struct Latents<'a> {
     pub feats: &'a Tensor<2>,
+    /// The features of a second, augmented view of the same frames, when an objective of the
+    /// run reads one.
+    pub second: Option<&'a Tensor<2>>,
     pub width: usize,
     pub batch: usize,
     pub to: usize,
@@ -118,8 +125,20 @@ impl Latents<'_> {
     /// Camera `c`'s latent of the current observation (`back = 0`) or of one before it, (B,
     /// width).
     pub fn frame(&self, c: usize, back: usize) -> Tensor<2> {
-        let (n, w, b, to) = (self.feats.dims()[0], self.width, self.batch, self.to);
-        self.feats
+        self.frame_of(self.feats, c, back)
+    }
+
+    /// Camera `c`'s latent of the second view (see [`Objective::SECOND_VIEW`]).
+    pub fn second_frame(&self, c: usize, back: usize) -> Tensor<2> {
+        let second = self
+            .second
+            .expect("an objective with SECOND_VIEW gets the second view");
+        self.frame_of(second, c, back)
+    }
+
+    fn frame_of(&self, feats: &Tensor<2>, c: usize, back: usize) -> Tensor<2> {
+        let (n, w, b, to) = (feats.dims()[0], self.width, self.batch, self.to);
+        feats
             .clone()
             .slice([0..n, c * w..(c + 1) * w])
             .reshape([b, to, w])
@@ -253,6 +272,7 @@ objectives! {
     keypoints: Keypoints => keypoints::KeypointPrediction,
     flow: Flow => flow::OpticalFlow,
     time_contrastive: TimeContrastive => time_contrastive::TimeContrastive,
+    contrastive: Contrastive => instance_contrastive::InstanceContrastive,
 }
 
 impl AuxHeads {
@@ -272,6 +292,7 @@ impl ObjectiveVisitor for Facts {
         Option<GroundTruth>,
         usize,
         usize,
+        bool,
     );
     fn visit<O: Registered>(self) -> Self::Output {
         (
@@ -280,6 +301,7 @@ impl ObjectiveVisitor for Facts {
             O::GROUND_TRUTH,
             O::RELATIVE_COST,
             O::MIN_OBS_STEPS,
+            O::SECOND_VIEW,
         )
     }
 }
@@ -308,6 +330,11 @@ impl AuxTask {
     /// Observations per window it needs.
     pub fn min_obs_steps(self) -> usize {
         self.visit(Facts).4
+    }
+
+    /// Whether it reads a second, augmented view of every frame.
+    pub fn second_view(self) -> bool {
+        self.visit(Facts).5
     }
 
     /// Every objective's name, for messages.
