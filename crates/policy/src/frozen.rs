@@ -15,7 +15,6 @@ use crate::embedding::{embedding_key, read_embeddings};
 use crate::optim::{AdamState, OptimConfig, adamw_step};
 use anyhow::{Context, Result, bail};
 use manirep_data::keys::CameraArray;
-use manirep_data::normalizer::MinMax;
 use manirep_data::sampler::split_episodes;
 use manirep_data::store::{EpisodeStore, Values};
 use manirep_nn::burn;
@@ -358,9 +357,4 @@ pub fn head_tensors(head: &Mlp) -> TensorMap {
     let mut t = TensorMap::new();
     checkpoint::add_module(&mut t, "head", head);
     t
-}
-
-/// Fit min-max action normalisation (as every manirep policy does).
-pub fn action_normalizer(actions: &[f32], dim: usize) -> MinMax {
-    MinMax::fit(actions, dim)
 }

@@ -109,7 +109,7 @@ pub struct Card {
     pub method: Method,
     /// The store it trained on.
     pub store: PathBuf,
-    /// Training and validation episodes.
+    /// Training episodes.
     pub train_episodes: usize,
     /// Validation episodes.
     pub val_episodes: usize,
@@ -132,6 +132,39 @@ fn cameras_with_embeddings(store: &EpisodeStore, id: &str) -> Vec<String> {
         .collect()
 }
 
+/// What a policy of `spec` reads from `store`'s embeddings by encoder `enc`: the cameras asked
+/// for (default: every camera it embedded), with goal frames where asked (default: where the
+/// store has them); every array must be cached.
+fn inputs_for(store: &EpisodeStore, enc: &zoo::Card, spec: &TrainSpec) -> Result<Inputs> {
+    let path = store.path().display();
+    let cameras = match &spec.cameras {
+        Some(c) => c.clone(),
+        None => cameras_with_embeddings(store, &enc.id),
+    };
+    if cameras.is_empty() {
+        bail!(
+            "store {path}: no embeddings by encoder '{}' (run `manirep encoder embed {path} --encoder {}`)",
+            enc.name,
+            enc.name
+        );
+    }
+    let has_goals = cameras
+        .iter()
+        .all(|c| store.key(&CameraArray::Goal.key(c)).is_some());
+    let inputs = Inputs {
+        encoder_id: enc.id.clone(),
+        cameras,
+        goal: spec.goal.unwrap_or(has_goals),
+    };
+    if let Some(key) = inputs.missing(store) {
+        bail!(
+            "store {path}: no '{key}' (run `manirep encoder embed` with encoder '{}')",
+            enc.name
+        );
+    }
+    Ok(inputs)
+}
+
 /// Train on the cached embeddings of `store` by the encoder at `encoder_dir`; write the policy
 /// to `out` (which must not exist).
 pub fn train(
@@ -149,34 +182,7 @@ pub fn train(
     }
     let enc = zoo::read_card(encoder_dir)?;
     let store = EpisodeStore::open(store_path)?;
-    let cameras = match &spec.cameras {
-        Some(c) => c.clone(),
-        None => cameras_with_embeddings(&store, &enc.id),
-    };
-    if cameras.is_empty() {
-        bail!(
-            "store {}: no embeddings by encoder '{}' (run `manirep encoder embed {} --encoder {}`)",
-            store_path.display(),
-            enc.name,
-            store_path.display(),
-            enc.name
-        );
-    }
-    let has_goals = cameras
-        .iter()
-        .all(|c| store.key(&CameraArray::Goal.key(c)).is_some());
-    let inputs = Inputs {
-        encoder_id: enc.id.clone(),
-        cameras,
-        goal: spec.goal.unwrap_or(has_goals),
-    };
-    if let Some(key) = inputs.missing(&store) {
-        bail!(
-            "store {}: no '{key}' (run `manirep encoder embed` with encoder '{}')",
-            store_path.display(),
-            enc.name
-        );
-    }
+    let inputs = inputs_for(&store, &enc, spec)?;
     let (x, din) = inputs.read(&store)?;
     let (a, dout) = read_f32(&store, ACTION)?;
     let (train_eps, val_eps) = manirep_data::sampler::split_episodes(

@@ -8,7 +8,7 @@
 //!
 //!   L_Q = -E[r] + E[V(s) - gamma (1 - done) V(s')] + E[r^2] / (4 alpha),
 //!
-//! V held fixed (the second term then only reports). IQL's value loss is the expectile
+//! V held fixed, so the second term, constant in Q, is left out of the gradient. IQL's value loss is the expectile
 //! regression L_V = E[|tau - 1(u < 0)| u^2] with u = min(Q1', Q2')(s, a) - V(s), and the actor
 //! maximises E[exp(beta (min Q' - V)) log pi(a|s)] with weights clipped at 100, pi a unit
 //! Gaussian around the actor's output (so log pi is -|a - mu(s)|^2 / 2 up to a constant).
