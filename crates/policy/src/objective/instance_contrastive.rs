@@ -5,19 +5,14 @@
 //! directions. Needs no ground truth; its picture shows, for each frame, the frame of the batch
 //! whose augmented copy the head matches to it.
 
-use super::picture::rgb;
-use super::{HeadSpec, Latents, Objective, Truth};
+use super::{HeadSpec, Latents, Objective, Truth, contrast};
 use crate::config::AuxConfig;
 use manirep_data::Image;
 use manirep_data::ground_truth::GroundTruth;
-use manirep_nn::decoders::{ProjectionHead, info_nce};
-use manirep_nn::params;
+use manirep_nn::decoders::ProjectionHead;
 use manirep_nn::{Device, Tensor};
 
 pub struct InstanceContrastive;
-
-/// InfoNCE's temperature (SimCLR's order of magnitude).
-const TEMPERATURE: f64 = 0.1;
 
 impl Objective for InstanceContrastive {
     const NAME: &'static str = "contrastive";
@@ -46,13 +41,12 @@ impl Objective for InstanceContrastive {
     }
 
     fn loss((a, b): Self::Prediction, _: &Truth, _: usize) -> Tensor<1> {
-        info_nce(a, b, TEMPERATURE)
+        contrast::loss(a, b)
     }
 
     /// The held-out InfoNCE beside that of projections that tell nothing apart (ln B).
     fn held_out((a, b): &Self::Prediction, truth: &Truth, _: usize) -> (f64, f64) {
-        let loss: f32 = info_nce(a.clone(), b.clone(), TEMPERATURE).into_scalar();
-        (loss as f64, (truth.batch.size as f64).ln())
+        contrast::held_out(a, b, truth)
     }
 
     fn picture(
@@ -61,19 +55,12 @@ impl Objective for InstanceContrastive {
         c: usize,
         count: usize,
     ) -> Vec<(String, Vec<Image>)> {
-        let [h, w] = truth.hw();
-        let n = truth.batch.size;
-        let sim = params::to_vec(&a.clone().matmul(b.clone().transpose()));
-        let matched = (0..count.min(n)).map(|i| {
-            let row = &sim[i * n..(i + 1) * n];
-            let best = (0..n)
-                .max_by(|&x, &y| row[x].total_cmp(&row[y]))
-                .unwrap_or(i);
-            rgb(truth.frame(c, best, truth.to - 1), h, w, |x| x)
-        });
         vec![
             ("frame".into(), truth.pictures(c, 0, count)),
-            ("matched".into(), matched.collect()),
+            (
+                "matched".into(),
+                contrast::retrieved(a, b, truth, c, 0, count),
+            ),
         ]
     }
 }

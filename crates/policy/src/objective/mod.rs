@@ -9,6 +9,7 @@
 //! `manirep_data::ground_truth` (how the store holds it and how a batch's crops cut it) and
 //! the annotation that writes it.
 
+pub mod contrast;
 pub mod flow;
 pub mod image;
 pub mod instance_contrastive;

@@ -7,19 +7,14 @@
 //! cropped. Needs no ground truth; its picture shows, for each current frame, the previous
 //! frame the head retrieves from the batch.
 
-use super::picture::rgb;
-use super::{HeadSpec, Latents, Objective, Truth};
+use super::{HeadSpec, Latents, Objective, Truth, contrast};
 use crate::config::AuxConfig;
 use manirep_data::Image;
 use manirep_data::ground_truth::GroundTruth;
-use manirep_nn::decoders::{ProjectionHead, info_nce};
-use manirep_nn::params;
+use manirep_nn::decoders::ProjectionHead;
 use manirep_nn::{Device, Tensor};
 
 pub struct TimeContrastive;
-
-/// InfoNCE's temperature (SimCLR's and R3M's order of magnitude).
-const TEMPERATURE: f64 = 0.1;
 
 impl Objective for TimeContrastive {
     const NAME: &'static str = "time-contrastive";
@@ -48,14 +43,12 @@ impl Objective for TimeContrastive {
     }
 
     fn loss((now, prev): Self::Prediction, _: &Truth, _: usize) -> Tensor<1> {
-        info_nce(now, prev, TEMPERATURE)
+        contrast::loss(now, prev)
     }
 
-    /// The held-out InfoNCE beside that of projections that tell nothing apart (every
-    /// similarity equal: ln B).
+    /// The held-out InfoNCE beside that of projections that tell nothing apart (ln B).
     fn held_out((now, prev): &Self::Prediction, truth: &Truth, _: usize) -> (f64, f64) {
-        let loss: f32 = info_nce(now.clone(), prev.clone(), TEMPERATURE).into_scalar();
-        (loss as f64, (truth.batch.size as f64).ln())
+        contrast::held_out(now, prev, truth)
     }
 
     fn picture(
@@ -64,54 +57,13 @@ impl Objective for TimeContrastive {
         c: usize,
         count: usize,
     ) -> Vec<(String, Vec<Image>)> {
-        let [h, w] = truth.hw();
-        let n = truth.batch.size;
-        let sim = params::to_vec(&now.clone().matmul(prev.clone().transpose()));
-        let retrieved = (0..count.min(n)).map(|b| {
-            let row = &sim[b * n..(b + 1) * n];
-            let best = (0..n)
-                .max_by(|&i, &j| row[i].total_cmp(&row[j]))
-                .unwrap_or(b);
-            rgb(truth.frame(c, best, truth.to - 2), h, w, |x| x)
-        });
         vec![
             ("current".into(), truth.pictures(c, 0, count)),
             ("previous".into(), truth.pictures(c, 1, count)),
-            ("retrieved".into(), retrieved.collect()),
+            (
+                "retrieved".into(),
+                contrast::retrieved(now, prev, truth, c, 1, count),
+            ),
         ]
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use manirep_nn::TensorData;
-
-    #[test]
-    fn info_nce_of_orthogonal_pairs() {
-        // Three orthonormal pairs: the positive's logit is 1 / T = 10, the negatives' 0, so
-        // each row's cross-entropy is ln(e^10 + 2) - 10 in both directions.
-        let device = Device::flex();
-        let eye = |n: usize| {
-            Tensor::<2>::from_data(
-                TensorData::new(
-                    (0..n * n)
-                        .map(|i| if i % (n + 1) == 0 { 1.0f32 } else { 0.0 })
-                        .collect(),
-                    [n, n],
-                ),
-                &device,
-            )
-        };
-        let got: f32 = info_nce(eye(3), eye(3), TEMPERATURE).into_scalar();
-        let want = ((10f64).exp() + 2.0).ln() - 10.0;
-        assert!((got as f64 - want).abs() < 1e-5, "{got} vs {want}");
-        // Swapping two rows of one side makes those pairs negatives: the loss rises.
-        let swapped = Tensor::<2>::from_data(
-            TensorData::new(vec![0.0f32, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0], [3, 3]),
-            &device,
-        );
-        let worse: f32 = info_nce(eye(3), swapped, TEMPERATURE).into_scalar();
-        assert!(worse > 5.0, "{worse}");
     }
 }
