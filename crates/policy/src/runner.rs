@@ -269,6 +269,12 @@ pub fn load_policy(
     device: &Device,
 ) -> Result<Arc<dyn ChunkPolicy>> {
     if crate::frozen_policy::is_frozen_policy(path) {
+        if inference != Inference::AS_TRAINED {
+            bail!(
+                "{}: a frozen-encoder policy acts one step at a time and does not sample; --sampler and --action-steps apply to diffusion policies",
+                path.display()
+            );
+        }
         return Ok(Arc::new(crate::frozen_policy::FrozenPolicy::load(
             path, device,
         )?));

@@ -10,6 +10,7 @@ use manirep_policy::embedding::embed_store;
 use manirep_policy::frozen::HeadConfig;
 use manirep_policy::frozen_policy::{FrozenPolicy, Method, TrainSpec, train};
 use manirep_policy::iql::IqlConfig;
+use manirep_policy::runner::Inference;
 use manirep_policy::zoo::{self, Encoder};
 use rand::SeedableRng;
 use std::path::Path;
@@ -112,6 +113,18 @@ fn learns_and_acts_as_trained(method: Method) {
     );
 
     let policy = FrozenPolicy::load(&out, &device).unwrap();
+    // The evaluator's loader finds it, and refuses sampler settings it has no use for.
+    let loaded = manirep_policy::load_policy(&out, true, Inference::AS_TRAINED, &device).unwrap();
+    assert_eq!(loaded.config().policy.n_action_steps, 1);
+    let steps = Inference {
+        action_steps: Some(4),
+        ..Inference::AS_TRAINED
+    };
+    let refused = manirep_policy::load_policy(&out, true, steps, &device)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(refused.contains("does not sample"), "{refused}");
     assert_eq!(policy.config().data.cameras, vec!["image_top"]);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let (mut err_sum, mut n) = (0.0, 0);
