@@ -176,11 +176,8 @@ fn encode(
         );
     };
     let mut planar = Vec::with_capacity(px.len());
-    for i in 0..b {
-        let frame = &px[i * h * w * 3..(i + 1) * h * w * 3];
-        for c in 0..3 {
-            planar.extend(frame.iter().skip(c).step_by(3).map(|&v| v as f32 / 255.0));
-        }
+    for frame in px.chunks_exact(h * w * 3) {
+        manirep_data::loader::crop_to_planar(frame, w, 0, 0, h, w, &mut planar);
     }
     encoder.embed(&planar, b, h, w)
 }

@@ -338,15 +338,8 @@ impl FrozenPolicy {
 
     fn embed(&self, img: &Image) -> Result<Vec<f32>> {
         let (h, w) = (img.height, img.width);
-        let planar: Vec<f32> = (0..3)
-            .flat_map(|c| {
-                img.data
-                    .iter()
-                    .skip(c)
-                    .step_by(3)
-                    .map(|&v| v as f32 / 255.0)
-            })
-            .collect();
+        let mut planar = Vec::with_capacity(3 * h * w);
+        manirep_data::loader::crop_to_planar(&img.data, w, 0, 0, h, w, &mut planar);
         self.encoder.embed(&planar, 1, h, w)
     }
 

@@ -109,10 +109,15 @@ fn frames(px: &[u8], idx: &[usize], [h, w]: [usize; 2]) -> Vec<f32> {
     let size = h * w * 3;
     let mut out = Vec::with_capacity(idx.len() * size);
     for &f in idx {
-        let frame = &px[f * size..(f + 1) * size];
-        for c in 0..3 {
-            out.extend(frame.iter().skip(c).step_by(3).map(|&v| v as f32 / 255.0));
-        }
+        manirep_data::loader::crop_to_planar(
+            &px[f * size..(f + 1) * size],
+            w,
+            0,
+            0,
+            h,
+            w,
+            &mut out,
+        );
     }
     out
 }
