@@ -202,6 +202,16 @@ pub fn mse(head: &Mlp, rows: &Rows, din: usize, dout: usize, device: &Device) ->
     total / (n * dout) as f64
 }
 
+/// Plain Adam at a constant `lr` (no weight decay), as the heads and probes on frozen
+/// embeddings train.
+pub fn adam(lr: f64) -> OptimConfig {
+    OptimConfig {
+        lr,
+        weight_decay: 0.0,
+        ..OptimConfig::default()
+    }
+}
+
 /// Train a head on `train`, tracking the loss on `val`.
 pub fn fit(
     train: &Rows,
@@ -219,11 +229,7 @@ pub fn fit(
     let mut head = manirep_nn::backend::seeded_module(device, cfg.seed, || {
         Mlp::new(din, &cfg.hidden, dout, device)
     });
-    let optim = OptimConfig {
-        lr: cfg.lr,
-        weight_decay: 0.0,
-        ..OptimConfig::default()
-    };
+    let optim = adam(cfg.lr);
     let mut adam = AdamState::default();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xB47C);
     let (mut curve, mut running, mut since) = (Vec::new(), 0.0f64, 0usize);

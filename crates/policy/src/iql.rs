@@ -14,8 +14,8 @@
 //! Gaussian around the actor's output (so log pi is -|a - mu(s)|^2 / 2 up to a constant).
 //! Target critics follow the critics by Polyak averaging.
 
-use crate::frozen::{CurvePoint, Mlp, Rows};
-use crate::optim::{AdamState, OptimConfig, adamw_step};
+use crate::frozen::{CurvePoint, Mlp, Rows, adam};
+use crate::optim::{AdamState, adamw_step};
 use anyhow::{Result, bail};
 use manirep_nn::backend::seeded_module;
 use manirep_nn::{Device, Tensor, TensorData, params};
@@ -188,12 +188,7 @@ pub fn fit(
         q,
         v: build(3, ds, 1),
     };
-    let optim = |lr: f64| OptimConfig {
-        lr,
-        weight_decay: 0.0,
-        ..OptimConfig::default()
-    };
-    let (oa, oq, ov) = (optim(cfg.actor_lr), optim(cfg.q_lr), optim(cfg.v_lr));
+    let (oa, oq, ov) = (adam(cfg.actor_lr), adam(cfg.q_lr), adam(cfg.v_lr));
     let (mut adam_a, mut adam_q, mut adam_v) = (
         AdamState::default(),
         [AdamState::default(), AdamState::default()],

@@ -10,8 +10,8 @@
 //! the MSE-trained probe's.
 
 use crate::embedding::read_embeddings;
-use crate::frozen::{Standardizer, pick, split_frames};
-use crate::optim::{AdamState, OptimConfig, adamw_step};
+use crate::frozen::{Standardizer, adam, pick, split_frames};
+use crate::optim::{AdamState, adamw_step};
 use anyhow::{Result, bail};
 use manirep_data::Image;
 use manirep_data::image_metrics::edge_scores;
@@ -223,11 +223,7 @@ pub fn reconstruction_probe(
     let mut decoder = seeded_module(dev, cfg.seed, || {
         ReconDecoder::new(din, cfg.channels, hw, dev)
     });
-    let optim = OptimConfig {
-        lr: cfg.lr,
-        weight_decay: 0.0,
-        ..OptimConfig::default()
-    };
+    let optim = adam(cfg.lr);
     let mut adam = AdamState::default();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x8EC0);
     let embed = |idx: &[usize], d: &Device| {
