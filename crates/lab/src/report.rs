@@ -470,6 +470,7 @@ impl Ctx<'_> {
                     })
                 })
                 .collect(),
+            ..Default::default()
         }
     }
 
@@ -702,6 +703,7 @@ fn step_series(label: &str, by_step: &ByStep) -> Series {
     Series {
         label: label.to_string(),
         points,
+        ..Default::default()
     }
 }
 

@@ -103,10 +103,10 @@ pub fn one_line(e: &anyhow::Error) -> String {
 }
 
 /// A lock on the study directory so that two runs never share it.
-struct Lock(PathBuf);
+pub(crate) struct Lock(PathBuf);
 
 impl Lock {
-    fn take(out: &Path) -> Result<Self> {
+    pub(crate) fn take(out: &Path) -> Result<Self> {
         let path = out.join("study.lock");
         if let Ok(text) = std::fs::read_to_string(&path)
             && let Ok(pid) = text.trim().parse::<u32>()
@@ -357,7 +357,13 @@ impl ProcessBackend {
         c
     }
 
-    fn run(&self, mut c: Command, log: &Path, what: &str) -> Result<()> {
+    fn run(&self, c: Command, log: &Path, what: &str) -> Result<()> {
+        self.exec(c, log, false, what).map(drop)
+    }
+
+    /// Run `c` with its standard error appended to `log`, and its standard output too unless
+    /// `capture` (then returned); a failure names `what` and the child's last `error:` line.
+    fn exec(&self, mut c: Command, log: &Path, capture: bool, what: &str) -> Result<Vec<u8>> {
         if let Some(d) = log.parent() {
             std::fs::create_dir_all(d)?;
         }
@@ -366,14 +372,19 @@ impl ProcessBackend {
             .append(true)
             .open(log)
             .with_context(|| format!("opening {}", log.display()))?;
-        let status = c
+        let stdout = if capture {
+            Stdio::piped()
+        } else {
+            file.try_clone()?.into()
+        };
+        let output = c
             .stdin(Stdio::null())
-            .stdout(file.try_clone()?)
+            .stdout(stdout)
             .stderr(file)
-            .status()
+            .output()
             .with_context(|| format!("starting {}", self.exe.display()))?;
-        if status.success() {
-            return Ok(());
+        if output.status.success() {
+            return Ok(output.stdout);
         }
         let text = std::fs::read_to_string(log).unwrap_or_default();
         let reason = text
@@ -381,8 +392,19 @@ impl ProcessBackend {
             .rev()
             .find(|l| l.starts_with("error:"))
             .map(|l| l.trim_start_matches("error:").trim().to_string())
-            .unwrap_or_else(|| format!("exited with {status} (see {})", log.display()));
+            .unwrap_or_else(|| format!("exited with {} (see {})", output.status, log.display()));
         bail!("{what}: {reason}")
+    }
+}
+
+impl crate::diagnostics::Executor for ProcessBackend {
+    fn run(&self, args: &[std::ffi::OsString], log: &Path, capture: bool) -> Result<Vec<u8>> {
+        let mut c = self.command(self.threads);
+        c.args(args);
+        let what = args.first().map_or(String::new(), |a| {
+            format!("manirep {}", a.to_string_lossy())
+        });
+        self.exec(c, log, capture, &what)
     }
 }
 

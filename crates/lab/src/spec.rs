@@ -175,7 +175,7 @@ impl Default for StatsSpec {
     }
 }
 
-fn safe_name(kind: &str, s: &str) -> Result<()> {
+pub(crate) fn safe_name(kind: &str, s: &str) -> Result<()> {
     if s.is_empty()
         || !s
             .chars()

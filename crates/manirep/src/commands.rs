@@ -340,6 +340,9 @@ pub fn quickstart(out: &Path, task: &str, steps: Option<usize>) -> Result<()> {
 
 /// `manirep study`.
 pub fn study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Result<()> {
+    if manirep_lab::diagnostics::spec::is_diagnostics(file)? {
+        return diagnostics_study(file, out, workers);
+    }
     let mut spec = manirep_lab::StudySpec::load(file)?;
     if let Some(w) = workers {
         spec.workers = w;
@@ -379,8 +382,55 @@ pub fn study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Resul
     Ok(())
 }
 
+/// `manirep study` on a diagnostics study file.
+fn diagnostics_study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Result<()> {
+    let mut spec = manirep_lab::DiagnosticsSpec::load(file)?;
+    if let Some(w) = workers {
+        spec.workers = w;
+        spec.validate()?;
+    }
+    let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&spec.name));
+    let threads = manirep_lab::schedule::threads_per_worker(spec.workers);
+    let backend = manirep_lab::ProcessBackend {
+        exe: std::env::current_exe().context("finding the manirep executable")?,
+        threads,
+        collect_threads: manirep_lab::schedule::threads_per_worker(1),
+    };
+    let started = std::time::Instant::now();
+    let progress = |line: &str| {
+        let t = manirep_lab::schedule::duration(started.elapsed().as_secs_f64());
+        eprintln!("[{t}] {line}");
+    };
+    let (o, report) =
+        manirep_lab::diagnostics::run_study(&spec, &out, &backend, &backend, threads, &progress)?;
+    println!(
+        "{}: {} jobs ({} finished before, {} now, {} failed, {} blocked by a failure) in {}",
+        report.display(),
+        o.jobs,
+        o.skipped,
+        o.ran,
+        o.failed.len(),
+        o.blocked,
+        manirep_lab::schedule::duration(started.elapsed().as_secs_f64())
+    );
+    if let Some((job, e)) = o.failed.first() {
+        bail!(
+            "{} of {} jobs failed (first: {job}: {e}); rerun to retry them",
+            o.failed.len(),
+            o.jobs
+        );
+    }
+    Ok(())
+}
+
 /// `manirep report`: the outputs of a study directory, rebuilt from its cells.
 pub fn report(dir: &Path) -> Result<()> {
+    let diag = dir.join(manirep_lab::diagnostics::SPEC_FILE);
+    if let Some(spec) = manirep_lab::cell::read_json_opt::<manirep_lab::DiagnosticsSpec>(&diag)? {
+        let report = manirep_lab::diagnostics::report::write(&spec, dir, &[])?;
+        println!("{}", report.display());
+        return Ok(());
+    }
     let path = dir.join("study.json");
     let spec: manirep_lab::StudySpec = manirep_lab::cell::read_json_opt(&path)?
         .with_context(|| format!("{}: not a study directory (no study.json)", dir.display()))?;

@@ -159,6 +159,9 @@ enum Command {
     },
     /// Run (or resume) a study: settings x methods x demonstration counts x seeds, each cell
     /// trained, its last checkpoints evaluated; then results.jsonl, tables, plots and report.md.
+    /// A file with `kind = "diagnostics"` runs seed 003's frozen-encoder study instead:
+    /// encoders x heads x demonstration counts x seeds, probes, rollouts in and out of
+    /// distribution, correlations.
     Study {
         /// Study file (see studies/).
         study: PathBuf,

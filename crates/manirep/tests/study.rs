@@ -223,3 +223,130 @@ sampler = "ddim-8"
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(report.contains("| bc-mlp |"), "report.md has no bc-mlp row");
 }
+
+/// The job markers of a diagnostics study directory, with their modification times.
+fn job_markers(out: &Path) -> Vec<(PathBuf, SystemTime)> {
+    let mut v: Vec<(PathBuf, SystemTime)> = std::fs::read_dir(out.join("jobs"))
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.file_name().to_string_lossy().ends_with(".done"))
+                .map(|e| (e.path(), e.metadata().unwrap().modified().unwrap()))
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+#[test]
+fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../studies/diagnostics-smoke.toml");
+    let out = dir.path().join("diag");
+    let run = || {
+        let mut c = Command::new(exe());
+        c.arg("study")
+            .arg(&study)
+            .arg("--out")
+            .arg(&out)
+            .stderr(std::process::Stdio::null());
+        c
+    };
+    let mut child = run().spawn().unwrap();
+    let t = Instant::now();
+    while job_markers(&out).len() < 3 {
+        assert!(
+            t.elapsed() < Duration::from_secs(600),
+            "no job finished in 10 minutes"
+        );
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the study ended before it was killed: {status}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let before = job_markers(&out);
+    assert!(run().status().unwrap().success());
+    let after = job_markers(&out);
+    // 3 encoders x (zoo entry, embeddings, 2 probes, BC at 5 and 10 demonstrations rolled out
+    // in distribution and, at 10, with clutter; IQL at 10 on both tasks).
+    assert_eq!(after.len(), 3 * (4 + 2 + 3 + 1 + 2));
+    for (path, mtime) in &before {
+        let again = after.iter().find(|(p, _)| p == path).unwrap();
+        assert_eq!(again.1, *mtime, "{} was redone", path.display());
+    }
+
+    let table = std::fs::read_to_string(out.join("encoders.jsonl")).unwrap();
+    let rows: Vec<serde_json::Value> = table
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let names: Vec<&str> = rows
+        .iter()
+        .map(|r| r["encoder"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["dp-keypoints", "random", "tcn"]);
+    for r in &rows {
+        for col in [
+            "probe_agent",
+            "probe_object",
+            "recon0_edge_ssim",
+            "bc_coverage",
+            "bc_ood_coverage",
+            "iql_coverage",
+            "bc_val_loss",
+        ] {
+            assert!(
+                r[col].as_f64().is_some_and(f64::is_finite),
+                "{}: no {col}",
+                r["encoder"]
+            );
+        }
+    }
+    let results = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
+    assert_eq!(results.lines().count(), 3 * 5, "one row per rollout");
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for part in [
+        "## Policies per encoder (Fig. 1)",
+        "| BC | 5 demos | 10 demos | pusht:48:clutter (10) |",
+        "## Correlations across encoders",
+        "| probe_object | bc_coverage | 3 |",
+        "Reconstructions with error and edge maps (Fig. 9)",
+        "## Cost per stage",
+    ] {
+        assert!(report.contains(part), "report.md lacks {part:?}");
+    }
+    for fig in [
+        "sample_efficiency_bc",
+        "ood_vs_id_bc",
+        "bc_vs_iql",
+        "probe_object_vs_bc_coverage",
+    ] {
+        let p = out.join("figures").join(format!("{fig}.png"));
+        assert!(
+            std::fs::metadata(&p).is_ok_and(|m| m.len() > 500),
+            "{}",
+            p.display()
+        );
+    }
+    // Rebuilt from the job outputs alone, identically.
+    std::fs::remove_file(out.join("encoders.jsonl")).unwrap();
+    assert!(
+        Command::new(exe())
+            .arg("report")
+            .arg(&out)
+            .status()
+            .unwrap()
+            .success()
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("encoders.jsonl")).unwrap(),
+        table
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("report.md")).unwrap(),
+        report
+    );
+}

@@ -471,7 +471,7 @@ pub fn init_random(
     )
 }
 
-/// Extract camera `camera` (default: the first) of a policy checkpoint as encoder `name` of
+/// Extract camera `camera` (`top` or `image_top`; default: the first) of a policy checkpoint as encoder `name` of
 /// `zoo`, from its EMA weights unless `raw`.
 pub fn extract(
     ckpt: &Path,
@@ -486,13 +486,17 @@ pub fn extract(
     let cams = &side.config.data.cameras;
     let index = match camera {
         None => 0,
-        Some(c) => cams.iter().position(|n| n == c).with_context(|| {
-            format!(
-                "checkpoint {}: no camera '{c}' (it has {})",
-                side_path.display(),
-                cams.join(", ")
-            )
-        })?,
+        // A camera by its frames key (`image_top`) or its name (`top`).
+        Some(c) => cams
+            .iter()
+            .position(|n| n == c || n.strip_prefix("image_") == Some(c))
+            .with_context(|| {
+                format!(
+                    "checkpoint {}: no camera '{c}' (it has {})",
+                    side_path.display(),
+                    cams.join(", ")
+                )
+            })?,
     };
     let camera = cams.get(index).cloned().unwrap_or_else(|| "camera0".into());
     let weights = if raw { "model" } else { "ema" };

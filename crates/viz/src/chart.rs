@@ -19,13 +19,16 @@ pub struct Point {
     pub interval: Option<(f64, f64)>,
 }
 
-/// A named line.
-#[derive(Clone, Debug, PartialEq)]
+/// A named line, or a named set of markers (a scatter plot's group).
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Series {
     /// Legend label.
     pub label: String,
     /// Points in drawing order.
     pub points: Vec<Point>,
+    /// Markers only, no line between them (and no horizontal dodge: a scatter plot's x is
+    /// data, not a category).
+    pub markers_only: bool,
 }
 
 /// A line chart.
@@ -179,6 +182,9 @@ impl Chart {
     /// bars stay visible side by side.
     fn dodge(&self, i: usize) -> f64 {
         const STEP: f64 = 4.0;
+        if self.series.iter().any(|s| s.markers_only) {
+            return 0.0;
+        }
         (i as f64 - (self.series.len() as f64 - 1.0) / 2.0) * STEP
     }
 
@@ -257,11 +263,13 @@ impl Chart {
                 .iter()
                 .map(|p| format!("{:.1},{:.1}", l.px(p.x) + self.dodge(i), l.py(p.y)))
                 .collect();
-            let _ = writeln!(
-                s,
-                r#"<polyline points="{}" fill="none" stroke="{c}" stroke-width="2"/>"#,
-                pts.join(" ")
-            );
+            if !series.markers_only {
+                let _ = writeln!(
+                    s,
+                    r#"<polyline points="{}" fill="none" stroke="{c}" stroke-width="2"/>"#,
+                    pts.join(" ")
+                );
+            }
             for p in &series.points {
                 let (x, y) = (l.px(p.x) + self.dodge(i), l.py(p.y));
                 if let Some((lo, hi)) = p.interval {
@@ -358,8 +366,10 @@ impl Chart {
                 .iter()
                 .map(|p| (l.px(p.x) + self.dodge(i), l.py(p.y)))
                 .collect();
-            for w in pts.windows(2) {
-                line(&mut c, w[0], w[1], col, 2);
+            if !series.markers_only {
+                for w in pts.windows(2) {
+                    line(&mut c, w[0], w[1], col, 2);
+                }
             }
             for (p, &(x, y)) in series.points.iter().zip(&pts) {
                 if let Some((lo, hi)) = p.interval {
@@ -444,6 +454,7 @@ mod tests {
                             interval: Some((0.7, 0.9)),
                         },
                     ],
+                    ..Default::default()
                 },
                 Series {
                     label: "+ Mask <w=0.5>".into(),
@@ -452,6 +463,7 @@ mod tests {
                         y: 0.4,
                         interval: None,
                     }],
+                    ..Default::default()
                 },
             ],
             y_range: Some((0.0, 1.0)),

@@ -1,0 +1,641 @@
+//! A diagnostics study's results, rebuilt from its job outputs: `results.jsonl` (one row per
+//! rollout), `encoders.jsonl` (one row per encoder: probe scores and policy outcomes, the
+//! table `manirep frozen correlate` reads), `correlations.json`, the figures and `report.md`.
+
+use super::jobs::{Layout, head_name};
+use super::run::log_path;
+use super::spec::{DiagnosticsSpec, Head, Source};
+use crate::correlation::{ColumnAssociation, associate_columns, fit_line, markdown};
+use anyhow::{Context, Result};
+use manirep_viz::{Chart, Point, Series};
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value, json};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// One rollout of one head.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Rollout {
+    /// Encoder name.
+    pub encoder: String,
+    /// `bc` or `iql`.
+    pub head: String,
+    /// Training demonstrations.
+    pub demos: usize,
+    /// Head seed.
+    pub seed: u64,
+    /// Rollout task.
+    pub task: String,
+    /// Whether the task is one of the study's out-of-distribution tasks.
+    pub ood: bool,
+    /// Episodes.
+    pub episodes: usize,
+    /// Success rate.
+    pub success: f64,
+    /// Mean over episodes of the episode's maximum reward (PushT: coverage).
+    pub coverage: f64,
+}
+
+/// The rollouts of the study that exist so far.
+pub fn rollouts(spec: &DiagnosticsSpec, l: &Layout) -> Result<Vec<Rollout>> {
+    let mut out = Vec::new();
+    for e in &spec.encoders {
+        for m in &spec.methods {
+            for &k in m.demos(spec) {
+                for &seed in m.seeds(spec) {
+                    let head = head_name(m.head, k, seed);
+                    for task in spec.tasks() {
+                        let path = l.eval(&e.name, &head, task).join("results.jsonl");
+                        if !path.exists() {
+                            continue;
+                        }
+                        let results = manirep_eval::read_results(&path)?;
+                        let (success, coverage) = manirep_eval::summarize(&results);
+                        out.push(Rollout {
+                            encoder: e.name.clone(),
+                            head: m.head.name().into(),
+                            demos: k,
+                            seed,
+                            task: task.into(),
+                            ood: task != spec.task,
+                            episodes: results.len(),
+                            success,
+                            coverage,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn read_lines(path: &Path) -> Result<Vec<Value>> {
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))
+        })
+        .collect()
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
+    let v: Vec<f64> = v.collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// The outcome columns of a head: in-distribution coverage and success at its largest
+/// demonstration count (mean over seeds), and coverage out of distribution.
+fn outcome_columns(spec: &DiagnosticsSpec, h: Head) -> Vec<String> {
+    let n = h.name();
+    let mut v = vec![format!("{n}_coverage"), format!("{n}_success")];
+    if !spec.ood.is_empty() {
+        v.push(format!("{n}_ood_coverage"));
+    }
+    v
+}
+
+/// One row per encoder: every probe score and every policy outcome.
+pub fn encoder_table(spec: &DiagnosticsSpec, l: &Layout, rolls: &[Rollout]) -> Result<Vec<Value>> {
+    let mut rows = Vec::new();
+    for e in &spec.encoders {
+        let mut r = Map::new();
+        r.insert("encoder".into(), e.name.clone().into());
+        for p in read_lines(&l.keypoints(&e.name))? {
+            if let (Some(t), Some(v)) = (p["target"].as_str(), p["log_val_loss"].as_f64()) {
+                r.insert(format!("probe_{t}"), v.into());
+            }
+        }
+        for p in read_lines(&l.recon(&e.name))? {
+            let o = p["offset"].as_u64().unwrap_or_default();
+            for k in ["pixel_mse", "edge_mse", "edge_ssim"] {
+                if let Some(v) = p[k].as_f64() {
+                    r.insert(format!("recon{o}_{k}"), v.into());
+                }
+            }
+        }
+        for m in &spec.methods {
+            let n = m.head.name();
+            let k = *m.demos(spec).iter().max().unwrap();
+            let at = |ood: bool| {
+                rolls
+                    .iter()
+                    .filter(move |x| x.encoder == e.name && x.head == n && x.demos == k)
+                    .filter(move |x| x.ood == ood)
+            };
+            if let Some(v) = mean(at(false).map(|x| x.coverage)) {
+                r.insert(format!("{n}_coverage"), v.into());
+            }
+            if let Some(v) = mean(at(false).map(|x| x.success)) {
+                r.insert(format!("{n}_success"), v.into());
+            }
+            if let Some(v) = mean(at(true).map(|x| x.coverage)) {
+                r.insert(format!("{n}_ood_coverage"), v.into());
+            }
+            let losses = m.seeds(spec).iter().filter_map(|&s| {
+                let path = l.head_summary(&e.name, &head_name(m.head, k, s));
+                read_lines(&path).ok()?.first()?["val_loss"].as_f64()
+            });
+            if let Some(v) = mean(losses) {
+                r.insert(format!("{n}_val_loss"), v.into());
+            }
+        }
+        rows.push(Value::Object(r));
+    }
+    Ok(rows)
+}
+
+/// Whether column `col` takes one value for every encoder that has it (nothing to correlate).
+fn constant(rows: &[Value], col: &str) -> bool {
+    let v: Vec<f64> = rows.iter().filter_map(|r| r[col].as_f64()).collect();
+    v.windows(2).all(|w| w[0] == w[1])
+}
+
+/// Every probe score against every policy outcome that varies across encoders.
+fn correlations(spec: &DiagnosticsSpec, rows: &[Value]) -> Vec<ColumnAssociation> {
+    let mut out = Vec::new();
+    for m in &spec.methods {
+        for outcome in outcome_columns(spec, m.head) {
+            if constant(rows, &outcome) {
+                continue;
+            }
+            if let Ok(cols) = associate_columns(rows, &outcome) {
+                out.extend(
+                    cols.into_iter()
+                        .filter(|c| c.score.starts_with("probe_") || c.score.starts_with("recon")),
+                );
+            }
+        }
+    }
+    out
+}
+
+fn value(rows: &[Value], enc: &str, col: &str) -> Option<f64> {
+    rows.iter()
+        .find(|r| r["encoder"] == enc)
+        .and_then(|r| r[col].as_f64())
+        .filter(|v| v.is_finite())
+}
+
+fn point(x: f64, y: f64) -> Point {
+    Point {
+        x,
+        y,
+        interval: None,
+    }
+}
+
+/// A scatter plot: one marker per encoder, with extra lines.
+fn scatter(
+    spec: &DiagnosticsSpec,
+    rows: &[Value],
+    (x, y): (&str, &str),
+    title: String,
+    lines: Vec<Series>,
+) -> Chart {
+    let mut series: Vec<Series> = spec
+        .encoders
+        .iter()
+        .filter_map(|e| {
+            Some(Series {
+                label: e.caption().into(),
+                points: vec![point(value(rows, &e.name, x)?, value(rows, &e.name, y)?)],
+                markers_only: true,
+            })
+        })
+        .collect();
+    // A margin above and below, so that the extreme encoders are not drawn on the frame.
+    let ys: Vec<f64> = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.y))
+        .collect();
+    let lo = ys.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let pad = ((hi - lo) * 0.08).max(1e-3);
+    series.extend(lines);
+    Chart {
+        title,
+        x_label: x.into(),
+        y_label: y.into(),
+        series,
+        y_range: lo.is_finite().then_some((lo - pad, hi + pad)),
+        ..Default::default()
+    }
+}
+
+/// The figures, each written as PNG and SVG under `figures/`; returns (file stem, caption).
+fn figures(
+    spec: &DiagnosticsSpec,
+    l: &Layout,
+    rolls: &[Rollout],
+    rows: &[Value],
+    assoc: &[ColumnAssociation],
+) -> Result<Vec<(String, String)>> {
+    let dir = l.out.join("figures");
+    std::fs::create_dir_all(&dir)?;
+    let mut made = Vec::new();
+    let mut put = |chart: Chart, stem: String, caption: String| -> Result<()> {
+        if chart.series.iter().any(|s| !s.points.is_empty()) {
+            chart.write(&dir.join(&stem))?;
+            made.push((stem, caption));
+        }
+        Ok(())
+    };
+    for m in &spec.methods {
+        let n = m.head.name();
+        let series = spec
+            .encoders
+            .iter()
+            .map(|e| Series {
+                label: e.caption().into(),
+                points: m
+                    .demos(spec)
+                    .iter()
+                    .filter_map(|&k| {
+                        let v: Vec<f64> = rolls
+                            .iter()
+                            .filter(|r| {
+                                r.encoder == e.name && r.head == n && r.demos == k && !r.ood
+                            })
+                            .map(|r| r.coverage)
+                            .collect();
+                        let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+                        let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                        Some(Point {
+                            x: k as f64,
+                            y: mean(v.iter().copied())?,
+                            interval: (v.len() > 1).then_some((lo, hi)),
+                        })
+                    })
+                    .collect(),
+                markers_only: false,
+            })
+            .collect();
+        put(
+            Chart {
+                title: format!("{}: coverage vs demonstrations", n.to_uppercase()),
+                x_label: "demonstrations".into(),
+                y_label: "mean max coverage".into(),
+                series,
+                x_ticks: Some(m.demos(spec).iter().map(|&k| k as f64).collect()),
+                ..Default::default()
+            },
+            format!("sample_efficiency_{n}"),
+            format!(
+                "Sample efficiency (seed 003 Fig. 4): {} coverage in distribution per demonstration count, bars spanning the seeds",
+                n.to_uppercase()
+            ),
+        )?;
+        if !spec.ood.is_empty() {
+            let diagonal = Series {
+                label: "OOD = ID".into(),
+                points: vec![point(0.0, 0.0), point(1.0, 1.0)],
+                markers_only: false,
+            };
+            put(
+                scatter(
+                    spec,
+                    rows,
+                    (&format!("{n}_coverage"), &format!("{n}_ood_coverage")),
+                    format!("{}: out of vs in distribution", n.to_uppercase()),
+                    vec![diagonal],
+                ),
+                format!("ood_vs_id_{n}"),
+                format!(
+                    "OOD vs ID (Fig. 5): {} coverage on {} (mean) against {}",
+                    n.to_uppercase(),
+                    spec.ood.join(", "),
+                    spec.task
+                ),
+            )?;
+        }
+    }
+    if spec.methods.len() > 1 {
+        put(
+            scatter(
+                spec,
+                rows,
+                ("bc_coverage", "iql_coverage"),
+                "BC vs IQL".into(),
+                Vec::new(),
+            ),
+            "bc_vs_iql".into(),
+            "BC vs IQL (Figs. 6-7): in-distribution coverage of the two heads per encoder".into(),
+        )?;
+    }
+    let main = spec
+        .methods
+        .first()
+        .map(|m| format!("{}_coverage", m.head.name()));
+    for c in assoc.iter().filter(|c| Some(&c.outcome) == main.as_ref()) {
+        let xs: Vec<f64> = c
+            .encoders
+            .iter()
+            .filter_map(|e| value(rows, e, &c.score))
+            .collect();
+        let mut lines = Vec::new();
+        if let Some(line) = fit_line(
+            &xs,
+            &c.encoders
+                .iter()
+                .filter_map(|e| value(rows, e, &c.outcome))
+                .collect::<Vec<_>>(),
+        ) {
+            let lo = xs.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            lines.push(Series {
+                label: "least squares".into(),
+                points: [lo, hi]
+                    .iter()
+                    .map(|&x| point(x, line.intercept + line.slope * x))
+                    .collect(),
+                markers_only: false,
+            });
+        }
+        let a = &c.association;
+        put(
+            scatter(
+                spec,
+                rows,
+                (&c.score, &c.outcome),
+                format!(
+                    "r = {:+.2} (p {:.2}), rho = {:+.2} (p {:.2})",
+                    a.pearson.r, a.pearson.p, a.spearman.r, a.spearman.p
+                ),
+                lines,
+            ),
+            format!("{}_vs_{}", c.score, c.outcome),
+            format!(
+                "Probe vs policy (Figs. 8, 10, 11, 14): {} against {}",
+                c.score, c.outcome
+            ),
+        )?;
+    }
+    Ok(made)
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.3}"))
+}
+
+fn source(e: &super::spec::EncoderSpec) -> String {
+    let steps = e.steps.map(|s| format!(", {s} steps")).unwrap_or_default();
+    let set = if e.set.is_empty() {
+        String::new()
+    } else {
+        format!(", `{}`", e.set.join(" "))
+    };
+    match e.from {
+        Source::Init => format!("random init of `{}`", e.config.as_deref().unwrap_or("")),
+        Source::Pretrain => format!(
+            "`pretrain --objective {}`{steps}{set}",
+            e.objective.as_deref().unwrap_or("")
+        ),
+        Source::Policy => format!(
+            "policy `{}`{steps}{set}, its camera encoder",
+            e.config.as_deref().unwrap_or("")
+        ),
+        Source::Import => format!(
+            "imported {}",
+            e.path.as_deref().unwrap_or(Path::new("")).display()
+        ),
+        Source::Checkpoint => format!(
+            "extracted from {}",
+            e.path.as_deref().unwrap_or(Path::new("")).display()
+        ),
+    }
+}
+
+/// Seconds per kind of job (the ids' first component), from the finished jobs' markers.
+fn cost(l: &Layout) -> Vec<(String, usize, f64)> {
+    let mut by: Vec<(String, usize, f64)> = Vec::new();
+    let Ok(dir) = std::fs::read_dir(l.jobs()) else {
+        return by;
+    };
+    for entry in dir.flatten() {
+        let name = entry.file_name().to_string_lossy().to_string();
+        let Some(id) = name.strip_suffix(".done") else {
+            continue;
+        };
+        let mut kind = id.split("__").next().unwrap_or("").to_string();
+        if kind == "head" {
+            kind = format!(
+                "head {}",
+                id.rsplit("__")
+                    .next()
+                    .unwrap_or("")
+                    .split('-')
+                    .next()
+                    .unwrap_or("")
+            );
+        }
+        let secs = std::fs::read_to_string(entry.path())
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|v| v["seconds"].as_f64())
+            .unwrap_or(0.0);
+        match by.iter_mut().find(|b| b.0 == kind) {
+            Some(b) => (b.1, b.2) = (b.1 + 1, b.2 + secs),
+            None => by.push((kind, 1, secs)),
+        }
+    }
+    by.sort_by(|a, b| a.0.cmp(&b.0));
+    by
+}
+
+/// Write the study's results, table, correlations, figures and report; returns `report.md`.
+pub fn write(spec: &DiagnosticsSpec, out: &Path, failed: &[(String, String)]) -> Result<PathBuf> {
+    let l = Layout::new(spec, out);
+    let rolls = rollouts(spec, &l)?;
+    let rows = encoder_table(spec, &l, &rolls)?;
+    let assoc = correlations(spec, &rows);
+    let lines = |v: Vec<String>| v.join("\n") + "\n";
+    let write = |name: &str, text: &str| {
+        manirep_policy::checkpoint::write_atomic(&out.join(name), text.as_bytes())
+    };
+    write(
+        "results.jsonl",
+        &lines(rolls.iter().map(|r| json!(r).to_string()).collect()),
+    )?;
+    write(
+        "encoders.jsonl",
+        &lines(rows.iter().map(Value::to_string).collect()),
+    )?;
+    write("correlations.json", &serde_json::to_string_pretty(&assoc)?)?;
+    let figs = figures(spec, &l, &rolls, &rows, &assoc)?;
+    let md = report_md(spec, &l, &rolls, &rows, &assoc, &figs, failed);
+    write("report.md", &md)?;
+    Ok(out.join("report.md"))
+}
+
+fn report_md(
+    spec: &DiagnosticsSpec,
+    l: &Layout,
+    rolls: &[Rollout],
+    rows: &[Value],
+    assoc: &[ColumnAssociation],
+    figs: &[(String, String)],
+    failed: &[(String, String)],
+) -> String {
+    let mut md = format!("# {}\n\n{}\n\n", spec.name, spec.description);
+    let _ = writeln!(
+        md,
+        "Task `{}` ({} demonstrations from scenario {}), camera `{}`; heads at {} steps; rollouts of {} scenarios from seed {}.\n",
+        spec.task,
+        spec.episodes,
+        spec.demo_seed,
+        spec.camera,
+        spec.methods
+            .iter()
+            .map(|m| format!("{} {}", m.head.name(), m.steps))
+            .collect::<Vec<_>>()
+            .join(", "),
+        spec.eval.episodes,
+        spec.eval.first_seed
+    );
+    if !failed.is_empty() {
+        md.push_str("**Incomplete: these jobs failed in the last run (rerun the study to retry them):**\n\n");
+        for (id, e) in failed {
+            let _ = writeln!(md, "- `{id}`: {e}");
+        }
+        md.push('\n');
+    }
+    md.push_str("## Encoders\n\n| encoder | from |\n| --- | --- |\n");
+    for e in &spec.encoders {
+        let _ = writeln!(md, "| {} | {} |", e.caption(), source(e));
+    }
+    md.push_str("\n## Policies per encoder (Fig. 1)\n\n");
+    md.push_str("Success rate / mean max coverage in distribution, mean over seeds, per demonstration count; out of distribution at the largest count.\n\n");
+    for m in &spec.methods {
+        let n = m.head.name();
+        let demos = m.demos(spec);
+        let largest = *demos.iter().max().unwrap();
+        let mut head = format!("| {} | ", n.to_uppercase());
+        head.push_str(
+            &demos
+                .iter()
+                .map(|k| format!("{k} demos"))
+                .collect::<Vec<_>>()
+                .join(" | "),
+        );
+        for t in &spec.ood {
+            let _ = write!(head, " | {t} ({largest})");
+        }
+        let cols = demos.len() + spec.ood.len();
+        let _ = writeln!(md, "{head} |\n| --- |{}", " --- |".repeat(cols));
+        for e in &spec.encoders {
+            let cell = |k: usize, task: &str| {
+                let v: Vec<&Rollout> = rolls
+                    .iter()
+                    .filter(|r| {
+                        r.encoder == e.name && r.head == n && r.demos == k && r.task == task
+                    })
+                    .collect();
+                match (
+                    mean(v.iter().map(|r| r.success)),
+                    mean(v.iter().map(|r| r.coverage)),
+                ) {
+                    (Some(s), Some(c)) => format!("{s:.2} / {c:.3}"),
+                    _ => "-".into(),
+                }
+            };
+            let mut line = format!("| {} |", e.caption());
+            for &k in demos {
+                let _ = write!(line, " {} |", cell(k, &spec.task));
+            }
+            for t in &spec.ood {
+                let _ = write!(line, " {} |", cell(largest, t));
+            }
+            let _ = writeln!(md, "{line}");
+        }
+        md.push('\n');
+    }
+    md.push_str("## Probes\n\n");
+    md.push_str("Keypoint probes: ln of the validation MSE of the standardised target (lower: better); reconstruction probes: pixel MSE, Sobel-edge MSE and edge SSIM on held-out frames, per frame offset.\n\n");
+    let mut cols: Vec<String> = Vec::new();
+    for r in rows {
+        if let Some(o) = r.as_object() {
+            for k in o.keys() {
+                if (k.starts_with("probe_") || k.starts_with("recon")) && !cols.contains(k) {
+                    cols.push(k.clone());
+                }
+            }
+        }
+    }
+    let _ = writeln!(
+        md,
+        "| encoder | {} |\n| --- |{}",
+        cols.join(" | "),
+        " --- |".repeat(cols.len())
+    );
+    for e in &spec.encoders {
+        let vals: Vec<String> = cols.iter().map(|c| fmt(value(rows, &e.name, c))).collect();
+        let _ = writeln!(md, "| {} | {} |", e.caption(), vals.join(" | "));
+    }
+    md.push_str("\n## Correlations across encoders\n\n");
+    md.push_str("Each probe score against each policy outcome (`encoders.jsonl`; `manirep frozen correlate` on it gives the same).\n\n");
+    let flat: Vec<String> = spec
+        .methods
+        .iter()
+        .flat_map(|m| outcome_columns(spec, m.head))
+        .filter(|c| constant(rows, c) && rows.iter().any(|r| r[c].is_number()))
+        .collect();
+    if !flat.is_empty() {
+        let _ = writeln!(
+            md,
+            "Not correlated: {} (one value for every encoder: {}).\n",
+            flat.join(", "),
+            flat.iter()
+                .map(|c| fmt(rows.iter().find_map(|r| r[c].as_f64())))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    md.push_str(&markdown(assoc));
+    md.push_str("\n## Figures\n\n");
+    for (stem, caption) in figs {
+        let _ = writeln!(
+            md,
+            "- {caption}: [png](figures/{stem}.png), [svg](figures/{stem}.svg)"
+        );
+    }
+    let pics = l.pictures();
+    if let Ok(dir) = std::fs::read_dir(&pics) {
+        let mut names: Vec<String> = dir
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .filter(|n| n.ends_with(".png"))
+            .collect();
+        names.sort();
+        if !names.is_empty() {
+            md.push_str("- Reconstructions with error and edge maps (Fig. 9): ");
+            let links: Vec<String> = names
+                .iter()
+                .map(|n| {
+                    format!(
+                        "[{}](figures/reconstructions/{n})",
+                        n.trim_end_matches(".png")
+                    )
+                })
+                .collect();
+            let _ = writeln!(md, "{}", links.join(", "));
+        }
+    }
+    md.push_str("\n## Cost per stage\n\n| jobs | count | total wall time |\n| --- | --- | --- |\n");
+    for (kind, n, secs) in cost(l) {
+        let _ = writeln!(md, "| {kind} | {n} | {} |", crate::schedule::duration(secs));
+    }
+    let _ = writeln!(
+        md,
+        "\nEach job's log: `jobs/<job>.log` (e.g. `{}`).",
+        log_path(Path::new("jobs"), "encoder/NAME").display()
+    );
+    md
+}

@@ -1,0 +1,479 @@
+//! The diagnostics study file (`studies/diagnostics-*.toml`, `kind = "diagnostics"`): where
+//! the encoders come from, the frozen-encoder heads trained on each (methods x demonstration
+//! counts x seeds), the probes, and the tasks (in and out of distribution) the heads are
+//! rolled out in. Unknown keys are errors that name them.
+
+use anyhow::{Context, Result, bail};
+use manirep_policy::RunConfig;
+use manirep_policy::config::AuxTask;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The value of `kind` that marks a diagnostics study.
+pub const KIND: &str = "diagnostics";
+
+/// A whole diagnostics study.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiagnosticsSpec {
+    /// Always `"diagnostics"`.
+    pub kind: String,
+    /// Short name (directory-safe).
+    pub name: String,
+    /// One paragraph for the report: what the grid is and why it has this size.
+    #[serde(default)]
+    pub description: String,
+    /// Task of the demonstrations and of the in-distribution rollouts, e.g. `pusht:48`.
+    pub task: String,
+    /// Demonstrations collected (the heads split off 10 % for validation, by seed).
+    pub episodes: usize,
+    /// First scenario seed of the collection.
+    #[serde(default)]
+    pub demo_seed: u64,
+    /// An existing store to use instead of collecting `store.zarr` (relative to the file).
+    #[serde(default)]
+    pub store: Option<PathBuf>,
+    /// The camera every encoder is judged on (its embeddings feed the heads and probes).
+    pub camera: String,
+    /// Out-of-distribution tasks the heads are also rolled out in (e.g. `pusht:48:clutter`),
+    /// at the largest demonstration count of each method.
+    #[serde(default)]
+    pub ood: Vec<String>,
+    /// Demonstration counts (training episodes kept after the validation split).
+    pub demos: Vec<usize>,
+    /// Head seeds (split, initialisation, batches).
+    pub seeds: Vec<u64>,
+    /// Jobs run at once (each gets cores / workers threads).
+    #[serde(default = "one")]
+    pub workers: usize,
+    /// The encoders compared.
+    #[serde(rename = "encoder")]
+    pub encoders: Vec<EncoderSpec>,
+    /// The heads trained on each encoder.
+    #[serde(rename = "method")]
+    pub methods: Vec<MethodSpec>,
+    /// Rollouts.
+    pub eval: EvalSpec,
+    /// Probes.
+    #[serde(default)]
+    pub probes: ProbeSpec,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// Where an encoder comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Source {
+    /// Freshly drawn weights of `config`'s encoder (`manirep encoder init`).
+    Init,
+    /// Pretrained by `objective` alone on the study's store (`manirep pretrain`).
+    Pretrain,
+    /// The camera encoder of a policy trained on the study's store with `config`
+    /// (`manirep train`, then `encoder extract`): Diffusion Policy with or without
+    /// auxiliary tasks.
+    Policy,
+    /// A converted PyTorch checkpoint (`manirep encoder import`).
+    Import,
+    /// One camera of an existing manirep checkpoint (`manirep encoder extract`).
+    Checkpoint,
+}
+
+/// One encoder of the comparison.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderSpec {
+    /// Short name (directory-safe); the encoder's name in the study's zoo.
+    pub name: String,
+    /// Row label (default: the name).
+    #[serde(default)]
+    pub label: Option<String>,
+    /// Where it comes from.
+    pub from: Source,
+    /// `init`, `pretrain`, `policy`: the configuration (preset or file) of the network and
+    /// recipe.
+    #[serde(default)]
+    pub config: Option<String>,
+    /// `pretrain`: the objectives (comma-separated, as `manirep pretrain --objective`).
+    #[serde(default)]
+    pub objective: Option<String>,
+    /// `pretrain`, `policy`: training steps.
+    #[serde(default)]
+    pub steps: Option<usize>,
+    /// `init`, `pretrain`, `policy`: seed.
+    #[serde(default)]
+    pub seed: u64,
+    /// `pretrain`, `policy`: further overrides.
+    #[serde(default)]
+    pub set: Vec<String>,
+    /// `import`: the converted `.safetensors`; `checkpoint`: the checkpoint (relative to the
+    /// study file).
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+}
+
+impl EncoderSpec {
+    /// The label in tables and legends.
+    pub fn caption(&self) -> &str {
+        self.label.as_deref().unwrap_or(&self.name)
+    }
+
+    /// The training configuration of a `pretrain` or `policy` encoder, as the command will
+    /// resolve it.
+    pub fn run_config(&self) -> Result<Option<RunConfig>> {
+        let config = match self.from {
+            Source::Pretrain => {
+                let objective = self.objective.as_deref().unwrap_or_default();
+                let mut set = self.set.clone();
+                set.push(format!("aux.tasks=[{objective}]"));
+                let own = format!("pusht-{objective}");
+                let preset = manirep_policy::config::PRESETS
+                    .iter()
+                    .any(|(n, _)| *n == own);
+                let name = self
+                    .config
+                    .clone()
+                    .unwrap_or_else(|| if preset { own } else { "pusht-baseline".into() });
+                (name, set)
+            }
+            Source::Policy => (self.config.clone().unwrap_or_default(), self.set.clone()),
+            _ => return Ok(None),
+        };
+        RunConfig::load(&config.0, &config.1)
+            .map(Some)
+            .map_err(anyhow::Error::msg)
+    }
+
+    /// The ground truth its training reads from the store (`manirep annotate` before it).
+    pub fn aux_tasks(&self) -> Result<Vec<AuxTask>> {
+        Ok(self
+            .run_config()?
+            .map(|c| c.aux.tasks.clone())
+            .unwrap_or_default())
+    }
+
+    fn validate(&self) -> Result<()> {
+        let need = |what: bool, key: &str| -> Result<()> {
+            if !what {
+                bail!("{key} is required for from = {:?}", self.from);
+            }
+            Ok(())
+        };
+        match self.from {
+            Source::Init => need(self.config.is_some(), "config")?,
+            Source::Pretrain => need(self.objective.is_some(), "objective")?,
+            Source::Policy => need(self.config.is_some(), "config")?,
+            Source::Import | Source::Checkpoint => need(self.path.is_some(), "path")?,
+        }
+        if let Some(p) = &self.path
+            && !p.exists()
+        {
+            bail!("path {} does not exist", p.display());
+        }
+        if self.steps == Some(0) {
+            bail!("steps must be at least 1");
+        }
+        self.run_config()?;
+        if let (Source::Init, Some(c)) = (self.from, &self.config) {
+            RunConfig::load(c, &[]).map_err(anyhow::Error::msg)?;
+        }
+        Ok(())
+    }
+}
+
+/// The two frozen-encoder policy classes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Head {
+    /// Behaviour cloning (`manirep frozen bc`).
+    Bc,
+    /// Reward-free offline RL (`manirep frozen iql`).
+    Iql,
+}
+
+impl Head {
+    /// The subcommand and the name in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Head::Bc => "bc",
+            Head::Iql => "iql",
+        }
+    }
+}
+
+/// One head trained on every encoder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodSpec {
+    /// Which head.
+    pub head: Head,
+    /// Gradient steps (the seed's 10,000).
+    #[serde(default = "d_steps")]
+    pub steps: usize,
+    /// Demonstration counts of this head (default: the study's).
+    #[serde(default)]
+    pub demos: Option<Vec<usize>>,
+    /// Seeds of this head (default: the study's).
+    #[serde(default)]
+    pub seeds: Option<Vec<u64>>,
+}
+
+fn d_steps() -> usize {
+    10_000
+}
+
+/// Rollouts of every head.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalSpec {
+    /// Episodes per rollout (scenario seeds first_seed, first_seed + 1, ...).
+    pub episodes: usize,
+    /// First scenario seed (the same scenarios for every head and task).
+    #[serde(default = "d_first")]
+    pub first_seed: u64,
+}
+
+fn d_first() -> u64 {
+    100_000
+}
+
+/// Probes of every encoder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProbeSpec {
+    /// Steps of each linear keypoint probe (0: none).
+    #[serde(default = "d_steps")]
+    pub keypoint_steps: usize,
+    /// Frame offsets of the reconstruction probes (empty: none).
+    #[serde(default = "d_offsets")]
+    pub recon_offsets: Vec<usize>,
+    /// Steps of each reconstruction probe.
+    #[serde(default = "d_recon_steps")]
+    pub recon_steps: usize,
+}
+
+fn d_offsets() -> Vec<usize> {
+    vec![0, 5, 20]
+}
+
+fn d_recon_steps() -> usize {
+    3_000
+}
+
+impl Default for ProbeSpec {
+    fn default() -> Self {
+        Self {
+            keypoint_steps: d_steps(),
+            recon_offsets: d_offsets(),
+            recon_steps: d_recon_steps(),
+        }
+    }
+}
+
+impl MethodSpec {
+    /// Demonstration counts of this head.
+    pub fn demos<'a>(&'a self, spec: &'a DiagnosticsSpec) -> &'a [usize] {
+        self.demos.as_deref().unwrap_or(&spec.demos)
+    }
+
+    /// Seeds of this head.
+    pub fn seeds<'a>(&'a self, spec: &'a DiagnosticsSpec) -> &'a [u64] {
+        self.seeds.as_deref().unwrap_or(&spec.seeds)
+    }
+}
+
+/// Whether `path` is a diagnostics study file (its `kind`).
+pub fn is_diagnostics(path: &Path) -> Result<bool> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("study {}", path.display()))?;
+    let value: toml::Value =
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("study {}: {e}", path.display()))?;
+    Ok(value.get("kind").and_then(|k| k.as_str()) == Some(KIND))
+}
+
+impl DiagnosticsSpec {
+    /// Read and check a study file; relative paths become relative to its directory.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("study {}", path.display()))?;
+        let mut spec: DiagnosticsSpec = toml::from_str(&text).map_err(|e| {
+            let msg = e
+                .to_string()
+                .split_whitespace()
+                .collect::<Vec<_>>()
+                .join(" ");
+            anyhow::anyhow!("study {}: {msg}", path.display())
+        })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        if let Some(p) = &mut spec.store {
+            fix(p);
+        }
+        for e in &mut spec.encoders {
+            if let Some(p) = &mut e.path {
+                fix(p);
+            }
+            if let Some(c) = &mut e.config
+                && c.ends_with(".toml")
+                && Path::new(c.as_str()).is_relative()
+            {
+                *c = base.join(&*c).display().to_string();
+            }
+        }
+        spec.validate()
+            .with_context(|| format!("study {}", path.display()))?;
+        Ok(spec)
+    }
+
+    /// Consistency checks, each naming the key at fault.
+    pub fn validate(&self) -> Result<()> {
+        if self.kind != KIND {
+            bail!(
+                "kind = '{}': a diagnostics study has kind = '{KIND}'",
+                self.kind
+            );
+        }
+        crate::spec::safe_name("study", &self.name)?;
+        if self.encoders.is_empty() || self.methods.is_empty() {
+            bail!("a diagnostics study needs at least one [[encoder]] and one [[method]]");
+        }
+        if self.demos.is_empty() || self.seeds.is_empty() || self.demos.contains(&0) {
+            bail!("demos and seeds must not be empty, and every demonstration count at least 1");
+        }
+        if self.episodes == 0 || self.eval.episodes == 0 || self.workers == 0 {
+            bail!("episodes, eval.episodes and workers must be at least 1");
+        }
+        for t in std::iter::once(&self.task).chain(&self.ood) {
+            manirep_bridge::check_task(t).map_err(|e| anyhow::anyhow!("task '{t}': {e}"))?;
+        }
+        for (i, e) in self.encoders.iter().enumerate() {
+            crate::spec::safe_name("encoder", &e.name)?;
+            if self.encoders[..i].iter().any(|o| o.name == e.name) {
+                bail!("encoder '{}' appears twice", e.name);
+            }
+            e.validate()
+                .with_context(|| format!("encoder '{}'", e.name))?;
+        }
+        for (i, m) in self.methods.iter().enumerate() {
+            if self.methods[..i].iter().any(|o| o.head == m.head) {
+                bail!("method '{}' appears twice", m.head.name());
+            }
+            if m.steps == 0 || m.demos(self).is_empty() || m.demos(self).contains(&0) {
+                bail!(
+                    "method '{}': steps and every demonstration count must be at least 1",
+                    m.head.name()
+                );
+            }
+        }
+        if self.probes.recon_steps == 0 && !self.probes.recon_offsets.is_empty() {
+            bail!("probes.recon_steps must be at least 1");
+        }
+        Ok(())
+    }
+
+    /// The ground truth any encoder's training reads (annotated into the store first).
+    pub fn aux_tasks(&self) -> Result<Vec<AuxTask>> {
+        let mut all = Vec::new();
+        for e in &self.encoders {
+            for t in e.aux_tasks()? {
+                if !all.contains(&t) {
+                    all.push(t);
+                }
+            }
+        }
+        Ok(all)
+    }
+
+    /// The rollout tasks: in distribution first.
+    pub fn tasks(&self) -> Vec<&str> {
+        std::iter::once(self.task.as_str())
+            .chain(self.ood.iter().map(String::as_str))
+            .collect()
+    }
+
+    /// The store path: the given one, else `out/store.zarr`.
+    pub fn store_path(&self, out: &Path) -> PathBuf {
+        self.store.clone().unwrap_or_else(|| out.join("store.zarr"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn studies() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../studies")
+    }
+
+    #[test]
+    fn the_shipped_studies_load_and_plan_their_grid() {
+        let spec = DiagnosticsSpec::load(&studies().join("diagnostics-cpu.toml")).unwrap();
+        assert!(is_diagnostics(&studies().join("diagnostics-cpu.toml")).unwrap());
+        assert!(!is_diagnostics(&studies().join("pusht-cpu.toml")).unwrap());
+        assert_eq!(spec.encoders.len(), 7);
+        let aux = spec.aux_tasks().unwrap();
+        assert!(aux.contains(&AuxTask::Keypoints) && aux.contains(&AuxTask::Contrastive));
+        let jobs = crate::diagnostics::jobs::plan(&spec, Path::new("/s"), 1);
+        // Per encoder: zoo entry, embeddings, 2 probes; BC 3 counts x 2 seeds, rolled out in
+        // distribution (4) and on 4 tasks at 40 demonstrations (2 x 4); IQL 1 head x 4 tasks.
+        assert_eq!(jobs.len(), 7 * (4 + 6 + 4 + 8 + 1 + 4));
+        let embeds: Vec<&crate::diagnostics::jobs::Job> =
+            jobs.iter().filter(|j| j.writes_store).collect();
+        assert_eq!(embeds.len(), 7);
+        assert!(
+            embeds[1].deps.contains(&embeds[0].id),
+            "embeddings are written one encoder at a time"
+        );
+        DiagnosticsSpec::load(&studies().join("diagnostics-smoke.toml")).unwrap();
+    }
+
+    fn load(text: &str) -> String {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("d.toml");
+        std::fs::write(&path, text).unwrap();
+        format!("{:#}", DiagnosticsSpec::load(&path).unwrap_err())
+    }
+
+    const BASE: &str = r#"kind = "diagnostics"
+name = "t"
+task = "pusht:48"
+episodes = 20
+camera = "top"
+demos = [5]
+seeds = [0]
+[eval]
+episodes = 2
+[[method]]
+head = "bc"
+"#;
+
+    #[test]
+    fn bad_files_are_refused_naming_the_key() {
+        let e = load(&format!(
+            "{BASE}[[encoder]]\nname = \"a\"\nfrom = \"pretrain\"\n"
+        ));
+        assert!(e.contains("encoder 'a': objective is required"), "{e}");
+        let e = load(&format!(
+            "{BASE}[[encoder]]\nname = \"a\"\nfrom = \"init\"\nconfig = \"cpu-small\"\ncolour = 1\n"
+        ));
+        assert!(e.contains("unknown field `colour`"), "{e}");
+        let e = load(&format!(
+            "{BASE}[[encoder]]\nname = \"a\"\nfrom = \"init\"\nconfig = \"no-such-preset\"\n"
+        ));
+        assert!(e.contains("encoder 'a'"), "{e}");
+        let two = "[[encoder]]\nname = \"a\"\nfrom = \"init\"\nconfig = \"cpu-small\"\n";
+        let e = load(&format!("{BASE}{two}{two}"));
+        assert!(e.contains("encoder 'a' appears twice"), "{e}");
+        let e = load(&format!(
+            "{}{two}",
+            BASE.replace("pusht:48\"", "pusht:48\"\nood = [\"nowhere\"]")
+        ));
+        assert!(e.contains("task 'nowhere'"), "{e}");
+    }
+}
