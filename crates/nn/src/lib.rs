@@ -27,6 +27,7 @@ pub mod simd;
 pub mod temporal;
 pub mod unet;
 pub mod vision;
+pub mod vit;
 
 /// Re-exported so that downstream crates use the exact pinned burn through this layer.
 pub use burn;

@@ -14,6 +14,7 @@ use crate::checkpoint::{self, TensorMap};
 use anyhow::{Context, Result, bail};
 use manirep_nn::imagenet::{ImagenetResnet, ResnetDepth, fold_batch_norm};
 use manirep_nn::vision::{EncoderConfig, VisionEncoder};
+use manirep_nn::vit::{Vit, VitAct, VitConfig, VitFlavour, VitPool};
 use manirep_nn::{Device, Tensor, TensorData, params};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -39,6 +40,8 @@ const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 pub enum Architecture {
     /// A torchvision ResNet with BatchNorm folded ([`ImagenetResnet`]).
     Imagenet { depth: ResnetDepth },
+    /// A Vision Transformer in timm's or CLIP's layout ([`Vit`]).
+    Vit { config: VitConfig },
     /// A manirep camera encoder (trunk and pooling head of `policy.encoder`).
     Manirep { config: EncoderConfig },
 }
@@ -213,6 +216,7 @@ pub struct Card {
 #[allow(clippy::large_enum_variant)]
 enum Net {
     Imagenet(ImagenetResnet),
+    Vit(Vit),
     Manirep(VisionEncoder),
 }
 
@@ -233,6 +237,13 @@ impl Encoder {
         let net = match &card.architecture {
             Architecture::Imagenet { depth } => Net::Imagenet(checkpoint::load_module(
                 ImagenetResnet::new(*depth, device),
+                &tensors,
+                PREFIX,
+                device,
+                &weights,
+            )?),
+            Architecture::Vit { config } => Net::Vit(checkpoint::load_module(
+                Vit::new(config, device),
                 &tensors,
                 PREFIX,
                 device,
@@ -259,6 +270,7 @@ impl Encoder {
         let x = Tensor::<4>::from_data(TensorData::new(x, [b, 3, ih, iw]), &self.device);
         let e = match &self.net {
             Net::Imagenet(n) => n.forward(x),
+            Net::Vit(n) => n.forward(x),
             Net::Manirep(n) => n.forward(x),
         };
         Ok(params::to_vec(&e))
@@ -358,43 +370,77 @@ fn write_entry(zoo: &Path, card: Card, tensors: &TensorMap) -> Result<Card> {
     Ok(card)
 }
 
-/// The architecture named in a converted file's metadata.
-fn converted_metadata(file: &Path) -> Result<(ResnetDepth, String)> {
+/// A converted file's metadata (what `tools/convert_encoder.py` wrote beside the tensors).
+fn converted_metadata(file: &Path) -> Result<std::collections::HashMap<String, String>> {
     let bytes =
         std::fs::read(file).with_context(|| format!("encoder weights {}", file.display()))?;
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
         .with_context(|| format!("encoder weights {}: not a safetensors file", file.display()))?;
-    let get = |k: &str| meta.metadata().as_ref().and_then(|m| m.get(k)).cloned();
-    let arch = get("arch").with_context(|| {
-        format!("encoder weights {}: no 'arch' in its metadata (convert it with tools/convert_encoder.py)", file.display())
-    })?;
-    let depth = match arch.as_str() {
-        "resnet18" => ResnetDepth::Resnet18,
-        "resnet50" => ResnetDepth::Resnet50,
+    let meta = meta.metadata().clone().unwrap_or_default();
+    if !meta.contains_key("arch") {
+        bail!(
+            "encoder weights {}: no 'arch' in its metadata (convert it with tools/convert_encoder.py)",
+            file.display()
+        );
+    }
+    Ok(meta)
+}
+
+/// Import an encoder converted by `tools/convert_encoder.py` (a torchvision-layout ResNet or
+/// a timm / CLIP ViT) as encoder `name` of `zoo`.
+pub fn import(file: &Path, zoo: &Path, name: &str, device: &Device) -> Result<Card> {
+    check_name(name)?;
+    let meta = converted_metadata(file)?;
+    let torch = checkpoint::read_safetensors(file)?;
+    let (architecture, preprocess, dim, tensors) = match meta["arch"].as_str() {
+        "resnet18" => resnet_tensors(file, &torch, ResnetDepth::Resnet18, device)?,
+        "resnet50" => resnet_tensors(file, &torch, ResnetDepth::Resnet50, device)?,
+        "vit" => vit_tensors(file, &torch, &meta, device)?,
         other => bail!(
-            "encoder weights {}: architecture '{other}' is not one manirep imports (resnet18, resnet50)",
+            "encoder weights {}: architecture '{other}' is not one manirep imports (resnet18, resnet50, vit)",
             file.display()
         ),
     };
-    Ok((depth, get("source").unwrap_or_else(|| "torchvision".into())))
+    let card = Card {
+        format: FORMAT,
+        name: name.into(),
+        architecture,
+        preprocess,
+        embedding_dim: dim,
+        origin: Origin::Import {
+            file: file.display().to_string(),
+            source: meta
+                .get("source")
+                .cloned()
+                .unwrap_or_else(|| "torchvision".into()),
+        },
+        id: String::new(),
+        manirep_version: env!("CARGO_PKG_VERSION").into(),
+    };
+    write_entry(zoo, card, &tensors)
 }
 
-/// Import a converted torchvision-layout ResNet as encoder `name` of `zoo`.
-pub fn import(file: &Path, zoo: &Path, name: &str, device: &Device) -> Result<Card> {
-    check_name(name)?;
-    let (depth, source) = converted_metadata(file)?;
-    let torch = checkpoint::read_safetensors(file)?;
-    let get = |key: &str| -> Result<&(Vec<usize>, Vec<f32>)> {
-        torch
-            .get(key)
-            .with_context(|| format!("encoder weights {}: no tensor '{key}'", file.display()))
-    };
+type Imported = (Architecture, Preprocess, usize, TensorMap);
+
+fn tensor<'a>(file: &Path, torch: &'a TensorMap, key: &str) -> Result<&'a (Vec<usize>, Vec<f32>)> {
+    torch
+        .get(key)
+        .with_context(|| format!("encoder weights {}: no tensor '{key}'", file.display()))
+}
+
+/// A ResNet's folded convolutions, checked by loading them.
+fn resnet_tensors(
+    file: &Path,
+    torch: &TensorMap,
+    depth: ResnetDepth,
+    device: &Device,
+) -> Result<Imported> {
     let mut tensors = TensorMap::new();
     for (path, kernel, bn) in ImagenetResnet::torch_names(depth) {
-        let (shape, k) = get(&kernel)?;
+        let (shape, k) = tensor(file, torch, &kernel)?;
         let stats: Vec<&[f32]> = ["weight", "bias", "running_mean", "running_var"]
             .iter()
-            .map(|s| get(&format!("{bn}.{s}")).map(|t| t.1.as_slice()))
+            .map(|s| tensor(file, torch, &format!("{bn}.{s}")).map(|t| t.1.as_slice()))
             .collect::<Result<_>>()?;
         if stats.iter().any(|s| s.len() != shape[0]) {
             bail!(
@@ -407,7 +453,6 @@ pub fn import(file: &Path, zoo: &Path, name: &str, device: &Device) -> Result<Ca
         tensors.insert(format!("{PREFIX}/{path}.weight"), (shape.clone(), w));
         tensors.insert(format!("{PREFIX}/{path}.bias"), (vec![shape[0]], b));
     }
-    // Loading checks every shape before anything is written.
     checkpoint::load_module(
         ImagenetResnet::new(depth, device),
         &tensors,
@@ -415,23 +460,88 @@ pub fn import(file: &Path, zoo: &Path, name: &str, device: &Device) -> Result<Ca
         device,
         file,
     )?;
-    write_entry(
-        zoo,
-        Card {
-            format: FORMAT,
-            name: name.into(),
-            architecture: Architecture::Imagenet { depth },
-            preprocess: Preprocess::imagenet(),
-            embedding_dim: depth.features(),
-            origin: Origin::Import {
-                file: file.display().to_string(),
-                source,
-            },
-            id: String::new(),
-            manirep_version: env!("CARGO_PKG_VERSION").into(),
+    let arch = Architecture::Imagenet { depth };
+    Ok((arch, Preprocess::imagenet(), depth.features(), tensors))
+}
+
+/// A ViT's shape from its tensors and the converter's metadata, and its tensors under the
+/// network's paths (linear weights transposed to burn's `[in, out]`), checked by loading them.
+fn vit_tensors(
+    file: &Path,
+    torch: &TensorMap,
+    meta: &std::collections::HashMap<String, String>,
+    device: &Device,
+) -> Result<Imported> {
+    let bad = |what: &str| anyhow::anyhow!("encoder weights {}: {what}", file.display());
+    let get = |k: &str| {
+        meta.get(k)
+            .ok_or_else(|| bad(&format!("no '{k}' in its metadata")))
+    };
+    let num = |k: &str| -> Result<f64> {
+        get(k)?
+            .parse()
+            .map_err(|_| bad(&format!("metadata '{k}' is not a number")))
+    };
+    let triple = |k: &str| -> Result<[f32; 3]> {
+        serde_json::from_str(get(k)?).map_err(|_| bad(&format!("metadata '{k}' is not 3 numbers")))
+    };
+    let shape = |k: &str| tensor(file, torch, k).map(|t| t.0.clone());
+    let mut depth = 0;
+    while torch.contains_key(&format!("blocks.{depth}.norm1.weight")) {
+        depth += 1;
+    }
+    let config = VitConfig {
+        flavour: match get("flavour")?.as_str() {
+            "clip" => VitFlavour::Clip,
+            _ => VitFlavour::Timm,
         },
-        &tensors,
-    )
+        image: num("image")? as usize,
+        patch: *shape("patch_embed.proj.weight")?.last().unwrap_or(&0),
+        width: *shape("cls_token")?.last().unwrap_or(&0),
+        depth,
+        heads: num("heads")? as usize,
+        mlp: shape("blocks.0.mlp.fc1.weight")?[0],
+        act: match get("act")?.as_str() {
+            "quick-gelu" => VitAct::QuickGelu,
+            _ => VitAct::Gelu,
+        },
+        eps: num("eps")?,
+        pool: match get("pool")?.as_str() {
+            "mean" => VitPool::Mean,
+            _ => VitPool::Cls,
+        },
+        layer_scale: torch.contains_key("blocks.0.ls1.gamma"),
+        proj: torch.get("head.proj").map(|t| t.0[1]),
+    };
+    if config.heads == 0 || !config.width.is_multiple_of(config.heads) || config.patch == 0 {
+        bail!(
+            "encoder weights {}: {} heads do not divide width {}",
+            file.display(),
+            config.heads,
+            config.width
+        );
+    }
+    let mut tensors = TensorMap::new();
+    for (here, name, linear) in Vit::torch_names(&config) {
+        let (s, v) = tensor(file, torch, &name)?;
+        let (s, v) = if linear {
+            let (o, i) = (s[0], s[1]);
+            let t = (0..i * o).map(|k| v[(k % o) * i + k / o]).collect();
+            (vec![i, o], t)
+        } else {
+            (s.clone(), v.clone())
+        };
+        tensors.insert(format!("{PREFIX}/{here}"), (s, v));
+    }
+    let preprocess = Preprocess {
+        center_crop: None,
+        resize: Some([config.image, config.image]),
+        mean: triple("mean")?,
+        std: triple("std")?,
+    };
+    checkpoint::load_module(Vit::new(&config, device), &tensors, PREFIX, device, file)?;
+    let dim = config.features();
+    Ok((Architecture::Vit { config }, preprocess, dim, tensors))
 }
 
 /// A manirep camera encoder of `config` with weights drawn from `seed` (the random-init

@@ -1,5 +1,5 @@
-//! The encoder zoo: torchvision-layout ResNets converted from PyTorch by
-//! `tools/convert_encoder.py` embed images as PyTorch does (fixtures written by its
+//! The encoder zoo: torchvision-layout ResNets and timm / CLIP ViT-B/16s converted from
+//! PyTorch by `tools/convert_encoder.py` embed images as PyTorch does (fixtures written by its
 //! `--fixture` mode from patterned weights), a policy checkpoint's camera encoder extracts
 //! into an encoder that embeds as the policy's own, and bad input is refused whole.
 
@@ -86,6 +86,25 @@ fn torchvision_resnet18_embeds_as_pytorch() {
 #[test]
 fn r3m_resnet50_embeds_as_pytorch() {
     check_import("resnet50_r3m", 2048);
+}
+
+#[test]
+fn timm_vit_b16_embeds_as_pytorch() {
+    check_import("vit_timm", 768);
+}
+
+#[test]
+fn clip_vit_b16_visual_tower_embeds_as_pytorch() {
+    check_import("vit_clip", 512);
+    // CLIP's own normalisation, not ImageNet's.
+    let tmp = tempfile::tempdir().unwrap();
+    let file = converted("vit_clip", tmp.path());
+    let card = zoo::import(&file, &tmp.path().join("zoo"), "clip", &Device::flex()).unwrap();
+    assert_eq!(
+        card.preprocess.mean,
+        [0.481_454_66, 0.457_827_5, 0.408_210_73]
+    );
+    assert_eq!(card.preprocess.resize, Some([224, 224]));
 }
 
 #[test]
