@@ -524,6 +524,14 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
     let summary = |c: &zoo::Card| {
         let arch = match &c.architecture {
             Architecture::Imagenet { depth } => depth.name().to_string(),
+            Architecture::Vit { config } => format!(
+                "vit-{}x{} patch {} ({} px, {})",
+                config.depth,
+                config.width,
+                config.patch,
+                config.image,
+                json!(config.flavour).as_str().unwrap_or_default()
+            ),
             Architecture::Manirep { config } => {
                 let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
                 let (trunk, pool) = (json!(config.trunk), json!(config.pool));

@@ -277,8 +277,9 @@ pub(crate) enum EncoderCmd {
         /// Encoder name in the zoo, or an encoder directory.
         name: String,
     },
-    /// Add a torchvision-layout ResNet converted by `tools/convert_encoder.py` (torchvision,
-    /// R3M, VIP, MoCo-v3 checkpoints).
+    /// Add an encoder converted by `tools/convert_encoder.py`: a torchvision-layout ResNet-18 /
+    /// 50 (torchvision, R3M, VIP, MoCo-v3) or a ViT (timm's layout: DINOv2, MAE, MVP, VC-1,
+    /// iBOT; CLIP's visual tower).
     Import {
         /// The converted .safetensors file.
         file: PathBuf,
