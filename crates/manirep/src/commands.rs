@@ -210,37 +210,33 @@ pub fn inference(
 pub fn eval(
     ckpt: &Path,
     task: &str,
-    episodes: usize,
-    seed: u64,
+    seeds: std::ops::Range<u64>,
     threads: usize,
     inference: manirep_policy::Inference,
+    device: manirep_nn::backend::DeviceKind,
     out: &Path,
 ) -> Result<Vec<EpisodeResult>> {
-    let policy = load_policy(ckpt, true, inference, &cpu()?)?;
-    evaluate_policy(policy, task, episodes, seed, threads, out)
+    let device = backend::device(device).map_err(anyhow::Error::msg)?;
+    let policy = load_policy(ckpt, true, inference, &device)?;
+    evaluate_policy(policy, task, seeds, threads, out)
 }
 
-/// The CPU inference device.
-fn cpu() -> Result<manirep_nn::Device> {
-    backend::device(manirep_nn::backend::DeviceKind::Cpu).map_err(anyhow::Error::msg)
-}
-
-/// Roll `policy` out on scenarios `seed..seed + episodes` and write `out/results.jsonl`.
+/// Roll `policy` out on scenarios `seeds` and write `out/results.jsonl`.
 fn evaluate_policy(
     policy: Arc<dyn ChunkPolicy>,
     task: &str,
-    episodes: usize,
-    seed: u64,
+    seeds: std::ops::Range<u64>,
     threads: usize,
     out: &Path,
 ) -> Result<Vec<EpisodeResult>> {
-    let seeds: Vec<u64> = (seed..seed + episodes as u64).collect();
+    let seeds: Vec<u64> = seeds.collect();
     let results = evaluate_trained(policy, task, &seeds, threads)?;
     write_results(&out.join("results.jsonl"), &results)?;
     let (success, reward) = summarize(&results);
     println!(
-        "{}: {episodes} episodes, success {:.3}, mean max reward {:.3}",
+        "{}: {} episodes, success {:.3}, mean max reward {:.3}",
         out.display(),
+        seeds.len(),
         success,
         reward
     );
@@ -576,9 +572,11 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
             store,
             encoder,
             cameras,
+            device,
             quiet,
         } => {
-            let enc = zoo::Encoder::open(&zoo::resolve(&zoo_dir, &encoder), &Device::flex())?;
+            let device = backend::device(device).map_err(anyhow::Error::msg)?;
+            let enc = zoo::Encoder::open(&zoo::resolve(&zoo_dir, &encoder), &device)?;
             let cams: Option<Vec<String>> =
                 cameras.map(|c| c.split(',').map(|s| s.trim().to_string()).collect());
             for done in
@@ -664,7 +662,7 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
                     &camera,
                     0.1,
                     &cfg,
-                    &manirep_nn::Device::flex(),
+                    &on.device()?,
                 )?;
                 if let Some(dir) = &pictures {
                     let title = format!(
@@ -717,7 +715,7 @@ fn frozen_probe(on: &crate::EmbeddingsArgs, camera: &str, steps: usize, seed: u6
     let (card, reader) = open_embeddings(on)?;
     let mut cfg = HeadConfig::linear_probe();
     (cfg.steps, cfg.seed) = (steps, seed);
-    let device = manirep_nn::Device::flex();
+    let device = on.device()?;
     for s in probe::keypoint_probes(&reader, &card.id, camera, 0.1, &cfg, &device)? {
         let mut line = serde_json::to_value(&s)?;
         line["encoder"] = card.name.clone().into();
@@ -747,7 +745,7 @@ fn frozen_train(
         &dir,
         &args.out,
         &spec,
-        &manirep_nn::Device::flex(),
+        &args.on.device()?,
     )?;
     let last = card.curve.last().expect("at least one curve point");
     println!(

@@ -7,6 +7,7 @@ mod commands;
 mod film;
 
 use clap::{Parser, Subcommand};
+use manirep_nn::backend::DeviceKind;
 use std::path::PathBuf;
 
 /// Train visuomotor Diffusion Policies and measure the representations behind them.
@@ -100,6 +101,9 @@ enum Command {
         /// `policy.n_action_steps` (re-plan more or less often).
         #[arg(long)]
         action_steps: Option<usize>,
+        /// Device the policy runs on: cpu or cuda.
+        #[arg(long, default_value = "cpu")]
+        device: DeviceKind,
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
@@ -298,6 +302,9 @@ pub(crate) enum EncoderCmd {
         /// Comma-separated cameras (default: every camera's frames and goal frames).
         #[arg(long)]
         cameras: Option<String>,
+        /// Device the encoder runs on: cpu or cuda.
+        #[arg(long, default_value = "cpu")]
+        device: DeviceKind,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
@@ -406,6 +413,9 @@ pub(crate) struct EmbeddingsArgs {
     /// Zoo directory (default: the data directory's `encoders`).
     #[arg(long)]
     pub zoo: Option<PathBuf>,
+    /// Device the head trains on: cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceKind,
 }
 
 /// What `manirep frozen bc` and `frozen iql` read and write.
@@ -518,14 +528,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             threads,
             sampler,
             action_steps,
+            device,
             out,
         } => commands::eval(
             &checkpoint,
             &task,
-            episodes,
-            seed,
+            seed..seed + episodes as u64,
             threads,
             commands::inference(sampler.as_deref(), action_steps)?,
+            device,
             &out,
         )
         .map(|_| ()),
@@ -781,5 +792,12 @@ fn main() {
             msg.split_whitespace().collect::<Vec<_>>().join(" ")
         );
         std::process::exit(1);
+    }
+}
+
+impl EmbeddingsArgs {
+    /// The device of `--device`.
+    pub(crate) fn device(&self) -> anyhow::Result<manirep_nn::Device> {
+        manirep_nn::backend::device(self.device).map_err(anyhow::Error::msg)
     }
 }

@@ -106,6 +106,14 @@ impl Layout {
     }
 }
 
+/// `--device cuda` where the study runs on the GPU (nothing on the CPU, the default).
+fn device(spec: &DiagnosticsSpec) -> Vec<OsString> {
+    match spec.device {
+        manirep_nn::backend::DeviceKind::Cpu => Vec::new(),
+        manirep_nn::backend::DeviceKind::Cuda => os(&["--device", "cuda"]),
+    }
+}
+
 fn os(args: &[&str]) -> Vec<OsString> {
     args.iter().map(OsString::from).collect()
 }
@@ -136,6 +144,12 @@ fn encoder_job(spec: &DiagnosticsSpec, l: &Layout, e: &EncoderSpec) -> Job {
                 e.config.as_deref().unwrap_or_default(),
             ]));
             zoo_cmd.extend(os(&["--seed", &e.seed.to_string(), "--name", &e.name]));
+            // Overrides reach `init` as the crop they give (the only part of a configuration
+            // beyond its encoder that an initialisation reads).
+            let crop = e.run_config().ok().flatten().and_then(|c| c.policy.crop);
+            if let (false, Some([h, w])) = (e.set.is_empty(), crop) {
+                zoo_cmd.extend(os(&["--crop", &format!("{h}x{w}")]));
+            }
             vec![Step {
                 args: zoo_cmd,
                 resume_if: None,
@@ -219,6 +233,7 @@ pub fn plan(spec: &DiagnosticsSpec, out: &Path, threads: usize) -> Vec<Job> {
             &spec.camera,
             "--quiet",
         ]));
+        embed.extend(device(spec));
         // Embeddings are written into the store one encoder at a time.
         let mut deps = vec![enc_job.id.clone()];
         deps.extend(previous_embed.replace(embed_id.clone()));
@@ -238,6 +253,7 @@ pub fn plan(spec: &DiagnosticsSpec, out: &Path, threads: usize) -> Vec<Job> {
             let mut a = os(&["frozen", sub, "--encoder", &e.name]);
             a.extend([OsString::from("--store"), path(&l.store)]);
             a.extend([OsString::from("--zoo"), zoo.clone()]);
+            a.extend(device(spec));
             a
         };
         if spec.probes.keypoint_steps > 0 {
@@ -344,6 +360,7 @@ fn eval_job(
     ]));
     a.extend(os(&["--seed", &spec.eval.first_seed.to_string()]));
     a.extend(os(&["--threads", &threads.to_string()]));
+    a.extend(device(spec));
     a.extend([OsString::from("--out"), path(&dir)]);
     Job {
         id: format!("eval/{enc}/{head}/{}", task_dir(task)),

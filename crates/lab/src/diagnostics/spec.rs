@@ -46,6 +46,10 @@ pub struct DiagnosticsSpec {
     /// Jobs run at once (each gets cores / workers threads).
     #[serde(default = "one")]
     pub workers: usize,
+    /// Where embeddings, heads, probes and rollouts run (`cuda` needs a build with the
+    /// feature; pretraining and policy encoders follow their configuration's `device`).
+    #[serde(default)]
+    pub device: manirep_nn::backend::DeviceKind,
     /// The encoders compared.
     #[serde(rename = "encoder")]
     pub encoders: Vec<EncoderSpec>,
@@ -105,7 +109,8 @@ pub struct EncoderSpec {
     /// `init`, `pretrain`, `policy`: seed.
     #[serde(default)]
     pub seed: u64,
-    /// `pretrain`, `policy`: further overrides.
+    /// `pretrain`, `policy`: further overrides; `init`: overrides of its config (e.g. its
+    /// `policy.crop`).
     #[serde(default)]
     pub set: Vec<String>,
     /// `import`: the converted `.safetensors`; `checkpoint`: the checkpoint (relative to the
@@ -120,7 +125,7 @@ impl EncoderSpec {
         self.label.as_deref().unwrap_or(&self.name)
     }
 
-    /// The training configuration of a `pretrain` or `policy` encoder, as the command will
+    /// The configuration of an `init`, `pretrain` or `policy` encoder, as the command will
     /// resolve it.
     pub fn run_config(&self) -> Result<Option<RunConfig>> {
         let config = match self.from {
@@ -138,7 +143,9 @@ impl EncoderSpec {
                     .unwrap_or_else(|| if preset { own } else { "pusht-baseline".into() });
                 (name, set)
             }
-            Source::Policy => (self.config.clone().unwrap_or_default(), self.set.clone()),
+            Source::Policy | Source::Init => {
+                (self.config.clone().unwrap_or_default(), self.set.clone())
+            }
             _ => return Ok(None),
         };
         RunConfig::load(&config.0, &config.1)
@@ -148,6 +155,9 @@ impl EncoderSpec {
 
     /// The ground truth its training reads from the store (`manirep annotate` before it).
     pub fn aux_tasks(&self) -> Result<Vec<AuxTask>> {
+        if self.from == Source::Init {
+            return Ok(Vec::new());
+        }
         Ok(self
             .run_config()?
             .map(|c| c.aux.tasks.clone())
@@ -176,9 +186,6 @@ impl EncoderSpec {
             bail!("steps must be at least 1");
         }
         self.run_config()?;
-        if let (Source::Init, Some(c)) = (self.from, &self.config) {
-            RunConfig::load(c, &[]).map_err(anyhow::Error::msg)?;
-        }
         Ok(())
     }
 }
@@ -431,6 +438,49 @@ mod tests {
             "embeddings are written one encoder at a time"
         );
         DiagnosticsSpec::load(&studies().join("diagnostics-smoke.toml")).unwrap();
+    }
+
+    #[test]
+    fn the_gpu_preset_runs_every_stage_on_cuda_and_names_the_encoders_to_convert() {
+        let file = studies().join("diagnostics-gpu.toml");
+        let e = format!("{:#}", DiagnosticsSpec::load(&file).unwrap_err());
+        assert!(
+            e.contains("encoder 'r3m'") && e.contains("encoders/r3m.safetensors"),
+            "{e}"
+        );
+        // With the converted files in place, every head, probe and rollout gets the device.
+        let text = std::fs::read_to_string(&file).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        for f in ["r3m", "vip", "mocov3", "mae", "clip"] {
+            std::fs::create_dir_all(dir.path().join("encoders")).unwrap();
+            std::fs::write(dir.path().join(format!("encoders/{f}.safetensors")), "").unwrap();
+        }
+        let copy = dir.path().join("diagnostics-gpu.toml");
+        std::fs::write(&copy, text).unwrap();
+        let spec = DiagnosticsSpec::load(&copy).unwrap();
+        assert_eq!(spec.device, manirep_nn::backend::DeviceKind::Cuda);
+        let jobs = crate::diagnostics::jobs::plan(&spec, Path::new("/s"), 1);
+        let cuda = |j: &&crate::diagnostics::jobs::Job| {
+            j.steps[0]
+                .args
+                .windows(2)
+                .any(|w| w[0] == "--device" && w[1] == "cuda")
+        };
+        let not_encoders: Vec<_> = jobs
+            .iter()
+            .filter(|j| !j.id.starts_with("encoder/"))
+            .collect();
+        assert!(not_encoders.iter().all(cuda));
+        let random = jobs.iter().find(|j| j.id == "encoder/random").unwrap();
+        assert!(
+            random.steps[0]
+                .args
+                .windows(2)
+                .any(|w| w[0] == "--crop" && w[1] == "216x216")
+        );
+        let spec = DiagnosticsSpec::load(&studies().join("diagnostics-cpu.toml")).unwrap();
+        let jobs = crate::diagnostics::jobs::plan(&spec, Path::new("/s"), 1);
+        assert!(!jobs.iter().any(|j| cuda(&j)));
     }
 
     fn load(text: &str) -> String {
