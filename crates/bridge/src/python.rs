@@ -24,6 +24,10 @@ const PACKAGE: &[(&str, &str)] = &[
     ),
     ("toy.py", include_str!("../python/manirep_worker/toy.py")),
     (
+        "modality.py",
+        include_str!("../python/manirep_worker/modality.py"),
+    ),
+    (
         "robosuite_env.py",
         include_str!("../python/manirep_worker/robosuite_env.py"),
     ),

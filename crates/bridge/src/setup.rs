@@ -12,7 +12,7 @@ use std::time::Instant;
 /// one interpreter).
 /// mujoco 3.3.0 is the version robosuite 1.5.2 runs unpatched with and that metaworld 3.1.1
 /// pins: mujoco 4 breaks robosuite. `import metaworld` needs `packaging`.
-pub const ROBOSUITE_PINS: [&str; 8] = [
+pub const ROBOSUITE_PINS: [&str; 10] = [
     "robosuite==1.5.2",
     "metaworld==3.1.1",
     "gymnasium-robotics==1.4.2",
@@ -21,6 +21,9 @@ pub const ROBOSUITE_PINS: [&str; 8] = [
     "numpy==1.26.4",
     "opencv-python==4.11.0.86",
     "h5py==3.16.0",
+    // The action-modality analysis of the diagnostics (`manirep frozen modality`).
+    "umap-learn==0.5.7",
+    "scikit-learn==1.6.1",
 ];
 
 /// Prepares (or adopts) the interpreter, checks it, records it; returns its path.

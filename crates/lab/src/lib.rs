@@ -13,6 +13,7 @@ pub mod aggregate;
 pub mod cell;
 pub mod correlation;
 pub mod diagnostics;
+pub mod modality;
 pub mod report;
 pub mod schedule;
 pub mod spec;

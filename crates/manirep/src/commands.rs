@@ -680,6 +680,28 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
             }
             Ok(())
         }
+        crate::FrozenCmd::Modality {
+            on,
+            camera,
+            method,
+            frames,
+            state_min_size,
+            action_min_size,
+        } => {
+            let (card, reader) = open_embeddings(&on)?;
+            let cfg = manirep_lab::modality::ModalityConfig {
+                method,
+                frames,
+                state_min_size,
+                action_min_size,
+                ..Default::default()
+            };
+            let m = manirep_lab::modality::modality(&reader, &card.id, &camera, &cfg)?;
+            let mut line = serde_json::to_value(&m)?;
+            line["encoder"] = card.name.clone().into();
+            println!("{line}");
+            Ok(())
+        }
         crate::FrozenCmd::Correlate {
             table,
             outcome,

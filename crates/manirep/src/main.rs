@@ -380,6 +380,28 @@ pub(crate) enum FrozenCmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Action modality (seed 003, Appendix F): cluster one camera's embeddings (UMAP + HDBSCAN,
+    /// or OPTICS), then each state cluster's actions; one JSON line with the modes per cluster
+    /// and their mean. Runs in the worker's Python (umap-learn, scikit-learn).
+    Modality {
+        #[command(flatten)]
+        on: EmbeddingsArgs,
+        /// Camera whose embeddings are the states.
+        #[arg(long)]
+        camera: String,
+        /// umap-hdbscan (the seed's Table 10) or optics (Table 11, no reduction).
+        #[arg(long, default_value = "umap-hdbscan")]
+        method: String,
+        /// Frames analysed, evenly spaced over the store.
+        #[arg(long, default_value_t = 4000)]
+        frames: usize,
+        /// Smallest state cluster.
+        #[arg(long, default_value_t = 40)]
+        state_min_size: usize,
+        /// Smallest action cluster.
+        #[arg(long, default_value_t = 10)]
+        action_min_size: usize,
+    },
     /// Correlate every score of a table of encoders (JSON lines, one object per encoder with an
     /// `encoder` name and numeric columns) with an outcome column: Pearson and Spearman with
     /// p-values, the fitted line, leave-one-out and DFBETAS; a Markdown table on stdout.

@@ -270,9 +270,10 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
     let before = job_markers(&out);
     assert!(run().status().unwrap().success());
     let after = job_markers(&out);
-    // 3 encoders x (zoo entry, embeddings, 2 probes, BC at 5 and 10 demonstrations rolled out
-    // in distribution and, at 10, with clutter; IQL at 10 on both tasks).
-    assert_eq!(after.len(), 3 * (4 + 2 + 3 + 1 + 2));
+    // 3 encoders x (zoo entry, embeddings, 2 probes, the modality analysis, BC at 5 and 10
+    // demonstrations rolled out in distribution and, at 10, with clutter; IQL at 10 on both
+    // tasks).
+    assert_eq!(after.len(), 3 * (5 + 2 + 3 + 1 + 2));
     for (path, mtime) in &before {
         let again = after.iter().find(|(p, _)| p == path).unwrap();
         assert_eq!(again.1, *mtime, "{} was redone", path.display());
@@ -297,6 +298,7 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
             "bc_ood_coverage",
             "iql_coverage",
             "bc_val_loss",
+            "modes_umap_hdbscan",
         ] {
             assert!(
                 r[col].as_f64().is_some_and(f64::is_finite),
@@ -313,6 +315,7 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
         "| BC | 5 demos | 10 demos | pusht:48:clutter (10) |",
         "## Correlations across encoders",
         "| probe_object | bc_coverage | 3 |",
+        "## Action modality (Table 10)",
         "Reconstructions with error and edge maps (Fig. 9)",
         "## Cost per stage",
     ] {

@@ -77,6 +77,13 @@ impl Layout {
     pub fn recon(&self, enc: &str) -> PathBuf {
         self.out.join("probes").join(enc).join("recon.jsonl")
     }
+    /// Action-modality results of one method (one JSON line).
+    pub fn modality(&self, enc: &str, method: &str) -> PathBuf {
+        self.out
+            .join("probes")
+            .join(enc)
+            .join(format!("modality-{method}.json"))
+    }
     /// Reconstruction pictures (Fig. 9).
     pub fn pictures(&self) -> PathBuf {
         self.out.join("figures").join("reconstructions")
@@ -288,6 +295,17 @@ pub fn plan(spec: &DiagnosticsSpec, out: &Path, threads: usize) -> Vec<Job> {
                 &embed_id,
                 a,
                 l.recon(&e.name),
+            ));
+        }
+        for method in &spec.probes.modality {
+            let mut a = on("modality");
+            a.extend(os(&["--camera", &spec.camera, "--method", method]));
+            a.extend(os(&["--frames", &spec.probes.modality_frames.to_string()]));
+            jobs.push(one_step(
+                format!("modality/{}/{method}", e.name),
+                &embed_id,
+                a,
+                l.modality(&e.name, method),
             ));
         }
         for m in &spec.methods {

@@ -121,6 +121,13 @@ pub fn encoder_table(spec: &DiagnosticsSpec, l: &Layout, rolls: &[Rollout]) -> R
                 }
             }
         }
+        for method in &spec.probes.modality {
+            if let Some(p) = read_lines(&l.modality(&e.name, method))?.first() {
+                if let Some(v) = p["mean_modes"].as_f64() {
+                    r.insert(format!("modes_{}", method.replace('-', "_")), v.into());
+                }
+            }
+        }
         for m in &spec.methods {
             let n = m.head.name();
             let k = *m.demos(spec).iter().max().unwrap();
@@ -578,6 +585,31 @@ fn report_md(
     for e in &spec.encoders {
         let vals: Vec<String> = cols.iter().map(|c| fmt(value(rows, &e.name, c))).collect();
         let _ = writeln!(md, "| {} | {} |", e.caption(), vals.join(" | "));
+    }
+    if !spec.probes.modality.is_empty() {
+        md.push_str("\n## Action modality (Table 10)\n\n");
+        md.push_str("States (the frames' embeddings) clustered, then each state cluster's expert actions clustered again (Algorithm 1): the mean count of action clusters is the modality the encoder's state space leaves to the policy.\n\n");
+        md.push_str("| encoder | method | frames | state clusters | unclustered | silhouette | mean modes |\n| --- | --- | --- | --- | --- | --- | --- |\n");
+        for e in &spec.encoders {
+            for method in &spec.probes.modality {
+                let Some(p) = read_lines(&l.modality(&e.name, method))
+                    .ok()
+                    .and_then(|v| v.into_iter().next())
+                else {
+                    continue;
+                };
+                let _ = writeln!(
+                    md,
+                    "| {} | {method} | {} | {} | {} | {} | {} |",
+                    e.caption(),
+                    p["frames"],
+                    p["state_clusters"],
+                    fmt(p["noise_fraction"].as_f64()),
+                    fmt(p["silhouette"].as_f64()),
+                    fmt(p["mean_modes"].as_f64())
+                );
+            }
+        }
     }
     md.push_str("\n## Correlations across encoders\n\n");
     md.push_str("Each probe score against each policy outcome (`encoders.jsonl`; `manirep frozen correlate` on it gives the same).\n\n");

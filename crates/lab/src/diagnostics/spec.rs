@@ -259,6 +259,16 @@ pub struct ProbeSpec {
     /// Steps of each reconstruction probe.
     #[serde(default = "d_recon_steps")]
     pub recon_steps: usize,
+    /// Action-modality analyses (Appendix F): `umap-hdbscan`, `optics` (empty: none).
+    #[serde(default)]
+    pub modality: Vec<String>,
+    /// Frames each modality analysis clusters.
+    #[serde(default = "d_modality_frames")]
+    pub modality_frames: usize,
+}
+
+fn d_modality_frames() -> usize {
+    4000
 }
 
 fn d_offsets() -> Vec<usize> {
@@ -275,6 +285,8 @@ impl Default for ProbeSpec {
             keypoint_steps: d_steps(),
             recon_offsets: d_offsets(),
             recon_steps: d_recon_steps(),
+            modality: Vec::new(),
+            modality_frames: d_modality_frames(),
         }
     }
 }
@@ -381,6 +393,11 @@ impl DiagnosticsSpec {
         if self.probes.recon_steps == 0 && !self.probes.recon_offsets.is_empty() {
             bail!("probes.recon_steps must be at least 1");
         }
+        for m in &self.probes.modality {
+            if !["umap-hdbscan", "optics"].contains(&m.as_str()) {
+                bail!("probes.modality: '{m}' is not umap-hdbscan or optics");
+            }
+        }
         Ok(())
     }
 
@@ -429,7 +446,8 @@ mod tests {
         let jobs = crate::diagnostics::jobs::plan(&spec, Path::new("/s"), 1);
         // Per encoder: zoo entry, embeddings, 2 probes; BC 3 counts x 2 seeds, rolled out in
         // distribution (4) and on 4 tasks at 40 demonstrations (2 x 4); IQL 1 head x 4 tasks.
-        assert_eq!(jobs.len(), 7 * (4 + 6 + 4 + 8 + 1 + 4));
+        // And two modality analyses.
+        assert_eq!(jobs.len(), 7 * (4 + 6 + 4 + 8 + 1 + 4 + 2));
         let embeds: Vec<&crate::diagnostics::jobs::Job> =
             jobs.iter().filter(|j| j.writes_store).collect();
         assert_eq!(embeds.len(), 7);
