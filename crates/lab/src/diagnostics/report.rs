@@ -122,10 +122,11 @@ pub fn encoder_table(spec: &DiagnosticsSpec, l: &Layout, rolls: &[Rollout]) -> R
             }
         }
         for method in &spec.probes.modality {
-            if let Some(p) = read_lines(&l.modality(&e.name, method))?.first() {
-                if let Some(v) = p["mean_modes"].as_f64() {
-                    r.insert(format!("modes_{}", method.replace('-', "_")), v.into());
-                }
+            if let Some(v) = read_lines(&l.modality(&e.name, method))?
+                .first()
+                .and_then(|p| p["mean_modes"].as_f64())
+            {
+                r.insert(format!("modes_{}", method.replace('-', "_")), v.into());
             }
         }
         for m in &spec.methods {
