@@ -186,20 +186,25 @@ pub(crate) fn safe_name(kind: &str, s: &str) -> Result<()> {
     Ok(())
 }
 
+/// Parse a study file, its TOML errors on one line naming the file.
+pub(crate) fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("study {}", path.display()))?;
+    toml::from_str(&text).map_err(|e| {
+        let msg = e
+            .to_string()
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ");
+        anyhow::anyhow!("study {}: {msg}", path.display())
+    })
+}
+
 impl StudySpec {
     /// Read and check a study file. Relative config and store paths become relative to the
     /// file's directory.
     pub fn load(path: &Path) -> Result<Self> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("study {}", path.display()))?;
-        let mut spec: StudySpec = toml::from_str(&text).map_err(|e| {
-            let msg = e
-                .to_string()
-                .split_whitespace()
-                .collect::<Vec<_>>()
-                .join(" ");
-            anyhow::anyhow!("study {}: {msg}", path.display())
-        })?;
+        let mut spec: StudySpec = read_toml(path)?;
         let base = path.parent().unwrap_or(Path::new("."));
         spec.rebase(base);
         spec.validate()

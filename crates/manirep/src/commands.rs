@@ -345,13 +345,8 @@ pub fn study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Resul
         spec.validate()?;
     }
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&spec.name));
-    let threads = manirep_lab::schedule::threads_per_worker(spec.workers);
-    let backend = manirep_lab::ProcessBackend {
-        exe: std::env::current_exe().context("finding the manirep executable")?,
-        threads,
-        collect_threads: manirep_lab::schedule::threads_per_worker(1),
-    };
-    let started = std::time::Instant::now();
+    let (backend, started) = (study_backend(spec.workers)?, std::time::Instant::now());
+    let threads = backend.threads;
     let progress = |line: &str| {
         let t = manirep_lab::schedule::duration(started.elapsed().as_secs_f64());
         eprintln!("[{t}] {line}");
@@ -378,6 +373,15 @@ pub fn study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Resul
     Ok(())
 }
 
+/// Child processes of this executable, the cores shared by `workers`.
+fn study_backend(workers: usize) -> Result<manirep_lab::ProcessBackend> {
+    Ok(manirep_lab::ProcessBackend {
+        exe: std::env::current_exe().context("finding the manirep executable")?,
+        threads: manirep_lab::schedule::threads_per_worker(workers),
+        collect_threads: manirep_lab::schedule::threads_per_worker(1),
+    })
+}
+
 /// `manirep study` on a diagnostics study file.
 fn diagnostics_study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Result<()> {
     let mut spec = manirep_lab::DiagnosticsSpec::load(file)?;
@@ -386,13 +390,8 @@ fn diagnostics_study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) 
         spec.validate()?;
     }
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&spec.name));
-    let threads = manirep_lab::schedule::threads_per_worker(spec.workers);
-    let backend = manirep_lab::ProcessBackend {
-        exe: std::env::current_exe().context("finding the manirep executable")?,
-        threads,
-        collect_threads: manirep_lab::schedule::threads_per_worker(1),
-    };
-    let started = std::time::Instant::now();
+    let (backend, started) = (study_backend(spec.workers)?, std::time::Instant::now());
+    let threads = backend.threads;
     let progress = |line: &str| {
         let t = manirep_lab::schedule::duration(started.elapsed().as_secs_f64());
         eprintln!("[{t}] {line}");

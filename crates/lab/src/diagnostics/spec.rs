@@ -305,26 +305,14 @@ impl MethodSpec {
 
 /// Whether `path` is a diagnostics study file (its `kind`).
 pub fn is_diagnostics(path: &Path) -> Result<bool> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("study {}", path.display()))?;
-    let value: toml::Value =
-        toml::from_str(&text).map_err(|e| anyhow::anyhow!("study {}: {e}", path.display()))?;
+    let value: toml::Value = crate::spec::read_toml(path)?;
     Ok(value.get("kind").and_then(|k| k.as_str()) == Some(KIND))
 }
 
 impl DiagnosticsSpec {
     /// Read and check a study file; relative paths become relative to its directory.
     pub fn load(path: &Path) -> Result<Self> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("study {}", path.display()))?;
-        let mut spec: DiagnosticsSpec = toml::from_str(&text).map_err(|e| {
-            let msg = e
-                .to_string()
-                .split_whitespace()
-                .collect::<Vec<_>>()
-                .join(" ");
-            anyhow::anyhow!("study {}: {msg}", path.display())
-        })?;
+        let mut spec: DiagnosticsSpec = crate::spec::read_toml(path)?;
         let base = path.parent().unwrap_or(Path::new("."));
         let fix = |p: &mut PathBuf| {
             if p.is_relative() {
