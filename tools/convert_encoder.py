@@ -10,6 +10,10 @@ ResNets (``--arch resnet18 | resnet50``), each a torchvision ResNet under its ow
   mocov3       MoCo-v3's ResNet-50 ``r-50-*.pth.tar``: ``ckpt["state_dict"]``, keys
                ``module.base_encoder.<torchvision key>`` (the momentum encoder is dropped)
 
+VGG-16 (``--arch vgg16 --source torchvision``): torchvision's ``vgg16`` state dict; the ten
+convolutions up to ``relu4_3`` (``features.0`` ... ``features.21``), the network of the
+reconstruction probes' perceptual loss (``manirep frozen recon --perceptual``).
+
 Vision Transformers (``--arch vit``; the width, depth, patch and input size are read from the
 weights, the heads are width / 64 unless ``--heads`` says otherwise):
 
@@ -179,8 +183,14 @@ def architecture(arch):
     return getattr(torchvision.models, arch)(weights=None)
 
 
+VGG_CONVS = (0, 2, 5, 7, 10, 12, 14, 17, 19, 21)
+
+
 def needed_keys(arch):
-    """The torchvision names manirep reads: every state-dict entry but the classifier."""
+    """The torchvision names manirep reads: every state-dict entry but the classifier (VGG:
+    the convolutions up to relu4_3)."""
+    if arch == "vgg16":
+        return [f"features.{i}.{p}" for i in VGG_CONVS for p in ("weight", "bias")]
     return [k for k in architecture(arch).state_dict()
             if not k.startswith("fc.") and not k.endswith("num_batches_tracked")]
 
@@ -233,12 +243,15 @@ def images():
     return ((7 * c + 13 * y + 29 * x + 31 * b) % 256).to(torch.float32) / 255.0
 
 
-def embed(model, x):
-    model.fc = torch.nn.Identity()
+def embed(model, x, arch):
     model.eval()
     with torch.no_grad():
         x = F.interpolate(x, size=(224, 224), mode="bilinear", align_corners=False, antialias=False)
-        return model((x - MEAN) / STD)
+        x = (x - MEAN) / STD
+        if arch == "vgg16":  # relu4_3 averaged over its positions
+            return model.features[:23](x).mean(dim=(2, 3))
+        model.fc = torch.nn.Identity()
+        return model(x)
 
 
 def fill_vit(model):
@@ -324,13 +337,13 @@ def fixture(out_dir, arch, source):
         convert(pt, arch, source, st)
         with open(st, "rb") as f, open(stem + ".safetensors.zst", "wb") as g:
             g.write(zstandard.ZstdCompressor(level=19).compress(f.read()))
-    write_fixture_json(stem, arch, source, embed(model, images()))
+    write_fixture_json(stem, arch, source, embed(model, images(), arch))
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", nargs="?")
-    p.add_argument("--arch", choices=["resnet18", "resnet50", "vit"], required=True)
+    p.add_argument("--arch", choices=["resnet18", "resnet50", "vgg16", "vit"], required=True)
     p.add_argument("--source", choices=sorted(PREFIX) + list(VIT_SOURCES))
     p.add_argument("--heads", type=int, help="ViT attention heads (default: width / 64)")
     p.add_argument("--act", choices=["gelu", "quick-gelu"], help="ViT MLP activation (default: quick-gelu for clip, else gelu)")

@@ -519,6 +519,7 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
     let summary = |c: &zoo::Card| {
         let arch = match &c.architecture {
             Architecture::Imagenet { depth } => depth.name().to_string(),
+            Architecture::Vgg16 => "vgg16".into(),
             Architecture::Vit { config } => format!(
                 "vit-{}x{} patch {} ({} px, {})",
                 config.depth,
@@ -639,11 +640,15 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
             camera,
             offsets,
             pictures,
+            perceptual,
+            perceptual_weight,
             steps,
             seed,
         } => {
             use manirep_policy::recon_probe;
             let (card, reader) = open_embeddings(&on)?;
+            let perceptual =
+                perceptual.map(|p| manirep_policy::zoo::resolve(&zoo_dir(on.zoo.clone()), &p));
             for o in offsets.split(',') {
                 let offset = o
                     .trim()
@@ -653,6 +658,8 @@ pub(crate) fn frozen(what: crate::FrozenCmd) -> Result<()> {
                     offset,
                     steps,
                     seed,
+                    perceptual: perceptual.clone(),
+                    perceptual_weight,
                     ..Default::default()
                 };
                 let (score, rows) = recon_probe::reconstruction_probe(

@@ -373,6 +373,13 @@ pub(crate) enum FrozenCmd {
         /// `recon_<encoder>_<camera>_<offset>.png`.
         #[arg(long)]
         pictures: Option<PathBuf>,
+        /// Add the perceptual loss of this VGG-16 encoder of the zoo (imported from
+        /// torchvision's weights) to the pixel MSE, as seed 003 trains its probes.
+        #[arg(long)]
+        perceptual: Option<String>,
+        /// Weight of the perceptual loss.
+        #[arg(long, default_value_t = 1.0)]
+        perceptual_weight: f64,
         /// Gradient steps per probe.
         #[arg(long, default_value_t = 3_000)]
         steps: usize,

@@ -26,6 +26,7 @@ pub mod profile;
 pub mod simd;
 pub mod temporal;
 pub mod unet;
+pub mod vgg;
 pub mod vision;
 pub mod vit;
 

@@ -42,6 +42,17 @@ pub struct ReconConfig {
     pub scored: usize,
     /// Initialisation and batch order.
     pub seed: u64,
+    /// A VGG-16 encoder directory (`encoder import` of `tools/convert_encoder.py --arch
+    /// vgg16`) whose perceptual loss is added to the pixel MSE (seed 003's recipe).
+    #[serde(default)]
+    pub perceptual: Option<std::path::PathBuf>,
+    /// The perceptual term's weight.
+    #[serde(default = "one")]
+    pub perceptual_weight: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for ReconConfig {
@@ -54,6 +65,8 @@ impl Default for ReconConfig {
             lr: 1e-3,
             scored: 256,
             seed: 0,
+            perceptual: None,
+            perceptual_weight: one(),
         }
     }
 }
@@ -92,6 +105,13 @@ pub struct ReconScore {
     pub train_loss: f64,
     /// Frames scored.
     pub frames: usize,
+}
+
+/// Images (B, 3, H, W) in [0, 1] normalised as ImageNet networks expect.
+fn imagenet_normalized(x: Tensor<4>, device: &Device) -> Tensor<4> {
+    let p = crate::zoo::Preprocess::imagenet();
+    let v = |a: [f32; 3]| Tensor::<4>::from_data(TensorData::new(a.to_vec(), [1, 3, 1, 1]), device);
+    (x - v(p.mean)) / v(p.std)
 }
 
 /// The frame `offset` steps after each frame, clamped to its episode's last.
@@ -226,6 +246,10 @@ pub fn reconstruction_probe(
     let optim = adam(cfg.lr);
     let mut adam = AdamState::default();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x8EC0);
+    let vgg = match &cfg.perceptual {
+        Some(dir) => Some(crate::zoo::open_vgg(dir, dev)?),
+        None => None,
+    };
     let embed = |idx: &[usize], d: &Device| {
         let mut e = pick(&x, din, idx);
         std.apply(&mut e);
@@ -239,9 +263,12 @@ pub fn reconstruction_probe(
         let goal: Vec<usize> = idx.iter().map(|&f| target[f]).collect();
         let y = frames(&px, &goal, hw);
         let y = Tensor::<4>::from_data(TensorData::new(y, [idx.len(), 3, hw[0], hw[1]]), dev);
-        let loss = (decoder.forward(embed(&idx, dev), hw) - y)
-            .powi_scalar(2)
-            .mean();
+        let pred = decoder.forward(embed(&idx, dev), hw);
+        let mut loss = (pred.clone() - y.clone()).powi_scalar(2).mean();
+        if let Some(vgg) = &vgg {
+            let (pn, yn) = (imagenet_normalized(pred, dev), imagenet_normalized(y, dev));
+            loss = loss + vgg.perceptual_loss(pn, yn) * cfg.perceptual_weight;
+        }
         let value: f32 = loss.clone().into_scalar();
         if !value.is_finite() {
             bail!("reconstruction probe step {step}: loss is {value}");

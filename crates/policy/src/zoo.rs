@@ -13,6 +13,7 @@
 use crate::checkpoint::{self, TensorMap};
 use anyhow::{Context, Result, bail};
 use manirep_nn::imagenet::{ImagenetResnet, ResnetDepth, fold_batch_norm};
+use manirep_nn::vgg::Vgg16;
 use manirep_nn::vision::{EncoderConfig, VisionEncoder};
 use manirep_nn::vit::{Vit, VitAct, VitConfig, VitFlavour, VitPool};
 use manirep_nn::{Device, Tensor, TensorData, params};
@@ -42,6 +43,8 @@ pub enum Architecture {
     Imagenet { depth: ResnetDepth },
     /// A Vision Transformer in timm's or CLIP's layout ([`Vit`]).
     Vit { config: VitConfig },
+    /// torchvision's VGG-16 to `relu4_3` ([`Vgg16`]): the perceptual loss's network.
+    Vgg16,
     /// A manirep camera encoder (trunk and pooling head of `policy.encoder`).
     Manirep { config: EncoderConfig },
 }
@@ -217,6 +220,7 @@ pub struct Card {
 enum Net {
     Imagenet(ImagenetResnet),
     Vit(Vit),
+    Vgg(Vgg16),
     Manirep(VisionEncoder),
 }
 
@@ -249,6 +253,13 @@ impl Encoder {
                 device,
                 &weights,
             )?),
+            Architecture::Vgg16 => Net::Vgg(checkpoint::load_module(
+                Vgg16::new(device),
+                &tensors,
+                PREFIX,
+                device,
+                &weights,
+            )?),
             Architecture::Manirep { config } => Net::Manirep(checkpoint::load_module(
                 config.init(device),
                 &tensors,
@@ -271,6 +282,7 @@ impl Encoder {
         let e = match &self.net {
             Net::Imagenet(n) => n.forward(x),
             Net::Vit(n) => n.forward(x),
+            Net::Vgg(n) => n.forward(x),
             Net::Manirep(n) => n.forward(x),
         };
         Ok(params::to_vec(&e))
@@ -396,8 +408,9 @@ pub fn import(file: &Path, zoo: &Path, name: &str, device: &Device) -> Result<Ca
         "resnet18" => resnet_tensors(file, &torch, ResnetDepth::Resnet18, device)?,
         "resnet50" => resnet_tensors(file, &torch, ResnetDepth::Resnet50, device)?,
         "vit" => vit_tensors(file, &torch, &meta, device)?,
+        "vgg16" => vgg_tensors(file, &torch, device)?,
         other => bail!(
-            "encoder weights {}: architecture '{other}' is not one manirep imports (resnet18, resnet50, vit)",
+            "encoder weights {}: architecture '{other}' is not one manirep imports (resnet18, resnet50, vit, vgg16)",
             file.display()
         ),
     };
@@ -462,6 +475,34 @@ fn resnet_tensors(
     )?;
     let arch = Architecture::Imagenet { depth };
     Ok((arch, Preprocess::imagenet(), depth.features(), tensors))
+}
+
+/// VGG-16's ten convolutions, checked by loading them.
+fn vgg_tensors(file: &Path, torch: &TensorMap, device: &Device) -> Result<Imported> {
+    let mut tensors = TensorMap::new();
+    for (here, name) in Vgg16::torch_names() {
+        for part in ["weight", "bias"] {
+            let t = tensor(file, torch, &format!("{name}.{part}"))?;
+            tensors.insert(format!("{PREFIX}/{here}.{part}"), t.clone());
+        }
+    }
+    checkpoint::load_module(Vgg16::new(device), &tensors, PREFIX, device, file)?;
+    Ok((Architecture::Vgg16, Preprocess::imagenet(), 512, tensors))
+}
+
+/// The perceptual-loss network of encoder directory `dir` (a VGG-16 import), on `device`.
+pub fn open_vgg(dir: &Path, device: &Device) -> Result<Vgg16> {
+    let card = read_card(dir)?;
+    if card.architecture != Architecture::Vgg16 {
+        bail!(
+            "encoder {}: a perceptual loss needs a VGG-16 (`tools/convert_encoder.py --arch vgg16`), not {:?}",
+            dir.display(),
+            card.architecture
+        );
+    }
+    let weights = dir.join(WEIGHTS);
+    let tensors = checkpoint::read_safetensors(&weights)?;
+    checkpoint::load_module(Vgg16::new(device), &tensors, PREFIX, device, &weights)
 }
 
 /// A ViT's shape from its tensors and the converter's metadata, and its tensors under the

@@ -1,4 +1,4 @@
-//! The encoder zoo: torchvision-layout ResNets and timm / CLIP ViT-B/16s converted from
+//! The encoder zoo: torchvision-layout ResNets and VGG-16, and timm / CLIP ViT-B/16s converted from
 //! PyTorch by `tools/convert_encoder.py` embed images as PyTorch does (fixtures written by its
 //! `--fixture` mode from patterned weights), a policy checkpoint's camera encoder extracts
 //! into an encoder that embeds as the policy's own, and bad input is refused whole.
@@ -86,6 +86,11 @@ fn torchvision_resnet18_embeds_as_pytorch() {
 #[test]
 fn r3m_resnet50_embeds_as_pytorch() {
     check_import("resnet50_r3m", 2048);
+}
+
+#[test]
+fn torchvision_vgg16_embeds_as_pytorch() {
+    check_import("vgg16_torchvision", 512);
 }
 
 #[test]

@@ -94,3 +94,59 @@ fn the_probe_draws_what_the_embedding_encodes() {
         blind.probe
     );
 }
+
+#[test]
+fn an_imported_vgg16_adds_its_perceptual_loss() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = store(tmp.path());
+    let packed = std::fs::read(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/encoders/vgg16_torchvision.safetensors.zst"),
+    )
+    .unwrap();
+    let file = tmp.path().join("vgg.safetensors");
+    std::fs::write(&file, zstd::decode_all(packed.as_slice()).unwrap()).unwrap();
+    let device = Device::flex();
+    let zoo = tmp.path().join("zoo");
+    manirep_policy::zoo::import(&file, &zoo, "vgg", &device).unwrap();
+    let cfg = |perceptual, w| ReconConfig {
+        channels: 16,
+        steps: 3,
+        batch: 8,
+        scored: 8,
+        perceptual,
+        perceptual_weight: w,
+        ..Default::default()
+    };
+    let id = "1111111111111111";
+    let plain = reconstruction_probe(&s, id, "top", 0.25, &cfg(None, 1.0), &device).unwrap();
+    let with = cfg(Some(zoo.join("vgg")), 1e3);
+    let (perceptual, _) = reconstruction_probe(&s, id, "top", 0.25, &with, &device).unwrap();
+    // The same first steps, now with a large perceptual term on top of the pixel MSE.
+    assert!(
+        perceptual.train_loss > plain.0.train_loss,
+        "{} vs {}",
+        perceptual.train_loss,
+        plain.0.train_loss
+    );
+    // A network that is not a VGG-16 is refused by name.
+    manirep_policy::zoo::init_random(
+        &manirep_nn::vision::EncoderConfig::cpu_small(),
+        None,
+        0,
+        &zoo,
+        "small",
+    )
+    .unwrap();
+    let e = reconstruction_probe(
+        &s,
+        id,
+        "top",
+        0.25,
+        &cfg(Some(zoo.join("small")), 1.0),
+        &device,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("needs a VGG-16"), "{e}");
+}
