@@ -222,14 +222,19 @@ fn encoder_job(spec: &DiagnosticsSpec, l: &Layout, e: &EncoderSpec) -> Job {
     }
 }
 
-/// Every job of the study, dependencies before dependents.
+/// Every job of the study, dependencies before dependents: the encoders first (the longest
+/// jobs, and any encoder's probes may need another's network), then per encoder its
+/// embeddings, probes, heads and rollouts.
 pub fn plan(spec: &DiagnosticsSpec, out: &Path, threads: usize) -> Vec<Job> {
     let l = Layout::new(spec, out);
     let zoo = path(&l.zoo());
-    let mut jobs = Vec::new();
+    let mut jobs: Vec<Job> = spec
+        .encoders
+        .iter()
+        .map(|e| encoder_job(spec, &l, e))
+        .collect();
     let mut previous_embed: Option<String> = None;
     for e in &spec.encoders {
-        let enc_job = encoder_job(spec, &l, e);
         let embed_id = format!("embed/{}", e.name);
         let mut embed = vec![OsString::from("encoder"), "--zoo".into(), zoo.clone()];
         embed.extend([OsString::from("embed"), path(&l.store)]);
@@ -242,9 +247,8 @@ pub fn plan(spec: &DiagnosticsSpec, out: &Path, threads: usize) -> Vec<Job> {
         ]));
         embed.extend(device(spec));
         // Embeddings are written into the store one encoder at a time.
-        let mut deps = vec![enc_job.id.clone()];
+        let mut deps = vec![format!("encoder/{}", e.name)];
         deps.extend(previous_embed.replace(embed_id.clone()));
-        jobs.push(enc_job);
         jobs.push(Job {
             id: embed_id.clone(),
             deps,
@@ -290,12 +294,14 @@ pub fn plan(spec: &DiagnosticsSpec, out: &Path, threads: usize) -> Vec<Job> {
             ]));
             a.extend(os(&["--steps", &spec.probes.recon_steps.to_string()]));
             a.extend([OsString::from("--pictures"), path(&l.pictures())]);
-            jobs.push(one_step(
-                format!("recon/{}", e.name),
-                &embed_id,
-                a,
-                l.recon(&e.name),
-            ));
+            if let Some(p) = &spec.probes.perceptual {
+                a.extend(os(&["--perceptual", p]));
+            }
+            let mut recon = one_step(format!("recon/{}", e.name), &embed_id, a, l.recon(&e.name));
+            if let Some(p) = &spec.probes.perceptual {
+                recon.deps.push(format!("encoder/{p}"));
+            }
+            jobs.push(recon);
         }
         for method in &spec.probes.modality {
             let mut a = on("modality");

@@ -259,6 +259,10 @@ pub struct ProbeSpec {
     /// Steps of each reconstruction probe.
     #[serde(default = "d_recon_steps")]
     pub recon_steps: usize,
+    /// The study's encoder (a VGG-16 import) whose perceptual loss the reconstruction probes
+    /// add to their pixel MSE, as seed 003 trains them (none: pixel MSE alone).
+    #[serde(default)]
+    pub perceptual: Option<String>,
     /// Action-modality analyses (Appendix F): `umap-hdbscan`, `optics` (empty: none).
     #[serde(default)]
     pub modality: Vec<String>,
@@ -285,6 +289,7 @@ impl Default for ProbeSpec {
             keypoint_steps: d_steps(),
             recon_offsets: d_offsets(),
             recon_steps: d_recon_steps(),
+            perceptual: None,
             modality: Vec::new(),
             modality_frames: d_modality_frames(),
         }
@@ -381,6 +386,11 @@ impl DiagnosticsSpec {
         if self.probes.recon_steps == 0 && !self.probes.recon_offsets.is_empty() {
             bail!("probes.recon_steps must be at least 1");
         }
+        if let Some(p) = &self.probes.perceptual
+            && !self.encoders.iter().any(|e| &e.name == p)
+        {
+            bail!("probes.perceptual = '{p}' is not one of the study's encoders");
+        }
         for m in &self.probes.modality {
             if !["umap-hdbscan", "optics"].contains(&m.as_str()) {
                 bail!("probes.modality: '{m}' is not umap-hdbscan or optics");
@@ -457,7 +467,7 @@ mod tests {
         // With the converted files in place, every head, probe and rollout gets the device.
         let text = std::fs::read_to_string(&file).unwrap();
         let dir = tempfile::tempdir().unwrap();
-        for f in ["r3m", "vip", "mocov3", "mae", "clip"] {
+        for f in ["r3m", "vip", "mocov3", "mae", "clip", "vgg16"] {
             std::fs::create_dir_all(dir.path().join("encoders")).unwrap();
             std::fs::write(dir.path().join(format!("encoders/{f}.safetensors")), "").unwrap();
         }
@@ -477,6 +487,9 @@ mod tests {
             .filter(|j| !j.id.starts_with("encoder/"))
             .collect();
         assert!(not_encoders.iter().all(cuda));
+        let recon = jobs.iter().find(|j| j.id == "recon/r3m").unwrap();
+        assert!(recon.deps.contains(&"encoder/vgg16".to_string()));
+        assert!(recon.steps[0].args.iter().any(|a| a == "--perceptual"));
         let random = jobs.iter().find(|j| j.id == "encoder/random").unwrap();
         assert!(
             random.steps[0]
