@@ -34,6 +34,8 @@ pub struct Rollout {
     pub success: f64,
     /// Mean over episodes of the episode's maximum reward (PushT: coverage).
     pub coverage: f64,
+    /// Its standard deviation over the episodes.
+    pub coverage_sd: f64,
 }
 
 /// The rollouts of the study that exist so far.
@@ -51,6 +53,11 @@ pub fn rollouts(spec: &DiagnosticsSpec, l: &Layout) -> Result<Vec<Rollout>> {
                         }
                         let results = manirep_eval::read_results(&path)?;
                         let (success, coverage) = manirep_eval::summarize(&results);
+                        let var = results
+                            .iter()
+                            .map(|r| (r.max_reward as f64 - coverage).powi(2))
+                            .sum::<f64>()
+                            / (results.len().max(2) - 1) as f64;
                         out.push(Rollout {
                             encoder: e.name.clone(),
                             head: m.head.name().into(),
@@ -61,6 +68,7 @@ pub fn rollouts(spec: &DiagnosticsSpec, l: &Layout) -> Result<Vec<Rollout>> {
                             episodes: results.len(),
                             success,
                             coverage,
+                            coverage_sd: var.sqrt(),
                         });
                     }
                 }
@@ -92,13 +100,15 @@ fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
 }
 
 /// The outcome columns of a head: in-distribution coverage and success at its largest
-/// demonstration count (mean over seeds), and coverage out of distribution.
+/// demonstration count (mean over seeds), coverage out of distribution, and the offline
+/// outcome, its validation loss on held-out demonstrations.
 fn outcome_columns(spec: &DiagnosticsSpec, h: Head) -> Vec<String> {
     let n = h.name();
     let mut v = vec![format!("{n}_coverage"), format!("{n}_success")];
     if !spec.ood.is_empty() {
         v.push(format!("{n}_ood_coverage"));
     }
+    v.push(format!("{n}_val_loss"));
     v
 }
 
@@ -338,11 +348,16 @@ fn figures(
             "BC vs IQL (Figs. 6-7): in-distribution coverage of the two heads per encoder".into(),
         )?;
     }
-    let main = spec
+    // Scatter plots against the first head's rollout outcome and its offline one.
+    let main: Vec<String> = spec
         .methods
         .first()
-        .map(|m| format!("{}_coverage", m.head.name()));
-    for c in assoc.iter().filter(|c| Some(&c.outcome) == main.as_ref()) {
+        .map(|m| {
+            let n = m.head.name();
+            vec![format!("{n}_coverage"), format!("{n}_val_loss")]
+        })
+        .unwrap_or_default();
+    for c in assoc.iter().filter(|c| main.contains(&c.outcome)) {
         let xs: Vec<f64> = c
             .encoders
             .iter()
@@ -389,8 +404,13 @@ fn figures(
     Ok(made)
 }
 
+/// Three decimals, or three significant digits for small values (pixel errors).
 fn fmt(v: Option<f64>) -> String {
-    v.map_or("-".into(), |v| format!("{v:.3}"))
+    match v {
+        None => "-".into(),
+        Some(v) if v != 0.0 && v.abs() < 0.01 => format!("{v:.2e}"),
+        Some(v) => format!("{v:.3}"),
+    }
 }
 
 fn source(e: &super::spec::EncoderSpec) -> String {
@@ -520,7 +540,7 @@ fn report_md(
         let _ = writeln!(md, "| {} | {} |", e.caption(), source(e));
     }
     md.push_str("\n## Policies per encoder (Fig. 1)\n\n");
-    md.push_str("Success rate / mean max coverage in distribution, mean over seeds, per demonstration count; out of distribution at the largest count.\n\n");
+    md.push_str("Success rate / mean max coverage ± its standard error over episodes, in distribution per demonstration count (mean over seeds) and out of distribution at the largest count.\n\n");
     for m in &spec.methods {
         let n = m.head.name();
         let demos = m.demos(spec);
@@ -546,11 +566,18 @@ fn report_md(
                         r.encoder == e.name && r.head == n && r.demos == k && r.task == task
                     })
                     .collect();
+                // The standard error of the mean of the rollouts' means.
+                let se = v
+                    .iter()
+                    .map(|r| r.coverage_sd.powi(2) / r.episodes.max(1) as f64)
+                    .sum::<f64>()
+                    .sqrt()
+                    / v.len().max(1) as f64;
                 match (
                     mean(v.iter().map(|r| r.success)),
                     mean(v.iter().map(|r| r.coverage)),
                 ) {
-                    (Some(s), Some(c)) => format!("{s:.2} / {c:.3}"),
+                    (Some(s), Some(c)) => format!("{s:.2} / {c:.3} ± {se:.3}"),
                     _ => "-".into(),
                 }
             };
