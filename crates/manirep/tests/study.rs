@@ -316,6 +316,7 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
         "## Correlations across encoders",
         "| probe_object | bc_coverage | 3 |",
         "## Action modality (Table 10)",
+        "## Against random on the same scenarios",
         "Reconstructions with error and edge maps (Fig. 9)",
         "## Cost per stage",
     ] {

@@ -78,6 +78,77 @@ pub fn rollouts(spec: &DiagnosticsSpec, l: &Layout) -> Result<Vec<Rollout>> {
     Ok(out)
 }
 
+/// Each episode's maximum reward of one rollout, by scenario seed (None: not rolled out).
+fn episode_rewards(l: &Layout, enc: &str, head: &str, task: &str) -> Result<Option<Vec<f64>>> {
+    let path = l.eval(enc, head, task).join("results.jsonl");
+    if !path.exists() {
+        return Ok(None);
+    }
+    let mut r = manirep_eval::read_results(&path)?;
+    r.sort_by_key(|e| e.seed);
+    Ok(Some(r.iter().map(|e| e.max_reward as f64).collect()))
+}
+
+/// Each encoder's coverage minus the random baseline's (the study's first `init` encoder) on
+/// the same scenarios, per head at its largest demonstration count in distribution, with the
+/// paired bootstrap's 95 % interval over seeds and scenarios.
+fn paired_table(spec: &DiagnosticsSpec, l: &Layout) -> Result<String> {
+    let Some(base) = spec.encoders.iter().find(|e| e.from == Source::Init) else {
+        return Ok(String::new());
+    };
+    let mut md = format!(
+        "\n## Against {} on the same scenarios\n\nEach encoder's mean max coverage minus {}'s, in distribution at each head's largest demonstration count: the paired bootstrap over seeds and the shared scenarios (2,000 resamples, 95 %); * where the interval excludes 0.\n\n| encoder |{}\n| --- |{}\n",
+        base.caption(),
+        base.caption(),
+        spec.methods
+            .iter()
+            .map(|m| format!(" {} |", m.head.name().to_uppercase()))
+            .collect::<String>(),
+        " --- |".repeat(spec.methods.len())
+    );
+    let group = |enc: &str, m: &super::spec::MethodSpec| -> Result<Option<crate::stats::Group>> {
+        let k = *m.demos(spec).iter().max().unwrap();
+        let mut g = Vec::new();
+        for &seed in m.seeds(spec) {
+            match episode_rewards(l, enc, &head_name(m.head, k, seed), &spec.task)? {
+                Some(v) => g.push(vec![v]),
+                None => return Ok(None),
+            }
+        }
+        Ok(Some(g))
+    };
+    for e in spec.encoders.iter().filter(|e| e.name != base.name) {
+        let mut line = format!("| {} |", e.caption());
+        for m in &spec.methods {
+            let cell = match (group(&e.name, m)?, group(&base.name, m)?) {
+                (Some(a), Some(b)) => {
+                    match crate::stats::difference(
+                        &a,
+                        &b,
+                        crate::stats::Convention::MeanOfLast,
+                        2000,
+                        0.95,
+                        0,
+                    ) {
+                        Ok(d) => format!(
+                            " {:+.3} [{:+.3}, {:+.3}]{} |",
+                            d.delta,
+                            d.lo,
+                            d.hi,
+                            if d.significant { " *" } else { "" }
+                        ),
+                        Err(_) => " - |".into(),
+                    }
+                }
+                _ => " - |".into(),
+            };
+            line.push_str(&cell);
+        }
+        let _ = writeln!(md, "{line}");
+    }
+    Ok(md)
+}
+
 fn read_lines(path: &Path) -> Result<Vec<Value>> {
     if !path.exists() {
         return Ok(Vec::new());
@@ -498,7 +569,11 @@ pub fn write(spec: &DiagnosticsSpec, out: &Path, failed: &[(String, String)]) ->
     )?;
     write("correlations.json", &serde_json::to_string_pretty(&assoc)?)?;
     let figs = figures(spec, &l, &rolls, &rows, &assoc)?;
-    let md = report_md(spec, &l, &rolls, &rows, &assoc, &figs, failed);
+    let mut md = report_md(spec, &l, &rolls, &rows, &assoc, &figs, failed);
+    // After the policies table: the differences it cannot show by eye.
+    if let Some(at) = md.find("\n## Probes") {
+        md.insert_str(at, &paired_table(spec, &l)?);
+    }
     write("report.md", &md)?;
     Ok(out.join("report.md"))
 }
