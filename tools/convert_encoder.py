@@ -29,6 +29,9 @@ weights, the heads are width / 64 unless ``--heads`` says otherwise):
                ``norm``, ``proj`` -> ``head.proj``). OpenAI's weights use QuickGELU
                (``--act quick-gelu``, the default for this source); open_clip's LAION models GELU.
 
+``--image N`` resamples a ViT's learned positions to an N x N input (bicubic, antialiased, as
+timm's ``resample_abs_pos_embed``), e.g. DINOv2's 518 x 518 to 224 x 224.
+
 ``--pool mean`` embeds by the mean of the patch tokens and the final norm (timm's
 ``global_pool="avg"`` with ``fc_norm``, which is then the norm converted), instead of the
 class token.
@@ -135,7 +138,18 @@ def clip_to_timm(vis):
     return out
 
 
-def convert_vit(checkpoint, source, out, heads=None, act=None, pool="cls"):
+def resample_positions(pos, side, new_side):
+    """The learned positions (1, 1 + side^2, w) of a side x side patch grid resampled to
+    new_side x new_side (bicubic, antialiased, as timm's resample_abs_pos_embed), the class
+    token's kept."""
+    cls, grid = pos[:, :1], pos[:, 1:]
+    w = grid.shape[-1]
+    grid = grid.reshape(1, side, side, w).permute(0, 3, 1, 2).to(torch.float32)
+    grid = F.interpolate(grid, size=(new_side, new_side), mode="bicubic", align_corners=False, antialias=True)
+    return torch.cat([cls, grid.permute(0, 2, 3, 1).reshape(1, new_side * new_side, w)], dim=1)
+
+
+def convert_vit(checkpoint, source, out, heads=None, act=None, pool="cls", image=None):
     state = vit_state(checkpoint, source)
     clip = source == "clip"
     if clip:
@@ -157,6 +171,11 @@ def convert_vit(checkpoint, source, out, heads=None, act=None, pool="cls"):
     side = int(round((tokens - 1) ** 0.5))
     if side * side != tokens - 1:
         sys.exit(f"{checkpoint}: pos_embed has {tokens} tokens, not a class token and a square grid")
+    if image and image != side * patch:
+        if image % patch:
+            sys.exit(f"--image {image} is not a multiple of the patch size {patch}")
+        state = dict(state, pos_embed=resample_positions(state["pos_embed"], side, image // patch))
+        side = image // patch
     layer_scale = "blocks.0.ls1.gamma" in state
     keys = ["patch_embed.proj.weight", "cls_token", "pos_embed", "norm.weight", "norm.bias"]
     keys += [] if clip else ["patch_embed.proj.bias"]
@@ -279,12 +298,20 @@ def fill_vit(model):
 
 
 def vit_fixture(out_dir, source):
+    """timm's ViT-B/16 (saved as MAE saves it), open_clip's ViT-B/16 with QuickGELU (saved
+    under ``visual.``), or timm's DINOv2 ViT-S/14 with LayerScale at 518 x 518, converted with
+    its positions resampled to 224 x 224 and compared with timm's own model at 224."""
     import zstandard
 
     os.makedirs(out_dir, exist_ok=True)
+    image = None
     if source == "clip":
         import open_clip
         model = open_clip.create_model("ViT-B-16-quickgelu", pretrained=None).visual
+    elif source == "dinov2":
+        import timm
+        model = timm.create_model("vit_small_patch14_dinov2", pretrained=False, num_classes=0, img_size=518)
+        image = 224
     else:
         import timm
         model = timm.create_model("vit_base_patch16_224", pretrained=False, num_classes=0)
@@ -294,10 +321,17 @@ def vit_fixture(out_dir, source):
     with tempfile.TemporaryDirectory() as tmp:
         pt, st = os.path.join(tmp, "model.pt"), os.path.join(tmp, "model.safetensors")
         state = model.state_dict()
-        torch.save({"visual." + k: v for k, v in state.items()} if source == "clip" else {"model": state}, pt)
-        convert_vit(pt, source, st)
+        saved = {"visual." + k: v for k, v in state.items()} if source == "clip" else state
+        torch.save(saved if source != "timm" else {"model": state}, pt)
+        convert_vit(pt, source, st, image=image)
         with open(st, "rb") as f, open(stem + ".safetensors.zst", "wb") as g:
             g.write(zstandard.ZstdCompressor(level=9, threads=2).compress(f.read()))
+    if image:
+        import timm
+        at = timm.create_model("vit_small_patch14_dinov2", pretrained=False, num_classes=0, img_size=image)
+        state = dict(state, pos_embed=resample_positions(state["pos_embed"], 37, image // 14))
+        at.load_state_dict(state)
+        model = at.eval()
     mean, std = CLIP_NORM if source == "clip" else IMAGENET
     mean, std = torch.tensor(mean).view(1, 3, 1, 1), torch.tensor(std).view(1, 3, 1, 1)
     with torch.no_grad():
@@ -348,6 +382,7 @@ def main():
     p.add_argument("--heads", type=int, help="ViT attention heads (default: width / 64)")
     p.add_argument("--act", choices=["gelu", "quick-gelu"], help="ViT MLP activation (default: quick-gelu for clip, else gelu)")
     p.add_argument("--pool", choices=["cls", "mean"], default="cls", help="ViT embedding: class token or mean patch token")
+    p.add_argument("--image", type=int, help="ViT input side: resample the learned positions to it (e.g. DINOv2's 518 to 224)")
     p.add_argument("--out")
     p.add_argument("--fixture", metavar="DIR")
     a = p.parse_args()
@@ -359,7 +394,7 @@ def main():
         vit_fixture(a.fixture, source) if vit else fixture(a.fixture, a.arch, source)
     elif a.checkpoint and a.out:
         if vit:
-            convert_vit(a.checkpoint, source, a.out, a.heads, a.act, a.pool)
+            convert_vit(a.checkpoint, source, a.out, a.heads, a.act, a.pool, a.image)
         else:
             convert(a.checkpoint, a.arch, source, a.out)
         print(f"wrote {a.out}")

@@ -99,6 +99,11 @@ fn timm_vit_b16_embeds_as_pytorch() {
 }
 
 #[test]
+fn dinov2_vit_s14_with_layer_scale_and_resampled_positions_embeds_as_pytorch() {
+    check_import("vit_dinov2", 384);
+}
+
+#[test]
 fn clip_vit_b16_visual_tower_embeds_as_pytorch() {
     check_import("vit_clip", 512);
     // CLIP's own normalisation, not ImageNet's.
