@@ -196,8 +196,8 @@ fn a_cell_written_by_another_plan_is_an_error_naming_it() {
     );
 }
 
-/// Every study shipped in `studies/` loads (`paper.toml`'s robosuite tasks need the robosuite
-/// interpreter: the README's test command names it).
+/// Every training study shipped in `studies/` loads (`paper.toml`'s robosuite tasks need the
+/// robosuite interpreter: the README's test command names it).
 #[test]
 fn shipped_studies_load() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../studies");
@@ -208,6 +208,11 @@ fn shipped_studies_load() {
             continue;
         }
         seen += 1;
+        // Diagnostics studies are another kind, loaded by their own tests
+        // (`manirep_lab::diagnostics::spec`).
+        if manirep_lab::diagnostics::spec::is_diagnostics(&p).unwrap() {
+            continue;
+        }
         let s = StudySpec::load(&p).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
         assert!(!s.description.is_empty(), "{}: no description", p.display());
     }
