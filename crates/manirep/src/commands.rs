@@ -347,10 +347,7 @@ pub fn study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Resul
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&spec.name));
     let (backend, started) = (study_backend(spec.workers)?, std::time::Instant::now());
     let threads = backend.threads;
-    let progress = |line: &str| {
-        let t = manirep_lab::schedule::duration(started.elapsed().as_secs_f64());
-        eprintln!("[{t}] {line}");
-    };
+    let progress = progress_since(started);
     let o = manirep_lab::run_study(&spec, &out, &backend, threads, &progress)?;
     println!(
         "{}: {} cells ({} finished before, {} now, {} failed) in {}",
@@ -373,6 +370,14 @@ pub fn study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) -> Resul
     Ok(())
 }
 
+/// A study's progress lines on stderr, each with the time since `started`.
+fn progress_since(started: std::time::Instant) -> impl Fn(&str) + Sync {
+    move |line: &str| {
+        let t = manirep_lab::schedule::duration(started.elapsed().as_secs_f64());
+        eprintln!("[{t}] {line}");
+    }
+}
+
 /// Child processes of this executable, the cores shared by `workers`.
 fn study_backend(workers: usize) -> Result<manirep_lab::ProcessBackend> {
     Ok(manirep_lab::ProcessBackend {
@@ -392,10 +397,7 @@ fn diagnostics_study(file: &Path, out: Option<PathBuf>, workers: Option<usize>) 
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&spec.name));
     let (backend, started) = (study_backend(spec.workers)?, std::time::Instant::now());
     let threads = backend.threads;
-    let progress = |line: &str| {
-        let t = manirep_lab::schedule::duration(started.elapsed().as_secs_f64());
-        eprintln!("[{t}] {line}");
-    };
+    let progress = progress_since(started);
     let (o, report) =
         manirep_lab::diagnostics::run_study(&spec, &out, &backend, &backend, threads, &progress)?;
     println!(
