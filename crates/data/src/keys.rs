@@ -36,6 +36,11 @@ pub enum CameraArray {
     /// The camera's 3 x 4 projection `K [R | t]` at each frame (N, 3, 4) f64 (a camera that
     /// moves).
     Projection,
+    /// The boxes of the hand (gripper / agent) and of the object of change, (N, 2, 4) f32,
+    /// normalised (cx, cy, w, h) (seed 001's SCOD labels, `annotate --aux tfd`).
+    Boxes,
+    /// Which of the two boxes the frame shows (N, 2) f32, 0 or 1.
+    BoxesValid,
     /// The episode's goal frame (N, H, W, 3) u8, the same on every frame of an episode: what
     /// the camera sees in the expert's final state of the episode's scenario (goal-conditioned
     /// tasks; zstd stores the repeats of a chunk at about the cost of one frame).
@@ -45,9 +50,11 @@ pub enum CameraArray {
 impl CameraArray {
     /// Every kind, those whose prefix extends another's first (so that [`CameraArray::parse`]
     /// reads `keypoints_valid_top` as validity, not as keypoints of camera `valid_top`).
-    pub const ALL: [CameraArray; 8] = [
+    pub const ALL: [CameraArray; 10] = [
         CameraArray::KeypointsValid,
         CameraArray::Keypoints,
+        CameraArray::BoxesValid,
+        CameraArray::Boxes,
         CameraArray::Image,
         CameraArray::Ids,
         CameraArray::Mask,
@@ -67,6 +74,8 @@ impl CameraArray {
             CameraArray::KeypointsValid => "keypoints_valid_",
             CameraArray::Projection => "camera_",
             CameraArray::Goal => "goal_",
+            CameraArray::Boxes => "boxes_",
+            CameraArray::BoxesValid => "boxes_valid_",
         }
     }
 

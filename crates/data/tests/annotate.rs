@@ -548,3 +548,35 @@ fn annotate_store_says_what_is_missing() {
     let skipped: Vec<&str> = report.skipped.iter().map(|s| s.key.as_str()).collect();
     assert_eq!(skipped, ["mask_side", "keypoints_side"]);
 }
+
+#[test]
+fn tfd_labels_mark_the_contact_transitions_and_box_the_agent_and_block() {
+    let mut info = task_info();
+    info["ids"] = json!([[2, "goal"], [3, "block"], [4, "agent"]]);
+    let (_d, path) = make_store(Some(info));
+    let report = annotate::annotate_tfd(&path, None, false).unwrap();
+    assert_eq!(report.changes_per_episode, vec![1, 2]);
+    let r = EpisodeStore::open(&path).unwrap();
+    let Values::U8(flags) = r.read(annotate::STATE_CHANGE, 0..frames()).unwrap().values else {
+        panic!("u8 flags")
+    };
+    // Episode 0's transition at frame 2, episode 1's (frames 6..11) at its frames 1 and 3.
+    assert_eq!(flags, vec![0, 0, 1, 0, 0, 0, 0, 1, 0, 1, 0]);
+    // Frame 0 of episode 0 on the top camera: id (k % 6) at pixel k (row k / 8, column
+    // k % 8): the agent (4) in columns 0..=6 of every row, the block (3) in columns 1..=7.
+    let boxes = r.read_f32("boxes_top", 0..1).unwrap().1;
+    let s = SIDE as f32;
+    let want = [3.5 / s, 0.5, 7.0 / s, 1.0, 4.5 / s, 0.5, 7.0 / s, 1.0];
+    for (x, y) in boxes.iter().zip(want) {
+        assert!((x - y).abs() < 1e-6, "{boxes:?}");
+    }
+    let valid = r.read_f32("boxes_valid_top", 0..frames()).unwrap().1;
+    assert!(valid.iter().all(|&v| v == 1.0));
+    // Written keys are refused a second time unless replaced.
+    let e = annotate::annotate_tfd(&path, None, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("already has state_change"), "{e}");
+    assert!(annotate::annotate_tfd(&path, None, true).is_ok());
+    assert!(store::check(&path).is_ok());
+}

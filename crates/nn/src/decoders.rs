@@ -517,4 +517,16 @@ impl UncertaintyWeights {
         let s = self.log_vars.val();
         (s.clone().neg().exp() * l + s).sum()
     }
+
+    /// Seed 001's eq. (5), `sum_i L_i / (2 sigma_i^2) + log(sigma_1 ... sigma_n)`, which with
+    /// `s_i = ln sigma_i^2` is `sum_i 0.5 exp(-s_i) L_i + 0.5 s_i`: the gradient with respect to
+    /// s_i is `0.5 (1 - exp(-s_i) L_i)`.
+    pub fn combine_halved(&self, losses: Vec<Tensor<1>>) -> Tensor<1> {
+        self.combine(losses) * 0.5
+    }
+
+    /// The standard deviations sigma_i = exp(s_i / 2) (tasks,).
+    pub fn sigmas(&self) -> Tensor<1> {
+        (self.log_vars.val() * 0.5).exp()
+    }
 }

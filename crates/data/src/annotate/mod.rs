@@ -18,17 +18,19 @@
 //! if they supply those keys too (see [`crate::store`]).
 
 //! The files: `mask`, `keypoints`, `flow` (the algorithms, on plain buffers) and `store`
-//! (planning and writing a store's annotation).
+//! (planning and writing a store's annotation), `tfd` (seed 001's perceptual-task labels).
 
 mod flow;
 mod keypoints;
 mod mask;
 mod store;
+mod tfd;
 
 pub use flow::*;
 pub use keypoints::*;
 pub use mask::*;
 pub use store::*;
+pub use tfd::*;
 
 pub use crate::ground_truth::GroundTruth;
 use crate::keys::{self, CameraArray};
