@@ -455,11 +455,14 @@ pub fn study_cell(dir: &Path) -> Result<()> {
 /// where those arrays are still missing.
 pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) -> Result<()> {
     use manirep_data::ground_truth::GroundTruth;
-    let tasks = aux
-        .split(',')
-        .map(str::trim)
-        .filter(|t| !t.is_empty())
-        .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e}")))
+    use manirep_data::keys::CameraArray;
+    let names: Vec<&str> = aux.split(',').map(str::trim).filter(|t| !t.is_empty()).collect();
+    // Seed 001's perceptual-task labels: not a joint-training objective, labels of clips.
+    let tfd = names.contains(&TFD);
+    let tasks = names
+        .iter()
+        .filter(|&&t| t != TFD)
+        .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e} or tfd")))
         .collect::<anyhow::Result<Vec<manirep_policy::config::AuxTask>>>()?;
     let mut kinds: Vec<GroundTruth> = Vec::new();
     for t in &tasks {
@@ -472,6 +475,7 @@ pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) ->
     // Worker tasks: instance ids (masks), camera matrices (keypoints) and exact flow
     // come from replaying the recorded simulator states.
     let opened = manirep_data::store::EpisodeStore::open(store)?;
+    let opened_keys: Vec<String> = opened.keys().iter().map(|k| k.name.clone()).collect();
     if manirep_bridge::replay::replayable(&opened).is_some() {
         drop(opened);
         use manirep_bridge::replay::{camera_projections, exact_flow, instance_ids};
@@ -482,8 +486,10 @@ pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) ->
             (GroundTruth::Keypoints, camera_projections),
             (GroundTruth::Flow, exact_flow),
         ];
+        let has_ids = opened_keys.iter().any(|k| CameraArray::Ids.matches(k));
         for (kind, pass) in passes {
-            if !kinds.contains(&kind) {
+            let ids_for_tfd = tfd && kind == GroundTruth::Mask && !has_ids;
+            if !kinds.contains(&kind) && !ids_for_tfd {
                 continue;
             }
             let written = pass(store, replace, &mut |key, done, all| {
@@ -505,11 +511,19 @@ pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) ->
         replace,
         ..Default::default()
     };
-    let report =
-        manirep_data::annotate::annotate_store_with(store, &kinds, &opts, &mut |_, _, _| {})?;
-    println!("{report}");
+    if !kinds.is_empty() {
+        let report =
+            manirep_data::annotate::annotate_store_with(store, &kinds, &opts, &mut |_, _, _| {})?;
+        println!("{report}");
+    }
+    if tfd {
+        println!("{}", manirep_data::annotate::annotate_tfd(store, epsilon, replace)?);
+    }
     Ok(())
 }
+
+/// `annotate --aux` name of seed 001's labels.
+const TFD: &str = "tfd";
 
 /// `manirep encoder ...`.
 pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<()> {
@@ -545,6 +559,9 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
                 camera,
                 ..
             } => format!("extract {checkpoint} step {step} camera {camera}"),
+            Origin::Finetune {
+                base, tasks, steps, ..
+            } => format!("finetune of {base} by {} for {steps} steps", tasks.join("+")),
         };
         format!(
             "{}\t{arch}\t{}-d\t{origin}\t{}",
@@ -811,4 +828,75 @@ fn correlate(table: &Path, outcome: &str, out: Option<&Path>) -> Result<()> {
         checkpoint::write_atomic(path, serde_json::to_string_pretty(&cols)?.as_bytes())?;
     }
     Ok(())
+}
+
+/// `manirep finetune`: seed 001's fine-tuning of zoo encoder `base` into `name`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn finetune(
+    store: &Path,
+    base: &str,
+    name: &str,
+    out: &Path,
+    zoo: Option<PathBuf>,
+    set: &[String],
+    device: backend::DeviceKind,
+    quiet: bool,
+) -> Result<()> {
+    use manirep_policy::finetune::{FinetuneConfig, finetune};
+    let cfg: FinetuneConfig = with_overrides(&FinetuneConfig::default(), set)?;
+    let device = backend::device(device).map_err(anyhow::Error::msg)?;
+    let clock = std::time::Instant::now();
+    let report = finetune(
+        store,
+        &zoo_dir(zoo),
+        base,
+        name,
+        out,
+        &cfg,
+        &device,
+        &mut |step, steps, loss| {
+            if !quiet && (step % 50 == 0 || step == steps) {
+                let s = clock.elapsed().as_secs_f64();
+                eprintln!("finetune step {step}/{steps}  loss {loss:.4}  {s:.0} s");
+            }
+        },
+    )?;
+    let s = &report.scores;
+    println!("{}\t{}-d\t{}", report.encoder.name, report.encoder.embedding_dim, report.encoder.id);
+    println!(
+        "held-out ({} clips): {}",
+        s.eval_clips,
+        serde_json::to_string(&s.held_out)?
+    );
+    println!("trivial baselines: {}", serde_json::to_string(&s.baselines)?);
+    Ok(())
+}
+
+/// `value` with `section.key=value` overrides applied through TOML, so that an unknown key
+/// or a wrong type is refused by the struct's own deserialiser, naming the key.
+fn with_overrides<T: serde::Serialize + serde::de::DeserializeOwned>(value: &T, set: &[String]) -> Result<T> {
+    let mut table = toml::Value::try_from(value)?;
+    for kv in set {
+        let (path, raw) = kv
+            .split_once('=')
+            .with_context(|| format!("--set {kv}: expected key=value"))?;
+        let parsed: toml::Value = format!("v = {raw}")
+            .parse::<toml::Table>()
+            .map(|mut t| t.remove("v").expect("parsed"))
+            .or_else(|_| Ok::<_, anyhow::Error>(toml::Value::String(raw.to_string())))?;
+        let mut at = &mut table;
+        let keys: Vec<&str> = path.split('.').collect();
+        for k in &keys[..keys.len() - 1] {
+            at = at
+                .get_mut(*k)
+                .with_context(|| format!("--set {kv}: no section '{k}'"))?;
+        }
+        let last = keys[keys.len() - 1];
+        at.as_table_mut()
+            .with_context(|| format!("--set {kv}: '{path}' is not in a table"))?
+            .insert(last.to_string(), parsed);
+    }
+    table
+        .try_into()
+        .map_err(|e: toml::de::Error| anyhow::anyhow!("--set: {}", e.message()))
 }

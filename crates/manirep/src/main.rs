@@ -123,7 +123,8 @@ enum Command {
     Annotate {
         /// Store path.
         store: PathBuf,
-        /// Comma-separated: mask, keypoints, flow.
+        /// Comma-separated: mask, keypoints, flow, and tfd (seed 001's state-change and box
+        /// labels).
         #[arg(long, default_value = "mask,keypoints,flow")]
         aux: String,
         /// Algorithm 2's threshold on the gripper (PushT: contact) trace [default: the task's,
@@ -195,6 +196,38 @@ enum Command {
         /// Zoo directory (default: the data directory's `encoders`).
         #[arg(long, global = true)]
         zoo: Option<PathBuf>,
+    },
+    /// Fine-tune a zoo encoder with seed 001's Task Fusion Decoder on clips of a store (its
+    /// labels from `manirep annotate STORE --aux tfd`): object state change, the point of no
+    /// return and hand / object boxes, balanced by learnable uncertainties; the first two
+    /// thirds of the encoder stay frozen. The result enters the zoo (docs/FINETUNE.md).
+    Finetune {
+        /// Episode store of the clips.
+        #[arg(long)]
+        store: PathBuf,
+        /// The zoo encoder fine-tuned (a name or a directory).
+        #[arg(long)]
+        base: String,
+        /// Name of the fine-tuned encoder in the zoo.
+        #[arg(long)]
+        name: String,
+        /// Run directory: metrics.jsonl, scores.json, the state a rerun resumes.
+        #[arg(long)]
+        out: PathBuf,
+        /// Zoo directory (default: the data directory's `encoders`).
+        #[arg(long)]
+        zoo: Option<PathBuf>,
+        /// `key=value` settings (camera, frames, stride, positive_ratio, batch, steps, lr,
+        /// weight_decay, warmup_steps, freeze, tasks = time | space | both, dim, layers, heads,
+        /// ffn, val_ratio, eval_every, eval_clips, checkpoint_every, epsilon, seed).
+        #[arg(long)]
+        set: Vec<String>,
+        /// cpu or cuda.
+        #[arg(long, default_value = "cpu")]
+        device: DeviceKind,
+        /// No progress lines.
+        #[arg(long)]
+        quiet: bool,
     },
     /// Pretrain an encoder by representation objectives alone (the action loss weighted 0),
     /// then add its camera encoder to the zoo: image (holistic reconstruction), mask and
@@ -695,6 +728,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}\t{}-d\t{}", card.name, card.embedding_dim, card.id);
             Ok(())
         }
+        Command::Finetune {
+            store,
+            base,
+            name,
+            out,
+            zoo,
+            set,
+            device,
+            quiet,
+        } => commands::finetune(&store, &base, &name, &out, zoo, &set, device, quiet),
         Command::Bench { what } => bench::run(what),
     }
 }

@@ -12,6 +12,7 @@
 //! its kernel and BatchNorm, the contract with `tools/convert_encoder.py`.
 
 use crate::act::add_relu;
+use crate::vision::detach_after;
 use crate::conv::Conv2d;
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
@@ -177,10 +178,22 @@ impl ImagenetResnet {
 
     /// The last stage's feature map (B, C, H/32, W/32) of normalised images (B, 3, H, W).
     pub fn feature_map(&self, x: Tensor<4>) -> Tensor<4> {
-        let mut x = self.pool.forward(relu(self.conv1.forward(x)));
+        self.feature_map_frozen(x, 0)
+    }
+
+    /// The stem and each block, the units fine-tuning freezes the first of.
+    pub fn units(&self) -> usize {
+        1 + self.layers.iter().map(Vec::len).sum::<usize>()
+    }
+
+    /// [`Self::feature_map`] with the first `frozen` units outside the gradient.
+    pub fn feature_map_frozen(&self, x: Tensor<4>, frozen: usize) -> Tensor<4> {
+        let mut x = detach_after(self.pool.forward(relu(self.conv1.forward(x))), 1, frozen);
+        let mut unit = 1;
         for stage in &self.layers {
             for block in stage {
-                x = block.forward(x);
+                unit += 1;
+                x = detach_after(block.forward(x), unit, frozen);
             }
         }
         x

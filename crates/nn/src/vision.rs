@@ -215,13 +215,24 @@ impl Resnet18 {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.forward_frozen(x, 0)
+    }
+
+    /// The stem and each block are units.
+    fn forward_frozen(&self, x: Tensor<4>, frozen: usize) -> Tensor<4> {
         let x = group_norm_relu(&self.stem_norm, self.stem.forward(x));
-        let mut x = self.pool.forward(x);
-        for b in &self.blocks {
-            x = b.forward(x);
+        let mut x = detach_after(self.pool.forward(x), 1, frozen);
+        for (i, b) in self.blocks.iter().enumerate() {
+            x = detach_after(b.forward(x), i + 2, frozen);
         }
         x
     }
+}
+
+/// `x`, the output of unit `unit` (counted from 1), cut from the graph when it is the last
+/// frozen one: the units before it get no gradient and their backward pass is skipped.
+pub fn detach_after<const D: usize>(x: Tensor<D>, unit: usize, frozen: usize) -> Tensor<D> {
+    if unit == frozen { x.detach() } else { x }
 }
 
 /// conv-GN-ReLU stack for CPU studies.
@@ -244,9 +255,14 @@ impl SmallCnn {
         }
     }
 
-    fn forward(&self, mut x: Tensor<4>) -> Tensor<4> {
-        for (c, n) in self.convs.iter().zip(&self.norms) {
-            x = group_norm_relu(n, c.forward(x));
+    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.forward_frozen(x, 0)
+    }
+
+    /// Each conv-GN-ReLU is a unit.
+    fn forward_frozen(&self, mut x: Tensor<4>, frozen: usize) -> Tensor<4> {
+        for (i, (c, n)) in self.convs.iter().zip(&self.norms).enumerate() {
+            x = detach_after(group_norm_relu(n, c.forward(x)), i + 1, frozen);
         }
         x
     }
@@ -340,6 +356,23 @@ impl VisionEncoder {
         match &self.trunk {
             Trunk::Resnet18(t) => t.forward(images),
             Trunk::Small(t) => t.forward(images),
+        }
+    }
+
+    /// The trunk's units (ResNet-18: the stem and 8 blocks; the small CNN: 4 convolutions),
+    /// the granularity at which fine-tuning freezes its first layers.
+    pub fn units(&self) -> usize {
+        match &self.trunk {
+            Trunk::Resnet18(t) => 1 + t.blocks.len(),
+            Trunk::Small(t) => t.convs.len(),
+        }
+    }
+
+    /// [`Self::feature_map`] with the first `frozen` units outside the gradient.
+    pub fn feature_map_frozen(&self, images: Tensor<4>, frozen: usize) -> Tensor<4> {
+        match &self.trunk {
+            Trunk::Resnet18(t) => t.forward_frozen(images, frozen),
+            Trunk::Small(t) => t.forward_frozen(images, frozen),
         }
     }
 

@@ -13,6 +13,7 @@
 //! transposed here (burn's `Linear` is `[in, out]`, PyTorch's `[out, in]`).
 
 use crate::conv::Conv2d;
+use crate::vision::detach_after;
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{gelu, sigmoid, softmax};
@@ -293,6 +294,17 @@ impl Vit {
 
     /// The embedding (B, features) of normalised images (B, 3, image, image).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        self.forward_with_patches(x, 0).0
+    }
+
+    /// The patch embedding and each block, the units fine-tuning freezes the first of.
+    pub fn units(&self) -> usize {
+        1 + self.blocks.len()
+    }
+
+    /// The embedding (B, features) and the patch tokens after the final LayerNorm (B, P,
+    /// width), with the first `frozen` units outside the gradient.
+    pub fn forward_with_patches(&self, x: Tensor<4>, frozen: usize) -> (Tensor<2>, Tensor<3>) {
         let [b, _, ih, iw] = x.dims();
         assert!(
             ih == self.image && iw == self.image,
@@ -307,19 +319,22 @@ impl Vit {
         if let Some(n) = &self.norm_pre {
             x = n.forward(x);
         }
-        for blk in &self.blocks {
-            x = blk.forward(x);
+        x = detach_after(x, 1, frozen);
+        for (i, blk) in self.blocks.iter().enumerate() {
+            x = detach_after(blk.forward(x), i + 2, frozen);
         }
         let t = gh * gw + 1;
+        let patches = x.clone().slice([0..b, 1..t, 0..w]);
         let pooled = match self.pool {
             VitPool::Cls => x.slice([0..b, 0..1, 0..w]),
-            VitPool::Mean => x.slice([0..b, 1..t, 0..w]).mean_dim(1),
+            VitPool::Mean => patches.clone().mean_dim(1),
         };
         let e = self.norm.forward(pooled).reshape([b, w]);
-        match &self.head {
+        let e = match &self.head {
             Some(h) => e.matmul(h.val()),
             None => e,
-        }
+        };
+        (e, self.norm.forward(patches))
     }
 }
 

@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod class;
 pub mod config;
 pub mod embedding;
+pub mod finetune;
 pub mod frozen;
 pub mod frozen_policy;
 pub mod iql;

@@ -16,6 +16,8 @@ use manirep_nn::imagenet::{ImagenetResnet, ResnetDepth, fold_batch_norm};
 use manirep_nn::vgg::Vgg16;
 use manirep_nn::vision::{EncoderConfig, VisionEncoder};
 use manirep_nn::vit::{Vit, VitAct, VitConfig, VitFlavour, VitPool};
+use manirep_nn::burn;
+use manirep_nn::burn::module::Module;
 use manirep_nn::{Device, Tensor, TensorData, params};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -180,6 +182,20 @@ pub enum Origin {
         /// The initialisation seed.
         seed: u64,
     },
+    /// Fine-tuned by seed 001's Task Fusion Decoder (`manirep finetune`).
+    Finetune {
+        /// The encoder it started from: its name and id.
+        base: String,
+        base_id: String,
+        /// The episode store whose clips it learned from.
+        store: String,
+        /// The perceptual tasks: oscc, pnr, scod.
+        tasks: Vec<String>,
+        /// Gradient steps, and the backbone units kept frozen of all.
+        steps: usize,
+        frozen_units: usize,
+        units: usize,
+    },
     /// One camera of a manirep policy checkpoint.
     Extract {
         /// The checkpoint's sidecar.
@@ -215,9 +231,11 @@ pub struct Card {
     pub manirep_version: String,
 }
 
+/// A zoo encoder's network.
 // One per loaded encoder: the size difference costs nothing.
 #[allow(clippy::large_enum_variant)]
-enum Net {
+#[derive(Module, Debug)]
+pub enum Net {
     Imagenet(ImagenetResnet),
     Vit(Vit),
     Vgg(Vgg16),
@@ -287,6 +305,92 @@ impl Encoder {
         };
         Ok(params::to_vec(&e))
     }
+}
+
+impl Encoder {
+    /// The frames (B, 3, H, W) in [0, 1] as the network reads them, on its device.
+    pub fn prepare(&self, frames: &[f32], b: usize, h: usize, w: usize) -> Result<Tensor<4>> {
+        let (x, [ih, iw]) = self.card.preprocess.apply(frames, b, h, w)?;
+        Ok(Tensor::<4>::from_data(
+            TensorData::new(x, [b, 3, ih, iw]),
+            &self.device,
+        ))
+    }
+
+    /// The network, for training it further.
+    pub fn into_net(self) -> Net {
+        self.net
+    }
+
+    /// The network by reference.
+    pub fn net(&self) -> &Net {
+        &self.net
+    }
+}
+
+impl Net {
+    /// Units in order (see [`Net::features`]); `None` for a network fine-tuning does not
+    /// train (VGG-16, a loss network).
+    pub fn units(&self) -> Option<usize> {
+        match self {
+            Net::Imagenet(n) => Some(n.units()),
+            Net::Vit(n) => Some(n.units()),
+            Net::Manirep(n) => Some(n.units()),
+            Net::Vgg(_) => None,
+        }
+    }
+
+    /// A frame's global feature (B, Cg), its embedding, and its spatial tokens (B, P, Cs):
+    /// the last feature map's cells of a convolutional network, the patch tokens of a ViT;
+    /// the first `frozen` units outside the gradient.
+    pub fn features(&self, x: Tensor<4>, frozen: usize) -> (Tensor<2>, Tensor<3>) {
+        let tokens = |f: Tensor<4>| {
+            let [b, c, h, w] = f.dims();
+            f.reshape([b, c, h * w]).swap_dims(1, 2)
+        };
+        match self {
+            Net::Imagenet(n) => {
+                let f = n.feature_map_frozen(x, frozen);
+                let [b, c, _, _] = f.dims();
+                let g = tokens(f.clone()).mean_dim(1).reshape([b, c]);
+                (g, tokens(f))
+            }
+            Net::Vit(n) => n.forward_with_patches(x, frozen),
+            Net::Manirep(n) => {
+                let f = n.feature_map_frozen(x, frozen);
+                (n.pool(f.clone()), tokens(f))
+            }
+            Net::Vgg(_) => panic!("VGG-16 is not fine-tuned (Net::units is None)"),
+        }
+    }
+
+    /// Its weights as a zoo entry's tensors.
+    pub fn tensors(&self) -> TensorMap {
+        let mut t = TensorMap::new();
+        match self {
+            Net::Imagenet(n) => checkpoint::add_module(&mut t, PREFIX, n),
+            Net::Vit(n) => checkpoint::add_module(&mut t, PREFIX, n),
+            Net::Vgg(n) => checkpoint::add_module(&mut t, PREFIX, n),
+            Net::Manirep(n) => checkpoint::add_module(&mut t, PREFIX, n),
+        }
+        t
+    }
+}
+
+/// Write `net` as encoder `name` of `zoo`: `base`'s card with its new origin.
+pub fn write_trained(zoo: &Path, name: &str, base: &Card, net: &Net, origin: Origin) -> Result<Card> {
+    check_name(name)?;
+    write_entry(
+        zoo,
+        Card {
+            name: name.into(),
+            origin,
+            id: String::new(),
+            manirep_version: env!("CARGO_PKG_VERSION").into(),
+            ..base.clone()
+        },
+        &net.tensors(),
+    )
 }
 
 /// Read and check the card of directory `dir`.
