@@ -456,13 +456,20 @@ pub fn study_cell(dir: &Path) -> Result<()> {
 pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) -> Result<()> {
     use manirep_data::ground_truth::GroundTruth;
     use manirep_data::keys::CameraArray;
-    let names: Vec<&str> = aux.split(',').map(str::trim).filter(|t| !t.is_empty()).collect();
+    let names: Vec<&str> = aux
+        .split(',')
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+        .collect();
     // Seed 001's perceptual-task labels: not a joint-training objective, labels of clips.
     let tfd = names.contains(&TFD);
     let tasks = names
         .iter()
         .filter(|&&t| t != TFD)
-        .map(|t| t.parse().map_err(|e: String| anyhow::anyhow!("--aux: {e} or tfd")))
+        .map(|t| {
+            t.parse()
+                .map_err(|e: String| anyhow::anyhow!("--aux: {e} or tfd"))
+        })
         .collect::<anyhow::Result<Vec<manirep_policy::config::AuxTask>>>()?;
     let mut kinds: Vec<GroundTruth> = Vec::new();
     for t in &tasks {
@@ -517,7 +524,10 @@ pub fn annotate(store: &Path, aux: &str, epsilon: Option<f64>, replace: bool) ->
         println!("{report}");
     }
     if tfd {
-        println!("{}", manirep_data::annotate::annotate_tfd(store, epsilon, replace)?);
+        println!(
+            "{}",
+            manirep_data::annotate::annotate_tfd(store, epsilon, replace)?
+        );
     }
     Ok(())
 }
@@ -561,7 +571,10 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
             } => format!("extract {checkpoint} step {step} camera {camera}"),
             Origin::Finetune {
                 base, tasks, steps, ..
-            } => format!("finetune of {base} by {} for {steps} steps", tasks.join("+")),
+            } => format!(
+                "finetune of {base} by {} for {steps} steps",
+                tasks.join("+")
+            ),
         };
         format!(
             "{}\t{arch}\t{}-d\t{origin}\t{}",
@@ -842,39 +855,48 @@ pub(crate) fn finetune(
     device: backend::DeviceKind,
     quiet: bool,
 ) -> Result<()> {
-    use manirep_policy::finetune::{FinetuneConfig, finetune};
+    use manirep_policy::finetune::{FinetuneConfig, Run, finetune};
     let cfg: FinetuneConfig = with_overrides(&FinetuneConfig::default(), set)?;
     let device = backend::device(device).map_err(anyhow::Error::msg)?;
     let clock = std::time::Instant::now();
-    let report = finetune(
+    let zoo = zoo_dir(zoo);
+    let run = Run {
         store,
-        &zoo_dir(zoo),
+        zoo: &zoo,
         base,
         name,
         out,
-        &cfg,
-        &device,
-        &mut |step, steps, loss| {
-            if !quiet && (step % 50 == 0 || step == steps) {
-                let s = clock.elapsed().as_secs_f64();
-                eprintln!("finetune step {step}/{steps}  loss {loss:.4}  {s:.0} s");
-            }
-        },
-    )?;
+    };
+    let report = finetune(&run, &cfg, &device, &mut |step, steps, loss| {
+        if !quiet && (step % 50 == 0 || step == steps) {
+            let s = clock.elapsed().as_secs_f64();
+            eprintln!("finetune step {step}/{steps}  loss {loss:.4}  {s:.0} s");
+        }
+        std::ops::ControlFlow::Continue(())
+    })?;
     let s = &report.scores;
-    println!("{}\t{}-d\t{}", report.encoder.name, report.encoder.embedding_dim, report.encoder.id);
+    println!(
+        "{}\t{}-d\t{}",
+        report.encoder.name, report.encoder.embedding_dim, report.encoder.id
+    );
     println!(
         "held-out ({} clips): {}",
         s.eval_clips,
         serde_json::to_string(&s.held_out)?
     );
-    println!("trivial baselines: {}", serde_json::to_string(&s.baselines)?);
+    println!(
+        "trivial baselines: {}",
+        serde_json::to_string(&s.baselines)?
+    );
     Ok(())
 }
 
 /// `value` with `section.key=value` overrides applied through TOML, so that an unknown key
 /// or a wrong type is refused by the struct's own deserialiser, naming the key.
-fn with_overrides<T: serde::Serialize + serde::de::DeserializeOwned>(value: &T, set: &[String]) -> Result<T> {
+fn with_overrides<T: serde::Serialize + serde::de::DeserializeOwned>(
+    value: &T,
+    set: &[String],
+) -> Result<T> {
     let mut table = toml::Value::try_from(value)?;
     for kv in set {
         let (path, raw) = kv

@@ -270,10 +270,10 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
     let before = job_markers(&out);
     assert!(run().status().unwrap().success());
     let after = job_markers(&out);
-    // 3 encoders x (zoo entry, embeddings, 2 probes, the modality analysis, BC at 5 and 10
+    // 4 encoders x (zoo entry, embeddings, 2 probes, the modality analysis, BC at 5 and 10
     // demonstrations rolled out in distribution and, at 10, with clutter; IQL at 10 on both
-    // tasks).
-    assert_eq!(after.len(), 3 * (5 + 2 + 3 + 1 + 2));
+    // tasks), and the store's fine-tuning labels.
+    assert_eq!(after.len(), 4 * (5 + 2 + 3 + 1 + 2) + 1);
     for (path, mtime) in &before {
         let again = after.iter().find(|(p, _)| p == path).unwrap();
         assert_eq!(again.1, *mtime, "{} was redone", path.display());
@@ -288,7 +288,7 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
         .iter()
         .map(|r| r["encoder"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["dp-keypoints", "random", "tcn"]);
+    assert_eq!(names, ["dp-keypoints", "random", "tcn", "random-tfd"]);
     for r in &rows {
         for col in [
             "probe_agent",
@@ -308,13 +308,13 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
         }
     }
     let results = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
-    assert_eq!(results.lines().count(), 3 * 5, "one row per rollout");
+    assert_eq!(results.lines().count(), 4 * 5, "one row per rollout");
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for part in [
         "## Policies per encoder (Fig. 1)",
         "| BC | 5 demos | 10 demos | pusht:48:clutter (10) |",
         "## Correlations across encoders",
-        "| probe_object | bc_coverage | 3 |",
+        "| probe_object | bc_coverage | 4 |",
         "## Action modality (Table 10)",
         "## Against random on the same scenarios",
         "Reconstructions with error and edge maps (Fig. 9)",

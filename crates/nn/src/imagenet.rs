@@ -12,8 +12,8 @@
 //! its kernel and BatchNorm, the contract with `tools/convert_encoder.py`.
 
 use crate::act::add_relu;
-use crate::vision::detach_after;
 use crate::conv::Conv2d;
+use crate::vision::detach_after;
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};

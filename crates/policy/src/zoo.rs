@@ -12,12 +12,12 @@
 
 use crate::checkpoint::{self, TensorMap};
 use anyhow::{Context, Result, bail};
+use manirep_nn::burn;
+use manirep_nn::burn::module::Module;
 use manirep_nn::imagenet::{ImagenetResnet, ResnetDepth, fold_batch_norm};
 use manirep_nn::vgg::Vgg16;
 use manirep_nn::vision::{EncoderConfig, VisionEncoder};
 use manirep_nn::vit::{Vit, VitAct, VitConfig, VitFlavour, VitPool};
-use manirep_nn::burn;
-use manirep_nn::burn::module::Module;
 use manirep_nn::{Device, Tensor, TensorData, params};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -378,7 +378,13 @@ impl Net {
 }
 
 /// Write `net` as encoder `name` of `zoo`: `base`'s card with its new origin.
-pub fn write_trained(zoo: &Path, name: &str, base: &Card, net: &Net, origin: Origin) -> Result<Card> {
+pub fn write_trained(
+    zoo: &Path,
+    name: &str,
+    base: &Card,
+    net: &Net,
+    origin: Origin,
+) -> Result<Card> {
     check_name(name)?;
     write_entry(
         zoo,

@@ -129,6 +129,9 @@ fn path(p: &Path) -> OsString {
     p.as_os_str().to_owned()
 }
 
+/// The job that adds seed 001's labels to the store, before any fine-tuning.
+const TFD_LABELS: &str = "annotate/tfd";
+
 /// The jobs that make encoder `e` a zoo entry.
 fn encoder_job(spec: &DiagnosticsSpec, l: &Layout, e: &EncoderSpec) -> Job {
     let zoo = l.zoo();
@@ -192,6 +195,26 @@ fn encoder_job(spec: &DiagnosticsSpec, l: &Layout, e: &EncoderSpec) -> Job {
                 resume_if: None,
             }]
         }
+        Source::Finetune => {
+            let mut a = os(&["finetune", "--base", e.base.as_deref().unwrap()]);
+            a.extend([OsString::from("--store"), path(&l.store)]);
+            a.extend([OsString::from("--out"), path(&run)]);
+            a.extend([OsString::from("--zoo"), path(&zoo)]);
+            a.extend(os(&["--name", &e.name, "--quiet"]));
+            a.extend(os(&["--set", &format!("camera=\"{}\"", spec.camera)]));
+            a.extend(os(&["--set", &format!("seed={}", e.seed)]));
+            if let Some(s) = e.steps {
+                a.extend(os(&["--set", &format!("steps={s}")]));
+            }
+            for s in &e.set {
+                a.extend(os(&["--set", s]));
+            }
+            a.extend(device(spec));
+            vec![Step {
+                args: a,
+                resume_if: None,
+            }]
+        }
         Source::Policy => {
             let mut a = os(&["train", "--config", e.config.as_deref().unwrap()]);
             a.extend([OsString::from("--store"), path(&l.store)]);
@@ -212,9 +235,13 @@ fn encoder_job(spec: &DiagnosticsSpec, l: &Layout, e: &EncoderSpec) -> Job {
             ]
         }
     };
+    let deps = match &e.base {
+        Some(b) if e.from == Source::Finetune => vec![format!("encoder/{b}"), TFD_LABELS.into()],
+        _ => Vec::new(),
+    };
     Job {
         id: format!("encoder/{}", e.name),
-        deps: Vec::new(),
+        deps,
         steps,
         stdout: None,
         clean: vec![zoo.join(&e.name)],
@@ -228,11 +255,29 @@ fn encoder_job(spec: &DiagnosticsSpec, l: &Layout, e: &EncoderSpec) -> Job {
 pub fn plan(spec: &DiagnosticsSpec, out: &Path, threads: usize) -> Vec<Job> {
     let l = Layout::new(spec, out);
     let zoo = path(&l.zoo());
-    let mut jobs: Vec<Job> = spec
-        .encoders
-        .iter()
-        .map(|e| encoder_job(spec, &l, e))
-        .collect();
+    let mut jobs: Vec<Job> = Vec::new();
+    if spec.finetunes() {
+        // Replacing: a killed annotation leaves some of its keys, which a rerun rewrites.
+        let args = vec![
+            OsString::from("annotate"),
+            path(&l.store),
+            "--aux".into(),
+            "tfd".into(),
+            "--replace".into(),
+        ];
+        jobs.push(Job {
+            id: TFD_LABELS.into(),
+            deps: Vec::new(),
+            steps: vec![Step {
+                args,
+                resume_if: None,
+            }],
+            stdout: None,
+            clean: Vec::new(),
+            writes_store: true,
+        });
+    }
+    jobs.extend(spec.encoders.iter().map(|e| encoder_job(spec, &l, e)));
     let mut previous_embed: Option<String> = None;
     for e in &spec.encoders {
         let embed_id = format!("embed/{}", e.name);

@@ -509,6 +509,10 @@ fn source(e: &super::spec::EncoderSpec) -> String {
             "extracted from {}",
             e.path.as_deref().unwrap_or(Path::new("")).display()
         ),
+        Source::Finetune => format!(
+            "`{}` fine-tuned by the Task Fusion Decoder{steps}{set}",
+            e.base.as_deref().unwrap_or("")
+        ),
     }
 }
 

@@ -83,6 +83,9 @@ pub enum Source {
     Import,
     /// One camera of an existing manirep checkpoint (`manirep encoder extract`).
     Checkpoint,
+    /// Another encoder of the study fine-tuned by seed 001's Task Fusion Decoder on the
+    /// study's store (`manirep finetune`, after `manirep annotate --aux tfd`).
+    Finetune,
 }
 
 /// One encoder of the comparison.
@@ -117,6 +120,9 @@ pub struct EncoderSpec {
     /// study file).
     #[serde(default)]
     pub path: Option<PathBuf>,
+    /// `finetune`: the study's encoder it starts from (listed before it).
+    #[serde(default)]
+    pub base: Option<String>,
 }
 
 impl EncoderSpec {
@@ -176,6 +182,7 @@ impl EncoderSpec {
             Source::Pretrain => need(self.objective.is_some(), "objective")?,
             Source::Policy => need(self.config.is_some(), "config")?,
             Source::Import | Source::Checkpoint => need(self.path.is_some(), "path")?,
+            Source::Finetune => need(self.base.is_some(), "base")?,
         }
         if let Some(p) = &self.path
             && !p.exists()
@@ -371,6 +378,14 @@ impl DiagnosticsSpec {
             }
             e.validate()
                 .with_context(|| format!("encoder '{}'", e.name))?;
+            if let Some(b) = &e.base
+                && !self.encoders[..i].iter().any(|o| &o.name == b)
+            {
+                bail!(
+                    "encoder '{}': base = '{b}' is not an encoder listed before it",
+                    e.name
+                );
+            }
         }
         for (i, m) in self.methods.iter().enumerate() {
             if self.methods[..i].iter().any(|o| o.head == m.head) {
@@ -397,6 +412,11 @@ impl DiagnosticsSpec {
             }
         }
         Ok(())
+    }
+
+    /// Whether an encoder is fine-tuned (the store gets seed 001's labels first).
+    pub fn finetunes(&self) -> bool {
+        self.encoders.iter().any(|e| e.from == Source::Finetune)
     }
 
     /// The ground truth any encoder's training reads (annotated into the store first).

@@ -53,7 +53,10 @@ impl Clips {
         let path = store.path().display();
         let cam = manirep_data::keys::camera_name(&cfg.camera);
         let image = CameraArray::Image.key(cam);
-        let (boxes_key, valid_key) = (CameraArray::Boxes.key(cam), CameraArray::BoxesValid.key(cam));
+        let (boxes_key, valid_key) = (
+            CameraArray::Boxes.key(cam),
+            CameraArray::BoxesValid.key(cam),
+        );
         for k in [&image, &boxes_key, &valid_key, &STATE_CHANGE.to_string()] {
             if store.key(k).is_none() {
                 bail!("store {path}: no key '{k}'; run `manirep annotate {path} --aux tfd`");
@@ -71,16 +74,23 @@ impl Clips {
         let boxes = store.read_f32(&boxes_key, 0..n)?.1;
         let valid = store.read_f32(&valid_key, 0..n)?.1;
         if let Some(i) = boxes.iter().position(|v| !v.is_finite()) {
-            bail!("store {path}: '{boxes_key}' has a non-finite value at frame {}", i / 8);
+            bail!(
+                "store {path}: '{boxes_key}' has a non-finite value at frame {}",
+                i / 8
+            );
         }
-        let episodes: Vec<Range<usize>> = (0..store.num_episodes()).map(|e| store.episode_range(e)).collect();
+        let episodes: Vec<Range<usize>> = (0..store.num_episodes())
+            .map(|e| store.episode_range(e))
+            .collect();
         let transitions = episodes
             .iter()
             .map(|r| (0..r.len()).filter(|&t| flags[r.start + t] != 0).collect())
             .collect();
         let (train, val) = split_episodes(episodes.len(), cfg.val_ratio, cfg.seed, None);
         if val.is_empty() || train.is_empty() {
-            bail!("store {path}: fine-tuning needs at least two episodes and val_ratio > 0 (one held out)");
+            bail!(
+                "store {path}: fine-tuning needs at least two episodes and val_ratio > 0 (one held out)"
+            );
         }
         let mut clips = Self {
             pixels,
@@ -119,7 +129,12 @@ impl Clips {
 
     /// A clip's labels.
     pub fn label(&self, c: Clip, cfg: &FinetuneConfig) -> ClipLabel {
-        ClipLabel::of(&self.transitions[c.episode], c.start, cfg.frames, cfg.stride)
+        ClipLabel::of(
+            &self.transitions[c.episode],
+            c.start,
+            cfg.frames,
+            cfg.stride,
+        )
     }
 
     /// Every clip of `episodes` with a state change, and every one without.
@@ -144,10 +159,15 @@ impl Clips {
     /// the uninterrupted one would.
     pub fn sample(&self, cfg: &FinetuneConfig, step: usize) -> Vec<Clip> {
         let (pos, neg) = &self.train_clips;
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(cfg.seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         (0..cfg.batch)
             .map(|_| {
-                let from = if rng.random_bool(cfg.positive_ratio) { pos } else { neg };
+                let from = if rng.random_bool(cfg.positive_ratio) {
+                    pos
+                } else {
+                    neg
+                };
                 from[rng.random_range(0..from.len())]
             })
             .collect()
@@ -157,9 +177,12 @@ impl Clips {
     /// enough, spread evenly over the candidates: the same set for every evaluation.
     pub fn eval_set(&self, cfg: &FinetuneConfig, count: usize) -> Vec<Clip> {
         let (pos, neg) = self.starts(&self.val, cfg);
-        let half = (count / 2).min(pos.len()).max(usize::from(count > 0 && !pos.is_empty()));
+        let half = (count / 2)
+            .min(pos.len())
+            .max(usize::from(count > 0 && !pos.is_empty()));
         let rest = (count - half.min(count)).min(neg.len());
-        let spread = |v: &[Clip], k: usize| -> Vec<Clip> { (0..k).map(|i| v[i * v.len() / k]).collect() };
+        let spread =
+            |v: &[Clip], k: usize| -> Vec<Clip> { (0..k).map(|i| v[i * v.len() / k]).collect() };
         let mut set = spread(&pos, half.min(count));
         set.extend(spread(&neg, rest));
         set
@@ -191,14 +214,27 @@ impl Clips {
     }
 
     /// The clips' frames, preprocessed for the encoder, and their labels.
-    pub fn batch(&self, clips: &[Clip], cfg: &FinetuneConfig, prep: &Preprocess) -> Result<ClipBatch> {
+    pub fn batch(
+        &self,
+        clips: &[Clip],
+        cfg: &FinetuneConfig,
+        prep: &Preprocess,
+    ) -> Result<ClipBatch> {
         let [h, w] = self.hw;
         let size = h * w * 3;
         let mut planar = Vec::with_capacity(clips.len() * cfg.frames * size);
         for &c in clips {
             for i in 0..cfg.frames {
                 let f = self.frame(c, i, cfg);
-                crop_to_planar(&self.pixels[f * size..(f + 1) * size], w, 0, 0, h, w, &mut planar);
+                crop_to_planar(
+                    &self.pixels[f * size..(f + 1) * size],
+                    w,
+                    0,
+                    0,
+                    h,
+                    w,
+                    &mut planar,
+                );
             }
         }
         let n = clips.len() * cfg.frames;
@@ -221,7 +257,10 @@ impl Clips {
                 for k in [HAND, OBJECT] {
                     if self.valid[f * 2 + k] > 0.5 {
                         n[k] += 1.0;
-                        for (s, &b) in sum[k].iter_mut().zip(&self.boxes[(f * 2 + k) * 4..(f * 2 + k + 1) * 4]) {
+                        for (s, &b) in sum[k]
+                            .iter_mut()
+                            .zip(&self.boxes[(f * 2 + k) * 4..(f * 2 + k + 1) * 4])
+                        {
                             *s += f64::from(b);
                         }
                     }

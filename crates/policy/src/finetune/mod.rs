@@ -31,6 +31,7 @@ use manirep_nn::{Device, Int, Tensor, TensorData, params};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::io::Write;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 /// Which perceptual tasks train (seed 001 Table 3's ablation).
@@ -72,7 +73,9 @@ impl std::str::FromStr for TaskSet {
             "time" => Ok(TaskSet::Time),
             "space" => Ok(TaskSet::Space),
             "both" => Ok(TaskSet::Both),
-            other => Err(format!("unknown task set '{other}' (expected time, space or both)")),
+            other => Err(format!(
+                "unknown task set '{other}' (expected time, space or both)"
+            )),
         }
     }
 }
@@ -160,7 +163,9 @@ impl Tuned {
         let (global, spatial) = self.net.features(x, frozen);
         let [_, cg] = global.dims();
         let [_, p, cs] = spatial.dims();
-        let keys: Vec<i64> = (0..b).map(|i| (i * t + batch.labels[i].key) as i64).collect();
+        let keys: Vec<i64> = (0..b)
+            .map(|i| (i * t + batch.labels[i].key) as i64)
+            .collect();
         let rows = Tensor::<1, Int>::from_ints(keys.as_slice(), device);
         let key_frames = spatial.select(0, rows).reshape([b, p, cs]);
         self.decoder.forward(global.reshape([b, t, cg]), key_frames)
@@ -171,7 +176,11 @@ impl Tuned {
         let mut v = Vec::new();
         if let (Some(oscc), Some(pnr)) = (out.oscc, out.pnr) {
             let changed: Vec<bool> = batch.labels.iter().map(|l| l.changed).collect();
-            let dist: Vec<f32> = batch.labels.iter().flat_map(|l| l.pnr.iter().copied()).collect();
+            let dist: Vec<f32> = batch
+                .labels
+                .iter()
+                .flat_map(|l| l.pnr.iter().copied())
+                .collect();
             v.push(state_change_loss(oscc, &changed));
             v.push(pnr_loss(pnr, &dist));
         }
@@ -209,22 +218,44 @@ const STATE: &str = "state.json";
 const STATE_TENSORS: &str = "state.safetensors";
 const METRICS: &str = "metrics.jsonl";
 
-/// Fine-tune encoder `base` of `zoo` on the clips of `store` into encoder `name` of the same
-/// zoo; the run's files go to `out`. `progress(step, steps, loss)` is called after each step.
+/// What a fine-tuning run reads and writes.
+#[derive(Clone, Copy, Debug)]
+pub struct Run<'a> {
+    /// The episode store of the clips.
+    pub store: &'a Path,
+    /// The zoo holding the base encoder, which receives the fine-tuned one.
+    pub zoo: &'a Path,
+    /// The base encoder's name (or directory) and the new one's name.
+    pub base: &'a str,
+    pub name: &'a str,
+    /// The run's directory.
+    pub out: &'a Path,
+}
+
+/// Fine-tune encoder `run.base` on the clips of `run.store` into encoder `run.name`; the
+/// run's files go to `run.out`. `progress(step, steps, loss)` is called after each step;
+/// when it breaks, the run stops there as a kill would (a rerun resumes from the last saved
+/// state) and this returns an error.
 pub fn finetune(
-    store_path: &Path,
-    zoo_dir: &Path,
-    base: &str,
-    name: &str,
-    out: &Path,
+    run: &Run,
     cfg: &FinetuneConfig,
     device: &Device,
-    progress: &mut dyn FnMut(usize, usize, f64),
+    progress: &mut dyn FnMut(usize, usize, f64) -> ControlFlow<()>,
 ) -> Result<FinetuneReport> {
     check(cfg)?;
+    let Run {
+        store: store_path,
+        zoo: zoo_dir,
+        base,
+        name,
+        out,
+    } = *run;
     let dest = zoo_dir.join(name);
     if dest.exists() {
-        bail!("encoder '{name}' already exists in {} (pick another --name)", zoo_dir.display());
+        bail!(
+            "encoder '{name}' already exists in {} (pick another --name)",
+            zoo_dir.display()
+        );
     }
     let store = EpisodeStore::open(store_path)?;
     let clips = Clips::load(&store, cfg)?;
@@ -233,7 +264,11 @@ pub fn finetune(
     let encoder = Encoder::open(&base_dir, dev)?;
     let card = encoder.card.clone();
     let units = encoder.net().units().with_context(|| {
-        format!("encoder {}: {:?} is not fine-tuned (a loss network)", base_dir.display(), card.architecture)
+        format!(
+            "encoder {}: {:?} is not fine-tuned (a loss network)",
+            base_dir.display(),
+            card.architecture
+        )
     })?;
     let frozen = frozen_units(units, cfg.freeze);
     let probe = clips.batch(&clips.eval_set(cfg, 1), cfg, &card.preprocess)?;
@@ -284,7 +319,11 @@ pub fn finetune(
         let parts = model.losses(model.forward(&batch, frozen, dev), &batch);
         let values: Vec<f32> = parts.iter().map(|l| params::to_vec(l)[0]).collect();
         if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            bail!("fine-tuning step {step}: the {} loss is {}", names[i], values[i]);
+            bail!(
+                "fine-tuning step {step}: the {} loss is {}",
+                names[i],
+                values[i]
+            );
         }
         let loss = model.weights.combine_halved(parts);
         let total = f64::from(params::to_vec(&loss)[0]);
@@ -301,16 +340,34 @@ pub fn finetune(
             writeln!(metrics, "{line}")?;
         }
         if step % cfg.eval_every == 0 || step == cfg.steps {
-            let held = scores::score(&model, &clips, &eval_set, cfg, frozen, &card.preprocess, dev)?;
+            let held = scores::score(
+                &model,
+                &clips,
+                &eval_set,
+                cfg,
+                frozen,
+                &card.preprocess,
+                dev,
+            )?;
             writeln!(metrics, "{}", json!({"step": step, "held_out": held}))?;
         }
         metrics.flush()?;
         if step % cfg.checkpoint_every == 0 && step < cfg.steps {
             save_state(out, &model, &adam, step, cfg, &card.id)?;
         }
-        progress(step, cfg.steps, total);
+        if progress(step, cfg.steps, total).is_break() {
+            bail!("fine-tuning stopped at step {step} (a rerun resumes from the last saved state)");
+        }
     }
-    let held = scores::score(&model, &clips, &eval_set, cfg, frozen, &card.preprocess, dev)?;
+    let held = scores::score(
+        &model,
+        &clips,
+        &eval_set,
+        cfg,
+        frozen,
+        &card.preprocess,
+        dev,
+    )?;
     let scores = Scores {
         held_out: held,
         baselines: baselines.score(&clips, &eval_set, cfg),
@@ -319,7 +376,10 @@ pub fn finetune(
         frozen_units: frozen,
         units,
     };
-    checkpoint::write_atomic(&out.join("scores.json"), serde_json::to_string_pretty(&scores)?.as_bytes())?;
+    checkpoint::write_atomic(
+        &out.join("scores.json"),
+        serde_json::to_string_pretty(&scores)?.as_bytes(),
+    )?;
     let origin = Origin::Finetune {
         base: card.name.clone(),
         base_id: card.id.clone(),
@@ -344,7 +404,12 @@ fn check(cfg: &FinetuneConfig) -> Result<()> {
     if cfg.frames < 2 {
         return bad("frames must be at least 2");
     }
-    if cfg.stride == 0 || cfg.batch == 0 || cfg.steps == 0 || cfg.eval_every == 0 || cfg.checkpoint_every == 0 {
+    if cfg.stride == 0
+        || cfg.batch == 0
+        || cfg.steps == 0
+        || cfg.eval_every == 0
+        || cfg.checkpoint_every == 0
+    {
         return bad("stride, batch, steps, eval_every and checkpoint_every must be positive");
     }
     if !(0.0..=1.0).contains(&cfg.positive_ratio) || !(0.0..1.0).contains(&cfg.val_ratio) {
@@ -353,7 +418,7 @@ fn check(cfg: &FinetuneConfig) -> Result<()> {
     if !(cfg.lr > 0.0 && cfg.lr.is_finite()) {
         return bad("lr must be a positive number");
     }
-    if cfg.dim % cfg.heads != 0 {
+    if !cfg.dim.is_multiple_of(cfg.heads) {
         return bad("dim must be a multiple of heads");
     }
     Ok(())
@@ -361,12 +426,17 @@ fn check(cfg: &FinetuneConfig) -> Result<()> {
 
 /// The saved state of an unfinished run in `out`, when it was made with the same settings
 /// from the same base encoder; another run's state is an error naming the file.
-fn read_state(out: &Path, cfg: &FinetuneConfig, base_id: &str) -> Result<Option<(State, TensorMap)>> {
+fn read_state(
+    out: &Path,
+    cfg: &FinetuneConfig,
+    base_id: &str,
+) -> Result<Option<(State, TensorMap)>> {
     let path = out.join(STATE);
     let Ok(text) = std::fs::read_to_string(&path) else {
         return Ok(None);
     };
-    let state: State = serde_json::from_str(&text).with_context(|| format!("fine-tuning state {}", path.display()))?;
+    let state: State = serde_json::from_str(&text)
+        .with_context(|| format!("fine-tuning state {}", path.display()))?;
     if &state.config != cfg || state.base_id != base_id {
         bail!(
             "{}: an unfinished run with other settings or another base encoder (remove the directory to start over)",
@@ -378,21 +448,34 @@ fn read_state(out: &Path, cfg: &FinetuneConfig, base_id: &str) -> Result<Option<
 }
 
 /// Save the state: tensors first, then the pointer that names their step, each atomically.
-fn save_state(out: &Path, model: &Tuned, adam: &AdamState, step: usize, cfg: &FinetuneConfig, base_id: &str) -> Result<()> {
+fn save_state(
+    out: &Path,
+    model: &Tuned,
+    adam: &AdamState,
+    step: usize,
+    cfg: &FinetuneConfig,
+    base_id: &str,
+) -> Result<()> {
     let mut tensors = TensorMap::new();
     checkpoint::add_module(&mut tensors, "model", model);
     checkpoint::add_adam(&mut tensors, adam);
     // The pointer goes first so that a crash between the two writes leaves no pointer to
     // tensors of another step: it is removed, the tensors replaced, then it is rewritten.
     let _ = std::fs::remove_file(out.join(STATE));
-    checkpoint::write_atomic(&out.join(STATE_TENSORS), &checkpoint::to_safetensors(&tensors)?)?;
+    checkpoint::write_atomic(
+        &out.join(STATE_TENSORS),
+        &checkpoint::to_safetensors(&tensors)?,
+    )?;
     let state = State {
         step,
         adam_t: adam.t,
         config: cfg.clone(),
         base_id: base_id.into(),
     };
-    checkpoint::write_atomic(&out.join(STATE), serde_json::to_string_pretty(&state)?.as_bytes())
+    checkpoint::write_atomic(
+        &out.join(STATE),
+        serde_json::to_string_pretty(&state)?.as_bytes(),
+    )
 }
 
 /// `metrics.jsonl`, keeping only the lines of steps up to `start` (a resumed run rewrites

@@ -74,7 +74,10 @@ fn mark(dets: &mut [(usize, f32, [f32; 4])], truths: &[Target], out: &mut [Vec<(
     dets.sort_by(|a, b| b.1.total_cmp(&a.1));
     let mut used = vec![false; truths.len()];
     for &(class, score, bbox) in dets.iter() {
-        let hit = truths.iter().enumerate().find(|(i, t)| !used[*i] && t.class == class && iou(bbox, t.bbox) >= 0.5);
+        let hit = truths
+            .iter()
+            .enumerate()
+            .find(|(i, t)| !used[*i] && t.class == class && iou(bbox, t.bbox) >= 0.5);
         if let Some((i, _)) = hit {
             used[i] = true;
         }
@@ -84,7 +87,10 @@ fn mark(dets: &mut [(usize, f32, [f32; 4])], truths: &[Target], out: &mut [Vec<(
 
 fn ap_scores(per_class: [Vec<(f32, bool)>; 2], truths: [usize; 2], held: &mut HeldOut) {
     let [hand, object] = per_class;
-    let (h, o) = (average_precision(hand, truths[HAND]), average_precision(object, truths[OBJECT]));
+    let (h, o) = (
+        average_precision(hand, truths[HAND]),
+        average_precision(object, truths[OBJECT]),
+    );
     held.ap50_hand = Some(h);
     held.ap50_object = Some(o);
     held.map50 = Some((h + o) / 2.0);
@@ -121,14 +127,19 @@ pub fn score(
                 right += usize::from((o[2 * i + 1] > o[2 * i]) == label.changed);
                 if label.changed {
                     let row = &p[i * cfg.frames..(i + 1) * cfg.frames];
-                    let mode = (0..cfg.frames).max_by(|&a, &b| row[a].total_cmp(&row[b])).expect("frames > 0");
+                    let mode = (0..cfg.frames)
+                        .max_by(|&a, &b| row[a].total_cmp(&row[b]))
+                        .expect("frames > 0");
                     pnr_err += mode.abs_diff(label.key) as f64;
                     positives += 1;
                 }
             }
         }
         if let (Some(logits), Some(boxes)) = (&out.det_logits, &out.det_boxes) {
-            let probs = params::to_vec(&manirep_nn::burn::tensor::activation::softmax(logits.clone(), 2));
+            let probs = params::to_vec(&manirep_nn::burn::tensor::activation::softmax(
+                logits.clone(),
+                2,
+            ));
             let bx = params::to_vec(boxes);
             let q = logits.dims()[1];
             for (i, truths) in batch.targets.iter().enumerate() {
@@ -176,7 +187,10 @@ impl Baselines {
         let mut held = HeldOut::default();
         let labels: Vec<_> = set.iter().map(|&c| clips.label(c, cfg)).collect();
         if cfg.tasks.time() {
-            let right = labels.iter().filter(|l| l.changed == self.majority_changed).count();
+            let right = labels
+                .iter()
+                .filter(|l| l.changed == self.majority_changed)
+                .count();
             held.state_change_accuracy = Some(right as f64 / set.len().max(1) as f64);
             let pos: Vec<_> = labels.iter().filter(|l| l.changed).collect();
             let t = cfg.frames;
