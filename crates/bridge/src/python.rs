@@ -27,6 +27,7 @@ const PACKAGE: &[(&str, &str)] = &[
         "modality.py",
         include_str!("../python/manirep_worker/modality.py"),
     ),
+    ("tsne.py", include_str!("../python/manirep_worker/tsne.py")),
     (
         "robosuite_env.py",
         include_str!("../python/manirep_worker/robosuite_env.py"),

@@ -18,6 +18,7 @@ pub mod report;
 pub mod schedule;
 pub mod spec;
 pub mod stats;
+pub mod tsne;
 
 pub use diagnostics::DiagnosticsSpec;
 pub use schedule::{Backend, ProcessBackend, StudyOutcome, run_study};

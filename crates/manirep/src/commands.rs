@@ -631,6 +631,21 @@ pub(crate) fn encoder(what: crate::EncoderCmd, zoo: Option<PathBuf>) -> Result<(
             let card = zoo::init_random(&cfg.policy.encoder, crop, seed, &zoo_dir, &name)?;
             println!("{}", summary(&card));
         }
+        EncoderCmd::Gradcam {
+            store,
+            encoders,
+            camera,
+            frames,
+            out,
+        } => gradcam(&store, &zoo_dir, &encoders, &camera, frames, &out)?,
+        EncoderCmd::Tsne {
+            store,
+            encoders,
+            camera,
+            frames,
+            seed,
+            out,
+        } => tsne(&store, &zoo_dir, &encoders, &camera, frames, seed, &out)?,
         EncoderCmd::Extract {
             checkpoint,
             camera,
@@ -921,4 +936,132 @@ fn with_overrides<T: serde::Serialize + serde::de::DeserializeOwned>(
     table
         .try_into()
         .map_err(|e: toml::de::Error| anyhow::anyhow!("--set: {}", e.message()))
+}
+
+/// Every frame of `camera` at `idx` of a store, planar (N, 3, H, W) in [0, 1], and (H, W).
+fn store_frames(
+    store: &manirep_data::store::EpisodeStore,
+    camera: &str,
+    idx: &[usize],
+) -> Result<(Vec<f32>, [usize; 2])> {
+    use manirep_data::keys::CameraArray;
+    use manirep_data::store::Values;
+    let key = CameraArray::Image.key(manirep_data::keys::camera_name(camera));
+    let info = store
+        .key(&key)
+        .with_context(|| format!("store {}: no '{key}'", store.path().display()))?;
+    let (h, w) = (info.shape[1], info.shape[2]);
+    let mut out = Vec::with_capacity(idx.len() * 3 * h * w);
+    for &f in idx {
+        let Values::U8(px) = store.read(&key, f..f + 1)?.values else {
+            bail!("store {}: '{key}' is not u8 frames", store.path().display());
+        };
+        manirep_data::loader::crop_to_planar(&px, w, 0, 0, h, w, &mut out);
+    }
+    Ok((out, [h, w]))
+}
+
+fn encoder_list(encoders: &str) -> Vec<&str> {
+    encoders
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .collect()
+}
+
+/// `manirep encoder gradcam`.
+fn gradcam(
+    store: &Path,
+    zoo_dir: &Path,
+    encoders: &str,
+    camera: &str,
+    frames: usize,
+    out: &Path,
+) -> Result<()> {
+    use manirep_policy::finetune::analysis::grad_cam;
+    use manirep_policy::zoo;
+    let st = manirep_data::store::EpisodeStore::open(store)?;
+    let changes = manirep_data::annotate::transitions(&st, None)?;
+    let with: Vec<usize> = (0..st.num_episodes())
+        .filter(|&e| !changes[e].is_empty())
+        .collect();
+    if with.is_empty() {
+        bail!(
+            "store {}: no episode has a state change to show",
+            store.display()
+        );
+    }
+    let n = frames.clamp(1, with.len());
+    let idx: Vec<usize> = (0..n)
+        .map(|i| with[i * with.len() / n])
+        .map(|e| st.episode_range(e).start + changes[e][0])
+        .collect();
+    let (px, [h, w]) = store_frames(&st, camera, &idx)?;
+    let device = manirep_nn::Device::flex().autodiff();
+    let mut rows = Vec::new();
+    for name in encoder_list(encoders) {
+        let enc = zoo::Encoder::open(&zoo::resolve(zoo_dir, name), &device)?;
+        let cams = grad_cam(&enc, &px, n, h, w)?;
+        if rows.is_empty() {
+            rows.push(("frame".to_string(), (0..n).map(|i| cams.frame(i)).collect()));
+        }
+        rows.push((name.to_string(), (0..n).map(|i| cams.overlay(i)).collect()));
+    }
+    let title = format!("Grad-CAM at each episode's first state change ({camera})");
+    manirep_viz::write_png(out, &manirep_viz::grid(&title, &rows, 4))?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// `manirep encoder tsne`.
+fn tsne(
+    store: &Path,
+    zoo_dir: &Path,
+    encoders: &str,
+    camera: &str,
+    frames: usize,
+    seed: u64,
+    out: &Path,
+) -> Result<()> {
+    use manirep_policy::finetune::analysis::phases;
+    use manirep_policy::zoo;
+    let st = manirep_data::store::EpisodeStore::open(store)?;
+    let changes = manirep_data::annotate::transitions(&st, None)?;
+    let lengths: Vec<usize> = (0..st.num_episodes())
+        .map(|e| st.episode_range(e).len())
+        .collect();
+    let phase = phases(&lengths, &changes);
+    let total = st.num_frames();
+    let n = frames.clamp(5, total);
+    let idx: Vec<usize> = (0..n).map(|i| i * total / n).collect();
+    let labels: Vec<bool> = idx.iter().map(|&f| phase[f]).collect();
+    let (px, [h, w]) = store_frames(&st, camera, &idx)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let device = manirep_nn::Device::flex();
+    for name in encoder_list(encoders) {
+        let enc = zoo::Encoder::open(&zoo::resolve(zoo_dir, name), &device)?;
+        let plane = 3 * h * w;
+        let mut x = Vec::new();
+        for chunk in px.chunks(256 * plane) {
+            x.extend(enc.embed(chunk, chunk.len() / plane, h, w)?);
+        }
+        let dim = enc.card.embedding_dim;
+        let knn = manirep_lab::tsne::knn_accuracy(&x, dim, &labels, 5);
+        let coords = manirep_lab::tsne::tsne(&x, n, dim, 30.0, seed)?;
+        let title = format!("{name}: t-SNE of {n} frames ({camera})");
+        let names = ["before the first state change", "after"];
+        manirep_lab::tsne::write(
+            &out.join(format!("tsne_{name}")),
+            &title,
+            &coords,
+            &labels,
+            names,
+        )?;
+        let after = labels.iter().filter(|&&l| l).count();
+        println!(
+            "{}",
+            serde_json::json!({"encoder": name, "frames": n, "after_share": after as f64 / n as f64, "knn5_phase_accuracy": knn})
+        );
+    }
+    Ok(())
 }

@@ -357,6 +357,47 @@ pub(crate) enum EncoderCmd {
         #[arg(long)]
         name: String,
     },
+    /// Grad-CAM of encoders' last convolutional feature maps on the same frames (seed 001
+    /// §5): each episode's first state-change frame, for episodes spread over the store; one
+    /// PNG grid, a row per encoder (`annotate --aux tfd` first).
+    Gradcam {
+        /// Store path.
+        store: PathBuf,
+        /// Comma-separated encoder names (or directories), e.g. the base and its fine-tuning.
+        #[arg(long)]
+        encoders: String,
+        /// Camera whose frames are shown.
+        #[arg(long, default_value = "top")]
+        camera: String,
+        /// Frames shown.
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// t-SNE maps of encoders' frame embeddings coloured by before / after the episode's
+    /// first state change (seed 001 §5), with the 5-nearest-neighbour accuracy of that label
+    /// in the embedding; `<out>/tsne_<encoder>.png` and `.svg`, and one JSON line each.
+    Tsne {
+        /// Store path.
+        store: PathBuf,
+        /// Comma-separated encoder names (or directories).
+        #[arg(long)]
+        encoders: String,
+        /// Camera whose frames are embedded.
+        #[arg(long, default_value = "top")]
+        camera: String,
+        /// Frames mapped, evenly spaced over the store.
+        #[arg(long, default_value_t = 1500)]
+        frames: usize,
+        /// t-SNE's seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Add one camera's encoder of a policy checkpoint.
     Extract {
         /// Checkpoint sidecar, tensor file, or run directory.

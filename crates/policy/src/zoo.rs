@@ -364,6 +364,27 @@ impl Net {
         }
     }
 
+    /// The last feature map (B, C, h, w) of a convolutional network; `None` for a ViT or VGG.
+    pub fn last_map(&self, x: Tensor<4>) -> Option<Tensor<4>> {
+        match self {
+            Net::Imagenet(n) => Some(n.feature_map(x)),
+            Net::Manirep(n) => Some(n.feature_map(x)),
+            Net::Vit(_) | Net::Vgg(_) => None,
+        }
+    }
+
+    /// The embedding of a convolutional network's last feature map (see [`Net::last_map`]).
+    pub fn pool_map(&self, f: Tensor<4>) -> Tensor<2> {
+        match self {
+            Net::Imagenet(_) => {
+                let [b, c, h, w] = f.dims();
+                f.reshape([b, c, h * w]).mean_dim(2).reshape([b, c])
+            }
+            Net::Manirep(n) => n.pool(f),
+            Net::Vit(_) | Net::Vgg(_) => panic!("pool_map of a network without a feature map"),
+        }
+    }
+
     /// Its weights as a zoo entry's tensors.
     pub fn tensors(&self) -> TensorMap {
         let mut t = TensorMap::new();

@@ -187,3 +187,29 @@ fn an_interrupted_run_resumes_into_the_uninterrupted_runs_encoder() {
         "{err}"
     );
 }
+
+#[test]
+fn grad_cam_maps_cover_the_feature_grid_and_peak_at_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let zoo_dir = tmp.path().join("zoo");
+    zoo::init_random(&EncoderConfig::cpu_small(), None, 1, &zoo_dir, "e").unwrap();
+    let device = Device::default().autodiff();
+    let enc = zoo::Encoder::open(&zoo_dir.join("e"), &device).unwrap();
+    let frames: Vec<f32> = (0..2 * 3 * SIDE * SIDE)
+        .map(|i| ((i * 37) % 101) as f32 / 100.0)
+        .collect();
+    let cams = manirep_policy::finetune::analysis::grad_cam(&enc, &frames, 2, SIDE, SIDE).unwrap();
+    // The small CNN downsamples 8x: a 2 x 2 grid at 16 x 16.
+    assert_eq!(cams.map_hw, [2, 2]);
+    assert_eq!(cams.frame_hw, [SIDE, SIDE]);
+    for m in cams.maps.chunks(4) {
+        assert!(m.iter().all(|v| (0.0..=1.0).contains(v)), "{m:?}");
+        let hi = m.iter().copied().fold(0.0f32, f32::max);
+        assert!(hi == 0.0 || (hi - 1.0).abs() < 1e-6, "{m:?}");
+    }
+    let img = cams.overlay(1);
+    assert_eq!(
+        (img.height, img.width, img.data.len()),
+        (SIDE, SIDE, SIDE * SIDE * 3)
+    );
+}

@@ -10,6 +10,7 @@
 //! into its directory, saves its state there every `checkpoint_every` steps and resumes from
 //! it when rerun with the same settings.
 
+pub mod analysis;
 mod clips;
 mod scores;
 
