@@ -213,3 +213,88 @@ fn grad_cam_maps_cover_the_feature_grid_and_peak_at_one() {
         (SIDE, SIDE, SIDE * SIDE * 3)
     );
 }
+
+/// The converted fixture `stem` (tools/convert_encoder.py's patterned weights), decompressed.
+fn converted(stem: &str, dir: &Path) -> PathBuf {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/encoders");
+    let packed = std::fs::read(fixtures.join(format!("{stem}.safetensors.zst"))).unwrap();
+    let out = dir.join(format!("{stem}.safetensors"));
+    std::fs::write(&out, zstd::decode_all(packed.as_slice()).unwrap()).unwrap();
+    out
+}
+
+#[test]
+fn imported_resnets_and_vits_fine_tune_their_last_third() {
+    let tmp = tempfile::tempdir().unwrap();
+    let store = store(tmp.path());
+    annotate_tfd(&store, None, false).unwrap();
+    let zoo_dir = tmp.path().join("zoo");
+    let cfg = FinetuneConfig {
+        frames: 2,
+        stride: 4,
+        batch: 1,
+        steps: 2,
+        eval_clips: 2,
+        ..config()
+    };
+    // (fixture, units: the stem and each block, or a ViT's patch embedding and each block,
+    // and a parameter of the first unit and one of the last).
+    for (stem, units, first, last) in [
+        (
+            "resnet18_torchvision",
+            9,
+            "conv1.weight",
+            "layers.3.1.conv2.weight",
+        ),
+        (
+            "resnet50_r3m",
+            17,
+            "conv1.weight",
+            "layers.3.2.conv3.weight",
+        ),
+        ("vit_timm", 13, "patch_embed.weight", "blocks.11.fc2.weight"),
+    ] {
+        zoo::import(
+            &converted(stem, tmp.path()),
+            &zoo_dir,
+            stem,
+            &Device::flex(),
+        )
+        .unwrap();
+        let out = tmp.path().join(format!("run-{stem}"));
+        let name = format!("{stem}-tfd");
+        let run = Run {
+            store: &store,
+            zoo: &zoo_dir,
+            base: stem,
+            name: &name,
+            out: &out,
+        };
+        let report = finetune(&run, &cfg, &Device::default(), &mut |_, _, _| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        let Origin::Finetune {
+            frozen_units,
+            units: u,
+            ..
+        } = report.encoder.origin
+        else {
+            panic!("{stem}: {:?}", report.encoder.origin)
+        };
+        assert_eq!((u, frozen_units), (units, units * 2 / 3), "{stem}");
+        let before = read_safetensors(&zoo_dir.join(stem).join(zoo::WEIGHTS)).unwrap();
+        let after = read_safetensors(&zoo_dir.join(&name).join(zoo::WEIGHTS)).unwrap();
+        let key = |p: &str| format!("encoder/{p}");
+        assert_eq!(
+            before[&key(first)].1,
+            after[&key(first)].1,
+            "{stem}: {first} moved"
+        );
+        assert_ne!(
+            before[&key(last)].1,
+            after[&key(last)].1,
+            "{stem}: {last} did not move"
+        );
+    }
+}
