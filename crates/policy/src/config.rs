@@ -79,6 +79,11 @@ pub struct PolicyConfig {
     pub crop_per_window: bool,
     /// Per-camera encoder.
     pub encoder: EncoderConfig,
+    /// A zoo encoder (its directory) whose weights every camera's encoder starts from: a
+    /// pretrained or fine-tuned encoder of the same network (with `encoder.frozen = true`,
+    /// Diffusion Policy on a frozen encoder, seed 001's downstream protocol).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder_init: Option<std::path::PathBuf>,
     /// Noise-prediction network.
     pub unet: UnetConfig,
     /// Noise schedule.

@@ -439,6 +439,60 @@ fn fixed_parameter(cfg: &RunConfig, path: &str) -> bool {
     cfg.policy.encoder.frozen && path.starts_with("obs_encoder.")
 }
 
+/// `model` with every camera's encoder replaced by the zoo encoder of `dir`, whose network
+/// must be `policy.encoder`'s.
+fn init_encoders<M: manirep_nn::burn::module::Module>(
+    model: M,
+    dir: &Path,
+    cfg: &RunConfig,
+    device: &manirep_nn::Device,
+) -> Result<M> {
+    use crate::zoo::{self, Architecture};
+    let card = zoo::read_card(dir)?;
+    let Architecture::Manirep { config } = &card.architecture else {
+        bail!(
+            "policy.encoder_init {}: a {:?} encoder; a policy's camera encoders are manirep networks",
+            dir.display(),
+            card.architecture
+        );
+    };
+    let want = manirep_nn::vision::EncoderConfig {
+        frozen: config.frozen,
+        ..cfg.policy.encoder.clone()
+    };
+    if config != &want {
+        bail!(
+            "policy.encoder_init {}: its network {config:?} is not policy.encoder {want:?}",
+            dir.display()
+        );
+    }
+    let weights = dir.join(zoo::WEIGHTS);
+    let tensors = checkpoint::read_safetensors(&weights)?;
+    let mut missing = None;
+    let model = params::replace(model, |path, current| {
+        let Some((_, rest)) = path
+            .strip_prefix("obs_encoder.cameras.")
+            .and_then(|r| r.split_once('.'))
+        else {
+            return current;
+        };
+        match tensors.get(&format!("encoder/{rest}")) {
+            Some((_, v)) if v.len() == current.dims()[0] => params::from_vec(v.clone(), device),
+            _ => {
+                missing.get_or_insert_with(|| rest.to_string());
+                current
+            }
+        }
+    });
+    match missing {
+        Some(k) => bail!(
+            "policy.encoder_init {}: no tensor 'encoder/{k}' of the right size",
+            weights.display()
+        ),
+        None => Ok(model),
+    }
+}
+
 fn train_net<M: PolicyNet>(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &cfg.train;
     manirep_nn::conv::set_conv_precision(tc.precision)
@@ -465,6 +519,10 @@ fn train_net<M: PolicyNet>(cfg: &RunConfig, opts: &TrainOptions) -> Result<Train
             let model = backend::seeded_module(&train_dev, tc.seed, || {
                 M::build(cfg, data.dims, &train_dev)
             });
+            let model = match &cfg.policy.encoder_init {
+                Some(dir) => init_encoders(model, dir, cfg, &train_dev)?,
+                None => model,
+            };
             let ema = model.valid();
             State {
                 model,
