@@ -36,7 +36,8 @@ fn columns(values: &[f32], width: usize, cols: std::ops::Range<usize>) -> Vec<f3
 }
 
 /// The simulator-state targets of a store's task: PushT (`agent_pos`, `block_pose`, its goal
-/// fixed) and MetaWorld (its 39-value observation: hand 0..3, object position 4..7 and
+/// fixed), pick-and-place (its `state`: gripper 0..2, block position 3..5 and angle 5, target
+/// 7..9) and MetaWorld (its 39-value observation: hand 0..3, object position 4..7 and
 /// quaternion 7..11, goal 36..39).
 pub fn targets(store: &EpisodeStore) -> Result<Vec<Target>> {
     let task = store
@@ -68,6 +69,41 @@ pub fn targets(store: &EpisodeStore) -> Result<Vec<Target>> {
                 Target {
                     name: "object_rotation",
                     values: angle,
+                    width: 2,
+                },
+            ])
+        }
+        "pickplace" => {
+            let (s, w) = read_f32(store, "state")?;
+            if w < 9 {
+                bail!(
+                    "store {}: pick-and-place 'state' has {w} values per frame, expected 10",
+                    store.path().display()
+                );
+            }
+            let angle: Vec<f32> = s
+                .chunks_exact(w)
+                .flat_map(|r| [r[5].cos(), r[5].sin()])
+                .collect();
+            Ok(vec![
+                Target {
+                    name: "agent",
+                    values: columns(&s, w, 0..2),
+                    width: 2,
+                },
+                Target {
+                    name: "object",
+                    values: columns(&s, w, 3..5),
+                    width: 2,
+                },
+                Target {
+                    name: "object_rotation",
+                    values: angle,
+                    width: 2,
+                },
+                Target {
+                    name: "goal",
+                    values: columns(&s, w, 7..9),
                     width: 2,
                 },
             ])
@@ -104,7 +140,7 @@ pub fn targets(store: &EpisodeStore) -> Result<Vec<Target>> {
             ])
         }
         other => bail!(
-            "store {}: keypoint probes know PushT's and MetaWorld's state layouts, not task '{other}'",
+            "store {}: keypoint probes know PushT's, pick-and-place's and MetaWorld's state layouts, not task '{other}'",
             store.path().display()
         ),
     }
