@@ -8,6 +8,7 @@
 //!
 //! Must not know: policies, training or stores. A worker only steps a simulator.
 
+pub mod ego4d;
 pub mod failure;
 pub mod protocol;
 pub mod python;

@@ -29,6 +29,10 @@ const PACKAGE: &[(&str, &str)] = &[
     ),
     ("tsne.py", include_str!("../python/manirep_worker/tsne.py")),
     (
+        "video_frames.py",
+        include_str!("../python/manirep_worker/video_frames.py"),
+    ),
+    (
         "robosuite_env.py",
         include_str!("../python/manirep_worker/robosuite_env.py"),
     ),

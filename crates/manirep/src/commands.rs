@@ -981,7 +981,7 @@ fn gradcam(
     use manirep_policy::finetune::analysis::grad_cam;
     use manirep_policy::zoo;
     let st = manirep_data::store::EpisodeStore::open(store)?;
-    let changes = manirep_data::annotate::transitions(&st, None)?;
+    let changes = manirep_data::annotate::stored_transitions(&st)?;
     let with: Vec<usize> = (0..st.num_episodes())
         .filter(|&e| !changes[e].is_empty())
         .collect();
@@ -1026,7 +1026,7 @@ fn tsne(
     use manirep_policy::finetune::analysis::phases;
     use manirep_policy::zoo;
     let st = manirep_data::store::EpisodeStore::open(store)?;
-    let changes = manirep_data::annotate::transitions(&st, None)?;
+    let changes = manirep_data::annotate::stored_transitions(&st)?;
     let lengths: Vec<usize> = (0..st.num_episodes())
         .map(|e| st.episode_range(e).len())
         .collect();

@@ -585,6 +585,37 @@ enum DataCmd {
 
 #[derive(Subcommand)]
 enum ImportCmd {
+    /// Ego4D's hand-object interaction clips (FHO): the state change / PNR file's clips as
+    /// episodes of frames sampled from `<videos>/<video_uid>.mp4`, with the state change
+    /// and, from the detection file, the hand and object boxes, as `annotate --aux tfd`
+    /// writes them (camera `ego`), for `manirep finetune` (docs/FINETUNE.md). A rerun
+    /// appends the clips the store lacks.
+    Ego4d {
+        /// fho_oscc-pnr_<split>.json.
+        #[arg(long)]
+        oscc: PathBuf,
+        /// fho_scod_<split>.json (the boxes; without it none are valid).
+        #[arg(long)]
+        scod: Option<PathBuf>,
+        /// Directory of the full-scale videos, `<video_uid>.mp4`.
+        #[arg(long)]
+        videos: PathBuf,
+        /// New store directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Frames sampled per clip.
+        #[arg(long, default_value_t = 16)]
+        frames: usize,
+        /// Side of the square frames stored (shorter side resized, centre cropped).
+        #[arg(long, default_value_t = 96)]
+        size: usize,
+        /// At most this many clips, in file order.
+        #[arg(long)]
+        limit: Option<usize>,
+        /// No progress lines.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// A robomimic HDF5 dataset (image or low-dim): images, proprioception, actions, rewards,
     /// MuJoCo states and filter masks, with the keys `manirep demos` writes for robosuite.
     Robomimic {
@@ -672,6 +703,46 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         },
                 },
         } => commands::import_robomimic(&file, &out, !keep_rows, !quiet),
+        Command::Data {
+            what:
+                DataCmd::Import {
+                    what:
+                        ImportCmd::Ego4d {
+                            oscc,
+                            scod,
+                            videos,
+                            out,
+                            frames,
+                            size,
+                            limit,
+                            quiet,
+                        },
+                },
+        } => {
+            let opts = manirep_bridge::ego4d::Ego4dOptions {
+                frames,
+                size,
+                limit,
+            };
+            let (now, total) = manirep_bridge::ego4d::import(
+                &oscc,
+                scod.as_deref(),
+                &videos,
+                &out,
+                &opts,
+                &mut |done, all| {
+                    if !quiet && (done % 50 == 0 || done == all) {
+                        eprintln!("ego4d: {done}/{all} clips");
+                    }
+                },
+            )
+            .map_err(anyhow::Error::msg)?;
+            println!(
+                "{}: {now} clips imported now, {total} in all",
+                out.display()
+            );
+            Ok(())
+        }
         Command::Data {
             what: DataCmd::Check { store },
         } => {

@@ -194,6 +194,23 @@ pub fn transitions(
         .collect()
 }
 
+/// Every episode's state-change frames as the store records them (`state_change`, written by
+/// [`annotate_tfd`] or an import), else [`transitions`] of its gripper trace.
+pub fn stored_transitions(store: &EpisodeStore) -> Result<Vec<Vec<usize>>, StoreError> {
+    if store.key(STATE_CHANGE).is_none() {
+        return transitions(store, None);
+    }
+    let Values::U8(flags) = store.read(STATE_CHANGE, 0..store.num_frames())?.values else {
+        return transitions(store, None);
+    };
+    Ok((0..store.num_episodes())
+        .map(|e| {
+            let r = store.episode_range(e);
+            (0..r.len()).filter(|&t| flags[r.start + t] != 0).collect()
+        })
+        .collect())
+}
+
 fn trace(
     store: &EpisodeStore,
     c: &Columns,
