@@ -357,9 +357,9 @@ pub(crate) enum EncoderCmd {
         #[arg(long)]
         name: String,
     },
-    /// Grad-CAM of encoders' last convolutional feature maps on the same frames (seed 001
-    /// §5): each episode's first state-change frame, for episodes spread over the store; one
-    /// PNG grid, a row per encoder (`annotate --aux tfd` first).
+    /// Grad-CAM of encoders' last convolutional feature maps (a ViT's attention rollout) on
+    /// the same frames (seed 001 §5): each episode's first state-change frame, for episodes
+    /// spread over the store; one PNG grid, a row per encoder.
     Gradcam {
         /// Store path.
         store: PathBuf,

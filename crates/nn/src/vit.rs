@@ -164,6 +164,11 @@ impl VitBlock {
     }
 
     fn attention(&self, x: Tensor<3>) -> Tensor<3> {
+        self.attention_with_weights(x).0
+    }
+
+    /// The attention's output and its weights (B, heads, T, T).
+    fn attention_with_weights(&self, x: Tensor<3>) -> (Tensor<3>, Tensor<4>) {
         let [b, t, w] = x.dims();
         let (h, d) = (self.heads, w / self.heads);
         // (B, T, 3W) -> (3, B, H, T, D): q, k, v per head.
@@ -179,8 +184,8 @@ impl VitBlock {
         };
         let (q, k, v) = (part(0), part(1), part(2));
         let att = softmax(q.matmul(k.swap_dims(2, 3)) * (d as f64).powf(-0.5), 3);
-        let out = att.matmul(v).swap_dims(1, 2).reshape([b, t, w]);
-        self.proj.forward(out)
+        let out = att.clone().matmul(v).swap_dims(1, 2).reshape([b, t, w]);
+        (self.proj.forward(out), att)
     }
 
     fn mlp(&self, x: Tensor<3>) -> Tensor<3> {
@@ -196,6 +201,18 @@ impl VitBlock {
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let x = x.clone() + scale(self.attention(self.norm1.forward(x)), &self.ls1);
         x.clone() + scale(self.mlp(self.norm2.forward(x)), &self.ls2)
+    }
+
+    /// [`Self::forward`] and the block's attention weights averaged over heads (B, T, T).
+    fn forward_with_attention(&self, x: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+        let (a, att) = self.attention_with_weights(self.norm1.forward(x.clone()));
+        let x = x + scale(a, &self.ls1);
+        let [b, _, t, _] = att.dims();
+        let mean = att.mean_dim(1).reshape([b, t, t]);
+        (
+            x.clone() + scale(self.mlp(self.norm2.forward(x)), &self.ls2),
+            mean,
+        )
     }
 }
 
@@ -295,6 +312,35 @@ impl Vit {
     /// The embedding (B, features) of normalised images (B, 3, image, image).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         self.forward_with_patches(x, 0).0
+    }
+
+    /// Attention rollout (Abnar and Zuidema, 2020) of normalised images: each block's
+    /// head-averaged attention with the residual added (`0.5 A + 0.5 I`, rows renormalised),
+    /// multiplied through the blocks; the class token's row over the patches, (B, grid h *
+    /// grid w), and the grid.
+    pub fn attention_rollout(&self, x: Tensor<4>) -> (Tensor<2>, [usize; 2]) {
+        let [b, _, _, _] = x.dims();
+        let p = self.patch_embed.forward(x);
+        let [_, w, gh, gw] = p.dims();
+        let tokens = p.reshape([b, w, gh * gw]).swap_dims(1, 2);
+        let cls = self.cls_token.val().expand([b, 1, w]);
+        let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
+        if let Some(n) = &self.norm_pre {
+            x = n.forward(x);
+        }
+        let t = gh * gw + 1;
+        let device = x.device();
+        let eye = Tensor::<2>::eye(t, &device).unsqueeze::<3>();
+        let mut rollout = eye.clone().expand([b, t, t]);
+        for blk in &self.blocks {
+            let (next, att) = blk.forward_with_attention(x);
+            x = next;
+            let a = att * 0.5 + eye.clone() * 0.5;
+            let a = a.clone() / a.sum_dim(2);
+            rollout = a.matmul(rollout);
+        }
+        let row = rollout.slice([0..b, 0..1, 1..t]).reshape([b, t - 1]);
+        (row, [gh, gw])
     }
 
     /// The patch embedding and each block, the units fine-tuning freezes the first of.

@@ -373,6 +373,15 @@ impl Net {
         }
     }
 
+    /// A ViT's attention rollout over its patches (B, P) and the patch grid; `None` for
+    /// other networks.
+    pub fn attention_rollout(&self, x: Tensor<4>) -> Option<(Tensor<2>, [usize; 2])> {
+        match self {
+            Net::Vit(n) => Some(n.attention_rollout(x)),
+            _ => None,
+        }
+    }
+
     /// The embedding of a convolutional network's last feature map (see [`Net::last_map`]).
     pub fn pool_map(&self, f: Tensor<4>) -> Tensor<2> {
         match self {

@@ -296,5 +296,19 @@ fn imported_resnets_and_vits_fine_tune_their_last_third() {
             after[&key(last)].1,
             "{stem}: {last} did not move"
         );
+        // Grad-CAM, or a ViT's attention rollout over its 14 x 14 patches.
+        let enc = zoo::Encoder::open(&zoo_dir.join(&name), &Device::default().autodiff()).unwrap();
+        let frames = vec![0.5f32; 3 * SIDE * SIDE];
+        let cams =
+            manirep_policy::finetune::analysis::grad_cam(&enc, &frames, 1, SIDE, SIDE).unwrap();
+        let grid = if stem.starts_with("vit") {
+            [14, 14]
+        } else {
+            [7, 7]
+        };
+        assert_eq!(cams.map_hw, grid, "{stem}");
+        let hi = cams.maps.iter().copied().fold(0.0f32, f32::max);
+        assert!(cams.maps.iter().all(|&v| v >= 0.0), "{stem}");
+        assert!(hi == 0.0 || (hi - 1.0).abs() < 1e-5, "{stem}: max {hi}");
     }
 }

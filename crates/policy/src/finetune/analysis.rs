@@ -1,5 +1,5 @@
 //! Seed 001 §5's pictures of what fine-tuning changed: Grad-CAM of an encoder's last
-//! convolutional feature map, and the frames' phase (before or after the episode's first
+//! convolutional feature map (attention rollout for a ViT), and the frames' phase (before or after the episode's first
 //! state change) that its t-SNE plots colour by.
 //!
 //! Grad-CAM needs a target; an encoder alone has no class, so the target is the squared norm
@@ -27,19 +27,25 @@ pub fn grad_cam(encoder: &Encoder, frames: &[f32], b: usize, h: usize, w: usize)
     let x = encoder.prepare(frames, b, h, w)?;
     let [_, _, ih, iw] = x.dims();
     let net = encoder.net();
-    let Some(map) = net.last_map(x.clone()) else {
-        bail!(
-            "encoder '{}': Grad-CAM reads a convolutional feature map; this network has none",
-            encoder.card.name
-        );
+    let (cam, [mh, mw]) = match net.last_map(x.clone()) {
+        Some(map) => {
+            let map = map.detach().require_grad();
+            let e = net.pool_map(map.clone());
+            let grads = (e.clone() * e).sum().backward();
+            let g = map.grad(&grads).expect("the map is a leaf of the target");
+            let [_, c, mh, mw] = map.dims();
+            let alpha = g.reshape([b, c, mh * mw]).mean_dim(2).reshape([b, c, 1, 1]);
+            let cam = relu((map.detach() * alpha).sum_dim(1)).reshape([b, mh * mw]);
+            (cam, [mh, mw])
+        }
+        None => match net.attention_rollout(x.clone()) {
+            Some((rollout, grid)) => (rollout.detach(), grid),
+            None => bail!(
+                "encoder '{}': neither a convolutional feature map nor attention to show",
+                encoder.card.name
+            ),
+        },
     };
-    let map = map.detach().require_grad();
-    let e = net.pool_map(map.clone());
-    let grads = (e.clone() * e).sum().backward();
-    let g = map.grad(&grads).expect("the map is a leaf of the target");
-    let [_, c, mh, mw] = map.dims();
-    let alpha = g.reshape([b, c, mh * mw]).mean_dim(2).reshape([b, c, 1, 1]);
-    let cam = relu((map.detach() * alpha).sum_dim(1)).reshape([b, mh * mw]);
     let mut maps = params::to_vec(&cam);
     for m in maps.chunks_mut(mh * mw) {
         let hi = m.iter().copied().fold(0.0f32, f32::max);
