@@ -317,6 +317,7 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
         "| probe_object | bc_coverage | 4 |",
         "## Action modality (Table 10)",
         "## Against random on the same scenarios",
+        "| random-tfd | all three |",
         "Reconstructions with error and edge maps (Fig. 9)",
         "## Cost per stage",
     ] {

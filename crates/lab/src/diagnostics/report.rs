@@ -149,6 +149,59 @@ fn paired_table(spec: &DiagnosticsSpec, l: &Layout) -> Result<String> {
     Ok(md)
 }
 
+/// Seed 001's perceptual tasks held out, per fine-tuned encoder, beside the trivial
+/// predictions (`scores.json` of each `manirep finetune` run): the ablation of Table 3 when the
+/// study fine-tunes with the time tasks, the spatial task and both.
+fn finetune_table(spec: &DiagnosticsSpec, l: &Layout) -> Result<String> {
+    let tuned: Vec<_> = spec
+        .encoders
+        .iter()
+        .filter(|e| e.from == Source::Finetune)
+        .collect();
+    if tuned.is_empty() {
+        return Ok(String::new());
+    }
+    let mut md = String::from(
+        "\n## Fine-tuning: the perceptual tasks held out (seed 001 Table 3)\n\nOn clips of the held-out episodes (half with a state change): state-change accuracy, PNR frame error (clip frames), AP at IoU 0.5 of the hand and the object; in brackets the trivial prediction's (majority class, uniform distribution, the training frames' mean box).\n\n| encoder | tasks | state change | PNR error | hand AP50 | object AP50 | mAP50 |\n| --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for e in tuned {
+        let path = l.encoder_run(&e.name).join("scores.json");
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            let _ = writeln!(md, "| {} | - | - | - | - | - | - |", e.caption());
+            continue;
+        };
+        let v: Value =
+            serde_json::from_str(&text).with_context(|| format!("reading {}", path.display()))?;
+        let cell = |k: &str| {
+            let (a, b) = (v["held_out"][k].as_f64(), v["baselines"][k].as_f64());
+            match (a, b) {
+                (Some(a), Some(b)) => format!("{a:.3} ({b:.3})"),
+                _ => "-".into(),
+            }
+        };
+        let tasks = match (
+            v["held_out"]["state_change_accuracy"].is_null(),
+            v["held_out"]["map50"].is_null(),
+        ) {
+            (false, false) => "all three",
+            (false, true) => "time (OSCC, PNR)",
+            (true, false) => "space (SCOD)",
+            (true, true) => "-",
+        };
+        let _ = writeln!(
+            md,
+            "| {} | {tasks} | {} | {} | {} | {} | {} |",
+            e.caption(),
+            cell("state_change_accuracy"),
+            cell("pnr_frame_error"),
+            cell("ap50_hand"),
+            cell("ap50_object"),
+            cell("map50")
+        );
+    }
+    Ok(md)
+}
+
 fn read_lines(path: &Path) -> Result<Vec<Value>> {
     if !path.exists() {
         return Ok(Vec::new());
@@ -574,9 +627,12 @@ pub fn write(spec: &DiagnosticsSpec, out: &Path, failed: &[(String, String)]) ->
     write("correlations.json", &serde_json::to_string_pretty(&assoc)?)?;
     let figs = figures(spec, &l, &rolls, &rows, &assoc)?;
     let mut md = report_md(spec, &l, &rolls, &rows, &assoc, &figs, failed);
-    // After the policies table: the differences it cannot show by eye.
+    // After the policies table: the differences it cannot show by eye, and what the
+    // fine-tunings learned of their own tasks.
     if let Some(at) = md.find("\n## Probes") {
-        md.insert_str(at, &paired_table(spec, &l)?);
+        let mut extra = paired_table(spec, &l)?;
+        extra.push_str(&finetune_table(spec, &l)?);
+        md.insert_str(at, &extra);
     }
     write("report.md", &md)?;
     Ok(out.join("report.md"))
