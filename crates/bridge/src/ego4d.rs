@@ -23,7 +23,6 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 
 /// The camera name of an imported store.
 pub const CAMERA: &str = "ego";
@@ -207,26 +206,9 @@ fn decode(video: &Path, idx: &[u64], size: usize) -> Result<(Vec<u8>, [f64; 2]),
     let req = json!({"video": video, "frames": idx, "size": size, "out": out});
     let req_path = dir.path().join("request.json");
     std::fs::write(&req_path, req.to_string()).map_err(|e| e.to_string())?;
-    let python = crate::python::robosuite_python()?;
-    let package = crate::python::worker_package()?;
-    let run = Command::new(&python)
-        .env("PYTHONPATH", &package)
-        .args(["-m", "manirep_worker.video_frames"])
-        .arg(&req_path)
-        .stdin(Stdio::null())
-        .output()
-        .map_err(|e| format!("starting {}: {e}", python.display()))?;
-    if !run.status.success() {
-        let err = String::from_utf8_lossy(&run.stderr);
-        let last = err
-            .lines()
-            .rev()
-            .find(|l| !l.trim().is_empty())
-            .unwrap_or("");
-        return Err(format!("decoding {}: {last}", video.display()));
-    }
-    let info: VideoInfo = serde_json::from_slice(&run.stdout)
-        .map_err(|e| format!("decoding {}: {e}", video.display()))?;
+    let what = format!("decoding {}", video.display());
+    let stdout = crate::python::run_module("video_frames", &req_path, &what, "")?;
+    let info: VideoInfo = serde_json::from_slice(&stdout).map_err(|e| format!("{what}: {e}"))?;
     let px = std::fs::read(&out).map_err(|e| e.to_string())?;
     if px.len() != idx.len() * size * size * 3 {
         return Err(format!(

@@ -143,6 +143,35 @@ pub fn robosuite_venv() -> PathBuf {
 
 /// The interpreter for robosuite workers: `$MANIREP_ROBOSUITE_PYTHON`, else the one
 /// `manirep setup robosuite` recorded.
+/// Run `python -m manirep_worker.<module> <arg>` with the worker environment's interpreter and
+/// return its stdout; a failure is one line: `what`, the interpreter, the exit status, the
+/// last line of its stderr and `hint`.
+pub fn run_module(module: &str, arg: &Path, what: &str, hint: &str) -> Result<Vec<u8>, String> {
+    let python = robosuite_python()?;
+    let package = worker_package()?;
+    let out = std::process::Command::new(&python)
+        .env("PYTHONPATH", &package)
+        .args(["-m", &format!("manirep_worker.{module}")])
+        .arg(arg)
+        .stdin(std::process::Stdio::null())
+        .output()
+        .map_err(|e| format!("starting {}: {e}", python.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        let last = err
+            .lines()
+            .rev()
+            .find(|l| !l.trim().is_empty())
+            .unwrap_or("");
+        return Err(format!(
+            "{what} in {} failed ({}): {last}{hint}",
+            python.display(),
+            out.status
+        ));
+    }
+    Ok(out.stdout)
+}
+
 pub fn robosuite_python() -> Result<PathBuf, String> {
     const FIX: &str = "run `manirep setup robosuite` (or set MANIREP_ROBOSUITE_PYTHON to a Python with robosuite 1.5.2)";
     if let Some(p) = std::env::var_os("MANIREP_ROBOSUITE_PYTHON") {

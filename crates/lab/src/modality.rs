@@ -11,7 +11,6 @@ use manirep_policy::embedding::read_embeddings;
 use manirep_policy::frozen::read_f32;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::process::{Command, Stdio};
 
 /// How the states and actions are clustered.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -102,27 +101,12 @@ pub fn modality(
     meta["state_dim"] = dx.into();
     meta["action_dim"] = da.into();
     std::fs::write(dir.path().join("meta.json"), meta.to_string())?;
-    let python = manirep_bridge::python::robosuite_python().map_err(anyhow::Error::msg)?;
-    let package = manirep_bridge::python::worker_package().map_err(anyhow::Error::msg)?;
-    let out = Command::new(&python)
-        .env("PYTHONPATH", &package)
-        .args(["-m", "manirep_worker.modality"])
-        .arg(dir.path())
-        .stdin(Stdio::null())
-        .output()
-        .with_context(|| format!("starting {}", python.display()))?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        let last = err
-            .lines()
-            .rev()
-            .find(|l| !l.trim().is_empty())
-            .unwrap_or("");
-        bail!(
-            "modality clustering in {} failed ({}): {last} (umap-learn and scikit-learn come with `manirep setup robosuite`)",
-            python.display(),
-            out.status
-        );
-    }
-    serde_json::from_slice(&out.stdout).context("reading the clustering's result")
+    let stdout = manirep_bridge::python::run_module(
+        "modality",
+        dir.path(),
+        "modality clustering",
+        " (umap-learn and scikit-learn come with `manirep setup robosuite`)",
+    )
+    .map_err(anyhow::Error::msg)?;
+    serde_json::from_slice(&stdout).context("reading the clustering's result")
 }

@@ -6,7 +6,6 @@
 use anyhow::{Context, Result, bail};
 use manirep_viz::{Chart, Point, Series};
 use std::path::Path;
-use std::process::{Command, Stdio};
 
 /// Two-dimensional t-SNE coordinates of `rows` embeddings of `dim` values.
 pub fn tsne(
@@ -25,33 +24,18 @@ pub fn tsne(
     let meta =
         serde_json::json!({"rows": rows, "dim": dim, "perplexity": perplexity, "seed": seed});
     std::fs::write(dir.path().join("meta.json"), meta.to_string())?;
-    let python = manirep_bridge::python::robosuite_python().map_err(anyhow::Error::msg)?;
-    let package = manirep_bridge::python::worker_package().map_err(anyhow::Error::msg)?;
-    let out = Command::new(&python)
-        .env("PYTHONPATH", &package)
-        .args(["-m", "manirep_worker.tsne"])
-        .arg(dir.path())
-        .stdin(Stdio::null())
-        .output()
-        .with_context(|| format!("starting {}", python.display()))?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        let last = err
-            .lines()
-            .rev()
-            .find(|l| !l.trim().is_empty())
-            .unwrap_or("");
-        bail!(
-            "t-SNE in {} failed ({}): {last} (scikit-learn comes with `manirep setup robosuite`)",
-            python.display(),
-            out.status
-        );
-    }
+    let stdout = manirep_bridge::python::run_module(
+        "tsne",
+        dir.path(),
+        "t-SNE",
+        " (scikit-learn comes with `manirep setup robosuite`)",
+    )
+    .map_err(anyhow::Error::msg)?;
     #[derive(serde::Deserialize)]
     struct Out {
         coords: Vec<[f64; 2]>,
     }
-    let o: Out = serde_json::from_slice(&out.stdout).context("reading t-SNE's result")?;
+    let o: Out = serde_json::from_slice(&stdout).context("reading t-SNE's result")?;
     Ok(o.coords)
 }
 

@@ -309,6 +309,26 @@ impl Vit {
         v
     }
 
+    /// The class token and the patch tokens with their positions (B, 1 + P, width), before
+    /// the blocks, and the patch grid.
+    fn tokens(&self, x: Tensor<4>) -> (Tensor<3>, [usize; 2]) {
+        let [b, _, ih, iw] = x.dims();
+        assert!(
+            ih == self.image && iw == self.image,
+            "ViT input {ih} x {iw}: its positions are learned for {0} x {0}",
+            self.image
+        );
+        let p = self.patch_embed.forward(x);
+        let [_, w, gh, gw] = p.dims();
+        let tokens = p.reshape([b, w, gh * gw]).swap_dims(1, 2);
+        let cls = self.cls_token.val().expand([b, 1, w]);
+        let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
+        if let Some(n) = &self.norm_pre {
+            x = n.forward(x);
+        }
+        (x, [gh, gw])
+    }
+
     /// The embedding (B, features) of normalised images (B, 3, image, image).
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         self.forward_with_patches(x, 0).0
@@ -320,14 +340,7 @@ impl Vit {
     /// grid w), and the grid.
     pub fn attention_rollout(&self, x: Tensor<4>) -> (Tensor<2>, [usize; 2]) {
         let [b, _, _, _] = x.dims();
-        let p = self.patch_embed.forward(x);
-        let [_, w, gh, gw] = p.dims();
-        let tokens = p.reshape([b, w, gh * gw]).swap_dims(1, 2);
-        let cls = self.cls_token.val().expand([b, 1, w]);
-        let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
-        if let Some(n) = &self.norm_pre {
-            x = n.forward(x);
-        }
+        let (mut x, [gh, gw]) = self.tokens(x);
         let t = gh * gw + 1;
         let device = x.device();
         let eye = Tensor::<2>::eye(t, &device).unsqueeze::<3>();
@@ -351,21 +364,10 @@ impl Vit {
     /// The embedding (B, features) and the patch tokens after the final LayerNorm (B, P,
     /// width), with the first `frozen` units outside the gradient.
     pub fn forward_with_patches(&self, x: Tensor<4>, frozen: usize) -> (Tensor<2>, Tensor<3>) {
-        let [b, _, ih, iw] = x.dims();
-        assert!(
-            ih == self.image && iw == self.image,
-            "ViT input {ih} x {iw}: its positions are learned for {0} x {0}",
-            self.image
-        );
-        let p = self.patch_embed.forward(x);
-        let [_, w, gh, gw] = p.dims();
-        let tokens = p.reshape([b, w, gh * gw]).swap_dims(1, 2);
-        let cls = self.cls_token.val().expand([b, 1, w]);
-        let mut x = Tensor::cat(vec![cls, tokens], 1) + self.pos_embed.val();
-        if let Some(n) = &self.norm_pre {
-            x = n.forward(x);
-        }
-        x = detach_after(x, 1, frozen);
+        let [b, _, _, _] = x.dims();
+        let (x, [gh, gw]) = self.tokens(x);
+        let w = x.dims()[2];
+        let mut x = detach_after(x, 1, frozen);
         for (i, blk) in self.blocks.iter().enumerate() {
             x = detach_after(blk.forward(x), i + 2, frozen);
         }

@@ -2,6 +2,15 @@
 
 use super::*;
 
+/// A store's `task_info` attribute (null when absent).
+pub(super) fn task_info(store: &EpisodeStore) -> Value {
+    store
+        .attrs()
+        .get("task_info")
+        .cloned()
+        .unwrap_or(Value::Null)
+}
+
 /// Settings of [`annotate_store_with`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct AnnotateOptions {
@@ -361,11 +370,7 @@ impl<'a> Annotation<'a> {
                 "has no episodes to annotate (annotate after collecting)".into(),
             ));
         }
-        let info = store
-            .attrs()
-            .get("task_info")
-            .cloned()
-            .unwrap_or(Value::Null);
+        let info = task_info(&store);
         let cameras = match info.get("cameras").and_then(Value::as_object) {
             Some(c) if !c.is_empty() => c
                 .iter()

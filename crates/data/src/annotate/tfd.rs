@@ -8,7 +8,7 @@
 //! (row 0 the hand, row 1 the object). [`ClipLabel::of`] turns a clip of an episode into the
 //! tasks' labels.
 
-use super::store::{Columns, GripperSource};
+use super::store::{Columns, GripperSource, task_info};
 use super::*;
 
 /// Box classes, in the order of the `boxes_<cam>` rows.
@@ -179,11 +179,7 @@ pub fn transitions(
     store: &EpisodeStore,
     epsilon: Option<f64>,
 ) -> Result<Vec<Vec<usize>>, StoreError> {
-    let info = store
-        .attrs()
-        .get("task_info")
-        .cloned()
-        .unwrap_or(Value::Null);
+    let info = task_info(store);
     let gripper = GripperSource::from_task_info(&info);
     let epsilon = epsilon.or(gripper.epsilon).unwrap_or(CONTACT_EPSILON);
     (0..store.num_episodes())
@@ -240,11 +236,7 @@ pub fn annotate_tfd(
             "has no episodes to annotate (annotate after collecting)".into(),
         ));
     }
-    let info = store
-        .attrs()
-        .get("task_info")
-        .cloned()
-        .unwrap_or(Value::Null);
+    let info = task_info(&store);
     let (hand, object) = hand_and_object_ids(&info).map_err(&invalid)?;
     let cams: Vec<String> = store
         .keys()

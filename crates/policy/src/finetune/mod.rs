@@ -314,6 +314,8 @@ pub fn finetune(
     let eval_set = clips.eval_set(cfg, cfg.eval_clips);
     let baselines = scores::Baselines::fit(&clips, cfg);
     let names = cfg.tasks.names();
+    let held_out =
+        |m: &Tuned| scores::score(m, &clips, &eval_set, cfg, frozen, &card.preprocess, dev);
     let clock = std::time::Instant::now();
     for step in start + 1..=cfg.steps {
         let batch = clips.batch(&clips.sample(cfg, step), cfg, &card.preprocess)?;
@@ -341,15 +343,7 @@ pub fn finetune(
             writeln!(metrics, "{line}")?;
         }
         if step % cfg.eval_every == 0 || step == cfg.steps {
-            let held = scores::score(
-                &model,
-                &clips,
-                &eval_set,
-                cfg,
-                frozen,
-                &card.preprocess,
-                dev,
-            )?;
+            let held = held_out(&model)?;
             writeln!(metrics, "{}", json!({"step": step, "held_out": held}))?;
         }
         metrics.flush()?;
@@ -360,15 +354,7 @@ pub fn finetune(
             bail!("fine-tuning stopped at step {step} (a rerun resumes from the last saved state)");
         }
     }
-    let held = scores::score(
-        &model,
-        &clips,
-        &eval_set,
-        cfg,
-        frozen,
-        &card.preprocess,
-        dev,
-    )?;
+    let held = held_out(&model)?;
     let scores = Scores {
         held_out: held,
         baselines: baselines.score(&clips, &eval_set, cfg),
