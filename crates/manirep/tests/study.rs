@@ -328,6 +328,7 @@ fn diagnostics_study_survives_a_kill_and_correlates_probes_with_policies() {
         "ood_vs_id_bc",
         "bc_vs_iql",
         "probe_object_vs_bc_coverage",
+        "sigmas_random-tfd",
     ] {
         let p = out.join("figures").join(format!("{fig}.png"));
         assert!(

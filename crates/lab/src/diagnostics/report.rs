@@ -334,6 +334,32 @@ fn point(x: f64, y: f64) -> Point {
     }
 }
 
+/// A fine-tuning's learned sigma per task against the step, from its `metrics.jsonl`.
+fn sigma_chart(caption: &str, metrics: &[Value]) -> Chart {
+    let series = ["oscc", "pnr", "scod"]
+        .iter()
+        .map(|t| Series {
+            label: format!("sigma {}", t.to_uppercase()),
+            points: metrics
+                .iter()
+                .filter_map(|m| {
+                    let y = m[format!("sigma_{t}")].as_f64()?;
+                    Some(point(m["step"].as_f64()?, y))
+                })
+                .collect(),
+            markers_only: false,
+        })
+        .filter(|s| !s.points.is_empty())
+        .collect();
+    Chart {
+        title: format!("{caption}: sigma per task"),
+        x_label: "step".into(),
+        y_label: "sigma".into(),
+        series,
+        ..Default::default()
+    }
+}
+
 /// A scatter plot: one marker per encoder, with extra lines.
 fn scatter(
     spec: &DiagnosticsSpec,
@@ -522,6 +548,17 @@ fn figures(
             format!(
                 "Probe vs policy (Figs. 8, 10, 11, 14): {} against {}",
                 c.score, c.outcome
+            ),
+        )?;
+    }
+    for e in spec.encoders.iter().filter(|e| e.from == Source::Finetune) {
+        let metrics = read_lines(&l.encoder_run(&e.name).join("metrics.jsonl"))?;
+        put(
+            sigma_chart(e.caption(), &metrics),
+            format!("sigmas_{}", e.name),
+            format!(
+                "Learned sigmas of eq. 5 (seed 001 A.5, Figs. 16-18): {}",
+                e.caption()
             ),
         )?;
     }
