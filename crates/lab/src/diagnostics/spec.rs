@@ -477,6 +477,49 @@ mod tests {
     }
 
     #[test]
+    fn the_tfd_studies_label_the_store_before_fine_tuning_after_their_base() {
+        use crate::diagnostics::jobs::plan;
+        for name in ["tfd-pickplace-cpu", "tfd-pusht-cpu"] {
+            let spec = DiagnosticsSpec::load(&studies().join(format!("{name}.toml"))).unwrap();
+            assert!(spec.finetunes(), "{name}");
+            let jobs = plan(&spec, Path::new("/s"), 1);
+            assert_eq!(jobs[0].id, "annotate/tfd", "{name}");
+            assert!(jobs[0].writes_store);
+            let tuned = jobs
+                .iter()
+                .find(|j| j.id == "encoder/dp-tfd-space")
+                .unwrap();
+            assert_eq!(tuned.deps, ["encoder/dp", "annotate/tfd"], "{name}");
+            let args = &tuned.steps[0].args;
+            assert!(args.iter().any(|a| a == "finetune"), "{args:?}");
+            assert!(args.iter().any(|a| a == "tasks=\"space\""), "{args:?}");
+        }
+        // The transfer study reads another study's checkpoint, and names it when it is absent.
+        let dir = tempfile::tempdir().unwrap();
+        let copy = dir.path().join("studies/tfd-transfer-cpu.toml");
+        std::fs::create_dir_all(copy.parent().unwrap()).unwrap();
+        std::fs::copy(studies().join("tfd-transfer-cpu.toml"), &copy).unwrap();
+        let e = format!("{:#}", DiagnosticsSpec::load(&copy).unwrap_err());
+        assert!(
+            e.contains("encoder 'pusht-dp'") && e.contains("tfd-pusht-cpu/encoders/dp"),
+            "{e}"
+        );
+        std::fs::create_dir_all(dir.path().join("runs/tfd-pusht-cpu/encoders/dp")).unwrap();
+        let spec = DiagnosticsSpec::load(&copy).unwrap();
+        assert_eq!(spec.encoders[1].base.as_deref(), Some("pusht-dp"));
+        // A base that is not an earlier encoder is refused.
+        let text = std::fs::read_to_string(studies().join("tfd-pusht-cpu.toml")).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let bad = dir.path().join("bad.toml");
+        std::fs::write(&bad, text.replacen("base = \"dp\"", "base = \"nope\"", 1)).unwrap();
+        let e = format!("{:#}", DiagnosticsSpec::load(&bad).unwrap_err());
+        assert!(
+            e.contains("base = 'nope' is not an encoder listed before it"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn the_gpu_preset_runs_every_stage_on_cuda_and_names_the_encoders_to_convert() {
         let file = studies().join("diagnostics-gpu.toml");
         let e = format!("{:#}", DiagnosticsSpec::load(&file).unwrap_err());
