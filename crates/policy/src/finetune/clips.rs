@@ -104,6 +104,14 @@ impl Clips {
             train_clips: Default::default(),
         };
         clips.train_clips = clips.starts(&clips.train, cfg);
+        let held = clips.starts(&clips.val, cfg);
+        if held.0.is_empty() && held.1.is_empty() {
+            bail!(
+                "store {path}: no held-out episode is long enough for a clip of {} frames (stride {})",
+                cfg.frames,
+                cfg.stride
+            );
+        }
         let (pos, neg) = &clips.train_clips;
         if pos.is_empty() || neg.is_empty() {
             bail!(
