@@ -27,6 +27,15 @@ pub struct Target {
     pub width: usize,
 }
 
+/// A target named `name` of `width` values per frame.
+fn target(name: &'static str, values: Vec<f32>, width: usize) -> Target {
+    Target {
+        name,
+        values,
+        width,
+    }
+}
+
 /// Columns `cols` of (n, width) values.
 fn columns(values: &[f32], width: usize, cols: std::ops::Range<usize>) -> Vec<f32> {
     values
@@ -56,21 +65,9 @@ pub fn targets(store: &EpisodeStore) -> Result<Vec<Target>> {
                 .flat_map(|r| [r[2].cos(), r[2].sin()])
                 .collect();
             Ok(vec![
-                Target {
-                    name: "agent",
-                    values: columns(&agent, aw, 0..2),
-                    width: 2,
-                },
-                Target {
-                    name: "object",
-                    values: columns(&block, bw, 0..2),
-                    width: 2,
-                },
-                Target {
-                    name: "object_rotation",
-                    values: angle,
-                    width: 2,
-                },
+                target("agent", columns(&agent, aw, 0..2), 2),
+                target("object", columns(&block, bw, 0..2), 2),
+                target("object_rotation", angle, 2),
             ])
         }
         "pickplace" => {
@@ -86,26 +83,10 @@ pub fn targets(store: &EpisodeStore) -> Result<Vec<Target>> {
                 .flat_map(|r| [r[5].cos(), r[5].sin()])
                 .collect();
             Ok(vec![
-                Target {
-                    name: "agent",
-                    values: columns(&s, w, 0..2),
-                    width: 2,
-                },
-                Target {
-                    name: "object",
-                    values: columns(&s, w, 3..5),
-                    width: 2,
-                },
-                Target {
-                    name: "object_rotation",
-                    values: angle,
-                    width: 2,
-                },
-                Target {
-                    name: "goal",
-                    values: columns(&s, w, 7..9),
-                    width: 2,
-                },
+                target("agent", columns(&s, w, 0..2), 2),
+                target("object", columns(&s, w, 3..5), 2),
+                target("object_rotation", angle, 2),
+                target("goal", columns(&s, w, 7..9), 2),
             ])
         }
         "metaworld" => {
@@ -117,26 +98,10 @@ pub fn targets(store: &EpisodeStore) -> Result<Vec<Target>> {
                 );
             }
             Ok(vec![
-                Target {
-                    name: "agent",
-                    values: columns(&s, w, 0..3),
-                    width: 3,
-                },
-                Target {
-                    name: "object",
-                    values: columns(&s, w, 4..7),
-                    width: 3,
-                },
-                Target {
-                    name: "object_rotation",
-                    values: columns(&s, w, 7..11),
-                    width: 4,
-                },
-                Target {
-                    name: "goal",
-                    values: columns(&s, w, 36..39),
-                    width: 3,
-                },
+                target("agent", columns(&s, w, 0..3), 3),
+                target("object", columns(&s, w, 4..7), 3),
+                target("object_rotation", columns(&s, w, 7..11), 4),
+                target("goal", columns(&s, w, 36..39), 3),
             ])
         }
         other => bail!(

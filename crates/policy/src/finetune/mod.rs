@@ -317,6 +317,7 @@ pub fn finetune(
     let held_out =
         |m: &Tuned| scores::score(m, &clips, &eval_set, cfg, frozen, &card.preprocess, dev);
     let clock = std::time::Instant::now();
+    let mut last_held = None;
     for step in start + 1..=cfg.steps {
         let batch = clips.batch(&clips.sample(cfg, step), cfg, &card.preprocess)?;
         let parts = model.losses(model.forward(&batch, frozen, dev), &batch);
@@ -345,6 +346,7 @@ pub fn finetune(
         if step % cfg.eval_every == 0 || step == cfg.steps {
             let held = held_out(&model)?;
             writeln!(metrics, "{}", json!({"step": step, "held_out": held}))?;
+            last_held = Some(held);
         }
         metrics.flush()?;
         if step % cfg.checkpoint_every == 0 && step < cfg.steps {
@@ -354,7 +356,11 @@ pub fn finetune(
             bail!("fine-tuning stopped at step {step} (a rerun resumes from the last saved state)");
         }
     }
-    let held = held_out(&model)?;
+    // The last step evaluated (a saved state is never the last step's, so it ran here).
+    let held = match last_held {
+        Some(h) => h,
+        None => held_out(&model)?,
+    };
     let scores = Scores {
         held_out: held,
         baselines: baselines.score(&clips, &eval_set, cfg),
