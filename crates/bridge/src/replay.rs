@@ -190,22 +190,24 @@ pub fn instance_ids(
         &[],
         replace,
         progress,
-        &mut |env, cam, rows| {
-            let (h, w) = manirep_sim::Env::spec(env).image_size;
-            let mut buf = Vec::with_capacity(rows.len() * h * w);
-            for state in rows {
-                env.set_state(state, false).map_err(|e| e.to_string())?;
-                let reply = env.render(&[cam], true, false).map_err(|e| e.to_string())?;
-                let ids = reply
-                    .array(&format!("segmentation/{cam}"))
-                    .and_then(|a| a.to_i32())
-                    .filter(|v| v.len() == h * w)
-                    .ok_or_else(|| {
-                        format!("the worker sent no {h} x {w} segmentation for {cam}")
-                    })?;
-                buf.extend(ids.iter().map(|&id| u8::try_from(id).unwrap_or(u8::MAX)));
-            }
-            Ok(Values::U8(buf))
-        },
+        &mut |env, cam, rows| ids_of_states(env, cam, rows).map(Values::U8),
     )
+}
+
+/// Camera `cam`'s instance ids (H x W uint8 per state, frames concatenated) at each of the
+/// simulator states `rows`, restored and rendered with segmentation in `env`.
+pub fn ids_of_states(env: &mut RemoteEnv, cam: &str, rows: &[&[f64]]) -> Result<Vec<u8>, String> {
+    let (h, w) = manirep_sim::Env::spec(env).image_size;
+    let mut buf = Vec::with_capacity(rows.len() * h * w);
+    for state in rows {
+        env.set_state(state, false).map_err(|e| e.to_string())?;
+        let reply = env.render(&[cam], true, false).map_err(|e| e.to_string())?;
+        let ids = reply
+            .array(&format!("segmentation/{cam}"))
+            .and_then(|a| a.to_i32())
+            .filter(|v| v.len() == h * w)
+            .ok_or_else(|| format!("the worker sent no {h} x {w} segmentation for {cam}"))?;
+        buf.extend(ids.iter().map(|&id| u8::try_from(id).unwrap_or(u8::MAX)));
+    }
+    Ok(buf)
 }

@@ -19,6 +19,7 @@ pub mod schedule;
 pub mod spec;
 pub mod stats;
 pub mod tsne;
+pub mod watch;
 
 pub use diagnostics::DiagnosticsSpec;
 pub use schedule::{Backend, ProcessBackend, StudyOutcome, run_study};

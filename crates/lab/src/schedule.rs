@@ -254,45 +254,57 @@ fn run_cells(
     let next = AtomicUsize::new(0);
     let failed = Mutex::new(Vec::new());
     let finished = Mutex::new(Vec::<Duration>::new());
+    let running = crate::watch::Running::default();
     std::thread::scope(|scope| {
-        for _ in 0..spec.workers.clamp(1, pending.len().max(1)) {
-            scope.spawn(|| {
-                loop {
-                    let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(plan) = pending.get(i) else { break };
-                    let t = Instant::now();
-                    let result = run_one(out, backend, plan);
-                    let took = t.elapsed();
-                    let mut f = failed.lock().expect("no panics while holding");
-                    let mut d = finished.lock().expect("no panics while holding");
-                    d.push(took);
-                    let status = match result {
-                        Ok(()) => "done".to_string(),
-                        Err(e) => {
-                            let failure = CellFailure {
-                                cell: plan.id(),
-                                error: one_line(&e),
-                            };
-                            let _ = write_json(&CellDir(cell_dir(out, plan)).failed(), &failure);
-                            let msg = format!("FAILED: {}", failure.error);
-                            f.push(failure);
-                            msg
-                        }
-                    };
-                    let mean = d.iter().sum::<Duration>().as_secs_f64() / d.len() as f64;
-                    let left = pending.len() - d.len();
-                    let eta = mean * left as f64 / spec.workers.min(left.max(1)) as f64;
-                    progress(&format!(
-                        "[{}/{total} cells, {} failed] {} {status} in {}; ETA {}",
-                        skipped + d.len() - f.len(),
-                        f.len(),
-                        plan.id(),
-                        duration(took.as_secs_f64()),
-                        duration(eta)
-                    ));
-                }
-            });
+        scope.spawn(|| running.report_every(progress));
+        let workers: Vec<_> = (0..spec.workers.clamp(1, pending.len().max(1)))
+            .map(|_| {
+                scope.spawn(|| {
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(plan) = pending.get(i) else { break };
+                        let t = Instant::now();
+                        let log = CellDir(cell_dir(out, plan)).log();
+                        running.enter(&plan.id(), &log);
+                        let result = run_one(out, backend, plan);
+                        running.leave(&plan.id());
+                        let took = t.elapsed();
+                        let mut f = failed.lock().expect("no panics while holding");
+                        let mut d = finished.lock().expect("no panics while holding");
+                        d.push(took);
+                        let status = match result {
+                            Ok(()) => "done".to_string(),
+                            Err(e) => {
+                                let failure = CellFailure {
+                                    cell: plan.id(),
+                                    error: one_line(&e),
+                                };
+                                let _ =
+                                    write_json(&CellDir(cell_dir(out, plan)).failed(), &failure);
+                                let msg = format!("FAILED: {}", failure.error);
+                                f.push(failure);
+                                msg
+                            }
+                        };
+                        let mean = d.iter().sum::<Duration>().as_secs_f64() / d.len() as f64;
+                        let left = pending.len() - d.len();
+                        let eta = mean * left as f64 / spec.workers.min(left.max(1)) as f64;
+                        progress(&format!(
+                            "[{}/{total} cells, {} failed] {} {status} in {}; ETA {}",
+                            skipped + d.len() - f.len(),
+                            f.len(),
+                            plan.id(),
+                            duration(took.as_secs_f64()),
+                            duration(eta)
+                        ));
+                    }
+                })
+            })
+            .collect();
+        for w in workers {
+            let _ = w.join();
         }
+        running.finish();
     });
     failed.into_inner().expect("threads joined")
 }

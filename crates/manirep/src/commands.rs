@@ -378,8 +378,10 @@ fn progress_since(started: std::time::Instant) -> impl Fn(&str) + Sync {
     }
 }
 
-/// Child processes of this executable, the cores shared by `workers`.
+/// Child processes of this executable, the cores shared by `workers`. Loading oneDNN here
+/// puts its warning, if it is missing, on the terminal: the cells' own go to their logs.
 fn study_backend(workers: usize) -> Result<manirep_lab::ProcessBackend> {
+    eprintln!("convolutions: {}", manirep_nn::conv::conv_path());
     Ok(manirep_lab::ProcessBackend {
         exe: std::env::current_exe().context("finding the manirep executable")?,
         threads: manirep_lab::schedule::threads_per_worker(workers),

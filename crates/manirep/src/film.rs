@@ -4,7 +4,7 @@
 use anyhow::{Context, Result, bail};
 use manirep_data::Image;
 use manirep_data::keys::CameraArray;
-use manirep_data::store::{Episode, EpisodeStore, Values};
+use manirep_data::store::{ArrayData, Episode, EpisodeStore, Values};
 use manirep_viz::{FilmFrame, FilmOptions, filmstrip, write_png};
 use std::path::Path;
 
@@ -64,22 +64,68 @@ fn names_and_active(info: &serde_json::Value) -> (Vec<(u8, String)>, Vec<u8>) {
     (names, active)
 }
 
-/// Run the task's expert on `seed` and keep camera `camera`'s frames.
-fn live_reel(task: &str, seed: u64, camera: &str) -> Result<Reel> {
-    let mut env = manirep_bridge::make(task).map_err(anyhow::Error::msg)?;
-    let cameras = &env.spec().cameras;
-    if !cameras.iter().any(|c| c == camera) {
-        bail!(
-            "--camera: no camera '{camera}' (cameras: {})",
-            cameras.join(", ")
+/// Run the task's expert on `seed` and keep one camera's frames (`camera`, or the task's
+/// first). A worker task's instance ids, which only its renderer knows, are rendered by
+/// restoring each recorded simulator state when `ids` asks for them, as `annotate` does.
+fn live_reel(task: &str, seed: u64, camera: Option<&str>, ids: bool) -> Result<(Reel, String)> {
+    if !manirep_bridge::is_remote(task) {
+        let mut env = manirep_sim::make(task).map_err(anyhow::Error::msg)?;
+        let camera = pick_camera(&env.spec().cameras, camera)?;
+        let (episode, _) = manirep_eval::record_episode(env.as_mut(), seed)?;
+        let reel = reel(episode, &camera, &env.describe(), &format!("task {task}"))?;
+        return Ok((reel, camera));
+    }
+    let config = manirep_bridge::remote_config(task).map_err(anyhow::Error::msg)?;
+    let mut env = manirep_bridge::RemoteEnv::start(config)
+        .map_err(|e| anyhow::anyhow!("task '{task}': {e}"))?;
+    let camera = pick_camera(&manirep_sim::Env::spec(&env).cameras, camera)?;
+    let (mut episode, _) = manirep_eval::record_episode(&mut env, seed)?;
+    let ids_key = CameraArray::Ids.key(&camera);
+    if ids && !episode.arrays.contains_key(&ids_key) {
+        let states = episode
+            .arrays
+            .get(manirep_data::keys::SIM_STATE)
+            .with_context(|| format!("task {task}: the worker recorded no simulator states"))?;
+        let width = states.frame_shape().iter().product::<usize>().max(1);
+        let Values::F64(values) = &states.values else {
+            bail!(
+                "task {task}: simulator states are {}, not float64",
+                states.dtype()
+            );
+        };
+        let rows: Vec<&[f64]> = values.chunks_exact(width).collect();
+        let (h, w) = manirep_sim::Env::spec(&env).image_size;
+        let v = manirep_bridge::replay::ids_of_states(&mut env, &camera, &rows)
+            .map_err(|e| anyhow::anyhow!("task {task}: rendering instance ids: {e}"))?;
+        episode.insert(
+            ids_key,
+            ArrayData::new(vec![rows.len(), h, w], Values::U8(v)),
         );
     }
-    let (episode, _) = manirep_eval::record_episode(env.as_mut(), seed)?;
-    reel(episode, camera, &env.describe(), &format!("task {task}"))
+    let info = manirep_sim::Env::describe(&env);
+    Ok((
+        reel(episode, &camera, &info, &format!("task {task}"))?,
+        camera,
+    ))
+}
+
+/// `wanted`, checked against `cameras`, or the first of them.
+fn pick_camera(cameras: &[String], wanted: Option<&str>) -> Result<String> {
+    match wanted {
+        Some(c) if cameras.iter().any(|x| x == c) => Ok(c.to_string()),
+        Some(c) => bail!(
+            "--camera: no camera '{c}' (cameras: {})",
+            cameras.join(", ")
+        ),
+        None => cameras
+            .first()
+            .cloned()
+            .context("--camera: the task has no cameras"),
+    }
 }
 
 /// Camera `camera`'s frames of stored episode `episode`.
-fn stored_reel(path: &Path, episode: usize, camera: &str) -> Result<Reel> {
+fn stored_reel(path: &Path, episode: usize, camera: Option<&str>) -> Result<(Reel, String)> {
     let store = EpisodeStore::open(path)?;
     if episode >= store.num_episodes() {
         bail!(
@@ -89,12 +135,24 @@ fn stored_reel(path: &Path, episode: usize, camera: &str) -> Result<Reel> {
         );
     }
     let info = store.attrs().get("task_info").cloned().unwrap_or_default();
-    reel(
+    let cameras: Vec<String> = store
+        .keys()
+        .iter()
+        .filter_map(|k| k.name.strip_prefix(CameraArray::Image.prefix()))
+        .map(str::to_string)
+        .collect();
+    let camera = match camera {
+        Some(c) => c.to_string(),
+        None => pick_camera(&cameras, None)
+            .with_context(|| format!("{}: no image_<camera> keys", path.display()))?,
+    };
+    let reel = reel(
         store.read_episode(episode)?,
-        camera,
+        &camera,
         &info,
         &path.display().to_string(),
-    )
+    )?;
+    Ok((reel, camera))
 }
 
 /// One camera's frames, ids and flow out of an episode's arrays (`origin` names it in errors).
@@ -169,21 +227,23 @@ pub enum Source<'a> {
 /// Write a filmstrip of `frames` frames spread evenly over the episode.
 pub fn render(
     source: Source,
-    camera: &str,
+    camera: Option<&str>,
     frames: usize,
     overlays: Overlays,
     out: &Path,
 ) -> Result<()> {
-    let (reel, title) = match source {
+    let ids = overlays.ids || overlays.mask;
+    let ((reel, camera), origin) = match source {
         Source::Live { task, seed } => (
-            live_reel(task, seed, camera)?,
-            format!("{task}  seed {seed}  camera {camera}"),
+            live_reel(task, seed, camera, ids)?,
+            format!("{task}  seed {seed}"),
         ),
         Source::Stored { store, episode } => (
             stored_reel(store, episode, camera)?,
-            format!("{}  episode {episode}  camera {camera}", store.display()),
+            format!("{}  episode {episode}", store.display()),
         ),
     };
+    let title = format!("{origin}  camera {camera}");
     let n = reel.images.len();
     if (overlays.ids || overlays.mask) && reel.ids.is_none() {
         bail!("--overlay ids/mask: this episode has no instance ids for camera '{camera}'");

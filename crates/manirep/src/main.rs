@@ -149,9 +149,9 @@ enum Command {
         /// Stored episode index (with --store).
         #[arg(long, default_value_t = 0)]
         episode: usize,
-        /// Camera to show.
-        #[arg(long, default_value = "top")]
-        camera: String,
+        /// Camera to show (default: the task's first camera).
+        #[arg(long)]
+        camera: Option<String>,
         /// Frames shown, spread evenly over the episode.
         #[arg(long, default_value_t = 10)]
         frames: usize,
@@ -777,7 +777,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 (None, None) => anyhow::bail!("render: give --task or --store"),
             };
             let overlays = film::Overlays::parse(&overlay)?;
-            film::render(source, &camera, frames, overlays, &out)
+            film::render(source, camera.as_deref(), frames, overlays, &out)
         }
         Command::Study {
             study,

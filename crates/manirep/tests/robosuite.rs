@@ -235,3 +235,47 @@ fn project_eef(cams: &[f64], pos: &[f32], t: usize) -> [f64; 2] {
         .collect();
     [h[0] / h[2], h[1] / h[2]]
 }
+
+/// Width and height from a PNG's IHDR chunk.
+fn png_size(path: &std::path::Path) -> (u32, u32) {
+    let b = std::fs::read(path).unwrap();
+    assert_eq!(&b[1..4], b"PNG", "{} is not a PNG", path.display());
+    let be = |i: usize| u32::from_be_bytes(b[i..i + 4].try_into().unwrap());
+    (be(16), be(20))
+}
+
+/// A live robosuite filmstrip needs no `--camera` (the task's first) and gets its id and mask
+/// rows by rendering each recorded simulator state with segmentation.
+#[test]
+fn render_shows_a_live_robosuite_episode_with_ids_and_masks() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = dir.path().join("plain.png");
+    let overlaid = dir.path().join("overlaid.png");
+    let task = "robosuite:square:64";
+    let text = manirep(&[
+        "render",
+        "--task",
+        task,
+        "--frames",
+        "3",
+        "--out",
+        plain.to_str().unwrap(),
+    ]);
+    assert!(text.contains("3 of"), "{text}");
+    manirep(&[
+        "render",
+        "--task",
+        task,
+        "--frames",
+        "3",
+        "--overlay",
+        "ids,mask",
+        "--out",
+        overlaid.to_str().unwrap(),
+    ]);
+    let (w0, h0) = png_size(&plain);
+    let (w1, h1) = png_size(&overlaid);
+    assert!(w1 >= w0, "the legend only widens the strip: {w0} -> {w1}");
+    // One more row of 64-pixel frames (at least) for the ids, the mask drawn with them.
+    assert!(h1 >= h0 + 64, "{h0} -> {h1}");
+}

@@ -197,10 +197,22 @@ pub fn run_jobs(
         state.outcome.skipped
     ));
     let shared = (Mutex::new(state), Condvar::new());
+    let running = crate::watch::Running::default();
     std::thread::scope(|scope| {
-        for _ in 0..workers.max(1) {
-            scope.spawn(|| worker(order, out, &jobs_dir, exec, &shared, pending, progress));
+        scope.spawn(|| running.report_every(progress));
+        let all: Vec<_> = (0..workers.max(1))
+            .map(|_| {
+                scope.spawn(|| {
+                    worker(
+                        order, out, &jobs_dir, exec, &shared, pending, &running, progress,
+                    )
+                })
+            })
+            .collect();
+        for w in all {
+            let _ = w.join();
         }
+        running.finish();
     });
     Ok(shared.0.into_inner().unwrap().outcome)
 }
@@ -212,6 +224,7 @@ fn worker(
     exec: &dyn Executor,
     (lock, cv): &(Mutex<State>, Condvar),
     pending: usize,
+    running: &crate::watch::Running,
     progress: &(dyn Fn(&str) + Sync),
 ) {
     loop {
@@ -234,7 +247,9 @@ fn worker(
             }
         };
         let started = std::time::Instant::now();
+        running.enter(&job.id, &log_path(jobs_dir, &job.id));
         let result = run_job(job, out, jobs_dir, exec);
+        running.leave(&job.id);
         let mut s = lock.lock().unwrap();
         s.running -= 1;
         if job.writes_store {
