@@ -66,24 +66,31 @@ impl CellPlan {
         Ok(cfg)
     }
 
-    /// Whether `written` (a cell's `plan.json`) is this plan's experiment in a study directory
-    /// that has moved since (copied off a cluster, renamed): equal but for a store the study
-    /// collected itself, `<study>/stores/<setting>.zarr` in both.
+    /// Whether `written` (a cell's `plan.json`) is this plan's experiment: equal but for the
+    /// threads it ran with (the local runner's share of the cores, or a Slurm task's
+    /// `--cpus-per-task`), and for a store the study collected itself,
+    /// `<study>/stores/<setting>.zarr` in both, in a study directory that has moved since
+    /// (copied off a cluster, renamed).
     pub fn same_experiment(&self, written: &CellPlan) -> bool {
         let own = |p: &Path| {
             p.parent()
                 .and_then(Path::file_name)
                 .is_some_and(|d| d == "stores")
         };
-        self == written
-            || (own(&self.store)
-                && own(&written.store)
-                && self.store.file_name() == written.store.file_name()
-                && *self
-                    == CellPlan {
-                        store: self.store.clone(),
-                        ..written.clone()
-                    })
+        let moved = own(&self.store)
+            && own(&written.store)
+            && self.store.file_name() == written.store.file_name();
+        let store = if moved {
+            self.store.clone()
+        } else {
+            written.store.clone()
+        };
+        *self
+            == CellPlan {
+                store,
+                threads: self.threads,
+                ..written.clone()
+            }
     }
 
     /// The scenario seeds every checkpoint is evaluated on.

@@ -16,6 +16,7 @@ pub mod diagnostics;
 pub mod modality;
 pub mod report;
 pub mod schedule;
+pub mod slurm;
 pub mod spec;
 pub mod stats;
 pub mod tsne;

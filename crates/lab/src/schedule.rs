@@ -144,20 +144,15 @@ pub fn run_study(
     let _lock = Lock::take(out)?;
     write_json(&out.join("study.json"), spec)?;
     let all = plans(spec, out, threads);
-    // A cell directory written under another plan would mix two experiments in one table.
-    let mut pending = Vec::new();
-    let mut skipped = 0;
-    for plan in &all {
-        let cell = CellDir(cell_dir(out, plan));
-        match cell.read_plan()? {
-            Some(p) if p != *plan => bail!(
-                "cell {}: {} was written by a different plan (config, overrides, store or protocol changed); use another study directory or delete that cell",
-                plan.id(),
-                cell.plan().display()
-            ),
-            Some(_) if cell.read_done()?.is_some() => skipped += 1,
-            _ => pending.push(plan.clone()),
-        }
+    let (mut pending, skipped) = unfinished(out, &all)?;
+    let queued = crate::slurm::active_cells(out)?;
+    if let Some((cell, job)) = queued.iter().next() {
+        bail!(
+            "{}: {} cells are queued or running on Slurm (cell {cell}: job {job}); wait for them (`manirep study status {}`) or scancel them",
+            out.display(),
+            queued.len(),
+            out.display()
+        );
     }
     progress(&format!(
         "study {}: {} cells, {skipped} already finished, {} to run ({} at a time, {threads} threads each)",
@@ -187,9 +182,39 @@ pub fn run_study(
     })
 }
 
+/// The cells of `all` not finished in `out`, and how many are. A cell directory written
+/// under another plan would mix two experiments in one table: an error.
+pub(crate) fn unfinished(out: &Path, all: &[CellPlan]) -> Result<(Vec<CellPlan>, usize)> {
+    let mut pending = Vec::new();
+    let mut skipped = 0;
+    for plan in all {
+        let cell = CellDir(cell_dir(out, plan));
+        match cell.read_plan()? {
+            Some(p) if !plan.same_experiment(&p) => bail!(
+                "cell {}: {} was written by a different plan (config, overrides, store or protocol changed); use another study directory or delete that cell",
+                plan.id(),
+                cell.plan().display()
+            ),
+            Some(_) if cell.read_done()?.is_some() => skipped += 1,
+            _ => pending.push(plan.clone()),
+        }
+    }
+    Ok((pending, skipped))
+}
+
+/// Make `plan`'s cell directory ready to run: created, its last failure cleared, `plan.json`
+/// written.
+pub(crate) fn start_cell(out: &Path, plan: &CellPlan) -> Result<CellDir> {
+    let cell = CellDir(cell_dir(out, plan));
+    std::fs::create_dir_all(&cell.0).with_context(|| format!("creating {}", cell.0.display()))?;
+    let _ = std::fs::remove_file(cell.failed());
+    write_json(&cell.plan(), plan)?;
+    Ok(cell)
+}
+
 /// A cell's training cost in baseline steps: the baseline step plus each objective's
 /// ([`AuxTask::relative_cost`]).
-fn relative_cost(p: &CellPlan) -> usize {
+pub(crate) fn relative_cost(p: &CellPlan) -> usize {
     p.run_config().map_or(0, |c| {
         let objectives: usize = c.aux.tasks.iter().map(|t| t.relative_cost()).sum();
         c.train.steps * (1 + objectives)
@@ -204,18 +229,9 @@ fn prepare_stores(
     progress: &(dyn Fn(&str) + Sync),
 ) -> Result<()> {
     for s in &spec.settings {
-        let mine: Vec<&CellPlan> = pending.iter().filter(|p| p.setting == s.name).collect();
-        if mine.is_empty() {
+        let Some(aux) = objectives_of(pending, &s.name)? else {
             continue;
-        }
-        let mut aux: Vec<AuxTask> = Vec::new();
-        for p in &mine {
-            for t in p.run_config()?.aux.tasks {
-                if !aux.contains(&t) {
-                    aux.push(t);
-                }
-            }
-        }
+        };
         let store = spec.store_path(s, out);
         progress(&format!(
             "setting {}: store {} ({} demonstrations of {}, the last {} held out)",
@@ -230,6 +246,56 @@ fn prepare_stores(
             .with_context(|| format!("setting '{}': preparing {}", s.name, store.display()))?;
     }
     Ok(())
+}
+
+/// The auxiliary objectives the cells of `pending` in setting `setting` train, or `None` when
+/// no cell of `pending` is in it.
+fn objectives_of(pending: &[CellPlan], setting: &str) -> Result<Option<Vec<AuxTask>>> {
+    let mine: Vec<&CellPlan> = pending.iter().filter(|p| p.setting == setting).collect();
+    if mine.is_empty() {
+        return Ok(None);
+    }
+    let mut aux: Vec<AuxTask> = Vec::new();
+    for p in &mine {
+        for t in p.run_config()?.aux.tasks {
+            if !aux.contains(&t) {
+                aux.push(t);
+            }
+        }
+    }
+    Ok(Some(aux))
+}
+
+/// Whether every store the cells of `pending` train on holds its demonstrations and the
+/// ground truth their objectives need, so that no collection or annotation has to run.
+pub(crate) fn stores_ready(spec: &StudySpec, out: &Path, pending: &[CellPlan]) -> Result<bool> {
+    for s in &spec.settings {
+        let Some(aux) = objectives_of(pending, &s.name)? else {
+            continue;
+        };
+        let Ok(store) = EpisodeStore::open(&spec.store_path(s, out)) else {
+            return Ok(false);
+        };
+        if store.num_episodes() < spec.demos_to_collect()
+            || !missing_ground_truth(&store, &aux).is_empty()
+        {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// Collect and annotate the stores of the study in `out` that its unfinished cells need
+/// (the store-preparation step of [`run_study`], alone: a Slurm job runs it before the cells).
+pub fn prepare(
+    spec: &StudySpec,
+    out: &Path,
+    backend: &dyn Backend,
+    progress: &(dyn Fn(&str) + Sync),
+) -> Result<()> {
+    let all = plans(spec, out, 1);
+    let (pending, _) = unfinished(out, &all)?;
+    prepare_stores(spec, out, backend, &pending, progress)
 }
 
 /// The objectives in `aux` whose ground truth `manirep annotate` must add to `store`
@@ -310,10 +376,7 @@ fn run_cells(
 }
 
 fn run_one(out: &Path, backend: &dyn Backend, plan: &CellPlan) -> Result<()> {
-    let cell = CellDir(cell_dir(out, plan));
-    std::fs::create_dir_all(&cell.0).with_context(|| format!("creating {}", cell.0.display()))?;
-    let _ = std::fs::remove_file(cell.failed());
-    write_json(&cell.plan(), plan)?;
+    let cell = start_cell(out, plan)?;
     // A panicking backend is one failed cell, not a stopped study.
     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         backend.run_cell(&cell.0, plan)

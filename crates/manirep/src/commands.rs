@@ -441,9 +441,105 @@ pub fn report(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// `manirep study-cell`: one cell, in this process.
-pub fn study_cell(dir: &Path) -> Result<()> {
-    let done = manirep_lab::cell::run(dir, &mut |line| println!("{line}"))?;
+/// `manirep study FILE --executor slurm`: submit the unfinished cells that are not queued.
+pub fn study_slurm(
+    file: &Path,
+    out: Option<PathBuf>,
+    opts: &manirep_lab::slurm::SlurmOptions,
+) -> Result<()> {
+    if manirep_lab::diagnostics::spec::is_diagnostics(file)? {
+        bail!(
+            "{}: --executor slurm runs sample-efficiency studies; diagnostics studies run on the local executor",
+            file.display()
+        );
+    }
+    let spec = manirep_lab::StudySpec::load(file)?;
+    let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&spec.name));
+    let s = manirep_lab::slurm::submit(&spec, &out, opts)?;
+    let head = format!(
+        "study {}: {} cells, {} finished, {} queued or running",
+        spec.name, s.cells, s.finished, s.queued
+    );
+    match &s.submission {
+        None => println!("{head}; nothing to submit"),
+        Some(j) => {
+            let prepare = j
+                .prepare
+                .as_ref()
+                .map_or(String::new(), |p| format!(" after store preparation {p},"));
+            println!(
+                "{head}; submitted {} as job array {}{prepare} report job {} (`manirep study status {}` to follow)",
+                j.cells.len(),
+                j.array,
+                j.report,
+                out.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `manirep study status DIR`.
+pub fn study_status(dir: &Path) -> Result<()> {
+    use manirep_lab::slurm::CellState;
+    let cells = manirep_lab::slurm::status(dir)?;
+    let mut counts: Vec<(&str, usize)> = Vec::new();
+    for (_, st) in &cells {
+        match counts.iter_mut().find(|(w, _)| *w == st.word()) {
+            Some((_, n)) => *n += 1,
+            None => counts.push((st.word(), 1)),
+        }
+    }
+    let summary: Vec<String> = counts.iter().map(|(w, n)| format!("{n} {w}")).collect();
+    println!(
+        "{}: {} cells: {}",
+        dir.display(),
+        cells.len(),
+        summary.join(", ")
+    );
+    for (id, st) in &cells {
+        let detail = match st {
+            CellState::Done | CellState::Started | CellState::NotStarted => continue,
+            CellState::Queued(j) | CellState::Running(j) => j.clone(),
+            CellState::Failed(e) => e.clone(),
+        };
+        println!("  {id}: {}: {detail}", st.word());
+    }
+    Ok(())
+}
+
+/// `manirep study-prepare DIR`: the stores of a study's unfinished cells.
+pub fn study_prepare(dir: &Path) -> Result<()> {
+    let path = dir.join("study.json");
+    let spec: manirep_lab::StudySpec = manirep_lab::cell::read_json_opt(&path)?
+        .with_context(|| format!("{}: not a study directory (no study.json)", dir.display()))?;
+    let backend = study_backend(1)?;
+    let progress = progress_since(std::time::Instant::now());
+    manirep_lab::schedule::prepare(&spec, dir, &backend, &progress)
+}
+
+/// `manirep study-cell`: one cell, in this process; with `record_failure`, an error is also
+/// written to the cell's failed.json.
+pub fn study_cell(dir: &Path, record_failure: bool) -> Result<()> {
+    let r = manirep_lab::cell::run(dir, &mut |line| println!("{line}"));
+    let done = match r {
+        Ok(d) => d,
+        Err(e) if record_failure => {
+            let cell = manirep_lab::cell::CellDir(dir.to_path_buf());
+            let id = cell
+                .read_plan()
+                .ok()
+                .flatten()
+                .map_or_else(|| dir.display().to_string(), |p| p.id());
+            let failure = manirep_lab::schedule::CellFailure {
+                cell: id,
+                error: manirep_lab::schedule::one_line(&e),
+            };
+            manirep_lab::cell::write_json(&cell.failed(), &failure)?;
+            return Err(e);
+        }
+        Err(e) => return Err(e),
+    };
     println!(
         "done: {} steps ({:.0} ms median step), checkpoints {:?} evaluated",
         done.steps, done.median_step_ms, done.evaluated

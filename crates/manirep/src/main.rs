@@ -167,15 +167,32 @@ enum Command {
     /// A file with `kind = "diagnostics"` runs seed 003's frozen-encoder study instead:
     /// encoders x heads x demonstration counts x seeds, probes, rollouts in and out of
     /// distribution, correlations.
+    #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
     Study {
+        #[command(subcommand)]
+        what: Option<StudyCmd>,
         /// Study file (see studies/).
-        study: PathBuf,
+        #[arg(required = true)]
+        study: Option<PathBuf>,
         /// Study directory (default: runs/<study name>).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Cells run at once (overrides the file's workers).
+        /// Cells run at once (overrides the file's workers; local executor).
         #[arg(long)]
         workers: Option<usize>,
+        /// Where cells run: `local` (child processes here) or `slurm` (submitted as a job
+        /// array with `sbatch`; the study directory must be on a filesystem the nodes share).
+        #[arg(long, default_value = "local", value_parser = ["local", "slurm"])]
+        executor: String,
+        #[command(flatten)]
+        slurm: SlurmArgs,
+    },
+    /// Collect and annotate a study's demonstration stores, alone (the Slurm executor's first
+    /// job).
+    #[command(hide = true)]
+    StudyPrepare {
+        /// Study directory holding study.json.
+        dir: PathBuf,
     },
     /// Rewrite a study's results.jsonl, tables, plots and report.md from its cells.
     Report {
@@ -187,6 +204,9 @@ enum Command {
     StudyCell {
         /// Cell directory holding plan.json.
         dir: PathBuf,
+        /// On an error, write the cell's failed.json (a Slurm task has no runner to do it).
+        #[arg(long)]
+        record_failure: bool,
     },
     /// The encoder zoo: visual encoders imported from PyTorch or extracted from policy
     /// checkpoints, each with its preprocessing and identity.
@@ -286,6 +306,39 @@ enum Command {
     Bench {
         #[command(subcommand)]
         what: bench::BenchCmd,
+    },
+}
+
+/// `sbatch` settings of `manirep study --executor slurm`.
+#[derive(clap::Args)]
+struct SlurmArgs {
+    /// Slurm partition (default: the cluster's default).
+    #[arg(long)]
+    partition: Option<String>,
+    /// Time limit of each cell's task, in sbatch's format (e.g. 4:00:00).
+    #[arg(long)]
+    time: Option<String>,
+    /// Cores per cell's task: also the cell's thread count.
+    #[arg(long, default_value_t = 4)]
+    cpus_per_task: usize,
+    /// Memory per cell's task, in sbatch's format (e.g. 16G).
+    #[arg(long)]
+    mem: Option<String>,
+    /// Generic resources per cell's task, e.g. gpu:1 for cells that train on a GPU.
+    #[arg(long)]
+    gres: Option<String>,
+    /// Another sbatch argument, given as is (repeatable), e.g. --sbatch-arg=--account=lab.
+    #[arg(long = "sbatch-arg", allow_hyphen_values = true)]
+    sbatch_args: Vec<String>,
+}
+
+#[derive(Subcommand)]
+enum StudyCmd {
+    /// Where each cell of a study stands: done, queued or running on Slurm, failed (with its
+    /// error), started or not started.
+    Status {
+        /// Study directory.
+        dir: PathBuf,
     },
 }
 
@@ -780,12 +833,42 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             film::render(source, camera.as_deref(), frames, overlays, &out)
         }
         Command::Study {
+            what: Some(StudyCmd::Status { dir }),
+            ..
+        } => commands::study_status(&dir),
+        Command::Study {
+            what: None,
             study,
             out,
             workers,
-        } => commands::study(&study, out, workers),
+            executor,
+            slurm,
+        } => {
+            let study = anyhow::Context::context(study, "study: give a study file")?;
+            if executor == "slurm" {
+                let opts = manirep_lab::slurm::SlurmOptions {
+                    exe: anyhow::Context::context(
+                        std::env::current_exe(),
+                        "finding the manirep executable",
+                    )?,
+                    partition: slurm.partition,
+                    time: slurm.time,
+                    cpus_per_task: slurm.cpus_per_task,
+                    mem: slurm.mem,
+                    gres: slurm.gres,
+                    extra: slurm.sbatch_args,
+                };
+                commands::study_slurm(&study, out, &opts)
+            } else {
+                commands::study(&study, out, workers)
+            }
+        }
+        Command::StudyPrepare { dir } => commands::study_prepare(&dir),
         Command::Report { dir } => commands::report(&dir),
-        Command::StudyCell { dir } => commands::study_cell(&dir),
+        Command::StudyCell {
+            dir,
+            record_failure,
+        } => commands::study_cell(&dir, record_failure),
         Command::Setup {
             what: SetupCmd::Robosuite { python, venv },
         } => {

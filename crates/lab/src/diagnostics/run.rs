@@ -201,13 +201,7 @@ pub fn run_jobs(
     std::thread::scope(|scope| {
         scope.spawn(|| running.report_every(progress));
         let all: Vec<_> = (0..workers.max(1))
-            .map(|_| {
-                scope.spawn(|| {
-                    worker(
-                        order, out, &jobs_dir, exec, &shared, pending, &running, progress,
-                    )
-                })
-            })
+            .map(|_| scope.spawn(|| worker(order, out, exec, &shared, pending, &running, progress)))
             .collect();
         for w in all {
             let _ = w.join();
@@ -220,7 +214,6 @@ pub fn run_jobs(
 fn worker(
     order: &[Job],
     out: &Path,
-    jobs_dir: &Path,
     exec: &dyn Executor,
     (lock, cv): &(Mutex<State>, Condvar),
     pending: usize,
@@ -247,8 +240,9 @@ fn worker(
             }
         };
         let started = std::time::Instant::now();
-        running.enter(&job.id, &log_path(jobs_dir, &job.id));
-        let result = run_job(job, out, jobs_dir, exec);
+        let jobs_dir = out.join("jobs");
+        running.enter(&job.id, &log_path(&jobs_dir, &job.id));
+        let result = run_job(job, out, &jobs_dir, exec);
         running.leave(&job.id);
         let mut s = lock.lock().unwrap();
         s.running -= 1;
