@@ -1,7 +1,7 @@
 //! oneDNN's CPU convolutions for manirep, through a thin FFI of our own.
 //!
 //! The library is loaded at run time (`libdnnl.so.2`, Debian's `libdnnl2`/`libdnnl-dev`,
-//! or the file named by `MANIREP_DNNL_LIB`), so manirep builds and runs where it is absent and
+//! the file named by `MANIREP_DNNL_LIB`, or a copy `manirep setup onednn` fetched: [`set_fallback`]), so manirep builds and runs where it is absent and
 //! the caller falls back to burn's kernels. Set `MANIREP_CONV=burn` to force that fallback.
 //!
 //! Callers pass plain row-major buffers (NCHW activations, OIHW weights). Each primitive is
@@ -18,6 +18,7 @@ mod ffi;
 use ffi::*;
 use std::collections::HashMap;
 use std::ffi::c_int;
+use std::path::PathBuf;
 use std::ptr::{null, null_mut};
 use std::sync::{Arc, Mutex, OnceLock};
 
@@ -35,20 +36,37 @@ pub struct Library {
 unsafe impl Send for Library {}
 unsafe impl Sync for Library {}
 
-/// oneDNN, when it can be loaded and is not switched off by `MANIREP_CONV=burn`.
+/// A copy of the library to load when the system has none (`manirep setup onednn` fetches
+/// one into manirep's data directory); set before the first [`library`] call.
+static FALLBACK: OnceLock<PathBuf> = OnceLock::new();
+
+/// Load `path` when `libdnnl.so.2` is not on the system's library path (and
+/// `MANIREP_DNNL_LIB` is unset). Only the first call counts.
+pub fn set_fallback(path: PathBuf) {
+    let _ = FALLBACK.set(path);
+}
+
+/// oneDNN, when it can be loaded and is not switched off by `MANIREP_CONV=burn`: the file
+/// `MANIREP_DNNL_LIB` names, else the system's `libdnnl.so.2`, else the fallback copy.
 pub fn library() -> Option<&'static Library> {
     static LIB: OnceLock<Option<Library>> = OnceLock::new();
     LIB.get_or_init(|| {
         if std::env::var("MANIREP_CONV").is_ok_and(|v| v == "burn") {
             return None;
         }
-        let path = std::env::var("MANIREP_DNNL_LIB").unwrap_or_else(|_| "libdnnl.so.2".into());
-        Library::load(&path)
+        let loaded = match std::env::var("MANIREP_DNNL_LIB") {
+            Ok(path) => Library::load(&path),
+            Err(_) => Library::load(SYSTEM).or_else(|e| match FALLBACK.get() {
+                Some(f) if f.exists() => Library::load(&f.display().to_string()),
+                _ => Err(e),
+            }),
+        };
+        loaded
             .map_err(|e| {
                 // Once per process: without it every convolution silently takes burn's kernels,
                 // 2-3x slower, which looks like a slow machine rather than a missing package.
                 eprintln!(
-                    "manirep: oneDNN not loaded ({e}); convolutions use burn's slower kernels (install libdnnl-dev, or set MANIREP_CONV=burn to silence this)"
+                    "manirep: oneDNN not loaded ({e}); convolutions use burn's slower kernels (run `manirep setup onednn`, or install libdnnl-dev; MANIREP_CONV=burn silences this)"
                 );
             })
             .ok()
@@ -56,11 +74,28 @@ pub fn library() -> Option<&'static Library> {
     .as_ref()
 }
 
+/// The system library's name.
+pub const SYSTEM: &str = "libdnnl.so.2";
+
+/// The version of the library at `path` (a file or a name on the library path), loaded
+/// apart from [`library`]'s: an error if it cannot be loaded or is not oneDNN 2.x.
+pub fn probe(path: &str) -> Result<(i32, i32, i32), String> {
+    Library::load(path).map(|l| l.version())
+}
+
 impl Library {
-    /// Load the library at `path` and create its CPU engine.
+    /// Load the library at `path` and create its CPU engine; the FFI is oneDNN 2.x's, so
+    /// another major version is refused.
     fn load(path: &str) -> Result<Self, String> {
         // SAFETY: loading runs the library's initialisers; libdnnl has no unusual ones.
         let api = unsafe { Dnnl::new(path) }.map_err(|e| format!("{path}: {e}"))?;
+        // SAFETY: returns a pointer to a static struct.
+        let major = unsafe { &*api.dnnl_version() }.major;
+        if major != 2 {
+            return Err(format!(
+                "{path}: oneDNN {major}.x; manirep's bindings are oneDNN 2.x's (libdnnl.so.2)"
+            ));
+        }
         let mut engine = null_mut();
         // SAFETY: out-pointer to a local; index 0 is the only CPU engine.
         check(

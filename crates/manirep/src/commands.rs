@@ -441,6 +441,25 @@ pub fn report(dir: &Path) -> Result<()> {
     Ok(())
 }
 
+/// `manirep setup onednn`: fetch oneDNN where the system lacks it (or `force`), then name the
+/// library convolutions load.
+pub fn setup_onednn(force: bool) -> Result<()> {
+    let system = manirep_dnnl::probe(manirep_dnnl::SYSTEM);
+    let fetched = crate::onednn::fetched_lib();
+    if force || (system.is_err() && !fetched.exists()) {
+        let (a, b, c) = crate::onednn::fetch()?;
+        println!("fetched oneDNN {a}.{b}.{c} into {}", fetched.display());
+    }
+    let used = match (std::env::var("MANIREP_DNNL_LIB"), &system) {
+        (Ok(p), _) => p,
+        (Err(_), Ok(_)) => manirep_dnnl::SYSTEM.to_string(),
+        (Err(_), Err(_)) => fetched.display().to_string(),
+    };
+    let (a, b, c) = manirep_dnnl::probe(&used).map_err(anyhow::Error::msg)?;
+    println!("convolutions load oneDNN {a}.{b}.{c} from {used}");
+    Ok(())
+}
+
 /// `manirep study FILE --executor slurm`: submit the unfinished cells that are not queued.
 pub fn study_slurm(
     file: &Path,

@@ -5,6 +5,7 @@ mod bench;
 mod bench_ops;
 mod commands;
 mod film;
+mod onednn;
 
 use clap::{Parser, Subcommand};
 use manirep_nn::backend::DeviceKind;
@@ -356,6 +357,14 @@ enum SetupCmd {
         #[arg(long, conflicts_with = "python")]
         venv: Option<PathBuf>,
     },
+    /// Say which oneDNN convolutions run on; where the system has no libdnnl.so.2, fetch
+    /// oneDNN 2.6 from PyPI (Intel's onednn-cpu-gomp 2022.2.1 wheel, checksum-pinned) into the
+    /// data directory, no root needed. The quickstart does this on its own.
+    Onednn {
+        /// Fetch again even if a copy exists.
+        #[arg(long)]
+        force: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -690,7 +699,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     // A cap oneDNN would silently ignore is refused before any kernel runs.
     manirep_nn::cpu::isa_cap().map_err(anyhow::Error::msg)?;
     match cli.command {
-        Command::Quickstart { out, task, steps } => commands::quickstart(&out, &task, steps),
+        Command::Quickstart { out, task, steps } => {
+            onednn::ensure();
+            commands::quickstart(&out, &task, steps)
+        }
         Command::Demos {
             task,
             episodes,
@@ -877,6 +889,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("robosuite worker Python: {}", py.display());
             Ok(())
         }
+        Command::Setup {
+            what: SetupCmd::Onednn { force },
+        } => commands::setup_onednn(force),
         Command::Encoder { what, zoo } => commands::encoder(what, zoo),
         Command::Frozen { what } => commands::frozen(what),
         Command::Pretrain {
@@ -1048,6 +1063,7 @@ fn tune_malloc() {
 fn tune_malloc() {}
 
 fn main() {
+    manirep_dnnl::set_fallback(onednn::fetched_lib());
     tune_malloc();
     short_openmp_spin();
     exit_with_parent();

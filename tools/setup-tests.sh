@@ -1,0 +1,95 @@
+#!/usr/bin/env bash
+# Install what the tests need on a Debian or Ubuntu machine with Rust and Python 3, and nothing
+# else: system libraries (apt, as root or through sudo), rustfmt and clippy, and two Python
+# environments in the checkout. Safe to rerun: what is present is kept.
+#   .venv-ci         zarr 3, for the test that reads manirep's stores from Python
+#   .venv-robosuite  the worker environment (robosuite 1.5.2, metaworld 3.1.1,
+#                    gymnasium-robotics 1.4.2, mujoco 3.3.0; about 1.4 GB; docs/WORKER.md)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+as_root() {
+  if [ "$(id -u)" = 0 ]; then "$@"
+  elif command -v sudo >/dev/null 2>&1; then sudo "$@"
+  else echo "setup-tests.sh: installing system packages needs root or sudo: $*" >&2; return 1
+  fi
+}
+updated=0
+apt_install() {
+  [ $updated = 1 ] || { as_root apt-get update -qq; updated=1; }
+  as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$@"
+}
+have_lib() { (ldconfig -p 2>/dev/null || /sbin/ldconfig -p 2>/dev/null) | grep -q "$1 "; }
+
+command -v cargo >/dev/null || { echo "setup-tests.sh: cargo is required (rustup, stable 1.95)" >&2; exit 1; }
+need=()
+# A C compiler and linker (Rust links through cc; blosc-src builds Zarr v2's Blosc codec).
+command -v cc >/dev/null 2>&1 || need+=(build-essential)
+# oneDNN 2.6, the CPU convolution library (loaded at run time; the tests hold it against
+# burn's kernels and finite differences).
+have_lib libdnnl.so.2 || need+=(libdnnl-dev)
+# Chipmunk 2D 7.0.3, PushT's physics (gym-pusht's own library; the replay test holds it
+# against recorded gym-pusht trajectories).
+have_lib libchipmunk.so.7 || need+=(libchipmunk7)
+# Headless rendering of the worker's MuJoCo scenes: EGL on Mesa's software renderer.
+have_lib libEGL_mesa.so.0 || need+=(libegl1 libegl-mesa0 libgl1-mesa-dri)
+# A one-node Slurm for the Slurm executor's test (tools/slurm-local.sh starts it).
+[ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && command -v sbatch >/dev/null && [ -x /usr/sbin/munged ] ||
+  need+=(slurmctld slurmd slurm-client munge)
+[ ${#need[@]} = 0 ] || apt_install "${need[@]}"
+rustup component add rustfmt clippy >/dev/null 2>&1 || true
+
+# robosuite's pins (numpy 1.26.4) have wheels for Python 3.9-3.12 and zarr 3 needs 3.11, so
+# both environments take the first Python 3.11 or 3.12 found (Debian 12: 3.11, Ubuntu 24.04:
+# 3.12); MANIREP_TEST_PYTHON names another.
+pick_python() {
+  for p in ${MANIREP_TEST_PYTHON:-} python3.12 python3.11 python3; do
+    command -v "$p" >/dev/null 2>&1 || continue
+    case $("$p" -c 'import sys; print("%d.%d" % sys.version_info[:2])' 2>/dev/null) in
+      3.11|3.12) command -v "$p"; return 0 ;;
+    esac
+  done
+  return 1
+}
+py=$(pick_python) || {
+  echo "setup-tests.sh: no Python 3.11 or 3.12 found (have: $(python3 --version 2>&1)); robosuite 1.5.2's pinned numpy has no wheels for newer ones. Install one (apt, pyenv, uv) and set MANIREP_TEST_PYTHON to it." >&2
+  exit 1
+}
+ver=$("$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])')
+
+# A virtual environment with pip, also where Debian's python3-venv (ensurepip) is missing:
+# installed with apt where that is allowed, else pip bootstrapped from its wheel on PyPI.
+make_venv() {
+  local dir=$1
+  rm -rf "$dir"
+  "$py" -m venv "$dir" 2>/dev/null && return 0
+  rm -rf "$dir"
+  if apt_install "python$ver-venv" 2>/dev/null; then
+    "$py" -m venv "$dir" && return 0
+    rm -rf "$dir"
+  fi
+  echo "setup-tests.sh: no ensurepip for $py; bootstrapping pip from PyPI into $dir" >&2
+  "$py" -m venv --without-pip "$dir"
+  "$dir/bin/python" - <<'PY'
+import re, runpy, sys, tempfile, urllib.request, os
+index = urllib.request.urlopen("https://pypi.org/simple/pip/").read().decode()
+wheels = re.findall(r'href="([^"]+/(pip-(\d+)\.(\d+)(?:\.(\d+))?-py3-none-any\.whl)#sha256=([0-9a-f]+))"', index)
+url, name, *_ = max(wheels, key=lambda w: tuple(int(x or 0) for x in w[2:5]))
+path = os.path.join(tempfile.mkdtemp(), name)
+urllib.request.urlretrieve(url, path)
+sys.path.insert(0, path)
+sys.argv = ["pip", "install", "--quiet", path]
+runpy.run_module("pip", run_name="__main__")
+PY
+}
+
+if [ ! -x .venv-ci/bin/python ] || ! .venv-ci/bin/python -c 'import zarr, sys; sys.exit(int(zarr.__version__.split(".")[0]) < 3)' 2>/dev/null; then
+  make_venv .venv-ci
+  .venv-ci/bin/python -m pip install -q "zarr>=3,<4"
+fi
+# The pins are manirep's (crates/bridge/src/setup.rs); the tests against real robosuite use
+# this interpreter.
+if [ ! -x .venv-robosuite/bin/python ] || ! .venv-robosuite/bin/python -c 'import robosuite, mujoco, metaworld, gymnasium_robotics, umap, sklearn' 2>/dev/null; then
+  make_venv .venv-robosuite
+  .venv-robosuite/bin/python -m pip install -q robosuite==1.5.2 metaworld==3.1.1 gymnasium-robotics==1.4.2 packaging==26.4 mujoco==3.3.0 numpy==1.26.4 opencv-python==4.11.0.86 h5py==3.16.0 umap-learn==0.5.7 scikit-learn==1.6.1
+fi
