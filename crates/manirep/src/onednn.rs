@@ -44,7 +44,9 @@ pub fn ensure() {
     );
     match fetch() {
         Ok(v) => eprintln!("oneDNN {}.{}.{} ready", v.0, v.1, v.2),
-        Err(e) => eprintln!("manirep: fetching oneDNN failed ({e:#}); convolutions use burn's 2-3x slower kernels"),
+        Err(e) => eprintln!(
+            "manirep: fetching oneDNN failed ({e:#}); convolutions use burn's 2-3x slower kernels"
+        ),
     }
 }
 
@@ -61,7 +63,10 @@ pub fn fetch() -> Result<(i32, i32, i32)> {
     let dest = fetched_lib();
     let dir = dest.parent().expect("a file in a directory");
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    for (member, target) in [(WHEEL_LICENSE, dir.join("LICENSE")), (WHEEL_LIB, dest.clone())] {
+    for (member, target) in [
+        (WHEEL_LICENSE, dir.join("LICENSE")),
+        (WHEEL_LIB, dest.clone()),
+    ] {
         let mut bytes = Vec::new();
         zip.by_name(member)
             .with_context(|| format!("{url}: no {member}"))?
@@ -73,13 +78,18 @@ pub fn fetch() -> Result<(i32, i32, i32)> {
 }
 
 fn download(url: &str) -> Result<Vec<u8>> {
+    // The system's certificate store (it holds a proxy's or a company's authority where
+    // there is one), and ring's cryptography: aws-lc-rs, rustls' default, needs a C build
+    // that is slow on two cores, and ring lacking post-quantum key exchange (the
+    // deprecation) does not matter for a download whose checksum is pinned.
+    #[allow(deprecated)]
     let tls = ureq::tls::TlsConfig::builder()
         .root_certs(ureq::tls::RootCerts::PlatformVerifier)
+        .unversioned_rustls_crypto_provider(std::sync::Arc::new(
+            rustls::crypto::ring::default_provider(),
+        ))
         .build();
-    let agent: ureq::Agent = ureq::Agent::config_builder()
-        .tls_config(tls)
-        .build()
-        .into();
+    let agent: ureq::Agent = ureq::Agent::config_builder().tls_config(tls).build().into();
     let mut reply = agent
         .get(url)
         .call()
