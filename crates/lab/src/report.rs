@@ -7,7 +7,7 @@ use crate::aggregate::{self, CheckpointRow, ConventionKey, Estimate, Metric, Sum
 use crate::cell::{CellDir, CellPlan};
 use crate::schedule::{CellFailure, duration};
 use crate::spec::{IntervalKind, StudySpec};
-use anyhow::Result;
+use anyhow::{Context, Result};
 use manirep_policy::checkpoint::write_atomic;
 use manirep_viz::{Chart, Point, Series};
 use std::collections::BTreeMap;
@@ -43,20 +43,35 @@ struct Ctx<'a> {
     plots: &'a Path,
 }
 
-/// Write every output of the study into `out`; returns the report's path.
+/// Whether `out` holds only a study's results (`results.jsonl`, no `cells/`): a published
+/// copy such as `docs/results/<study>`.
+pub fn results_only(out: &Path) -> bool {
+    !out.join("cells").is_dir() && out.join("results.jsonl").is_file()
+}
+
+/// Write every output of the study into `out`; returns the report's path. From a
+/// [`results_only`] directory only the plots drawn from `results.jsonl` are redrawn, and
+/// `results.jsonl` and `report.md` (whose per-cell sections need the cells) stay as they are.
 pub fn write(
     spec: &StudySpec,
     out: &Path,
     plans: &[CellPlan],
     info: &RunInfo,
 ) -> Result<std::path::PathBuf> {
-    let rows = aggregate::collect(out, plans)?;
-    let mut jsonl = String::new();
-    for r in &rows {
-        jsonl.push_str(&serde_json::to_string(r)?);
-        jsonl.push('\n');
+    let published = results_only(out);
+    let rows = if published {
+        read_rows(out)?
+    } else {
+        aggregate::collect(out, plans)?
+    };
+    if !published {
+        let mut jsonl = String::new();
+        for r in &rows {
+            jsonl.push_str(&serde_json::to_string(r)?);
+            jsonl.push('\n');
+        }
+        write_atomic(&out.join("results.jsonl"), jsonl.as_bytes())?;
     }
-    write_atomic(&out.join("results.jsonl"), jsonl.as_bytes())?;
     let summaries = aggregate::summarize(spec, &rows)?;
     let labels = labels(spec);
     let plots = out.join("plots");
@@ -146,7 +161,9 @@ pub fn write(
     interference_section(&mut md, &ctx, out, plans)?;
     cells_section(&mut md, out, plans, &failed)?;
     let path = out.join("report.md");
-    write_atomic(&path, md.as_bytes())?;
+    if !published {
+        write_atomic(&path, md.as_bytes())?;
+    }
     Ok(path)
 }
 
@@ -879,9 +896,15 @@ fn cells_section(
     Ok(())
 }
 
-/// Rows of `results.jsonl` (for tools and tests).
+/// Rows of `results.jsonl`.
 pub fn read_rows(out: &Path) -> Result<Vec<CheckpointRow>> {
     let path = out.join("results.jsonl");
-    let text = std::fs::read_to_string(&path)?;
-    text.lines().map(|l| Ok(serde_json::from_str(l)?)).collect()
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l).with_context(|| format!("{}: line {}", path.display(), i + 1))
+        })
+        .collect()
 }

@@ -4,7 +4,7 @@
 //! worker's Python (scikit-learn's TSNE) on files this module writes.
 
 use anyhow::{Context, Result, bail};
-use manirep_viz::{Chart, Point, Series};
+use manirep_viz::{Chart, Point, Series, Style};
 use std::path::Path;
 
 /// Two-dimensional t-SNE coordinates of `rows` embeddings of `dim` values.
@@ -81,7 +81,7 @@ pub fn chart(title: &str, coords: &[[f64; 2]], labels: &[bool], names: [&str; 2]
                     interval: None,
                 })
                 .collect(),
-            markers_only: true,
+            style: Style::Markers,
         })
         .collect();
     Chart {

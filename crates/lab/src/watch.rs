@@ -48,6 +48,8 @@ impl Running {
             let now = self.now.lock().expect("no panics while holding").clone();
             for (id, log, started) in now {
                 let line = last_line(&log).unwrap_or_else(|| "starting".into());
+                let prefix = format!("{id}: ");
+                let line = line.strip_prefix(&prefix).unwrap_or(&line);
                 let t = crate::schedule::duration(started.elapsed().as_secs_f64());
                 progress(&format!("  {id} ({t}): {line}"));
             }

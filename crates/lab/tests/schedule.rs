@@ -235,3 +235,36 @@ fn a_moved_study_directory_reports_the_same_rows() {
     manirep_lab::report::write(&spec, &moved, &plans, &Default::default()).unwrap();
     assert_eq!(read_rows(&moved).unwrap(), rows);
 }
+
+/// A published copy (results.jsonl and study.json, no cells) gets its result plots redrawn
+/// from results.jsonl, and keeps its results and report as they were.
+#[test]
+fn a_published_copy_redraws_its_plots_and_keeps_its_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let spec = study(dir.path(), &["baseline", "good"]);
+    run_study(&spec, &out, &Fake::default(), 1, &quiet).unwrap();
+    let published = dir.path().join("docs-results");
+    std::fs::create_dir_all(&published).unwrap();
+    for f in ["results.jsonl", "study.json"] {
+        std::fs::copy(out.join(f), published.join(f)).unwrap();
+    }
+    std::fs::write(published.join("report.md"), "the committed report\n").unwrap();
+    assert!(manirep_lab::report::results_only(&published));
+    let plans = manirep_lab::schedule::plans(&spec, &published, 1);
+    manirep_lab::report::write(&spec, &published, &plans, &Default::default()).unwrap();
+    let read = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
+    assert_eq!(read(&published, "results.jsonl"), read(&out, "results.jsonl"));
+    assert_eq!(read(&published, "report.md"), "the committed report\n");
+    for plot in ["sample_efficiency_pusht", "reward_pusht"] {
+        for ext in ["png", "svg"] {
+            let p = published.join("plots").join(format!("{plot}.{ext}"));
+            assert_eq!(
+                std::fs::read(&p).unwrap(),
+                std::fs::read(out.join("plots").join(format!("{plot}.{ext}"))).unwrap(),
+                "{} differs from the study's own",
+                p.display()
+            );
+        }
+    }
+}

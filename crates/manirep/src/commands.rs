@@ -437,7 +437,15 @@ pub fn report(dir: &Path) -> Result<()> {
     let plans = manirep_lab::schedule::plans(&spec, dir, threads);
     let info = manirep_lab::cell::read_json_opt(&dir.join("last_run.json"))?.unwrap_or_default();
     let report = manirep_lab::report::write(&spec, dir, &plans, &info)?;
-    println!("{}", report.display());
+    if manirep_lab::report::results_only(dir) {
+        println!(
+            "{}: no cells/, so the plots drawn from results.jsonl were redrawn and {} was kept (its learning-signal and interference plots need the cells)",
+            dir.display(),
+            report.display()
+        );
+    } else {
+        println!("{}", report.display());
+    }
     Ok(())
 }
 

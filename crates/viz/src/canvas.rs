@@ -2,8 +2,6 @@
 
 use manirep_data::Image;
 
-use crate::font::{GLYPH_ADVANCE, GLYPH_HEIGHT, GLYPH_WIDTH, glyph};
-
 /// An RGB image being drawn: `height * width * 3` bytes, rows top to bottom.
 ///
 /// Every drawing call clips to the canvas, so callers may draw partly outside it.
@@ -48,6 +46,19 @@ impl Canvas {
         self.data[i..i + 3].copy_from_slice(&color);
     }
 
+    /// Mixes `color` into one pixel with weight `alpha` (0 keeps it, 1 replaces it); ignored
+    /// outside the canvas.
+    pub fn blend_pixel(&mut self, x: isize, y: isize, color: [u8; 3], alpha: f32) {
+        if x < 0 || y < 0 || x as usize >= self.width || y as usize >= self.height {
+            return;
+        }
+        let a = alpha.clamp(0.0, 1.0);
+        let i = (y as usize * self.width + x as usize) * 3;
+        for (d, c) in self.data[i..i + 3].iter_mut().zip(color) {
+            *d = (*d as f32 * (1.0 - a) + c as f32 * a).round() as u8;
+        }
+    }
+
     /// Fills the `w` x `h` rectangle whose top-left corner is (`x`, `y`).
     pub fn fill_rect(&mut self, x: usize, y: usize, w: usize, h: usize, color: [u8; 3]) {
         let x1 = x.saturating_add(w).min(self.width);
@@ -79,28 +90,11 @@ impl Canvas {
         }
     }
 
-    /// Draws `s` in the built-in 5x7 font (plus descenders) with its top-left corner at (`x`, `y`), each font
-    /// pixel a `scale` x `scale` block. Only the glyphs' ink is drawn; the background stays.
-    /// `'\n'` starts a new line. Returns the x just past the end of the last line drawn.
-    pub fn text(&mut self, x: usize, y: usize, s: &str, color: [u8; 3], scale: usize) -> usize {
-        let mut cx = x;
-        let mut cy = y;
-        for c in s.chars() {
-            if c == '\n' {
-                cx = x;
-                cy += (GLYPH_HEIGHT + 1) * scale;
-                continue;
-            }
-            for (row, bits) in glyph(c).iter().enumerate() {
-                for col in 0..GLYPH_WIDTH {
-                    if bits & (1 << (GLYPH_WIDTH - 1 - col)) != 0 {
-                        self.fill_rect(cx + col * scale, cy + row * scale, scale, scale, color);
-                    }
-                }
-            }
-            cx += GLYPH_ADVANCE * scale;
-        }
-        cx
+    /// Draws `s` in the embedded font ([`crate::font`]) at text size `size` with its top-left
+    /// corner at (`x`, `y`), anti-aliased over what is there; `'\n'` starts a new line.
+    /// Returns the x just past the end of the last line drawn.
+    pub fn text(&mut self, x: usize, y: usize, s: &str, color: [u8; 3], size: usize) -> usize {
+        crate::font::draw(self, x, y, s, color, size)
     }
 }
 
@@ -124,16 +118,12 @@ mod tests {
     }
 
     #[test]
-    fn text_draws_glyph_ink_only() {
-        let mut c = Canvas::new(20, 10, [0, 0, 0]);
-        let end = c.text(0, 0, "I", [255, 255, 255], 1);
-        assert_eq!(end, GLYPH_ADVANCE);
-        // 'I': top bar in columns 1..=3, stem in column 2.
-        assert_eq!(c.pixel(1, 0), Some([255, 255, 255]));
-        assert_eq!(c.pixel(0, 0), Some([0, 0, 0]));
-        assert_eq!(c.pixel(2, 3), Some([255, 255, 255]));
-        assert_eq!(c.pixel(1, 3), Some([0, 0, 0]));
-        let ink = c.data.chunks(3).filter(|p| p[0] == 255).count();
-        assert_eq!(ink, 3 + 5 + 3);
+    fn blend_mixes_by_weight_and_clips() {
+        let mut c = Canvas::new(2, 1, [0, 0, 0]);
+        c.blend_pixel(0, 0, [200, 100, 0], 0.5);
+        assert_eq!(c.pixel(0, 0), Some([100, 50, 0]));
+        c.blend_pixel(-1, 0, [255, 255, 255], 1.0);
+        c.blend_pixel(5, 0, [255, 255, 255], 1.0);
+        assert_eq!(c.pixel(1, 0), Some([0, 0, 0]));
     }
 }

@@ -1,11 +1,14 @@
-//! Line charts with interval bars, drawn twice from one layout: as an SVG document (text a
-//! browser or an editor opens) and as a [`Canvas`] for PNG. Studies use them for
-//! sample-efficiency curves, loss-weight comparisons and gradient-interference curves.
+//! Line charts and scatter plots with interval bars, drawn by plotters in the embedded
+//! typeface ([`crate::font`]) from one description into a PNG (anti-aliased raster) and an SVG
+//! (vector text an editor or a paper takes). Studies use them for sample-efficiency curves,
+//! loss-weight comparisons, gradient-interference and learning curves, and the diagnostics'
+//! scatter plots.
 
 use crate::canvas::Canvas;
-use crate::font::{GLYPH_HEIGHT, text_width};
-use anyhow::Result;
-use std::fmt::Write as _;
+use crate::font::{FAMILY, text_width};
+use anyhow::{Result, anyhow};
+use plotters::coord::Shift;
+use plotters::prelude::*;
 use std::path::Path;
 
 /// One point of a series, with an optional interval drawn as a vertical bar.
@@ -26,9 +29,21 @@ pub struct Series {
     pub label: String,
     /// Points in drawing order.
     pub points: Vec<Point>,
-    /// Markers only, no line between them (and no horizontal dodge: a scatter plot's x is
-    /// data, not a category).
-    pub markers_only: bool,
+    /// How the points are drawn.
+    pub style: Style,
+}
+
+/// How a series' points are drawn.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Style {
+    /// A line through markers (with interval bars): a curve over categories.
+    #[default]
+    LineAndMarkers,
+    /// Markers only, no line between them and no horizontal dodge: a scatter plot's group,
+    /// whose x is data, not a category.
+    Markers,
+    /// A line without markers: a fit drawn over a scatter plot.
+    Line,
 }
 
 /// A line chart.
@@ -61,38 +76,57 @@ const PALETTE: [[u8; 3]; 8] = [
     [240, 228, 66],
 ];
 
-/// Width of the plot area (the legend to its right grows with the longest label).
-const PLOT_W: usize = 490;
+/// Width of the chart part (axes, labels, plot); the legend to its right grows with the
+/// longest label.
+const CHART_W: usize = 600;
 const HEIGHT: usize = 480;
-const LEFT: usize = 80;
-const TOP: usize = 60;
-const BOTTOM: usize = 56;
-const MIN_LEGEND: usize = 230;
-const SCALE: usize = 2;
+const MIN_LEGEND: usize = 200;
+/// Text sizes in lines of [`crate::font::LINE_HEIGHT`] pixels (plotters takes pixels).
+const TITLE_PX: u32 = 20;
+const LABEL_PX: u32 = 16;
+const TICK_PX: u32 = 14;
+/// Legend text size in font lines (16 px).
+const LEGEND_SIZE: usize = 2;
+const LEGEND_SWATCH: usize = 26;
+const LEGEND_ROW: i32 = 24;
 
-/// Where things go: the plot rectangle and the data-to-pixel maps.
+/// An axis from `lo` to `hi` whose ticks (grid lines and labels) are exactly `ticks`: the
+/// demonstration counts of a sample-efficiency curve, not plotters' own round numbers.
+#[derive(Clone)]
+struct Ticked {
+    lo: f64,
+    hi: f64,
+    ticks: Vec<f64>,
+}
+
+impl plotters::coord::ranged1d::Ranged for Ticked {
+    type FormatOption = plotters::coord::ranged1d::DefaultFormatting;
+    type ValueType = f64;
+
+    fn map(&self, v: &f64, limit: (i32, i32)) -> i32 {
+        let f = (v - self.lo) / (self.hi - self.lo);
+        limit.0 + (f * (limit.1 - limit.0) as f64).round() as i32
+    }
+
+    fn key_points<H: plotters::coord::ranged1d::KeyPointHint>(&self, hint: H) -> Vec<f64> {
+        if hint.max_num_points() == 0 {
+            return Vec::new();
+        }
+        self.ticks.clone()
+    }
+
+    fn range(&self) -> std::ops::Range<f64> {
+        self.lo..self.hi
+    }
+}
+
+/// The axes' ranges and the x ticks.
 struct Layout {
     x0: f64,
     x1: f64,
     y0: f64,
     y1: f64,
     x_ticks: Vec<f64>,
-    y_ticks: Vec<f64>,
-}
-
-impl Layout {
-    fn plot_w() -> f64 {
-        PLOT_W as f64
-    }
-    fn plot_h() -> f64 {
-        (HEIGHT - TOP - BOTTOM) as f64
-    }
-    fn px(&self, x: f64) -> f64 {
-        LEFT as f64 + (x - self.x0) / (self.x1 - self.x0) * Self::plot_w()
-    }
-    fn py(&self, y: f64) -> f64 {
-        TOP as f64 + (self.y1 - y) / (self.y1 - self.y0) * Self::plot_h()
-    }
 }
 
 /// About five round-numbered ticks covering [lo, hi].
@@ -123,16 +157,27 @@ fn tick_label(v: f64) -> String {
     }
 }
 
+fn rgb(c: [u8; 3]) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
+}
+
+/// A plotters error with the backend's error inside, as anyhow's.
+fn drawing<E: std::error::Error + Send + Sync + 'static>(
+    e: DrawingAreaErrorKind<E>,
+) -> anyhow::Error {
+    anyhow!("drawing a chart: {e}")
+}
+
 impl Chart {
-    /// Canvas width: the plot plus a legend wide enough for every label.
+    /// Canvas width: the chart plus a legend wide enough for every label.
     fn width(&self) -> usize {
         let longest = self
             .series
             .iter()
-            .map(|s| text_width(&s.label, SCALE))
+            .map(|s| text_width(&s.label, LEGEND_SIZE))
             .max()
             .unwrap_or(0);
-        LEFT + PLOT_W + MIN_LEGEND.max(longest + 60)
+        CHART_W + MIN_LEGEND.max(longest + LEGEND_SWATCH + 40)
     }
 
     fn layout(&self) -> Layout {
@@ -155,18 +200,17 @@ impl Chart {
         if !x0.is_finite() {
             (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
         }
-        if let Some((a, b)) = self.y_range {
-            (y0, y1) = (a, b);
-        }
         if x1 - x0 < 1e-12 {
             (x0, x1) = (x0 - 1.0, x1 + 1.0);
         }
         if y1 - y0 < 1e-12 {
             (y0, y1) = (y0 - 0.5, y1 + 0.5);
         }
+        // The data's own range gets a margin too, so that its extremes are not on the frame.
+        let y_pad = (y1 - y0) * 0.05;
+        (y0, y1) = self.y_range.unwrap_or((y0 - y_pad, y1 + y_pad));
         // A margin so that end points and their bars are not drawn on the frame.
         let pad = (x1 - x0) * 0.05;
-        let y_ticks = nice_ticks(y0, y1);
         let x_ticks = self.x_ticks.clone().unwrap_or_else(|| nice_ticks(x0, x1));
         Layout {
             x0: x0 - pad,
@@ -174,7 +218,6 @@ impl Chart {
             y0,
             y1,
             x_ticks,
-            y_ticks,
         }
     }
 
@@ -182,251 +225,159 @@ impl Chart {
     /// bars stay visible side by side.
     fn dodge(&self, i: usize) -> f64 {
         const STEP: f64 = 4.0;
-        if self.series.iter().any(|s| s.markers_only) {
+        if self.series.iter().any(|s| s.style != Style::LineAndMarkers) {
             return 0.0;
         }
         (i as f64 - (self.series.len() as f64 - 1.0) / 2.0) * STEP
     }
 
-    fn color(i: usize) -> [u8; 3] {
-        PALETTE[i % PALETTE.len()]
+    fn color(i: usize) -> RGBColor {
+        rgb(PALETTE[i % PALETTE.len()])
+    }
+
+    /// Draw the chart on `root` (any plotters backend).
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        crate::font::register();
+        root.fill(&WHITE).map_err(drawing)?;
+        let (area, legend) = root.split_horizontally(CHART_W as i32);
+        let l = self.layout();
+        let y_ticks = nice_ticks(l.y0, l.y1);
+        let mut chart = ChartBuilder::on(&area)
+            .caption(&self.title, (FAMILY, TITLE_PX))
+            .margin(14)
+            .x_label_area_size(48)
+            .y_label_area_size(68)
+            .build_cartesian_2d(
+                Ticked {
+                    lo: l.x0,
+                    hi: l.x1,
+                    ticks: l.x_ticks.clone(),
+                },
+                Ticked {
+                    lo: l.y0,
+                    hi: l.y1,
+                    ticks: y_ticks,
+                },
+            )
+            .map_err(drawing)?;
+        chart
+            .configure_mesh()
+            .x_desc(&self.x_label)
+            .y_desc(&self.y_label)
+            .x_label_formatter(&|v| tick_label(*v))
+            .y_label_formatter(&|v| tick_label(*v))
+            .label_style((FAMILY, TICK_PX))
+            .axis_desc_style((FAMILY, LABEL_PX))
+            .bold_line_style(RGBColor(224, 224, 224))
+            .light_line_style(TRANSPARENT)
+            .draw()
+            .map_err(drawing)?;
+        // Pixels to data units on x, for the dodge.
+        let plot_px = chart.plotting_area().dim_in_pixel().0.max(1) as f64;
+        let per_px = (l.x1 - l.x0) / plot_px;
+        for (i, series) in self.series.iter().enumerate() {
+            let color = Self::color(i);
+            let dx = self.dodge(i) * per_px;
+            let pts: Vec<&Point> = series
+                .points
+                .iter()
+                .filter(|p| p.x.is_finite() && p.y.is_finite())
+                .collect();
+            if series.style != Style::Markers {
+                let line = pts.iter().map(|p| (p.x + dx, p.y));
+                chart
+                    .draw_series(LineSeries::new(line, color.stroke_width(2)))
+                    .map_err(drawing)?;
+            }
+            let bars = pts.iter().filter_map(|p| {
+                let (lo, hi) = p.interval?;
+                Some(ErrorBar::new_vertical(
+                    p.x + dx,
+                    lo,
+                    p.y,
+                    hi,
+                    color.stroke_width(2),
+                    9,
+                ))
+            });
+            chart.draw_series(bars).map_err(drawing)?;
+            if series.style != Style::Line {
+                let marks = pts
+                    .iter()
+                    .map(|p| Circle::new((p.x + dx, p.y), 4, color.filled()));
+                chart.draw_series(marks).map_err(drawing)?;
+            }
+        }
+        self.draw_legend(&legend)
+    }
+
+    /// One row per series: a swatch in its colour, then its label.
+    fn draw_legend<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> Result<()>
+    where
+        DB::ErrorType: 'static,
+    {
+        let px = (LEGEND_SIZE * crate::font::LINE_HEIGHT) as i32;
+        let style = TextStyle::from((FAMILY, px)).color(&BLACK);
+        for (i, series) in self.series.iter().enumerate() {
+            let y = 60 + LEGEND_ROW * i as i32;
+            let color = Self::color(i);
+            let (a, b) = ((4, y + px / 2), (4 + LEGEND_SWATCH as i32, y + px / 2));
+            if series.style == Style::Markers {
+                area.draw(&Circle::new(((a.0 + b.0) / 2, a.1), 5, color.filled()))
+            } else {
+                area.draw(&PathElement::new(vec![a, b], color.stroke_width(3)))
+            }
+            .map_err(drawing)?;
+            area.draw(&Text::new(
+                series.label.clone(),
+                (LEGEND_SWATCH as i32 + 12, y),
+                style.clone(),
+            ))
+            .map_err(drawing)?;
+        }
+        Ok(())
     }
 
     /// The chart as an SVG document.
-    pub fn svg(&self) -> String {
-        let l = self.layout();
-        let mut s = String::new();
-        let esc = |t: &str| {
-            t.replace('&', "&amp;")
-                .replace('<', "&lt;")
-                .replace('>', "&gt;")
-        };
-        let rgb = |c: [u8; 3]| format!("rgb({},{},{})", c[0], c[1], c[2]);
-        let width = self.width();
-        let _ = writeln!(
-            s,
-            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{HEIGHT}" viewBox="0 0 {width} {HEIGHT}" font-family="sans-serif" font-size="13">"#
-        );
-        let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-        let _ = writeln!(
-            s,
-            r#"<text x="{}" y="26" font-size="16" text-anchor="middle">{}</text>"#,
-            LEFT as f64 + Layout::plot_w() / 2.0,
-            esc(&self.title)
-        );
-        let (top, bottom) = (TOP as f64, TOP as f64 + Layout::plot_h());
-        let (left, right) = (LEFT as f64, LEFT as f64 + Layout::plot_w());
-        for &t in &l.y_ticks {
-            let y = l.py(t);
-            let _ = writeln!(
-                s,
-                r##"<line x1="{left}" y1="{y:.1}" x2="{right}" y2="{y:.1}" stroke="#e0e0e0"/><text x="{}" y="{:.1}" text-anchor="end">{}</text>"##,
-                left - 6.0,
-                y + 4.0,
-                tick_label(t)
-            );
+    pub fn svg(&self) -> Result<String> {
+        let mut text = String::new();
+        {
+            let size = (self.width() as u32, HEIGHT as u32);
+            let root = SVGBackend::with_string(&mut text, size).into_drawing_area();
+            self.draw(&root)?;
+            root.present().map_err(drawing)?;
         }
-        for &t in &l.x_ticks {
-            let x = l.px(t);
-            let _ = writeln!(
-                s,
-                r##"<line x1="{x:.1}" y1="{bottom}" x2="{x:.1}" y2="{:.1}" stroke="black"/><text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"##,
-                bottom + 5.0,
-                bottom + 20.0,
-                tick_label(t)
-            );
-        }
-        let _ = writeln!(
-            s,
-            r#"<rect x="{left}" y="{top}" width="{}" height="{}" fill="none" stroke="black"/>"#,
-            Layout::plot_w(),
-            Layout::plot_h()
-        );
-        let _ = writeln!(
-            s,
-            r#"<text x="{:.1}" y="{}" text-anchor="middle">{}</text>"#,
-            left + Layout::plot_w() / 2.0,
-            HEIGHT - 12,
-            esc(&self.x_label)
-        );
-        let _ = writeln!(
-            s,
-            r#"<text x="18" y="{:.1}" text-anchor="middle" transform="rotate(-90 18 {:.1})">{}</text>"#,
-            top + Layout::plot_h() / 2.0,
-            top + Layout::plot_h() / 2.0,
-            esc(&self.y_label)
-        );
-        for (i, series) in self.series.iter().enumerate() {
-            let c = rgb(Self::color(i));
-            let pts: Vec<String> = series
-                .points
-                .iter()
-                .map(|p| format!("{:.1},{:.1}", l.px(p.x) + self.dodge(i), l.py(p.y)))
-                .collect();
-            if !series.markers_only {
-                let _ = writeln!(
-                    s,
-                    r#"<polyline points="{}" fill="none" stroke="{c}" stroke-width="2"/>"#,
-                    pts.join(" ")
-                );
-            }
-            for p in &series.points {
-                let (x, y) = (l.px(p.x) + self.dodge(i), l.py(p.y));
-                if let Some((lo, hi)) = p.interval {
-                    let (a, b) = (l.py(lo), l.py(hi));
-                    let _ = writeln!(
-                        s,
-                        r#"<path d="M{x:.1},{a:.1}V{b:.1}M{:.1},{a:.1}h8M{:.1},{b:.1}h8" stroke="{c}" fill="none"/>"#,
-                        x - 4.0,
-                        x - 4.0
-                    );
-                }
-                let _ = writeln!(s, r#"<circle cx="{x:.1}" cy="{y:.1}" r="3.5" fill="{c}"/>"#);
-            }
-            let ly = top + 10.0 + 22.0 * i as f64;
-            let _ = writeln!(
-                s,
-                r#"<line x1="{:.1}" y1="{ly:.1}" x2="{:.1}" y2="{ly:.1}" stroke="{c}" stroke-width="3"/><text x="{:.1}" y="{:.1}">{}</text>"#,
-                right + 14.0,
-                right + 38.0,
-                right + 44.0,
-                ly + 4.0,
-                esc(&series.label)
-            );
-        }
-        s.push_str("</svg>\n");
-        s
+        Ok(text)
     }
 
-    /// The chart drawn on a canvas (built-in bitmap font).
-    pub fn canvas(&self) -> Canvas {
-        let l = self.layout();
-        let mut c = Canvas::new(self.width(), HEIGHT, [255, 255, 255]);
-        let black = [0, 0, 0];
-        let grey = [224, 224, 224];
-        let (top, bottom) = (TOP as f64, TOP as f64 + Layout::plot_h());
-        let (left, right) = (LEFT as f64, LEFT as f64 + Layout::plot_w());
-        let th = GLYPH_HEIGHT * SCALE;
-        let title_x = (LEFT as f64 + Layout::plot_w() / 2.0) as usize;
-        c.text(
-            title_x.saturating_sub(text_width(&self.title, SCALE) / 2),
-            10,
-            &self.title,
-            black,
-            SCALE,
-        );
-        for &t in &l.y_ticks {
-            let y = l.py(t);
-            line(&mut c, (left, y), (right, y), grey, 1);
-            let label = tick_label(t);
-            let w = text_width(&label, SCALE);
-            c.text(
-                LEFT.saturating_sub(w + 8),
-                (y as usize).saturating_sub(th / 2),
-                &label,
-                black,
-                SCALE,
-            );
+    /// The chart as an RGB raster.
+    pub fn canvas(&self) -> Result<Canvas> {
+        let (w, h) = (self.width(), HEIGHT);
+        let mut data = vec![255u8; w * h * 3];
+        {
+            let root =
+                BitMapBackend::with_buffer(&mut data, (w as u32, h as u32)).into_drawing_area();
+            self.draw(&root)?;
+            root.present().map_err(drawing)?;
         }
-        for &t in &l.x_ticks {
-            let x = l.px(t);
-            line(&mut c, (x, bottom), (x, bottom + 5.0), black, 1);
-            let label = tick_label(t);
-            let w = text_width(&label, SCALE);
-            c.text(
-                (x as usize).saturating_sub(w / 2),
-                bottom as usize + 9,
-                &label,
-                black,
-                SCALE,
-            );
-        }
-        for (a, b) in [
-            ((left, top), (right, top)),
-            ((right, top), (right, bottom)),
-            ((right, bottom), (left, bottom)),
-            ((left, bottom), (left, top)),
-        ] {
-            line(&mut c, a, b, black, 1);
-        }
-        let xl = text_width(&self.x_label, SCALE);
-        c.text(
-            (left + Layout::plot_w() / 2.0) as usize - (xl / 2).min(LEFT),
-            HEIGHT - th - 6,
-            &self.x_label,
-            black,
-            SCALE,
-        );
-        // The y label reads horizontally above the axis (the bitmap font does not rotate).
-        c.text(8, TOP - th - 6, &self.y_label, black, SCALE);
-        for (i, series) in self.series.iter().enumerate() {
-            let col = Self::color(i);
-            let pts: Vec<(f64, f64)> = series
-                .points
-                .iter()
-                .map(|p| (l.px(p.x) + self.dodge(i), l.py(p.y)))
-                .collect();
-            if !series.markers_only {
-                for w in pts.windows(2) {
-                    line(&mut c, w[0], w[1], col, 2);
-                }
-            }
-            for (p, &(x, y)) in series.points.iter().zip(&pts) {
-                if let Some((lo, hi)) = p.interval {
-                    let (a, b) = (l.py(lo), l.py(hi));
-                    line(&mut c, (x, a), (x, b), col, 1);
-                    line(&mut c, (x - 4.0, a), (x + 4.0, a), col, 1);
-                    line(&mut c, (x - 4.0, b), (x + 4.0, b), col, 1);
-                }
-                let (xi, yi) = (x.round() as usize, y.round() as usize);
-                c.fill_rect(xi.saturating_sub(3), yi.saturating_sub(3), 7, 7, col);
-            }
-            let ly = TOP + 10 + 22 * i;
-            line(
-                &mut c,
-                (right + 14.0, ly as f64),
-                (right + 38.0, ly as f64),
-                col,
-                3,
-            );
-            c.text(
-                right as usize + 44,
-                ly.saturating_sub(th / 2),
-                &series.label,
-                black,
-                SCALE,
-            );
-        }
-        c
+        Ok(Canvas {
+            width: w,
+            height: h,
+            data,
+        })
     }
 
     /// Write `stem.png` and `stem.svg`.
     pub fn write(&self, stem: &Path) -> Result<()> {
-        crate::png_io::write_png(&stem.with_extension("png"), &self.canvas())?;
+        crate::png_io::write_png(&stem.with_extension("png"), &self.canvas()?)?;
         let svg = stem.with_extension("svg");
         let tmp = svg.with_extension(format!("svg.tmp{}", std::process::id()));
-        std::fs::write(&tmp, self.svg())?;
+        std::fs::write(&tmp, self.svg()?)?;
         std::fs::rename(&tmp, &svg)?;
         Ok(())
-    }
-}
-
-/// A straight line `width` pixels thick (square brush stepped along the longer axis).
-fn line(c: &mut Canvas, a: (f64, f64), b: (f64, f64), color: [u8; 3], width: usize) {
-    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
-    let n = dx.abs().max(dy.abs()).ceil().max(1.0) as usize;
-    let half = (width as isize - 1) / 2;
-    for i in 0..=n {
-        let t = i as f64 / n as f64;
-        let (x, y) = (
-            (a.0 + dx * t).round() as isize,
-            (a.1 + dy * t).round() as isize,
-        );
-        for oy in -half..width as isize - half {
-            for ox in -half..width as isize - half {
-                c.set_pixel(x + ox, y + oy, color);
-            }
-        }
     }
 }
 
@@ -487,41 +438,54 @@ mod tests {
     }
 
     #[test]
-    fn svg_holds_every_series_point_and_escaped_label() {
-        let s = chart().svg();
+    fn svg_holds_labels_ticks_markers_and_escaped_text() {
+        let s = chart().svg().unwrap();
         assert!(s.starts_with("<svg") && s.trim_end().ends_with("</svg>"));
-        assert_eq!(s.matches("<polyline").count(), 2);
-        assert_eq!(s.matches("<circle").count(), 3);
-        assert!(s.contains("+ Mask &lt;w=0.5&gt;"));
-        // Two interval bars.
-        assert_eq!(s.matches("<path").count(), 2);
+        for text in [
+            "success vs demos",
+            "demonstrations",
+            "success rate",
+            "Baseline",
+            "+ Mask &lt;w=0.5&gt;",
+        ] {
+            assert!(s.contains(text), "no {text:?} in the SVG");
+        }
+        // The x ticks are the demonstration counts, exactly.
+        let tick = |t: &str| s.contains(&format!(">\n{t}\n</text>"));
+        assert!(tick("25") && tick("50") && tick("100") && !tick("75"));
+        // Three filled markers (the error bars mark their centres with outlines).
+        let filled = s
+            .lines()
+            .filter(|l| l.starts_with("<circle") && l.contains(r#"stroke="none""#))
+            .count();
+        assert_eq!(filled, 3);
     }
 
     #[test]
-    fn canvas_draws_points_where_the_layout_puts_them() {
-        let ch = chart();
-        let c = ch.canvas();
-        let l = ch.layout();
-        let at = |x: f64, y: f64, i: usize| {
-            let px = (l.px(x) + ch.dodge(i)).round() as usize;
-            c.pixel(px, l.py(y).round() as usize)
-        };
-        assert_eq!(at(100.0, 0.8, 0), Some(PALETTE[0]));
-        assert_eq!(at(25.0, 0.4, 1), Some(PALETTE[1]));
-        assert_eq!(ch.dodge(0), -ch.dodge(1));
-        // Far from any line, in the plot: background or grid only.
-        let p = c.pixel(l.px(60.0) as usize, l.py(0.05) as usize).unwrap();
-        assert!(p == [255, 255, 255] || p == [224, 224, 224], "{p:?}");
+    fn png_is_anti_aliased_and_draws_in_the_palette() {
+        let c = chart().canvas().unwrap();
+        assert_eq!((c.width, c.height), (chart().width(), HEIGHT));
+        let colors: std::collections::BTreeSet<[u8; 3]> =
+            c.data.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
+        assert!(colors.contains(&PALETTE[1]), "the second series' colour");
+        assert!(
+            colors.len() > 50,
+            "text and lines blend: {} colours",
+            colors.len()
+        );
     }
 
     #[test]
     fn the_legend_grows_to_fit_long_labels() {
         let mut ch = chart();
-        assert_eq!(ch.canvas().width, LEFT + PLOT_W + MIN_LEGEND);
-        ch.series[0].label = "+ Optical Flow Estimation (w = 0.5)".into();
-        let c = ch.canvas();
-        assert!(c.width >= LEFT + PLOT_W + text_width(&ch.series[0].label, SCALE) + 44);
-        assert!(ch.svg().contains(&format!("width=\"{}\"", c.width)));
+        assert_eq!(ch.width(), CHART_W + MIN_LEGEND);
+        ch.series[0].label = "+ Optical Flow Estimation (w = 0.5), the long one".into();
+        assert!(ch.width() >= CHART_W + text_width(&ch.series[0].label, LEGEND_SIZE));
+        assert!(
+            ch.svg()
+                .unwrap()
+                .contains(&format!("width=\"{}\"", ch.width()))
+        );
     }
 
     #[test]

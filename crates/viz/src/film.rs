@@ -6,7 +6,7 @@ use manirep_data::Image;
 
 use crate::canvas::Canvas;
 use crate::color::{flow_color, id_color};
-use crate::font::{GLYPH_HEIGHT, text_width};
+use crate::font::{LINE_HEIGHT, text_width};
 
 /// Background of the strip: dark grey, so that white (still) flow pixels stand out.
 pub(crate) const BACKGROUND: [u8; 3] = [34, 36, 40];
@@ -18,10 +18,10 @@ pub(crate) const MASK_COLOR: [u8; 3] = [255, 60, 255];
 pub(crate) const MARGIN: usize = 8;
 /// Space between columns and between the pictures of one column.
 pub(crate) const GAP: usize = 4;
-/// Scale of the 5x7 font for every piece of text.
+/// Size of every piece of text, in lines of [`LINE_HEIGHT`] pixels.
 pub(crate) const TEXT_SCALE: usize = 2;
 /// Height of one line of text.
-pub(crate) const LINE: usize = GLYPH_HEIGHT * TEXT_SCALE;
+pub(crate) const LINE: usize = LINE_HEIGHT * TEXT_SCALE;
 /// Radius of the flow colour wheel in the legend.
 const WHEEL_RADIUS: usize = 40;
 

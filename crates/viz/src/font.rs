@@ -1,138 +1,106 @@
-//! A 5x7 bitmap font for printable ASCII (32..=126), drawn for this crate.
+//! The one typeface of every picture: DejaVu Sans (`fonts/DejaVuSans.ttf`, its licence beside
+//! it), embedded in the binary so that charts and filmstrips look the same on every machine.
+//! Charts draw it through plotters ([`register`]); canvases rasterise it anti-aliased
+//! ([`draw`]).
 //!
-//! Each glyph is nine rows, top to bottom: capitals and digits fill the top seven (a 5x7 face),
-//! the last two hold the descenders of g, j, p, q, y and the tails of ',' and ';'. In each row
-//! bit 4 is the leftmost column and bit 0 the rightmost. A line of text is [`GLYPH_HEIGHT`]
-//! font pixels tall, descenders included.
+//! Text sizes are in lines: a size-`s` line of text is [`LINE_HEIGHT`]` * s` pixels tall,
+//! ascenders and descenders included.
 
-/// Glyph width in font pixels.
-pub const GLYPH_WIDTH: usize = 5;
-/// Glyph height in font pixels: seven above the baseline, two for descenders.
-pub const GLYPH_HEIGHT: usize = 9;
-/// Horizontal distance from one glyph to the next in font pixels (glyph plus one blank column).
-pub const GLYPH_ADVANCE: usize = GLYPH_WIDTH + 1;
+use crate::canvas::Canvas;
+use ab_glyph::{Font, FontRef, PxScale, ScaleFont};
+use std::sync::OnceLock;
 
-const FIRST: u8 = b' ';
-const LAST: u8 = b'~';
+/// The embedded font file.
+pub static DEJAVU_SANS: &[u8] = include_bytes!("../fonts/DejaVuSans.ttf");
 
-#[rustfmt::skip]
-const GLYPHS: [[u8; GLYPH_HEIGHT]; (LAST - FIRST + 1) as usize] = [
-    [0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000], // ' '
-    [0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b00000, 0b00100, 0b00000, 0b00000], // '!'
-    [0b01010, 0b01010, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000], // '"'
-    [0b01010, 0b01010, 0b11111, 0b01010, 0b11111, 0b01010, 0b01010, 0b00000, 0b00000], // '#'
-    [0b00100, 0b01111, 0b10100, 0b01110, 0b00101, 0b11110, 0b00100, 0b00000, 0b00000], // '$'
-    [0b11001, 0b11010, 0b00010, 0b00100, 0b01000, 0b01011, 0b10011, 0b00000, 0b00000], // '%'
-    [0b01100, 0b10010, 0b10100, 0b01000, 0b10101, 0b10010, 0b01101, 0b00000, 0b00000], // '&'
-    [0b00100, 0b00100, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000], // '\''
-    [0b00010, 0b00100, 0b01000, 0b01000, 0b01000, 0b00100, 0b00010, 0b00000, 0b00000], // '('
-    [0b01000, 0b00100, 0b00010, 0b00010, 0b00010, 0b00100, 0b01000, 0b00000, 0b00000], // ')'
-    [0b00000, 0b00100, 0b10101, 0b01110, 0b10101, 0b00100, 0b00000, 0b00000, 0b00000], // '*'
-    [0b00000, 0b00100, 0b00100, 0b11111, 0b00100, 0b00100, 0b00000, 0b00000, 0b00000], // '+'
-    [0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00110, 0b00110, 0b00100, 0b01000], // ','
-    [0b00000, 0b00000, 0b00000, 0b11111, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000], // '-'
-    [0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b01100, 0b01100, 0b00000, 0b00000], // '.'
-    [0b00001, 0b00001, 0b00010, 0b00100, 0b01000, 0b10000, 0b10000, 0b00000, 0b00000], // '/'
-    [0b01110, 0b10001, 0b10011, 0b10101, 0b11001, 0b10001, 0b01110, 0b00000, 0b00000], // '0'
-    [0b00100, 0b01100, 0b00100, 0b00100, 0b00100, 0b00100, 0b01110, 0b00000, 0b00000], // '1'
-    [0b01110, 0b10001, 0b00001, 0b00010, 0b00100, 0b01000, 0b11111, 0b00000, 0b00000], // '2'
-    [0b11111, 0b00010, 0b00100, 0b00010, 0b00001, 0b10001, 0b01110, 0b00000, 0b00000], // '3'
-    [0b00010, 0b00110, 0b01010, 0b10010, 0b11111, 0b00010, 0b00010, 0b00000, 0b00000], // '4'
-    [0b11111, 0b10000, 0b11110, 0b00001, 0b00001, 0b10001, 0b01110, 0b00000, 0b00000], // '5'
-    [0b00110, 0b01000, 0b10000, 0b11110, 0b10001, 0b10001, 0b01110, 0b00000, 0b00000], // '6'
-    [0b11111, 0b00001, 0b00010, 0b00100, 0b01000, 0b01000, 0b01000, 0b00000, 0b00000], // '7'
-    [0b01110, 0b10001, 0b10001, 0b01110, 0b10001, 0b10001, 0b01110, 0b00000, 0b00000], // '8'
-    [0b01110, 0b10001, 0b10001, 0b01111, 0b00001, 0b00010, 0b01100, 0b00000, 0b00000], // '9'
-    [0b00000, 0b01100, 0b01100, 0b00000, 0b01100, 0b01100, 0b00000, 0b00000, 0b00000], // ':'
-    [0b00000, 0b01100, 0b01100, 0b00000, 0b00000, 0b01100, 0b01100, 0b00100, 0b01000], // ';'
-    [0b00010, 0b00100, 0b01000, 0b10000, 0b01000, 0b00100, 0b00010, 0b00000, 0b00000], // '<'
-    [0b00000, 0b00000, 0b11111, 0b00000, 0b11111, 0b00000, 0b00000, 0b00000, 0b00000], // '='
-    [0b01000, 0b00100, 0b00010, 0b00001, 0b00010, 0b00100, 0b01000, 0b00000, 0b00000], // '>'
-    [0b01110, 0b10001, 0b00001, 0b00010, 0b00100, 0b00000, 0b00100, 0b00000, 0b00000], // '?'
-    [0b01110, 0b10001, 0b10111, 0b10101, 0b10111, 0b10000, 0b01111, 0b00000, 0b00000], // '@'
-    [0b01110, 0b10001, 0b10001, 0b11111, 0b10001, 0b10001, 0b10001, 0b00000, 0b00000], // 'A'
-    [0b11110, 0b10001, 0b10001, 0b11110, 0b10001, 0b10001, 0b11110, 0b00000, 0b00000], // 'B'
-    [0b01110, 0b10001, 0b10000, 0b10000, 0b10000, 0b10001, 0b01110, 0b00000, 0b00000], // 'C'
-    [0b11110, 0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b11110, 0b00000, 0b00000], // 'D'
-    [0b11111, 0b10000, 0b10000, 0b11110, 0b10000, 0b10000, 0b11111, 0b00000, 0b00000], // 'E'
-    [0b11111, 0b10000, 0b10000, 0b11110, 0b10000, 0b10000, 0b10000, 0b00000, 0b00000], // 'F'
-    [0b01110, 0b10001, 0b10000, 0b10111, 0b10001, 0b10001, 0b01111, 0b00000, 0b00000], // 'G'
-    [0b10001, 0b10001, 0b10001, 0b11111, 0b10001, 0b10001, 0b10001, 0b00000, 0b00000], // 'H'
-    [0b01110, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b01110, 0b00000, 0b00000], // 'I'
-    [0b00111, 0b00010, 0b00010, 0b00010, 0b00010, 0b10010, 0b01100, 0b00000, 0b00000], // 'J'
-    [0b10001, 0b10010, 0b10100, 0b11000, 0b10100, 0b10010, 0b10001, 0b00000, 0b00000], // 'K'
-    [0b10000, 0b10000, 0b10000, 0b10000, 0b10000, 0b10000, 0b11111, 0b00000, 0b00000], // 'L'
-    [0b10001, 0b11011, 0b10101, 0b10101, 0b10001, 0b10001, 0b10001, 0b00000, 0b00000], // 'M'
-    [0b10001, 0b10001, 0b11001, 0b10101, 0b10011, 0b10001, 0b10001, 0b00000, 0b00000], // 'N'
-    [0b01110, 0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b01110, 0b00000, 0b00000], // 'O'
-    [0b11110, 0b10001, 0b10001, 0b11110, 0b10000, 0b10000, 0b10000, 0b00000, 0b00000], // 'P'
-    [0b01110, 0b10001, 0b10001, 0b10001, 0b10101, 0b10010, 0b01101, 0b00000, 0b00000], // 'Q'
-    [0b11110, 0b10001, 0b10001, 0b11110, 0b10100, 0b10010, 0b10001, 0b00000, 0b00000], // 'R'
-    [0b01111, 0b10000, 0b10000, 0b01110, 0b00001, 0b00001, 0b11110, 0b00000, 0b00000], // 'S'
-    [0b11111, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b00000, 0b00000], // 'T'
-    [0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b01110, 0b00000, 0b00000], // 'U'
-    [0b10001, 0b10001, 0b10001, 0b10001, 0b10001, 0b01010, 0b00100, 0b00000, 0b00000], // 'V'
-    [0b10001, 0b10001, 0b10001, 0b10101, 0b10101, 0b10101, 0b01010, 0b00000, 0b00000], // 'W'
-    [0b10001, 0b10001, 0b01010, 0b00100, 0b01010, 0b10001, 0b10001, 0b00000, 0b00000], // 'X'
-    [0b10001, 0b10001, 0b01010, 0b00100, 0b00100, 0b00100, 0b00100, 0b00000, 0b00000], // 'Y'
-    [0b11111, 0b00001, 0b00010, 0b00100, 0b01000, 0b10000, 0b11111, 0b00000, 0b00000], // 'Z'
-    [0b01110, 0b01000, 0b01000, 0b01000, 0b01000, 0b01000, 0b01110, 0b00000, 0b00000], // '['
-    [0b10000, 0b10000, 0b01000, 0b00100, 0b00010, 0b00001, 0b00001, 0b00000, 0b00000], // '\\'
-    [0b01110, 0b00010, 0b00010, 0b00010, 0b00010, 0b00010, 0b01110, 0b00000, 0b00000], // ']'
-    [0b00100, 0b01010, 0b10001, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000], // '^'
-    [0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b11111, 0b00000], // '_'
-    [0b01000, 0b00100, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000, 0b00000], // '`'
-    [0b00000, 0b00000, 0b01110, 0b00001, 0b01111, 0b10001, 0b01111, 0b00000, 0b00000], // 'a'
-    [0b10000, 0b10000, 0b10110, 0b11001, 0b10001, 0b10001, 0b11110, 0b00000, 0b00000], // 'b'
-    [0b00000, 0b00000, 0b01110, 0b10000, 0b10000, 0b10001, 0b01110, 0b00000, 0b00000], // 'c'
-    [0b00001, 0b00001, 0b01101, 0b10011, 0b10001, 0b10001, 0b01111, 0b00000, 0b00000], // 'd'
-    [0b00000, 0b00000, 0b01110, 0b10001, 0b11111, 0b10000, 0b01110, 0b00000, 0b00000], // 'e'
-    [0b00110, 0b01001, 0b01000, 0b11100, 0b01000, 0b01000, 0b01000, 0b00000, 0b00000], // 'f'
-    [0b00000, 0b00000, 0b01111, 0b10001, 0b10001, 0b10001, 0b01111, 0b00001, 0b01110], // 'g'
-    [0b10000, 0b10000, 0b10110, 0b11001, 0b10001, 0b10001, 0b10001, 0b00000, 0b00000], // 'h'
-    [0b00100, 0b00000, 0b01100, 0b00100, 0b00100, 0b00100, 0b01110, 0b00000, 0b00000], // 'i'
-    [0b00010, 0b00000, 0b00110, 0b00010, 0b00010, 0b00010, 0b00010, 0b10010, 0b01100], // 'j'
-    [0b10000, 0b10000, 0b10010, 0b10100, 0b11000, 0b10100, 0b10010, 0b00000, 0b00000], // 'k'
-    [0b01100, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b01110, 0b00000, 0b00000], // 'l'
-    [0b00000, 0b00000, 0b11010, 0b10101, 0b10101, 0b10001, 0b10001, 0b00000, 0b00000], // 'm'
-    [0b00000, 0b00000, 0b10110, 0b11001, 0b10001, 0b10001, 0b10001, 0b00000, 0b00000], // 'n'
-    [0b00000, 0b00000, 0b01110, 0b10001, 0b10001, 0b10001, 0b01110, 0b00000, 0b00000], // 'o'
-    [0b00000, 0b00000, 0b11110, 0b10001, 0b10001, 0b10001, 0b11110, 0b10000, 0b10000], // 'p'
-    [0b00000, 0b00000, 0b01111, 0b10001, 0b10001, 0b10001, 0b01111, 0b00001, 0b00001], // 'q'
-    [0b00000, 0b00000, 0b10110, 0b11001, 0b10000, 0b10000, 0b10000, 0b00000, 0b00000], // 'r'
-    [0b00000, 0b00000, 0b01111, 0b10000, 0b01110, 0b00001, 0b11110, 0b00000, 0b00000], // 's'
-    [0b01000, 0b01000, 0b11100, 0b01000, 0b01000, 0b01001, 0b00110, 0b00000, 0b00000], // 't'
-    [0b00000, 0b00000, 0b10001, 0b10001, 0b10001, 0b10011, 0b01101, 0b00000, 0b00000], // 'u'
-    [0b00000, 0b00000, 0b10001, 0b10001, 0b10001, 0b01010, 0b00100, 0b00000, 0b00000], // 'v'
-    [0b00000, 0b00000, 0b10001, 0b10001, 0b10101, 0b10101, 0b01010, 0b00000, 0b00000], // 'w'
-    [0b00000, 0b00000, 0b10001, 0b01010, 0b00100, 0b01010, 0b10001, 0b00000, 0b00000], // 'x'
-    [0b00000, 0b00000, 0b10001, 0b10001, 0b10001, 0b10011, 0b01101, 0b00001, 0b01110], // 'y'
-    [0b00000, 0b00000, 0b11111, 0b00010, 0b00100, 0b01000, 0b11111, 0b00000, 0b00000], // 'z'
-    [0b00010, 0b00100, 0b00100, 0b01000, 0b00100, 0b00100, 0b00010, 0b00000, 0b00000], // '{'
-    [0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b00100, 0b00000, 0b00000], // '|'
-    [0b01000, 0b00100, 0b00100, 0b00010, 0b00100, 0b00100, 0b01000, 0b00000, 0b00000], // '}'
-    [0b00000, 0b00000, 0b01000, 0b10101, 0b00010, 0b00000, 0b00000, 0b00000, 0b00000], // '~'
-];
+/// The family name charts ask plotters for.
+pub const FAMILY: &str = "sans-serif";
 
-/// The rows of `c`'s glyph; characters outside printable ASCII draw as '?'.
-pub(crate) fn glyph(c: char) -> &'static [u8; GLYPH_HEIGHT] {
-    let code = u32::from(c);
-    let index = if (u32::from(FIRST)..=u32::from(LAST)).contains(&code) {
-        code - u32::from(FIRST)
-    } else {
-        u32::from(b'?' - FIRST)
-    };
-    &GLYPHS[index as usize]
+/// Pixels per unit of text size in one line of text.
+pub const LINE_HEIGHT: usize = 8;
+
+fn font() -> &'static FontRef<'static> {
+    static FONT: OnceLock<FontRef<'static>> = OnceLock::new();
+    FONT.get_or_init(|| FontRef::try_from_slice(DEJAVU_SANS).expect("the embedded font parses"))
 }
 
-/// Width in canvas pixels of `s` drawn at `scale` (no trailing gap after the last glyph).
-pub fn text_width(s: &str, scale: usize) -> usize {
-    let n = s.chars().count();
-    if n == 0 {
-        0
-    } else {
-        (n * GLYPH_ADVANCE - 1) * scale
+/// Make [`FAMILY`] plotters' name for the embedded font (once per process).
+pub fn register() {
+    static DONE: OnceLock<()> = OnceLock::new();
+    DONE.get_or_init(|| {
+        plotters::style::register_font(FAMILY, plotters::style::FontStyle::Normal, DEJAVU_SANS)
+            .unwrap_or_else(|_| panic!("the embedded font parses"));
+    });
+}
+
+/// The font scaled so that a line (ascent to descent) is `size` lines tall.
+fn scaled(size: usize) -> ab_glyph::PxScaleFont<&'static FontRef<'static>> {
+    let f = font();
+    let unit = f.as_scaled(PxScale::from(1.0));
+    let em_per_line = unit.ascent() - unit.descent();
+    let px = (LINE_HEIGHT * size.max(1)) as f32 / em_per_line;
+    f.as_scaled(PxScale::from(px))
+}
+
+/// Width in pixels of `s` (its widest line) at text size `size`.
+pub fn text_width(s: &str, size: usize) -> usize {
+    let f = scaled(size);
+    s.split('\n')
+        .map(|line| {
+            let mut w = 0.0f32;
+            let mut prev = None;
+            for c in line.chars() {
+                let id = f.glyph_id(c);
+                if let Some(p) = prev {
+                    w += f.kern(p, id);
+                }
+                w += f.h_advance(id);
+                prev = Some(id);
+            }
+            w.ceil() as usize
+        })
+        .max()
+        .unwrap_or(0)
+}
+
+/// Draw `s` with its top-left corner at (`x`, `y`) at text size `size`, blending `color` over
+/// the canvas by each pixel's glyph coverage; `'\n'` starts a new line. Returns the x just
+/// past the end of the last line.
+pub fn draw(
+    canvas: &mut Canvas,
+    x: usize,
+    y: usize,
+    s: &str,
+    color: [u8; 3],
+    size: usize,
+) -> usize {
+    let f = scaled(size);
+    let line = (LINE_HEIGHT * size.max(1)) as f32;
+    let mut end = x;
+    for (row, text) in s.split('\n').enumerate() {
+        let baseline = y as f32 + row as f32 * line + f.ascent();
+        let mut pen = x as f32;
+        let mut prev = None;
+        for c in text.chars() {
+            let id = f.glyph_id(c);
+            if let Some(p) = prev {
+                pen += f.kern(p, id);
+            }
+            let glyph = id.with_scale_and_position(f.scale(), ab_glyph::point(pen, baseline));
+            if let Some(outline) = font().outline_glyph(glyph) {
+                let b = outline.px_bounds();
+                outline.draw(|gx, gy, coverage| {
+                    let px = b.min.x as isize + gx as isize;
+                    let py = b.min.y as isize + gy as isize;
+                    canvas.blend_pixel(px, py, color, coverage);
+                });
+            }
+            pen += f.h_advance(id);
+            prev = Some(id);
+        }
+        end = pen.ceil() as usize;
     }
+    end
 }
 
 #[cfg(test)]
@@ -140,32 +108,33 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_printable_glyph_is_distinct_and_fits_five_columns() {
-        for (i, a) in GLYPHS.iter().enumerate() {
-            assert!(
-                a.iter().all(|row| *row < 1 << GLYPH_WIDTH),
-                "glyph {i} too wide"
-            );
-            if i > 0 {
-                assert!(a.iter().any(|row| *row != 0), "glyph {i} is blank");
-            }
-            for (j, b) in GLYPHS.iter().enumerate().skip(i + 1) {
-                assert_ne!(
-                    a,
-                    b,
-                    "glyphs {:?} and {:?} are identical",
-                    (i as u8 + FIRST) as char,
-                    (j as u8 + FIRST) as char
-                );
-            }
-        }
+    fn widths_grow_with_text_and_size() {
+        assert_eq!(text_width("", 2), 0);
+        let (a, ab) = (text_width("a", 2), text_width("ab", 2));
+        assert!(a > 0 && ab > a, "{a} {ab}");
+        assert!(text_width("ab", 4) >= 2 * ab - 2);
+        assert_eq!(text_width("ab\na", 2), ab);
+        // A proportional face: an "i" is narrower than an "m".
+        assert!(text_width("i", 2) < text_width("m", 2));
     }
 
     #[test]
-    fn non_ascii_falls_back_to_question_mark() {
-        assert_eq!(glyph('é'), glyph('?'));
-        assert_ne!(glyph('A'), glyph('?'));
-        assert_eq!(text_width("", 2), 0);
-        assert_eq!(text_width("ab", 2), 22);
+    fn drawn_text_is_anti_aliased_and_stays_in_its_line() {
+        let mut c = Canvas::new(80, 40, [255, 255, 255]);
+        let end = draw(&mut c, 2, 4, "Ag", [0, 0, 0], 2);
+        assert_eq!(end, 2 + text_width("Ag", 2));
+        let grays: std::collections::BTreeSet<u8> = c.data.chunks(3).map(|p| p[0]).collect();
+        assert!(
+            grays.contains(&0) || grays.iter().any(|&g| g < 40),
+            "{grays:?}"
+        );
+        assert!(grays.len() > 10, "edges blend: {} levels", grays.len());
+        // Ink only between the line's top and bottom (4 .. 4 + 16).
+        for (i, p) in c.data.chunks(3).enumerate() {
+            let y = i / 80;
+            if p[0] < 250 {
+                assert!((4..4 + 2 * LINE_HEIGHT).contains(&y), "ink at row {y}");
+            }
+        }
     }
 }

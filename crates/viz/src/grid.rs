@@ -2,7 +2,7 @@
 //! column per sample, as in the seed's ground-truth-versus-prediction figures.
 
 use crate::canvas::Canvas;
-use crate::font::{GLYPH_HEIGHT, text_width};
+use crate::font::{LINE_HEIGHT, text_width};
 use manirep_data::Image;
 
 const BACKGROUND: [u8; 3] = [32, 32, 36];
@@ -14,7 +14,7 @@ const TEXT_SCALE: usize = 2;
 /// different lengths; pictures of a row are placed left to right.
 pub fn grid(title: &str, rows: &[(String, Vec<Image>)], scale: usize) -> Canvas {
     let scale = scale.max(1);
-    let line = GLYPH_HEIGHT * TEXT_SCALE + GAP;
+    let line = LINE_HEIGHT * TEXT_SCALE + GAP;
     let label_w = rows
         .iter()
         .map(|(l, _)| text_width(l, TEXT_SCALE))

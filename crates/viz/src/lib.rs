@@ -2,8 +2,9 @@
 //! into RGB canvases and writes them as PNG files that a person can open; draws line charts
 //! (study curves) as PNG and SVG.
 //!
-//! Owns: the [`Canvas`] (an RGB raster with rectangles, nearest-neighbour blits and a built-in
-//! 5x7 bitmap font), the colour codes for flow ([`flow_color`]) and instance ids
+//! Owns: the [`Canvas`] (an RGB raster with rectangles, nearest-neighbour blits and
+//! anti-aliased text), the embedded typeface ([`font`]), the charts drawn with plotters
+//! ([`Chart`]), the colour codes for flow ([`flow_color`]) and instance ids
 //! ([`id_color`]), the [`filmstrip`] layout and atomic PNG writing ([`write_png`]).
 //! Must not know: environments, models or stores. Callers hand in plain
 //! [`manirep_data::Image`]s and per-pixel slices; nothing here reads episodes or runs policies.
@@ -12,14 +13,14 @@ mod canvas;
 mod chart;
 mod color;
 mod film;
-mod font;
+pub mod font;
 mod grid;
 mod png_io;
 
 pub use canvas::Canvas;
-pub use chart::{Chart, Point, Series};
+pub use chart::{Chart, Point, Series, Style};
 pub use color::{flow_color, id_color};
 pub use film::{FilmFrame, FilmOptions, filmstrip};
-pub use font::{GLYPH_ADVANCE, GLYPH_HEIGHT, GLYPH_WIDTH, text_width};
+pub use font::{LINE_HEIGHT, text_width};
 pub use grid::grid;
 pub use png_io::write_png;

@@ -7,7 +7,7 @@ use super::run::log_path;
 use super::spec::{DiagnosticsSpec, Head, Source};
 use crate::correlation::{ColumnAssociation, associate_columns, fit_line, markdown};
 use anyhow::{Context, Result};
-use manirep_viz::{Chart, Point, Series};
+use manirep_viz::{Chart, Point, Series, Style};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
 use std::fmt::Write as _;
@@ -347,7 +347,7 @@ fn sigma_chart(caption: &str, metrics: &[Value]) -> Chart {
                     Some(point(m["step"].as_f64()?, y))
                 })
                 .collect(),
-            markers_only: false,
+            style: Style::LineAndMarkers,
         })
         .filter(|s| !s.points.is_empty())
         .collect();
@@ -375,7 +375,7 @@ fn scatter(
             Some(Series {
                 label: e.caption().into(),
                 points: vec![point(value(rows, &e.name, x)?, value(rows, &e.name, y)?)],
-                markers_only: true,
+                style: Style::Markers,
             })
         })
         .collect();
@@ -443,7 +443,7 @@ fn figures(
                         })
                     })
                     .collect(),
-                markers_only: false,
+                style: Style::LineAndMarkers,
             })
             .collect();
         put(
@@ -465,7 +465,7 @@ fn figures(
             let diagonal = Series {
                 label: "OOD = ID".into(),
                 points: vec![point(0.0, 0.0), point(1.0, 1.0)],
-                markers_only: false,
+                style: Style::LineAndMarkers,
             };
             put(
                 scatter(
@@ -529,7 +529,7 @@ fn figures(
                     .iter()
                     .map(|&x| point(x, line.intercept + line.slope * x))
                     .collect(),
-                markers_only: false,
+                style: Style::Line,
             });
         }
         let a = &c.association;
@@ -646,6 +646,9 @@ fn cost(l: &Layout) -> Vec<(String, usize, f64)> {
 /// Write the study's results, table, correlations, figures and report; returns `report.md`.
 pub fn write(spec: &DiagnosticsSpec, out: &Path, failed: &[(String, String)]) -> Result<PathBuf> {
     let l = Layout::new(spec, out);
+    if !l.jobs().is_dir() && out.join("encoders.jsonl").is_file() {
+        return redraw_published(spec, &l);
+    }
     let rolls = rollouts(spec, &l)?;
     let rows = encoder_table(spec, &l, &rolls)?;
     let assoc = correlations(spec, &rows);
@@ -673,6 +676,32 @@ pub fn write(spec: &DiagnosticsSpec, out: &Path, failed: &[(String, String)]) ->
     }
     write("report.md", &md)?;
     Ok(out.join("report.md"))
+}
+
+/// A published copy of the study (`results.jsonl` and `encoders.jsonl`, no jobs): redraw its
+/// figures from them and keep every other file.
+fn redraw_published(spec: &DiagnosticsSpec, l: &Layout) -> Result<PathBuf> {
+    let read = |name: &str| -> Result<Vec<Value>> {
+        let path = l.out.join(name);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        text.lines()
+            .enumerate()
+            .map(|(i, line)| {
+                serde_json::from_str(line)
+                    .with_context(|| format!("{}: line {}", path.display(), i + 1))
+            })
+            .collect()
+    };
+    let rolls: Vec<Rollout> = read("results.jsonl")?
+        .into_iter()
+        .map(serde_json::from_value)
+        .collect::<std::result::Result<_, _>>()
+        .with_context(|| format!("{}: a rollout row", l.out.join("results.jsonl").display()))?;
+    let rows = read("encoders.jsonl")?;
+    let assoc = correlations(spec, &rows);
+    figures(spec, l, &rolls, &rows, &assoc)?;
+    Ok(l.out.join("report.md"))
 }
 
 fn report_md(
