@@ -4,7 +4,8 @@
 # environments in the checkout. Safe to rerun: what is present is kept.
 #   .venv-ci         zarr 3, for the test that reads manirep's stores from Python
 #   .venv-robosuite  the worker environment (robosuite 1.5.2, metaworld 3.1.1,
-#                    gymnasium-robotics 1.4.2, mujoco 3.3.0; about 1.4 GB; docs/WORKER.md)
+#                    gymnasium-robotics 1.4.2, mujoco 3.3.0, rerun-sdk 0.46.1; about 1.6 GB;
+#                    docs/WORKER.md)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -70,17 +71,7 @@ make_venv() {
   fi
   echo "setup-tests.sh: no ensurepip for $py; bootstrapping pip from PyPI into $dir" >&2
   "$py" -m venv --without-pip "$dir"
-  "$dir/bin/python" - <<'PY'
-import re, runpy, sys, tempfile, urllib.request, os
-index = urllib.request.urlopen("https://pypi.org/simple/pip/").read().decode()
-wheels = re.findall(r'href="([^"]+/(pip-(\d+)\.(\d+)(?:\.(\d+))?-py3-none-any\.whl)#sha256=([0-9a-f]+))"', index)
-url, name, *_ = max(wheels, key=lambda w: tuple(int(x or 0) for x in w[2:5]))
-path = os.path.join(tempfile.mkdtemp(), name)
-urllib.request.urlretrieve(url, path)
-sys.path.insert(0, path)
-sys.argv = ["pip", "install", "--quiet", path]
-runpy.run_module("pip", run_name="__main__")
-PY
+  "$dir/bin/python" crates/bridge/python/bootstrap_pip.py
 }
 
 if [ ! -x .venv-ci/bin/python ] || ! .venv-ci/bin/python -c 'import zarr, sys; sys.exit(int(zarr.__version__.split(".")[0]) < 3)' 2>/dev/null; then
@@ -89,7 +80,7 @@ if [ ! -x .venv-ci/bin/python ] || ! .venv-ci/bin/python -c 'import zarr, sys; s
 fi
 # The pins are manirep's (crates/bridge/src/setup.rs); the tests against real robosuite use
 # this interpreter.
-if [ ! -x .venv-robosuite/bin/python ] || ! .venv-robosuite/bin/python -c 'import robosuite, mujoco, metaworld, gymnasium_robotics, umap, sklearn' 2>/dev/null; then
-  make_venv .venv-robosuite
-  .venv-robosuite/bin/python -m pip install -q robosuite==1.5.2 metaworld==3.1.1 gymnasium-robotics==1.4.2 packaging==26.4 mujoco==3.3.0 numpy==1.26.4 opencv-python==4.11.0.86 h5py==3.16.0 umap-learn==0.5.7 scikit-learn==1.6.1
+if [ ! -x .venv-robosuite/bin/python ] || ! .venv-robosuite/bin/python -c 'import robosuite, mujoco, metaworld, gymnasium_robotics, umap, sklearn, rerun' 2>/dev/null; then
+  [ -x .venv-robosuite/bin/python ] || make_venv .venv-robosuite
+  .venv-robosuite/bin/python -m pip install -q robosuite==1.5.2 metaworld==3.1.1 gymnasium-robotics==1.4.2 packaging==26.4 mujoco==3.3.0 numpy==1.26.4 opencv-python==4.11.0.86 h5py==3.16.0 umap-learn==0.5.7 scikit-learn==1.6.1 'rerun-sdk[numpy1]==0.46.1'
 fi

@@ -29,6 +29,10 @@ const PACKAGE: &[(&str, &str)] = &[
     ),
     ("tsne.py", include_str!("../python/manirep_worker/tsne.py")),
     (
+        "rerun_log.py",
+        include_str!("../python/manirep_worker/rerun_log.py"),
+    ),
+    (
         "video_frames.py",
         include_str!("../python/manirep_worker/video_frames.py"),
     ),

@@ -12,7 +12,7 @@ use std::time::Instant;
 /// one interpreter).
 /// mujoco 3.3.0 is the version robosuite 1.5.2 runs unpatched with and that metaworld 3.1.1
 /// pins: mujoco 4 breaks robosuite. `import metaworld` needs `packaging`.
-pub const ROBOSUITE_PINS: [&str; 10] = [
+pub const ROBOSUITE_PINS: [&str; 11] = [
     "robosuite==1.5.2",
     "metaworld==3.1.1",
     "gymnasium-robotics==1.4.2",
@@ -24,6 +24,9 @@ pub const ROBOSUITE_PINS: [&str; 10] = [
     // The action-modality analysis of the diagnostics (`manirep frozen modality`).
     "umap-learn==0.5.7",
     "scikit-learn==1.6.1",
+    // `manirep view` writes its recordings with rerun's own SDK (its numpy1 extra picks a
+    // pyarrow that works with robosuite's numpy 1.26).
+    "rerun-sdk[numpy1]==0.46.1",
 ];
 
 /// Prepares (or adopts) the interpreter, checks it, records it; returns its path.
@@ -59,14 +62,62 @@ fn run(cmd: &mut Command, what: &str) -> Result<(), String> {
     }
 }
 
+/// A Python the pins have wheels for: `MANIREP_SETUP_PYTHON`, else the first of python3.12,
+/// 3.11, 3.10, 3.9 and python3 whose version is 3.9-3.12 (numpy 1.26.4 has no wheels for 3.13).
+fn pick_python() -> Result<String, String> {
+    if let Ok(p) = std::env::var("MANIREP_SETUP_PYTHON") {
+        return Ok(p);
+    }
+    let version = |p: &str| {
+        let out = Command::new(p)
+            .args(["-c", "import sys; print(sys.version_info[1])"])
+            .output()
+            .ok()?;
+        let minor: u32 = String::from_utf8_lossy(&out.stdout).trim().parse().ok()?;
+        out.status.success().then_some(minor)
+    };
+    let candidates = [
+        "python3.12",
+        "python3.11",
+        "python3.10",
+        "python3.9",
+        "python3",
+    ];
+    candidates
+        .iter()
+        .find(|p| version(p).is_some_and(|m| (9..=12).contains(&m)))
+        .map(|p| p.to_string())
+        .ok_or_else(|| {
+            "no Python 3.9-3.12 found (robosuite 1.5.2's pinned numpy 1.26.4 has no wheels for newer ones); install one and name it with MANIREP_SETUP_PYTHON or --python".into()
+        })
+}
+
+/// Installs pip into a venv made without it, from pip's wheel on PyPI.
+const BOOTSTRAP_PIP: &str = include_str!("../python/bootstrap_pip.py");
+
 fn create_venv(dir: &Path) -> Result<PathBuf, String> {
     let py = dir.join("bin/python");
     if !py.exists() {
-        let base = std::env::var("MANIREP_SETUP_PYTHON").unwrap_or_else(|_| "python3".into());
-        run(
+        let base = pick_python()?;
+        let made = run(
             Command::new(&base).args(["-m", "venv"]).arg(dir),
             &format!("{base} -m venv {}", dir.display()),
-        )?;
+        );
+        if made.is_err() {
+            // Debian and Ubuntu ship ensurepip apart (python3-venv): make the venv without pip
+            // and fetch pip itself, which needs no root.
+            let _ = std::fs::remove_dir_all(dir);
+            run(
+                Command::new(&base)
+                    .args(["-m", "venv", "--without-pip"])
+                    .arg(dir),
+                &format!("{base} -m venv --without-pip {}", dir.display()),
+            )?;
+            run(
+                Command::new(&py).args(["-c", BOOTSTRAP_PIP]),
+                "installing pip from PyPI",
+            )?;
+        }
     }
     run(
         Command::new(&py)

@@ -837,7 +837,7 @@ fn reads_the_reference_v2_layout() {
 #[test]
 fn python_zarr3_reads_our_store() {
     let python = std::env::var("MANIREP_ZARR3_PYTHON").expect(
-        "set MANIREP_ZARR3_PYTHON to a Python with zarr>=3 (run ./.ci/run once to create .venv-ci)",
+        "set MANIREP_ZARR3_PYTHON to a Python with zarr>=3 (tools/setup-tests.sh creates .venv-ci)",
     );
     let (_d, path) = tmp_store();
     let eps = write_three(&path);

@@ -264,13 +264,44 @@ impl Extras {
 /// stored as `image_<camera>`; where the task has goal images, the episode's last observation
 /// (the state the expert ends in) as `goal_<camera>` on every frame.
 pub fn record_episode(env: &mut dyn Env, seed: u64) -> Result<(Episode, bool)> {
+    record(env, seed, &mut |env, _| env.expert_action())
+}
+
+/// [`record_episode`] with `policy` acting instead of the expert (and seeing the scenario's
+/// goal frames where it wants them, as in [`rollout`]): a trained policy's episode with
+/// every array a demonstration has.
+pub fn record_rollout(
+    env: &mut dyn Env,
+    policy: &mut dyn Policy,
+    seed: u64,
+) -> Result<(Episode, bool)> {
+    let goal = if policy.wants_goal() && has_goal_images(env) {
+        goal_frames(env, seed).0
+    } else {
+        Vec::new()
+    };
+    policy.reset(seed);
+    record(env, seed, &mut |_, obs| {
+        let mut seen = obs.clone();
+        seen.goal.clone_from(&goal);
+        policy.act(&seen)
+    })
+}
+
+/// One episode from scenario `seed`, each action from `act` (given the environment and the
+/// observation), recorded with its frames, state and the environment's extras.
+fn record(
+    env: &mut dyn Env,
+    seed: u64,
+    act: &mut dyn FnMut(&mut dyn Env, &Observation) -> Vec<f32>,
+) -> Result<(Episode, bool)> {
     let cams = env.spec().cameras.clone();
     let mut obs = env.reset(seed);
     let (mut frames, mut actions, mut states) = (Vec::new(), Vec::new(), Vec::new());
     let mut extras = Extras::default();
     let mut success = false;
     for t in 0..env.spec().max_steps {
-        let a = env.expert_action();
+        let a = act(env, &obs);
         states.push(env.state());
         let mut truth = env.frame_extras();
         let step = env.step(&a);

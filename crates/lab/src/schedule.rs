@@ -330,8 +330,9 @@ fn run_cells(
                         let i = next.fetch_add(1, Ordering::Relaxed);
                         let Some(plan) = pending.get(i) else { break };
                         let t = Instant::now();
-                        let log = CellDir(cell_dir(out, plan)).log();
-                        running.enter(&plan.id(), &log);
+                        let cell = CellDir(cell_dir(out, plan));
+                        let metrics = cell.run().join("metrics.jsonl");
+                        running.enter(&plan.id(), &cell.log(), Some(metrics));
                         let result = run_one(out, backend, plan);
                         running.leave(&plan.id());
                         let took = t.elapsed();

@@ -261,12 +261,16 @@ pub fn active_cells(out: &Path) -> Result<BTreeMap<String, String>> {
     Ok(active)
 }
 
-/// This user's queued and running jobs: (array job id, task index) -> state.
+/// This user's queued and running jobs: (array job id, task index) -> state. None on a
+/// machine without Slurm (a study directory copied off its cluster): nothing is queued here.
 fn squeue() -> Result<BTreeMap<(String, String), String>> {
-    let out = Command::new("squeue")
+    let out = match Command::new("squeue")
         .args(["--noheader", "--array", "--me", "--format=%F %K %T"])
         .output()
-        .context("running squeue")?;
+    {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(BTreeMap::new()),
+        r => r.context("running squeue")?,
+    };
     if !out.status.success() {
         bail!(
             "squeue: {}",

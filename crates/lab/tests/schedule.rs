@@ -254,7 +254,10 @@ fn a_published_copy_redraws_its_plots_and_keeps_its_report() {
     let plans = manirep_lab::schedule::plans(&spec, &published, 1);
     manirep_lab::report::write(&spec, &published, &plans, &Default::default()).unwrap();
     let read = |d: &Path, f: &str| std::fs::read_to_string(d.join(f)).unwrap();
-    assert_eq!(read(&published, "results.jsonl"), read(&out, "results.jsonl"));
+    assert_eq!(
+        read(&published, "results.jsonl"),
+        read(&out, "results.jsonl")
+    );
     assert_eq!(read(&published, "report.md"), "the committed report\n");
     for plot in ["sample_efficiency_pusht", "reward_pusht"] {
         for ext in ["png", "svg"] {

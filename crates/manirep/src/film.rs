@@ -44,7 +44,9 @@ struct Reel {
     active: Vec<u8>,
 }
 
-fn names_and_active(info: &serde_json::Value) -> (Vec<(u8, String)>, Vec<u8>) {
+/// The task's instance ids with their names, and its active (manipulated) ids, from its
+/// description.
+pub(crate) fn names_and_active(info: &serde_json::Value) -> (Vec<(u8, String)>, Vec<u8>) {
     let names = info["ids"]
         .as_array()
         .map(|a| {

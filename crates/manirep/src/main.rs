@@ -6,6 +6,7 @@ mod bench_ops;
 mod commands;
 mod film;
 mod onednn;
+mod view;
 
 use clap::{Parser, Subcommand};
 use manirep_nn::backend::DeviceKind;
@@ -162,6 +163,34 @@ enum Command {
         /// Output PNG.
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Log an episode to rerun: every camera's frames, instance ids (with the task's object
+    /// names), active-object masks, optical flow, keypoints, and the action and state over a
+    /// `frame` timeline; a stored episode, or a live rollout of a checkpoint or the expert.
+    /// Saved as an .rrd file (`rerun FILE` opens it) or streamed to a running viewer, by
+    /// rerun's SDK in the worker environment (`manirep setup robosuite`).
+    View {
+        /// Episode store to read.
+        #[arg(long, conflicts_with = "task", required_unless_present = "task")]
+        store: Option<PathBuf>,
+        /// Stored episode index (with --store).
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Task to roll out live instead (e.g. pusht, robosuite:square).
+        #[arg(long)]
+        task: Option<String>,
+        /// Scenario seed (with --task).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Roll this checkpoint's policy out (with --task) instead of the scripted expert.
+        #[arg(long, requires = "task")]
+        checkpoint: Option<PathBuf>,
+        /// Write the recording here (.rrd).
+        #[arg(long, conflicts_with = "connect", required_unless_present = "connect")]
+        out: Option<PathBuf>,
+        /// Stream to a running viewer (`rerun` alone listens at the default URL).
+        #[arg(long, num_args = 0..=1, default_missing_value = "rerun+http://127.0.0.1:9876/proxy")]
+        connect: Option<String>,
     },
     /// Run (or resume) a study: settings x methods x demonstration counts x seeds, each cell
     /// trained, its last checkpoints evaluated; then results.jsonl, tables, plots and report.md.
@@ -844,6 +873,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let overlays = film::Overlays::parse(&overlay)?;
             film::render(source, camera.as_deref(), frames, overlays, &out)
         }
+        Command::View {
+            store,
+            episode,
+            task,
+            seed,
+            checkpoint,
+            out,
+            connect,
+        } => view(
+            store.as_deref(),
+            episode,
+            task.as_deref(),
+            seed,
+            checkpoint.as_deref(),
+            out,
+            connect,
+        ),
         Command::Study {
             what: Some(StudyCmd::Status { dir }),
             ..
@@ -1061,6 +1107,42 @@ fn tune_malloc() {
 
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
 fn tune_malloc() {}
+
+/// `manirep view`.
+fn view(
+    store: Option<&std::path::Path>,
+    episode: usize,
+    task: Option<&str>,
+    seed: u64,
+    checkpoint: Option<&std::path::Path>,
+    out: Option<PathBuf>,
+    connect: Option<String>,
+) -> anyhow::Result<()> {
+    let source = match (store, task) {
+        (Some(store), _) => view::Source::Stored { store, episode },
+        (None, Some(task)) => view::Source::Live {
+            task,
+            seed,
+            checkpoint,
+        },
+        (None, None) => anyhow::bail!("view: give --store or --task"),
+    };
+    let sink = match (out, connect) {
+        (Some(path), _) => view::Sink::File(path),
+        (None, Some(url)) => view::Sink::Viewer(url),
+        (None, None) => anyhow::bail!("view: give --out FILE.rrd or --connect"),
+    };
+    let (entities, frames) = view::view(source, &sink)?;
+    match sink {
+        view::Sink::File(p) => println!(
+            "{}: {entities} entities over {frames} frames (open it with `rerun {}`)",
+            p.display(),
+            p.display()
+        ),
+        view::Sink::Viewer(url) => println!("{url}: {entities} entities over {frames} frames"),
+    }
+    Ok(())
+}
 
 fn main() {
     manirep_dnnl::set_fallback(onednn::fetched_lib());

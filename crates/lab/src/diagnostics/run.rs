@@ -241,7 +241,7 @@ fn worker(
         };
         let started = std::time::Instant::now();
         let jobs_dir = out.join("jobs");
-        running.enter(&job.id, &log_path(&jobs_dir, &job.id));
+        running.enter(&job.id, &log_path(&jobs_dir, &job.id), None);
         let result = run_job(job, out, &jobs_dir, exec);
         running.leave(&job.id);
         let mut s = lock.lock().unwrap();
