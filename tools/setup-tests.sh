@@ -78,9 +78,12 @@ if [ ! -x .venv-ci/bin/python ] || ! .venv-ci/bin/python -c 'import zarr, sys; s
   make_venv .venv-ci
   .venv-ci/bin/python -m pip install -q "zarr>=3,<4"
 fi
-# The pins are manirep's (crates/bridge/src/setup.rs); the tests against real robosuite use
-# this interpreter.
+# The pins are `manirep setup robosuite`'s, read from crates/bridge/src/setup.rs so that the
+# two never differ; the tests against real robosuite use this interpreter.
+pins=$(sed -n '/pub const ROBOSUITE_PINS/,/^];/p' crates/bridge/src/setup.rs | grep -oE '^\s*"[^"]+==[^"]+"' | tr -d ' "')
+[ -n "$pins" ] || { echo "setup-tests.sh: no ROBOSUITE_PINS in crates/bridge/src/setup.rs" >&2; exit 1; }
 if [ ! -x .venv-robosuite/bin/python ] || ! .venv-robosuite/bin/python -c 'import robosuite, mujoco, metaworld, gymnasium_robotics, umap, sklearn, rerun' 2>/dev/null; then
   [ -x .venv-robosuite/bin/python ] || make_venv .venv-robosuite
-  .venv-robosuite/bin/python -m pip install -q robosuite==1.5.2 metaworld==3.1.1 gymnasium-robotics==1.4.2 packaging==26.4 mujoco==3.3.0 numpy==1.26.4 opencv-python==4.11.0.86 h5py==3.16.0 umap-learn==0.5.7 scikit-learn==1.6.1 'rerun-sdk[numpy1]==0.46.1'
+  mapfile -t pin_list <<< "$pins"   # one pin per line, never globbed ([numpy1])
+  .venv-robosuite/bin/python -m pip install -q "${pin_list[@]}"
 fi

@@ -126,8 +126,11 @@ fn pick_camera(cameras: &[String], wanted: Option<&str>) -> Result<String> {
     }
 }
 
-/// Camera `camera`'s frames of stored episode `episode`.
-fn stored_reel(path: &Path, episode: usize, camera: Option<&str>) -> Result<(Reel, String)> {
+/// The store at `path`, checked to hold episode `episode`, and its task's description.
+pub(crate) fn open_episode(
+    path: &Path,
+    episode: usize,
+) -> Result<(EpisodeStore, serde_json::Value)> {
     let store = EpisodeStore::open(path)?;
     if episode >= store.num_episodes() {
         bail!(
@@ -137,6 +140,12 @@ fn stored_reel(path: &Path, episode: usize, camera: Option<&str>) -> Result<(Ree
         );
     }
     let info = store.attrs().get("task_info").cloned().unwrap_or_default();
+    Ok((store, info))
+}
+
+/// Camera `camera`'s frames of stored episode `episode`.
+fn stored_reel(path: &Path, episode: usize, camera: Option<&str>) -> Result<(Reel, String)> {
+    let (store, info) = open_episode(path, episode)?;
     let cameras: Vec<String> = store
         .keys()
         .iter()

@@ -11,7 +11,7 @@
 
 use anyhow::{Context, Result, bail};
 use manirep_data::keys::{self, CameraArray};
-use manirep_data::store::{Episode, EpisodeStore, Values};
+use manirep_data::store::{Episode, Values};
 use std::path::{Path, PathBuf};
 
 /// Where the episode comes from.
@@ -104,15 +104,7 @@ pub fn view(source: Source, sink: &Sink) -> Result<(usize, usize)> {
 }
 
 fn stored(path: &Path, episode: usize) -> Result<(Episode, serde_json::Value, String)> {
-    let store = EpisodeStore::open(path)?;
-    if episode >= store.num_episodes() {
-        bail!(
-            "{}: --episode {episode} does not exist (the store has {} episodes)",
-            path.display(),
-            store.num_episodes()
-        );
-    }
-    let info = store.attrs().get("task_info").cloned().unwrap_or_default();
+    let (store, info) = crate::film::open_episode(path, episode)?;
     let name = format!("{} episode {episode}", path.display());
     Ok((store.read_episode(episode)?, info, name))
 }
