@@ -23,23 +23,6 @@ apt_install() {
 have_lib() { (ldconfig -p 2>/dev/null || /sbin/ldconfig -p 2>/dev/null) | grep -q "$1 "; }
 
 command -v cargo >/dev/null || { echo "setup-tests.sh: cargo is required (rustup, stable 1.95)" >&2; exit 1; }
-need=()
-# A C compiler and linker (Rust links through cc; blosc-src builds Zarr v2's Blosc codec).
-command -v cc >/dev/null 2>&1 || need+=(build-essential)
-# oneDNN 2.6, the CPU convolution library (loaded at run time; the tests hold it against
-# burn's kernels and finite differences).
-have_lib libdnnl.so.2 || need+=(libdnnl-dev)
-# Chipmunk 2D 7.0.3, PushT's physics (gym-pusht's own library; the replay test holds it
-# against recorded gym-pusht trajectories).
-have_lib libchipmunk.so.7 || need+=(libchipmunk7)
-# Headless rendering of the worker's MuJoCo scenes: EGL on Mesa's software renderer.
-have_lib libEGL_mesa.so.0 || need+=(libegl1 libegl-mesa0 libgl1-mesa-dri)
-# A one-node Slurm for the Slurm executor's test (tools/slurm-local.sh starts it).
-[ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && command -v sbatch >/dev/null && [ -x /usr/sbin/munged ] ||
-  need+=(slurmctld slurmd slurm-client munge)
-[ ${#need[@]} = 0 ] || apt_install "${need[@]}"
-rustup component add rustfmt clippy >/dev/null 2>&1 || true
-
 # robosuite's pins (numpy 1.26.4) have wheels for Python 3.9-3.12 and zarr 3 needs 3.11, so
 # both environments take the first Python 3.11 or 3.12 found (Debian 12: 3.11, Ubuntu 24.04:
 # 3.12); MANIREP_TEST_PYTHON names another.
@@ -57,6 +40,26 @@ py=$(pick_python) || {
   exit 1
 }
 ver=$("$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])')
+
+need=()
+# A C compiler and linker (Rust links through cc; blosc-src builds Zarr v2's Blosc codec).
+command -v cc >/dev/null 2>&1 || need+=(build-essential)
+# oneDNN 2.6, the CPU convolution library (loaded at run time; the tests hold it against
+# burn's kernels and finite differences).
+have_lib libdnnl.so.2 || need+=(libdnnl-dev)
+# Chipmunk 2D 7.0.3, PushT's physics (gym-pusht's own library; the replay test holds it
+# against recorded gym-pusht trajectories).
+have_lib libchipmunk.so.7 || need+=(libchipmunk7)
+# Headless rendering of the worker's MuJoCo scenes: EGL on Mesa's software renderer.
+have_lib libEGL_mesa.so.0 || need+=(libegl1 libegl-mesa0 libgl1-mesa-dri)
+# A one-node Slurm for the Slurm executor's test (tools/slurm-local.sh starts it).
+[ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && command -v sbatch >/dev/null && [ -x /usr/sbin/munged ] ||
+  need+=(slurmctld slurmd slurm-client munge)
+# Python's headers: robosuite's input dependency (evdev) builds from source.
+"$py" -c 'import os, sys, sysconfig; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))' ||
+  need+=("python$ver-dev")
+[ ${#need[@]} = 0 ] || apt_install "${need[@]}"
+rustup component add rustfmt clippy >/dev/null 2>&1 || true
 
 # A virtual environment with pip, also where Debian's python3-venv (ensurepip) is missing:
 # installed with apt where that is allowed, else pip bootstrapped from its wheel on PyPI.
