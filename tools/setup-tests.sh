@@ -50,8 +50,13 @@ have_lib libdnnl.so.2 || need+=(libdnnl-dev)
 # Chipmunk 2D 7.0.3, PushT's physics (gym-pusht's own library; the replay test holds it
 # against recorded gym-pusht trajectories).
 have_lib libchipmunk.so.7 || need+=(libchipmunk7)
-# Headless rendering of the worker's MuJoCo scenes: EGL on Mesa's software renderer.
+# Headless rendering of the worker's MuJoCo scenes: EGL on Mesa's software renderer; and the
+# libraries robosuite's PyOpenGL and OpenCV's wheel load (found missing on a fresh Debian 12).
 have_lib libEGL_mesa.so.0 || need+=(libegl1 libegl-mesa0 libgl1-mesa-dri)
+have_lib libGL.so.1 || need+=(libgl1)
+have_lib libglib-2.0.so.0 || need+=(libglib2.0-0)
+have_lib libSM.so.6 || need+=(libsm6 libice6)
+have_lib libXext.so.6 || need+=(libxext6)
 # A one-node Slurm for the Slurm executor's test (tools/slurm-local.sh starts it).
 [ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && command -v sbatch >/dev/null && [ -x /usr/sbin/munged ] ||
   need+=(slurmctld slurmd slurm-client munge)
