@@ -452,17 +452,12 @@ pub fn report(dir: &Path) -> Result<()> {
 /// `manirep setup onednn`: fetch oneDNN where the system lacks it (or `force`), then name the
 /// library convolutions load.
 pub fn setup_onednn(force: bool) -> Result<()> {
-    let system = manirep_dnnl::probe(manirep_dnnl::SYSTEM);
-    let fetched = crate::onednn::fetched_lib();
-    if force || (system.is_err() && !fetched.exists()) {
+    if force || crate::onednn::chosen().is_none() {
         let (a, b, c) = crate::onednn::fetch()?;
+        let fetched = crate::onednn::fetched_lib();
         println!("fetched oneDNN {a}.{b}.{c} into {}", fetched.display());
     }
-    let used = match (std::env::var("MANIREP_DNNL_LIB"), &system) {
-        (Ok(p), _) => p,
-        (Err(_), Ok(_)) => manirep_dnnl::SYSTEM.to_string(),
-        (Err(_), Err(_)) => fetched.display().to_string(),
-    };
+    let used = crate::onednn::chosen().context("no oneDNN library to load")?;
     let (a, b, c) = manirep_dnnl::probe(&used).map_err(anyhow::Error::msg)?;
     println!("convolutions load oneDNN {a}.{b}.{c} from {used}");
     Ok(())

@@ -23,13 +23,23 @@ pub fn fetched_lib() -> PathBuf {
         .join("libdnnl.so.2")
 }
 
-/// Whether a manirep process here would run convolutions on oneDNN: `MANIREP_CONV=burn`
-/// and an explicit `MANIREP_DNNL_LIB` are the user's choice and count as settled.
+/// The library a manirep process here loads, in [`manirep_dnnl::library`]'s order:
+/// `MANIREP_DNNL_LIB`, the system's, the fetched copy; `None` when there is none yet.
+pub fn chosen() -> Option<String> {
+    if let Ok(p) = std::env::var("MANIREP_DNNL_LIB") {
+        return Some(p);
+    }
+    if manirep_dnnl::probe(manirep_dnnl::SYSTEM).is_ok() {
+        return Some(manirep_dnnl::SYSTEM.to_string());
+    }
+    let fetched = fetched_lib();
+    fetched.exists().then(|| fetched.display().to_string())
+}
+
+/// Whether nothing needs fetching: `MANIREP_CONV=burn` is the user's choice, else a library
+/// is there to load.
 fn settled() -> bool {
-    std::env::var("MANIREP_CONV").is_ok_and(|v| v == "burn")
-        || std::env::var_os("MANIREP_DNNL_LIB").is_some()
-        || manirep_dnnl::probe(manirep_dnnl::SYSTEM).is_ok()
-        || fetched_lib().exists()
+    std::env::var("MANIREP_CONV").is_ok_and(|v| v == "burn") || chosen().is_some()
 }
 
 /// Fetch the library unless the system has one or it was fetched before; a failure (no
