@@ -60,6 +60,8 @@ have_lib libXext.so.6 || need+=(libxext6)
 # A one-node Slurm for the Slurm executor's test (tools/slurm-local.sh starts it).
 [ -x /usr/sbin/slurmctld ] && [ -x /usr/sbin/slurmd ] && command -v sbatch >/dev/null && [ -x /usr/sbin/munged ] ||
   need+=(slurmctld slurmd slurm-client munge)
+# FFmpeg with dav1d and SVT-AV1: LeRobot's AV1 videos, decoded on import and encoded on export.
+command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null || need+=(ffmpeg)
 # Python's headers: robosuite's input dependency (evdev) builds from source.
 "$py" -c 'import os, sys, sysconfig; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))' ||
   need+=("python$ver-dev")

@@ -159,6 +159,53 @@ pub fn import_robomimic(file: &Path, out: &Path, flip: bool, progress: bool) -> 
     Ok(())
 }
 
+/// Progress lines on stderr, about one per 5 % of `total`.
+fn episode_progress(on: bool, what: &'static str) -> impl FnMut(usize, usize) {
+    move |done, total| {
+        if on && (done % (total / 20).max(1) == 0 || done == total) {
+            eprintln!("{what}: {done}/{total} episodes");
+        }
+    }
+}
+
+/// `manirep data import lerobot`.
+pub fn import_lerobot(dir: &Path, out: &Path, progress: bool) -> Result<()> {
+    let s = manirep_lerobot::import(dir, out, &mut episode_progress(progress, "import"))?;
+    println!(
+        "{}: {} episodes, {} frames, cameras {:?} from {}",
+        out.display(),
+        s.episodes,
+        s.frames,
+        s.cameras,
+        dir.display()
+    );
+    for (feature, key) in &s.keys {
+        println!("  {feature} -> {key}");
+    }
+    Ok(())
+}
+
+/// `manirep data export lerobot`.
+pub fn export_lerobot(
+    store: &Path,
+    out: &Path,
+    opts: &manirep_lerobot::ExportOptions,
+    progress: bool,
+) -> Result<()> {
+    let s = manirep_lerobot::export(store, out, opts, &mut episode_progress(progress, "export"))?;
+    println!(
+        "{}: {} episodes, {} frames from {}",
+        out.display(),
+        s.episodes,
+        s.frames,
+        store.display()
+    );
+    for (key, feature) in &s.features {
+        println!("  {key} -> {feature}");
+    }
+    Ok(())
+}
+
 /// `manirep train`.
 pub fn train(
     config: &str,

@@ -672,6 +672,40 @@ enum DataCmd {
         #[command(subcommand)]
         what: ImportCmd,
     },
+    /// Write an episode store in another tool's format.
+    Export {
+        #[command(subcommand)]
+        what: ExportCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum ExportCmd {
+    /// A LeRobot v3 dataset that `lerobot`'s `LeRobotDataset` loads (docs/DATA.md): cameras
+    /// as AV1 videos (FFmpeg with SVT-AV1), or PNG images in the Parquet files (`--images`),
+    /// every other array as a feature, `meta/stats.json` for LeRobot's normalisation.
+    Lerobot {
+        /// Store path.
+        store: PathBuf,
+        /// New dataset directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Cameras as lossless PNG images inside the Parquet files instead of videos.
+        #[arg(long)]
+        images: bool,
+        /// Frames per second (default: the store's `fps`, which imported stores record).
+        #[arg(long)]
+        fps: Option<f64>,
+        /// The task string of every episode (default: the store's tasks, else its task name).
+        #[arg(long)]
+        task: Option<String>,
+        /// info.json's robot_type.
+        #[arg(long)]
+        robot_type: Option<String>,
+        /// No progress lines.
+        #[arg(long)]
+        quiet: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -703,6 +737,19 @@ enum ImportCmd {
         /// At most this many clips, in file order.
         #[arg(long)]
         limit: Option<usize>,
+        /// No progress lines.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// A LeRobot v3 dataset directory (meta/info.json, Parquet data, MP4 videos decoded by
+    /// FFmpeg): every feature, episode by episode, in frame order (docs/DATA.md). A killed
+    /// import resumes.
+    Lerobot {
+        /// The dataset's root directory.
+        dir: PathBuf,
+        /// New store directory.
+        #[arg(long)]
+        out: PathBuf,
         /// No progress lines.
         #[arg(long)]
         quiet: bool,
@@ -836,6 +883,40 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out.display()
             );
             Ok(())
+        }
+        Command::Data {
+            what:
+                DataCmd::Import {
+                    what: ImportCmd::Lerobot { dir, out, quiet },
+                },
+        } => commands::import_lerobot(&dir, &out, !quiet),
+        Command::Data {
+            what:
+                DataCmd::Export {
+                    what:
+                        ExportCmd::Lerobot {
+                            store,
+                            out,
+                            images,
+                            fps,
+                            task,
+                            robot_type,
+                            quiet,
+                        },
+                },
+        } => {
+            let images = if images {
+                manirep_lerobot::ImageStorage::Png
+            } else {
+                manirep_lerobot::ImageStorage::Video
+            };
+            let opts = manirep_lerobot::ExportOptions {
+                images,
+                fps,
+                task,
+                robot_type,
+            };
+            commands::export_lerobot(&store, &out, &opts, !quiet)
         }
         Command::Data {
             what: DataCmd::Check { store },

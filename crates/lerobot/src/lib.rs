@@ -1,0 +1,35 @@
+//! LeRobot datasets (format v3.0) in and out of manirep's episode store.
+//!
+//! A LeRobot v3 dataset is a directory:
+//!
+//! ```text
+//! meta/info.json                           fps, features {key: {dtype, shape, names}}, path templates
+//! meta/tasks.parquet                       task strings (the pandas index) and their task_index
+//! meta/episodes/chunk-000/file-000.parquet one row per episode: length, frame range, files
+//! data/chunk-000/file-000.parquet          one row per frame: numeric features, PNG images
+//! videos/<key>/chunk-000/file-000.mp4      one camera's frames, episodes one after another
+//! ```
+//!
+//! [`import()`] reads every episode into a new store (Parquet through the arrow crates, video
+//! decoded by the `ffmpeg` program); [`export()`] writes a store as a dataset that
+//! `lerobot.datasets.lerobot_dataset.LeRobotDataset` loads. Both build their output beside
+//! the target (`<out>.partial`) and rename it into place when complete, so the target never
+//! holds half a dataset.
+//!
+//! The files: `info` (meta/info.json, path templates), `names` (LeRobot feature names against
+//! store keys), `table` (Parquet columns as frames of numbers or images), `video` (decoding
+//! and encoding through ffmpeg), `import`, `export`, `stats` (meta/stats.json).
+
+mod export;
+mod import;
+mod info;
+mod names;
+mod stats;
+mod table;
+mod video;
+
+pub use export::{ExportOptions, ExportSummary, ImageStorage, export};
+pub use import::{ImportSummary, import};
+pub use info::{CODEBASE_VERSION, Feature, Info};
+pub use names::{camera_of_feature, store_key_of_feature};
+pub use video::ffmpeg_program;

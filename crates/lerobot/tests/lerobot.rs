@@ -1,0 +1,400 @@
+//! LeRobot v3 datasets in and out, against datasets the `lerobot` package wrote and what it
+//! read back from them (`tools/lerobot_fixture.py write`, lerobot 0.4.4; the export side is
+//! also loaded by `lerobot` itself with `tools/lerobot_fixture.py check-export`, docs/DATA.md).
+//! Needs FFmpeg's `ffmpeg` and `ffprobe` (tools/setup-tests.sh installs them).
+
+use std::path::{Path, PathBuf};
+
+use manirep_data::store::{EpisodeStore, Values};
+use manirep_lerobot::{ExportOptions, ImageStorage, export, import};
+use serde_json::Value;
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+fn quiet() -> impl FnMut(usize, usize) {
+    |_, _| {}
+}
+
+fn expected(name: &str) -> Value {
+    let text = std::fs::read_to_string(fixtures().join(format!("{name}.expected.json"))).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+/// What lerobot decoded for camera `feature`, frame after frame (H x W x 3 each).
+fn expected_frames(name: &str, feature: &str) -> Vec<u8> {
+    let path = fixtures().join(format!("{name}.{feature}.png"));
+    image::open(&path).unwrap().to_rgb8().into_raw()
+}
+
+fn as_f64(v: &Values) -> Vec<f64> {
+    match v {
+        Values::U8(x) => x.iter().map(|&a| a as f64).collect(),
+        Values::F32(x) => x.iter().map(|&a| a as f64).collect(),
+        Values::I32(x) => x.iter().map(|&a| a as f64).collect(),
+        Values::I64(x) => x.iter().map(|&a| a as f64).collect(),
+        Values::F64(x) => x.clone(),
+    }
+}
+
+/// The store's arrays equal what `LeRobotDataset` returned for every frame: numbers exactly,
+/// camera frames within `pixel_tolerance` (video decoders may round colour conversion
+/// differently; with the same FFmpeg they agree exactly).
+fn assert_matches_lerobot(store: &Path, name: &str, pixel_tolerance: u8) {
+    let s = EpisodeStore::open(store).unwrap();
+    let exp = expected(name);
+    let frames = exp["frames"].as_array().unwrap();
+    assert_eq!(s.num_frames(), frames.len());
+    // Episode bounds and frame order: episode_index and frame_index of each stored frame.
+    let mut e = 0;
+    for (i, f) in frames.iter().enumerate() {
+        if i == s.episode_ends()[e] {
+            e += 1;
+        }
+        assert_eq!(
+            f["episode_index"][0].as_u64().unwrap() as usize,
+            e,
+            "frame {i}"
+        );
+        let start = s.episode_range(e).start;
+        assert_eq!(
+            f["frame_index"][0].as_u64().unwrap() as usize,
+            i - start,
+            "frame {i}"
+        );
+    }
+    let keys: serde_json::Map<String, Value> =
+        serde_json::from_value(s.attrs()["lerobot"]["keys"].clone()).unwrap();
+    let tasks = s.attrs()["tasks"].as_array().unwrap();
+    let task_index = as_f64(&s.read("task_index", 0..s.num_frames()).unwrap().values);
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!(f["task"], tasks[task_index[i] as usize], "frame {i}");
+    }
+    for (key, feature) in &keys {
+        let feature = feature.as_str().unwrap();
+        let stored = s.read(key, 0..s.num_frames()).unwrap();
+        if exp["cameras"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|c| c == feature)
+        {
+            let Values::U8(px) = stored.values else {
+                panic!("{key} is not uint8")
+            };
+            let want = expected_frames(name, feature);
+            assert_eq!(px.len(), want.len(), "{key}");
+            let worst = px
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| a.abs_diff(*b))
+                .max()
+                .unwrap();
+            assert!(
+                worst <= pixel_tolerance,
+                "{key}: pixels differ by up to {worst}"
+            );
+            continue;
+        }
+        let got = as_f64(&stored.values);
+        let per = got.len() / frames.len();
+        for (i, f) in frames.iter().enumerate() {
+            let want: Vec<f64> = f[feature]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().or(v.as_bool().map(|b| b as u8 as f64)).unwrap())
+                .collect();
+            assert_eq!(&got[i * per..(i + 1) * per], &want[..], "{key} frame {i}");
+        }
+    }
+}
+
+#[test]
+fn import_gives_what_lerobot_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, cameras) in [("video", 2), ("image", 1)] {
+        let out = dir.path().join(format!("{name}.zarr"));
+        let s = import(&fixtures().join(name), &out, &mut quiet()).unwrap();
+        assert_eq!((s.episodes, s.frames, s.cameras.len()), (3, 19, cameras));
+        assert_matches_lerobot(&out, name, 2);
+        let st = EpisodeStore::open(&out).unwrap();
+        assert_eq!(st.episode_ends(), &[5, 13, 19]);
+        assert_eq!(st.attrs()["fps"], 10.0);
+    }
+}
+
+/// Every array of two stores, key by key.
+fn arrays(store: &Path) -> Vec<(String, Values)> {
+    let s = EpisodeStore::open(store).unwrap();
+    s.keys()
+        .into_iter()
+        .map(|k| {
+            (
+                k.name.clone(),
+                s.read(&k.name, 0..s.num_frames()).unwrap().values,
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn export_round_trips_through_the_format() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = dir.path().join("first.zarr");
+    import(&fixtures().join("image"), &first, &mut quiet()).unwrap();
+    let opts = ExportOptions {
+        images: ImageStorage::Png,
+        fps: None,
+        task: None,
+        robot_type: Some("pusht-like".into()),
+    };
+    let exported = dir.path().join("exported");
+    let s = export(&first, &exported, &opts, &mut quiet()).unwrap();
+    assert_eq!((s.episodes, s.frames), (3, 19));
+    assert!(!dir.path().join("exported.partial").exists());
+    // The files LeRobot looks for, with the original names.
+    let info: Value =
+        serde_json::from_str(&std::fs::read_to_string(exported.join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["codebase_version"], "v3.0");
+    assert_eq!(info["features"]["observation.image"]["dtype"], "image");
+    assert_eq!(info["features"]["next.done"]["dtype"], "bool");
+    assert_eq!(info["total_tasks"], 2);
+    for f in [
+        "meta/tasks.parquet",
+        "meta/stats.json",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ] {
+        assert!(exported.join(f).is_file(), "{f}");
+    }
+    // Importing the export gives the same arrays: PNG is lossless.
+    let second = dir.path().join("second.zarr");
+    import(&exported, &second, &mut quiet()).unwrap();
+    assert_eq!(arrays(&first), arrays(&second));
+    assert_matches_lerobot(&second, "image", 0);
+}
+
+#[test]
+fn video_export_encodes_av1_that_decodes_close_to_the_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = dir.path().join("first.zarr");
+    import(&fixtures().join("video"), &first, &mut quiet()).unwrap();
+    let opts = ExportOptions {
+        images: ImageStorage::Video,
+        fps: None,
+        task: None,
+        robot_type: None,
+    };
+    let exported = dir.path().join("exported");
+    export(&first, &exported, &opts, &mut quiet()).unwrap();
+    for cam in ["top", "wrist"] {
+        let f = format!("videos/observation.images.{cam}/chunk-000/file-000.mp4");
+        assert!(exported.join(&f).is_file(), "{f}");
+    }
+    let second = dir.path().join("second.zarr");
+    import(&exported, &second, &mut quiet()).unwrap();
+    for ((k1, v1), (k2, v2)) in arrays(&first).into_iter().zip(arrays(&second)) {
+        assert_eq!(k1, k2);
+        if !k1.starts_with("image_") {
+            assert_eq!(v1, v2, "{k1}");
+            continue;
+        }
+        let (Values::U8(a), Values::U8(b)) = (v1, v2) else {
+            panic!("{k1} is not uint8")
+        };
+        assert_eq!(a.len(), b.len());
+        let mean = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| x.abs_diff(*y) as f64)
+            .sum::<f64>()
+            / a.len() as f64;
+        // AV1 at LeRobot's CRF 30 on a 64 x 80 picture: a pixel or two on average; a wrong
+        // frame (a moved block) or a swapped camera would be tens.
+        assert!(mean < 3.0, "{k1}: mean pixel difference {mean}");
+    }
+}
+
+#[test]
+fn a_native_store_exports_with_its_frame_rate_and_task() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("first.zarr");
+    import(&fixtures().join("image"), &store, &mut quiet()).unwrap();
+    // Without the attributes an import records, the store is like one `manirep demos` wrote.
+    let plain = dir.path().join("plain.zarr");
+    {
+        let s = EpisodeStore::open(&store).unwrap();
+        let mut attrs = serde_json::Map::new();
+        attrs.insert("task".into(), "pusht".into());
+        let mut w = manirep_data::store::StoreWriter::create(&plain, attrs).unwrap();
+        for e in 0..s.num_episodes() {
+            let mut ep = s.read_episode(e).unwrap();
+            ep.arrays.remove("task_index");
+            ep.arrays.remove("timestamp");
+            w.append_episode(&ep).unwrap();
+        }
+    }
+    let out = dir.path().join("exported");
+    let mut opts = ExportOptions {
+        images: ImageStorage::Png,
+        fps: None,
+        task: None,
+        robot_type: None,
+    };
+    let e = export(&plain, &out, &opts, &mut quiet())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("does not record its frame rate; pass --fps"),
+        "{e}"
+    );
+    assert!(!out.exists() && !dir.path().join("exported.partial").exists());
+    opts.fps = Some(20.0);
+    export(&plain, &out, &opts, &mut quiet()).unwrap();
+    let info: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["fps"], 20);
+    assert_eq!(
+        info["features"]["observation.state"]["shape"],
+        serde_json::json!([2])
+    );
+    assert_eq!(
+        info["features"]["observation.images.image"]["dtype"],
+        "image"
+    );
+    let back = dir.path().join("back.zarr");
+    import(&out, &back, &mut quiet()).unwrap();
+    let b = EpisodeStore::open(&back).unwrap();
+    assert_eq!(b.attrs()["tasks"], serde_json::json!(["pusht"]));
+    let ts = as_f64(&b.read("timestamp", b.episode_range(1)).unwrap().values);
+    assert_eq!(ts[..3], [0.0, 0.05000000074505806, 0.10000000149011612]);
+}
+
+/// A copy of fixture `name` to break.
+fn copy_fixture(name: &str, to: &Path) -> PathBuf {
+    fn copy(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap().flatten() {
+            let target = to.join(e.file_name());
+            if e.path().is_dir() {
+                copy(&e.path(), &target);
+            } else {
+                std::fs::copy(e.path(), target).unwrap();
+            }
+        }
+    }
+    let dir = to.join(name);
+    copy(&fixtures().join(name), &dir);
+    dir
+}
+
+fn import_error(dir: &Path, out: &Path) -> String {
+    let e = import(dir, out, &mut quiet()).unwrap_err();
+    assert!(
+        !out.exists(),
+        "{} written by a failed import",
+        out.display()
+    );
+    format!("{e:#}")
+}
+
+#[test]
+fn bad_datasets_are_refused_with_the_file_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out.zarr");
+    let ds = copy_fixture("video", tmp.path());
+
+    let e = import_error(&tmp.path().join("nothing"), &out);
+    assert!(e.contains("nothing/meta/info.json: cannot read"), "{e}");
+
+    let info_path = ds.join("meta/info.json");
+    let info = std::fs::read_to_string(&info_path).unwrap();
+    std::fs::write(&info_path, info.replace("\"v3.0\"", "\"v2.1\"")).unwrap();
+    let e = import_error(&ds, &out);
+    assert!(
+        e.contains("codebase_version v2.1; manirep reads LeRobot v3"),
+        "{e}"
+    );
+    std::fs::write(&info_path, &info).unwrap();
+
+    let video = ds.join("videos/observation.images.wrist/chunk-000/file-000.mp4");
+    let bytes = std::fs::read(&video).unwrap();
+    std::fs::remove_file(&video).unwrap();
+    let e = import_error(&ds, &out);
+    assert!(
+        e.contains("episode 0") && e.contains("file-000.mp4: no such video file"),
+        "{e}"
+    );
+    std::fs::write(&video, &bytes).unwrap();
+
+    let data = ds.join("data/chunk-000/file-000.parquet");
+    let bytes = std::fs::read(&data).unwrap();
+    std::fs::write(&data, &bytes[..bytes.len() / 2]).unwrap();
+    let e = import_error(&ds, &out);
+    assert!(
+        e.contains("data/chunk-000/file-000.parquet: not a readable Parquet file"),
+        "{e}"
+    );
+    std::fs::write(&data, &bytes).unwrap();
+
+    let shifted = info.replace("\"shape\": [\n                2\n            ],\n            \"names\": [\n                \"x\"", "\"shape\": [\n                3\n            ],\n            \"names\": [\n                \"x\"");
+    assert_ne!(shifted, info, "the fixture's info.json changed layout");
+    std::fs::write(&info_path, shifted).unwrap();
+    let e = import_error(&ds, &out);
+    assert!(
+        e.contains("column 'observation.state' row 0: 2 values, info.json's shape has 3"),
+        "{e}"
+    );
+    std::fs::write(&info_path, &info).unwrap();
+
+    // The repaired copy imports; a second import into the same place is refused.
+    import(&ds, &out, &mut quiet()).unwrap();
+    let e = import(&ds, &out, &mut quiet()).unwrap_err().to_string();
+    assert!(e.contains("exists; choose a new --out"), "{e}");
+}
+
+#[test]
+fn a_killed_import_resumes_from_its_partial_store() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = copy_fixture("image", tmp.path());
+    let out = tmp.path().join("out.zarr");
+    // Episode 2's rows missing: the import stops there, keeping episodes 0 and 1.
+    let data = ds.join("data/chunk-000/file-000.parquet");
+    let bytes = std::fs::read(&data).unwrap();
+    let episodes = ds.join("meta/episodes/chunk-000/file-000.parquet");
+    let whole = tmp.path().join("whole.parquet");
+    std::fs::copy(&data, &whole).unwrap();
+    truncate_rows(&whole, &data, 13);
+    let e = import_error(&ds, &out);
+    assert!(
+        e.contains("episode 2") && e.contains("no row with index 13"),
+        "{e}"
+    );
+    let partial = tmp.path().join("out.zarr.partial");
+    assert_eq!(EpisodeStore::open(&partial).unwrap().num_episodes(), 2);
+    std::fs::write(&data, &bytes).unwrap();
+    assert!(episodes.is_file());
+    import(&ds, &out, &mut quiet()).unwrap();
+    assert!(!partial.exists());
+    assert_matches_lerobot(&out, "image", 0);
+}
+
+/// Writes the first `rows` rows of Parquet file `from` to `to`.
+fn truncate_rows(from: &Path, to: &Path, rows: usize) {
+    use parquet::arrow::ArrowWriter;
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(from).unwrap())
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<_> = reader.map(Result::unwrap).collect();
+    let schema = batches[0].schema();
+    let all = arrow_select::concat::concat_batches(&schema, &batches).unwrap();
+    let mut w = ArrowWriter::try_new(std::fs::File::create(to).unwrap(), schema, None).unwrap();
+    w.write(&all.slice(0, rows)).unwrap();
+    w.close().unwrap();
+}

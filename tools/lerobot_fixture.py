@@ -1,0 +1,220 @@
+"""LeRobot v3 datasets written by the `lerobot` package itself, and what `lerobot` reads back.
+
+    .venv-lerobot/bin/python tools/lerobot_fixture.py write crates/lerobot/tests/fixtures
+    .venv-lerobot/bin/python tools/lerobot_fixture.py check-export EXPORT_DIR --against DIR
+    .venv-lerobot/bin/python tools/lerobot_fixture.py check-export EXPORT_DIR --store STORE
+
+`write` records two small datasets with `LeRobotDataset.create` / `add_frame` /
+`save_episode` / `finalize`: `video/` (two cameras as AV1 video, the library's default) and
+`image/` (one camera as PNG images inside the Parquet files). Beside each it writes what
+`LeRobotDataset` returns for every frame: `<name>.expected.json` (the numeric features, the
+episode and frame indices, the task) and `<name>.<camera key>.png` (the decoded frames stacked
+top to bottom, one PNG of N x H rows), which manirep's importer test compares against.
+
+`check-export` loads a directory written by `manirep data export lerobot` with
+`LeRobotDataset` and compares every frame with the dataset it came from: another LeRobot
+dataset (`--against`, a round trip through manirep) or manirep's store (`--store`, read with
+zarr). It prints one JSON line per comparison and exits non-zero on a mismatch.
+
+Environment: `python3 -m venv .venv-lerobot && .venv-lerobot/bin/pip install lerobot==0.4.4 zarr`.
+"""
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import PIL.Image
+
+FPS = 10
+# SVT-AV1, LeRobot's default encoder, takes frames of 64 x 64 pixels and more.
+HEIGHT, WIDTH = 64, 80
+LENGTHS = [5, 8, 6]
+TASKS = ["push the block onto the target", "push the block back"]
+
+
+def frame_image(episode, t, camera):
+    """A picture that changes with the episode, the frame and the camera: a block moving over
+    a gradient, smooth enough that the codec keeps it close."""
+    y, x = np.mgrid[0:HEIGHT, 0:WIDTH]
+    img = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+    img[..., 0] = (x * 255 // (WIDTH - 1)).astype(np.uint8)
+    img[..., 1] = (y * 255 // (HEIGHT - 1)).astype(np.uint8)
+    img[..., 2] = 60 + 60 * camera + 20 * episode
+    cy, cx = 4 + (t * 5) % (HEIGHT - 20), 3 + (t * 7 + 9 * episode) % (WIDTH - 20)
+    img[cy : cy + 14, cx : cx + 14] = [250, 250 - 100 * camera, 30]
+    return img
+
+
+def features(use_videos, cameras):
+    kind = "video" if use_videos else "image"
+    f = {
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "observation.environment_state": {"dtype": "float32", "shape": (5,), "names": None},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    for c in cameras:
+        f[c] = {"dtype": kind, "shape": (HEIGHT, WIDTH, 3), "names": ["height", "width", "channels"]}
+    return f
+
+
+def write_dataset(root, use_videos, cameras):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if root.exists():
+        shutil.rmtree(root)
+    ds = LeRobotDataset.create(
+        repo_id=f"manirep/fixture-{root.name}",
+        fps=FPS,
+        features=features(use_videos, cameras),
+        root=root,
+        robot_type="pusht-like",
+        use_videos=use_videos,
+    )
+    rng = np.random.default_rng(7)
+    for e, n in enumerate(LENGTHS):
+        for t in range(n):
+            frame = {
+                "observation.state": rng.normal(size=2).astype(np.float32),
+                "observation.environment_state": rng.normal(size=5).astype(np.float32),
+                "action": rng.uniform(0, 512, size=2).astype(np.float32),
+                "next.reward": np.array([t / n], np.float32),
+                "next.done": np.array([t == n - 1]),
+                "task": TASKS[e % 2],
+            }
+            for i, c in enumerate(cameras):
+                frame[c] = frame_image(e, t, i)
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def load(root):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(repo_id=f"manirep/{root.name}", root=root)
+
+
+def to_hwc_u8(t):
+    """LeRobot's (3, H, W) float in [0, 1] as the (H, W, 3) uint8 it was recorded from."""
+    a = t.numpy()
+    return np.clip(np.rint(np.transpose(a, (1, 2, 0)) * 255.0), 0, 255).astype(np.uint8)
+
+
+def frames_of(ds):
+    """Every frame of a LeRobotDataset: numeric features as lists, cameras as uint8 HWC."""
+    cams = list(ds.meta.camera_keys)
+    numeric = [k for k, f in ds.features.items() if f["dtype"] not in ("image", "video", "string")]
+    out = []
+    for i in range(len(ds)):
+        item = ds[i]
+        row = {k: np.atleast_1d(item[k].numpy()).tolist() for k in numeric}
+        row["task"] = item["task"]
+        for c in cams:
+            row[c] = to_hwc_u8(item[c])
+        out.append(row)
+    return out, cams, numeric
+
+
+def write_expected(root, out_dir):
+    ds = load(root)
+    frames, cams, numeric = frames_of(ds)
+    expected = {
+        "lerobot": __import__("lerobot").__version__,
+        "video_backend": ds.video_backend if ds.meta.video_keys else None,
+        "fps": ds.fps,
+        "cameras": cams,
+        "numeric": numeric,
+        "frames": [{k: v for k, v in f.items() if k not in cams} for f in frames],
+    }
+    (out_dir / f"{root.name}.expected.json").write_text(json.dumps(expected, indent=1) + "\n")
+    for c in cams:
+        strip = np.concatenate([f[c] for f in frames], axis=0)
+        PIL.Image.fromarray(strip).save(out_dir / f"{root.name}.{c}.png")
+    print(f"{root}: {len(frames)} frames, cameras {cams}, decoded by {expected['video_backend']}")
+
+
+def cmd_write(args):
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    video = write_dataset(out / "video", True, ["observation.images.top", "observation.images.wrist"])
+    image = write_dataset(out / "image", False, ["observation.image"])
+    for root in (video, image):
+        write_expected(root, out)
+
+
+def compare(name, a, b, image_tolerance):
+    """One JSON line: the largest difference per key between two lists of frames."""
+    if len(a) != len(b):
+        return {"key": name, "ok": False, "error": f"{len(a)} frames against {len(b)}"}
+    worst, mean = {}, {}
+    for fa, fb in zip(a, b):
+        for k in fa:
+            if k not in fb:
+                return {"key": k, "ok": False, "error": "missing in the export"}
+            if isinstance(fa[k], str):
+                d = 0.0 if fa[k] == fb[k] else float("inf")
+            else:
+                diff = np.abs(np.asarray(fa[k], np.float64) - np.asarray(fb[k], np.float64))
+                d = float(np.max(diff))
+                mean[k] = mean.get(k, 0.0) + float(np.mean(diff)) / len(a)
+            worst[k] = max(worst.get(k, 0.0), d)
+    ok = all(d <= (image_tolerance if np.ndim(a[0][k]) == 3 else 0.0) for k, d in worst.items())
+    return {"key": name, "ok": ok, "frames": len(a), "max_abs_diff": worst, "mean_abs_diff": mean}
+
+
+def store_frames(store_path, export):
+    """The frames of a manirep store, under the LeRobot names the export gave them."""
+    import zarr
+
+    root = zarr.open_group(store_path, mode="r")
+    keys = json.loads((export / "meta" / "info.json").read_text())["manirep"]["keys"]
+    ends = np.asarray(root["meta/episode_ends"])
+    arrays = {lk: np.asarray(root["data"][sk]) for lk, sk in keys.items()}
+    out = []
+    start = 0
+    for e, end in enumerate(ends):
+        for t in range(start, int(end)):
+            row = {"episode_index": [e], "frame_index": [t - start], "index": [t]}
+            for lk, a in arrays.items():
+                v = a[t]
+                row[lk] = v if v.ndim == 3 else np.atleast_1d(v).tolist()
+            out.append(row)
+        start = int(end)
+    return out
+
+
+def cmd_check_export(args):
+    export = Path(args.export)
+    mine, _, _ = frames_of(load(export))
+    if args.against:
+        theirs, _, _ = frames_of(load(Path(args.against)))
+    else:
+        theirs = store_frames(args.store, export)
+    result = compare(str(export), theirs, mine, args.image_tolerance)
+    print(json.dumps(result))
+    sys.exit(0 if result["ok"] else 1)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    w = sub.add_parser("write")
+    w.add_argument("out")
+    c = sub.add_parser("check-export")
+    c.add_argument("export")
+    g = c.add_mutually_exclusive_group(required=True)
+    g.add_argument("--against")
+    g.add_argument("--store")
+    c.add_argument("--image-tolerance", type=float, default=0.0)
+    args = p.parse_args()
+    {"write": cmd_write, "check-export": cmd_check_export}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
