@@ -11,6 +11,8 @@
 episode and frame indices, the task) and `<name>.<camera key>.png` (the decoded frames stacked
 top to bottom, one PNG of N x H rows), which manirep's importer test compares against.
 
+`bench` times manirep and lerobot side by side on one store (see `cmd_bench`).
+
 `check-export` loads a directory written by `manirep data export lerobot` with
 `LeRobotDataset` and compares every frame with the dataset it came from: another LeRobot
 dataset (`--against`, a round trip through manirep) or manirep's store (`--store`, read with
@@ -201,6 +203,62 @@ def cmd_check_export(args):
     sys.exit(0 if result["ok"] else 1)
 
 
+def cmd_bench(args):
+    """Wall times, side by side, of manirep and lerobot moving one store's episodes through
+    the format: manirep's export against lerobot recording the same frames (add_frame,
+    save_episode; AV1 video both), then manirep's import against lerobot reading every frame
+    (LeRobotDataset[i] for i in range(len))."""
+    import subprocess
+    import tempfile
+    import time
+
+    import zarr
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    keys = args.keys.split(",")
+    out = {"store": args.store, "keys": keys}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        t = time.perf_counter()
+        subprocess.run([args.manirep, "data", "export", "lerobot", args.store, "--out", str(tmp / "m"),
+                        "--fps", str(args.fps), "--keys", args.keys, "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        out["manirep_export_s"] = time.perf_counter() - t
+        info = json.loads((tmp / "m" / "meta" / "info.json").read_text())
+        names = {sk: lk for lk, sk in info["manirep"]["keys"].items()}
+
+        root = zarr.open_group(args.store, mode="r")
+        ends = np.asarray(root["meta/episode_ends"])
+        arrays = {names[k]: np.asarray(root["data"][k]) for k in names}
+        t = time.perf_counter()
+        ds = LeRobotDataset.create(repo_id="manirep/bench", fps=args.fps, root=tmp / "l",
+                                   features={k: {**v, "shape": tuple(v["shape"])} for k, v in info["features"].items()
+                                             if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")},
+                                   use_videos=True)
+        start = 0
+        for end in ends:
+            for i in range(start, int(end)):
+                frame = {k: (a[i] if a.ndim > 1 else a[i:i + 1]) for k, a in arrays.items()}
+                frame["task"] = "bench"
+                ds.add_frame(frame)
+            ds.save_episode()
+            start = int(end)
+        ds.finalize()
+        out["lerobot_record_s"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        subprocess.run([args.manirep, "data", "import", "lerobot", str(tmp / "m"), "--out", str(tmp / "s.zarr"),
+                        "--quiet"], check=True, stdout=subprocess.DEVNULL)
+        out["manirep_import_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        ds = load(tmp / "m")
+        for i in range(len(ds)):
+            ds[i]
+        out["lerobot_read_s"] = time.perf_counter() - t
+        out["frames"] = len(ds)
+        out["lerobot_video_backend"] = ds.video_backend
+    print(json.dumps(out))
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -212,8 +270,13 @@ def main():
     g.add_argument("--against")
     g.add_argument("--store")
     c.add_argument("--image-tolerance", type=float, default=0.0)
+    b = sub.add_parser("bench")
+    b.add_argument("store")
+    b.add_argument("--manirep", default="target/debug/manirep")
+    b.add_argument("--fps", type=int, default=10)
+    b.add_argument("--keys", default="image_top,image_wrist,agent_pos,state")
     args = p.parse_args()
-    {"write": cmd_write, "check-export": cmd_check_export}[args.cmd](args)
+    {"write": cmd_write, "check-export": cmd_check_export, "bench": cmd_bench}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -48,6 +48,8 @@ pub struct ExportOptions {
     /// The task string of every episode of a store without `tasks`; the store's `task`.
     pub task: Option<String>,
     pub robot_type: Option<String>,
+    /// Only these store keys (`action` is always exported); every key when `None`.
+    pub keys: Option<Vec<String>>,
 }
 
 #[derive(Debug)]
@@ -98,7 +100,7 @@ pub fn export(
             store_path.display()
         ),
     };
-    let columns = columns(&store, opts.images)?;
+    let columns = columns(&store, opts)?;
     let (tasks, task_of_frame) = tasks(&store, opts)?;
     let partial = PathBuf::from(format!("{}.partial", out.display()));
     if partial.exists() {
@@ -137,7 +139,17 @@ pub fn export(
 }
 
 /// The exported arrays: every key but the ones the default columns come from.
-fn columns(store: &EpisodeStore, images: ImageStorage) -> Result<Vec<Column>> {
+fn columns(store: &EpisodeStore, opts: &ExportOptions) -> Result<Vec<Column>> {
+    if let Some(wanted) = &opts.keys {
+        if let Some(k) = wanted.iter().find(|k| store.key(k).is_none()) {
+            bail!("{}: no key '{k}' to export", store.path().display());
+        }
+    }
+    let chosen = |k: &str| {
+        opts.keys
+            .as_ref()
+            .is_none_or(|w| k == keys::ACTION || w.iter().any(|x| x == k))
+    };
     let lerobot = store.attrs().get("lerobot");
     let imported = lerobot
         .and_then(|l| l.get("keys"))
@@ -145,7 +157,7 @@ fn columns(store: &EpisodeStore, images: ImageStorage) -> Result<Vec<Column>> {
     let features = lerobot.and_then(|l| l.get("features"));
     let mut out = Vec::new();
     for k in store.keys() {
-        if k.name == TIMESTAMP || k.name == TASK_INDEX {
+        if k.name == TIMESTAMP || k.name == TASK_INDEX || !chosen(&k.name) {
             continue;
         }
         let shape = k.frame_shape().to_vec();
@@ -162,7 +174,7 @@ fn columns(store: &EpisodeStore, images: ImageStorage) -> Result<Vec<Column>> {
             .and_then(|f| f.get("dtype"))
             .and_then(Value::as_str);
         let dtype = if camera {
-            match images {
+            match opts.images {
                 ImageStorage::Video => "video",
                 ImageStorage::Png => "image",
             }

@@ -149,6 +149,7 @@ fn export_round_trips_through_the_format() {
         fps: None,
         task: None,
         robot_type: Some("pusht-like".into()),
+        keys: None,
     };
     let exported = dir.path().join("exported");
     let s = export(&first, &exported, &opts, &mut quiet()).unwrap();
@@ -187,6 +188,7 @@ fn video_export_encodes_av1_that_decodes_close_to_the_frames() {
         fps: None,
         task: None,
         robot_type: None,
+        keys: None,
     };
     let exported = dir.path().join("exported");
     export(&first, &exported, &opts, &mut quiet()).unwrap();
@@ -243,6 +245,7 @@ fn a_native_store_exports_with_its_frame_rate_and_task() {
         fps: None,
         task: None,
         robot_type: None,
+        keys: None,
     };
     let e = export(&plain, &out, &opts, &mut quiet())
         .unwrap_err()
@@ -265,6 +268,29 @@ fn a_native_store_exports_with_its_frame_rate_and_task() {
     assert_eq!(
         info["features"]["observation.images.image"]["dtype"],
         "image"
+    );
+    opts.keys = Some(vec!["agent_pos".into(), "nope".into()]);
+    let e = export(&plain, &dir.path().join("some"), &opts, &mut quiet()).unwrap_err();
+    assert!(e.to_string().contains("no key 'nope' to export"), "{e}");
+    opts.keys = Some(vec!["agent_pos".into()]);
+    export(&plain, &dir.path().join("some"), &opts, &mut quiet()).unwrap();
+    let some: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("some/meta/info.json")).unwrap(),
+    )
+    .unwrap();
+    let mut names: Vec<&String> = some["features"].as_object().unwrap().keys().collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "action",
+            "episode_index",
+            "frame_index",
+            "index",
+            "observation.state",
+            "task_index",
+            "timestamp"
+        ]
     );
     let back = dir.path().join("back.zarr");
     import(&out, &back, &mut quiet()).unwrap();

@@ -702,6 +702,9 @@ enum ExportCmd {
         /// info.json's robot_type.
         #[arg(long)]
         robot_type: Option<String>,
+        /// Only these keys, comma-separated (`action` always; default: every key).
+        #[arg(long, value_delimiter = ',')]
+        keys: Option<Vec<String>>,
         /// No progress lines.
         #[arg(long)]
         quiet: bool,
@@ -901,6 +904,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                             fps,
                             task,
                             robot_type,
+                            keys,
                             quiet,
                         },
                 },
@@ -915,6 +919,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 fps,
                 task,
                 robot_type,
+                keys,
             };
             commands::export_lerobot(&store, &out, &opts, !quiet)
         }
