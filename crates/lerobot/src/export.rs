@@ -140,10 +140,8 @@ pub fn export(
 
 /// The exported arrays: every key but the ones the default columns come from.
 fn columns(store: &EpisodeStore, opts: &ExportOptions) -> Result<Vec<Column>> {
-    if let Some(wanted) = &opts.keys {
-        if let Some(k) = wanted.iter().find(|k| store.key(k).is_none()) {
-            bail!("{}: no key '{k}' to export", store.path().display());
-        }
+    if let Some(k) = opts.keys.iter().flatten().find(|k| store.key(k).is_none()) {
+        bail!("{}: no key '{k}' to export", store.path().display());
     }
     let chosen = |k: &str| {
         opts.keys

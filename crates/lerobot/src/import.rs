@@ -4,16 +4,25 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use manirep_data::keys::CameraArray;
 use manirep_data::store::{ArrayData, DType, Episode, StoreWriter, Values};
 use serde_json::{Map, Value, json};
 
 use crate::info::{EPISODES_PATH, Feature, Info, TASKS_PATH, fill};
-use crate::names::{camera_of_feature, store_key_of_feature};
+use crate::names::store_key_of_feature;
 use crate::table::{Table, store_dtype};
 use crate::video::VideoReader;
 
 /// LeRobot's tolerance between a frame's timestamp and the video frame shown for it.
 const TOLERANCE_S: f64 = 1e-4;
+
+/// How an import names what it stores.
+#[derive(Clone, Debug, Default)]
+pub struct ImportOptions {
+    /// (camera feature, camera name): `observation.image` stored as `image_top` with
+    /// ("observation.image", "top"), for a policy that a task with camera `top` evaluates.
+    pub cameras: Vec<(String, String)>,
+}
 
 /// What an import wrote.
 #[derive(Debug)]
@@ -41,6 +50,7 @@ struct EpisodeMeta {
 pub fn import(
     dir: &Path,
     out: &Path,
+    opts: &ImportOptions,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<ImportSummary> {
     if out.exists() {
@@ -48,11 +58,11 @@ pub fn import(
     }
     let info = Info::load(dir)?;
     let features = info.own_features();
-    let keys = store_keys(&features)?;
+    let keys = store_keys(&features, &opts.cameras)?;
     let episodes = read_episodes(dir, &info, &features)?;
     let tasks = read_tasks(dir)?;
     let partial = PathBuf::from(format!("{}.partial", out.display()));
-    let mut writer = open_writer(dir, &partial, &info, &keys, &tasks)?;
+    let mut writer = open_writer(dir, &partial, &info, &features, &keys, &tasks)?;
     let mut data: Option<DataFile> = None;
     let mut videos: HashMap<String, (PathBuf, VideoReader)> = HashMap::new();
     for (i, ep) in episodes.iter().enumerate().skip(writer.num_episodes()) {
@@ -73,17 +83,28 @@ pub fn import(
     Ok(ImportSummary {
         episodes: episodes.len(),
         frames: episodes.iter().map(|e| (e.to - e.from) as usize).sum(),
-        cameras: features
-            .iter()
-            .filter(|(_, f)| f.is_visual())
-            .map(|(k, _)| camera_of_feature(k).to_string())
-            .collect(),
+        cameras: cameras(&features, &keys),
         keys: features.iter().map(|(k, _)| k.clone()).zip(keys).collect(),
     })
 }
 
+/// The camera names of the stored images.
+fn cameras(features: &[(String, Feature)], keys: &[String]) -> Vec<String> {
+    features
+        .iter()
+        .zip(keys)
+        .filter(|((_, f), _)| f.is_visual())
+        .map(|(_, k)| manirep_data::keys::camera_name(k).to_string())
+        .collect()
+}
+
 /// The store key of every feature; two features must not meet in one key.
-fn store_keys(features: &[(String, Feature)]) -> Result<Vec<String>> {
+fn store_keys(features: &[(String, Feature)], renamed: &[(String, String)]) -> Result<Vec<String>> {
+    for (name, _) in renamed {
+        if !features.iter().any(|(n, f)| n == name && f.is_visual()) {
+            bail!("--camera {name}=...: the dataset has no camera feature '{name}'");
+        }
+    }
     let mut seen: HashMap<String, &str> = HashMap::new();
     let mut out = Vec::new();
     for (name, f) in features {
@@ -99,7 +120,10 @@ fn store_keys(features: &[(String, Feature)]) -> Result<Vec<String>> {
                 f.shape
             );
         }
-        let key = store_key_of_feature(name, f.is_visual());
+        let key = match renamed.iter().find(|(n, _)| n == name) {
+            Some((_, camera)) => CameraArray::Image.key(camera),
+            None => store_key_of_feature(name, f.is_visual()),
+        };
         if let Some(other) = seen.insert(key.clone(), name) {
             bail!("features '{other}' and '{name}' would both be stored as '{key}'");
         }
@@ -112,6 +136,7 @@ fn open_writer(
     dir: &Path,
     partial: &Path,
     info: &Info,
+    features: &[(String, Feature)],
     keys: &[String],
     tasks: &[String],
 ) -> Result<StoreWriter> {
@@ -121,6 +146,7 @@ fn open_writer(
         "codebase_version": info.codebase_version,
         "total_episodes": info.total_episodes,
         "total_frames": info.total_frames,
+        "keys": keys,
     });
     if partial.join("zarr.json").exists() {
         let w = StoreWriter::open_append(partial)?;
@@ -132,21 +158,15 @@ fn open_writer(
         }
         return Ok(w);
     }
-    let features = info.own_features();
     let key_map: Map<String, Value> = keys
         .iter()
-        .zip(&features)
+        .zip(features)
         .map(|(k, (name, _))| (k.clone(), Value::from(name.as_str())))
-        .collect();
-    let cameras: Vec<Value> = features
-        .iter()
-        .filter(|(_, f)| f.is_visual())
-        .map(|(name, _)| camera_of_feature(name).into())
         .collect();
     let mut attrs = Map::new();
     attrs.insert("source".into(), source);
     attrs.insert("fps".into(), json!(info.fps));
-    attrs.insert("cameras".into(), cameras.into());
+    attrs.insert("cameras".into(), json!(cameras(features, keys)));
     attrs.insert("tasks".into(), json!(tasks));
     attrs.insert(
         "lerobot".into(),

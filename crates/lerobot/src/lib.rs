@@ -29,7 +29,7 @@ mod table;
 mod video;
 
 pub use export::{ExportOptions, ExportSummary, ImageStorage, export};
-pub use import::{ImportSummary, import};
+pub use import::{ImportOptions, ImportSummary, import};
 pub use info::{CODEBASE_VERSION, Feature, Info};
 pub use names::{camera_of_feature, store_key_of_feature};
 pub use video::ffmpeg_program;

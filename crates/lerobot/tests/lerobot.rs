@@ -6,11 +6,15 @@
 use std::path::{Path, PathBuf};
 
 use manirep_data::store::{EpisodeStore, Values};
-use manirep_lerobot::{ExportOptions, ImageStorage, export, import};
+use manirep_lerobot::{ExportOptions, ImageStorage, ImportOptions, export, import};
 use serde_json::Value;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+fn none() -> ImportOptions {
+    ImportOptions::default()
 }
 
 fn quiet() -> impl FnMut(usize, usize) {
@@ -116,7 +120,7 @@ fn import_gives_what_lerobot_reads() {
     let dir = tempfile::tempdir().unwrap();
     for (name, cameras) in [("video", 2), ("image", 1)] {
         let out = dir.path().join(format!("{name}.zarr"));
-        let s = import(&fixtures().join(name), &out, &mut quiet()).unwrap();
+        let s = import(&fixtures().join(name), &out, &none(), &mut quiet()).unwrap();
         assert_eq!((s.episodes, s.frames, s.cameras.len()), (3, 19, cameras));
         assert_matches_lerobot(&out, name, 2);
         let st = EpisodeStore::open(&out).unwrap();
@@ -140,10 +144,37 @@ fn arrays(store: &Path) -> Vec<(String, Values)> {
 }
 
 #[test]
+fn a_camera_can_be_named_for_the_task_that_evaluates_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("named.zarr");
+    let opts = ImportOptions {
+        cameras: vec![("observation.image".into(), "top".into())],
+    };
+    let s = import(&fixtures().join("image"), &out, &opts, &mut quiet()).unwrap();
+    assert_eq!(s.cameras, ["top"]);
+    let st = EpisodeStore::open(&out).unwrap();
+    assert!(st.key("image_top").is_some() && st.key("image_image").is_none());
+    assert_eq!(st.attrs()["cameras"], serde_json::json!(["top"]));
+    assert_matches_lerobot(&out, "image", 0);
+    let bad = ImportOptions {
+        cameras: vec![("observation.state".into(), "top".into())],
+    };
+    let e = import(
+        &fixtures().join("image"),
+        &dir.path().join("x"),
+        &bad,
+        &mut quiet(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("no camera feature 'observation.state'"), "{e}");
+}
+
+#[test]
 fn export_round_trips_through_the_format() {
     let dir = tempfile::tempdir().unwrap();
     let first = dir.path().join("first.zarr");
-    import(&fixtures().join("image"), &first, &mut quiet()).unwrap();
+    import(&fixtures().join("image"), &first, &none(), &mut quiet()).unwrap();
     let opts = ExportOptions {
         images: ImageStorage::Png,
         fps: None,
@@ -173,7 +204,7 @@ fn export_round_trips_through_the_format() {
     }
     // Importing the export gives the same arrays: PNG is lossless.
     let second = dir.path().join("second.zarr");
-    import(&exported, &second, &mut quiet()).unwrap();
+    import(&exported, &second, &none(), &mut quiet()).unwrap();
     assert_eq!(arrays(&first), arrays(&second));
     assert_matches_lerobot(&second, "image", 0);
 }
@@ -182,7 +213,7 @@ fn export_round_trips_through_the_format() {
 fn video_export_encodes_av1_that_decodes_close_to_the_frames() {
     let dir = tempfile::tempdir().unwrap();
     let first = dir.path().join("first.zarr");
-    import(&fixtures().join("video"), &first, &mut quiet()).unwrap();
+    import(&fixtures().join("video"), &first, &none(), &mut quiet()).unwrap();
     let opts = ExportOptions {
         images: ImageStorage::Video,
         fps: None,
@@ -197,7 +228,7 @@ fn video_export_encodes_av1_that_decodes_close_to_the_frames() {
         assert!(exported.join(&f).is_file(), "{f}");
     }
     let second = dir.path().join("second.zarr");
-    import(&exported, &second, &mut quiet()).unwrap();
+    import(&exported, &second, &none(), &mut quiet()).unwrap();
     for ((k1, v1), (k2, v2)) in arrays(&first).into_iter().zip(arrays(&second)) {
         assert_eq!(k1, k2);
         if !k1.starts_with("image_") {
@@ -224,7 +255,7 @@ fn video_export_encodes_av1_that_decodes_close_to_the_frames() {
 fn a_native_store_exports_with_its_frame_rate_and_task() {
     let dir = tempfile::tempdir().unwrap();
     let store = dir.path().join("first.zarr");
-    import(&fixtures().join("image"), &store, &mut quiet()).unwrap();
+    import(&fixtures().join("image"), &store, &none(), &mut quiet()).unwrap();
     // Without the attributes an import records, the store is like one `manirep demos` wrote.
     let plain = dir.path().join("plain.zarr");
     {
@@ -293,7 +324,7 @@ fn a_native_store_exports_with_its_frame_rate_and_task() {
         ]
     );
     let back = dir.path().join("back.zarr");
-    import(&out, &back, &mut quiet()).unwrap();
+    import(&out, &back, &none(), &mut quiet()).unwrap();
     let b = EpisodeStore::open(&back).unwrap();
     assert_eq!(b.attrs()["tasks"], serde_json::json!(["pusht"]));
     let ts = as_f64(&b.read("timestamp", b.episode_range(1)).unwrap().values);
@@ -319,7 +350,7 @@ fn copy_fixture(name: &str, to: &Path) -> PathBuf {
 }
 
 fn import_error(dir: &Path, out: &Path) -> String {
-    let e = import(dir, out, &mut quiet()).unwrap_err();
+    let e = import(dir, out, &none(), &mut quiet()).unwrap_err();
     assert!(
         !out.exists(),
         "{} written by a failed import",
@@ -378,8 +409,10 @@ fn bad_datasets_are_refused_with_the_file_named() {
     std::fs::write(&info_path, &info).unwrap();
 
     // The repaired copy imports; a second import into the same place is refused.
-    import(&ds, &out, &mut quiet()).unwrap();
-    let e = import(&ds, &out, &mut quiet()).unwrap_err().to_string();
+    import(&ds, &out, &none(), &mut quiet()).unwrap();
+    let e = import(&ds, &out, &none(), &mut quiet())
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("exists; choose a new --out"), "{e}");
 }
 
@@ -404,7 +437,7 @@ fn a_killed_import_resumes_from_its_partial_store() {
     assert_eq!(EpisodeStore::open(&partial).unwrap().num_episodes(), 2);
     std::fs::write(&data, &bytes).unwrap();
     assert!(episodes.is_file());
-    import(&ds, &out, &mut quiet()).unwrap();
+    import(&ds, &out, &none(), &mut quiet()).unwrap();
     assert!(!partial.exists());
     assert_matches_lerobot(&out, "image", 0);
 }

@@ -169,8 +169,13 @@ fn episode_progress(on: bool, what: &'static str) -> impl FnMut(usize, usize) {
 }
 
 /// `manirep data import lerobot`.
-pub fn import_lerobot(dir: &Path, out: &Path, progress: bool) -> Result<()> {
-    let s = manirep_lerobot::import(dir, out, &mut episode_progress(progress, "import"))?;
+pub fn import_lerobot(
+    dir: &Path,
+    out: &Path,
+    opts: &manirep_lerobot::ImportOptions,
+    progress: bool,
+) -> Result<()> {
+    let s = manirep_lerobot::import(dir, out, opts, &mut episode_progress(progress, "import"))?;
     println!(
         "{}: {} episodes, {} frames, cameras {:?} from {}",
         out.display(),

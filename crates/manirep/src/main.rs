@@ -753,6 +753,11 @@ enum ImportCmd {
         /// New store directory.
         #[arg(long)]
         out: PathBuf,
+        /// Store camera feature FEATURE as camera NAME (`image_NAME`), e.g.
+        /// `observation.image=top` for a policy that `--task pusht` evaluates; repeatable.
+        /// Default: the feature name's last part.
+        #[arg(long, value_name = "FEATURE=NAME", value_parser = feature_camera)]
+        camera: Vec<(String, String)>,
         /// No progress lines.
         #[arg(long)]
         quiet: bool,
@@ -772,6 +777,22 @@ enum ImportCmd {
         #[arg(long)]
         quiet: bool,
     },
+}
+
+/// `FEATURE=NAME` of `data import lerobot --camera`.
+fn feature_camera(s: &str) -> Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((f, c))
+            if !f.is_empty()
+                && !c.is_empty()
+                && c.chars().all(|ch| ch.is_ascii_alphanumeric() || ch == '_') =>
+        {
+            Ok((f.to_string(), c.to_string()))
+        }
+        _ => Err(format!(
+            "'{s}': expected FEATURE=NAME, NAME of letters, digits and '_'"
+        )),
+    }
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -890,9 +911,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Data {
             what:
                 DataCmd::Import {
-                    what: ImportCmd::Lerobot { dir, out, quiet },
+                    what:
+                        ImportCmd::Lerobot {
+                            dir,
+                            out,
+                            camera,
+                            quiet,
+                        },
                 },
-        } => commands::import_lerobot(&dir, &out, !quiet),
+        } => {
+            let opts = manirep_lerobot::ImportOptions { cameras: camera };
+            commands::import_lerobot(&dir, &out, &opts, !quiet)
+        }
         Command::Data {
             what:
                 DataCmd::Export {
