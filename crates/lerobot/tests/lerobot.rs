@@ -239,15 +239,28 @@ fn video_export_encodes_av1_that_decodes_close_to_the_frames() {
             panic!("{k1} is not uint8")
         };
         assert_eq!(a.len(), b.len());
-        let mean = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| x.abs_diff(*y) as f64)
-            .sum::<f64>()
-            / a.len() as f64;
-        // AV1 at LeRobot's CRF 30 on a 64 x 80 picture: a pixel or two on average; a wrong
-        // frame (a moved block) or a swapped camera would be tens.
-        assert!(mean < 3.0, "{k1}: mean pixel difference {mean}");
+        // AV1 at LeRobot's CRF 30 loses 2 to 3 levels on average on these 64 x 80 frames;
+        // consecutive frames differ by 4 to 17 (the block moves), so every decoded frame
+        // must be nearer its own original than its neighbours'.
+        let frame = 64 * 80 * 3;
+        let d = |i: usize, j: usize| {
+            mean_diff(
+                &b[i * frame..(i + 1) * frame],
+                &a[j * frame..(j + 1) * frame],
+            )
+        };
+        let n = a.len() / frame;
+        for i in 0..n {
+            let own = d(i, i);
+            assert!(own < 4.0, "{k1} frame {i}: mean pixel difference {own}");
+            for j in [i.wrapping_sub(1), i + 1].into_iter().filter(|&j| j < n) {
+                assert!(
+                    own < d(i, j),
+                    "{k1}: frame {i} is nearer frame {j} ({own} against {})",
+                    d(i, j)
+                );
+            }
+        }
     }
 }
 
@@ -329,6 +342,14 @@ fn a_native_store_exports_with_its_frame_rate_and_task() {
     assert_eq!(b.attrs()["tasks"], serde_json::json!(["pusht"]));
     let ts = as_f64(&b.read("timestamp", b.episode_range(1)).unwrap().values);
     assert_eq!(ts[..3], [0.0, 0.05000000074505806, 0.10000000149011612]);
+}
+
+fn mean_diff(a: &[u8], b: &[u8]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| x.abs_diff(*y) as f64)
+        .sum::<f64>()
+        / a.len() as f64
 }
 
 /// A copy of fixture `name` to break.

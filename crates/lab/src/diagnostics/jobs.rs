@@ -69,6 +69,16 @@ impl Layout {
     pub fn encoder_run(&self, name: &str) -> PathBuf {
         self.out.join("encoders").join(name)
     }
+    /// A fine-tuning's run (`scores.json`, `metrics.jsonl`): the study's own, else a published
+    /// copy's `finetune/<name>` (docs/results keeps them there, without the encoders).
+    pub fn finetune_run(&self, name: &str) -> PathBuf {
+        let own = self.encoder_run(name);
+        if own.is_dir() {
+            own
+        } else {
+            self.out.join("finetune").join(name)
+        }
+    }
     /// Keypoint probe scores (JSON lines).
     pub fn keypoints(&self, enc: &str) -> PathBuf {
         self.out.join("probes").join(enc).join("keypoints.jsonl")

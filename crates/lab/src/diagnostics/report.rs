@@ -165,7 +165,7 @@ fn finetune_table(spec: &DiagnosticsSpec, l: &Layout) -> Result<String> {
         "\n## Fine-tuning: the perceptual tasks held out (seed 001 Table 3)\n\nOn clips of the held-out episodes (half with a state change): state-change accuracy, PNR frame error (clip frames), AP at IoU 0.5 of the hand and the object; in brackets the trivial prediction's (majority class, uniform distribution, the training frames' mean box).\n\n| encoder | tasks | state change | PNR error | hand AP50 | object AP50 | mAP50 |\n| --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for e in tuned {
-        let path = l.encoder_run(&e.name).join("scores.json");
+        let path = l.finetune_run(&e.name).join("scores.json");
         let Ok(text) = std::fs::read_to_string(&path) else {
             let _ = writeln!(md, "| {} | - | - | - | - | - | - |", e.caption());
             continue;
@@ -347,7 +347,7 @@ fn sigma_chart(caption: &str, metrics: &[Value]) -> Chart {
                     Some(point(m["step"].as_f64()?, y))
                 })
                 .collect(),
-            style: Style::LineAndMarkers,
+            style: Style::Line,
         })
         .filter(|s| !s.points.is_empty())
         .collect();
@@ -552,7 +552,7 @@ fn figures(
         )?;
     }
     for e in spec.encoders.iter().filter(|e| e.from == Source::Finetune) {
-        let metrics = read_lines(&l.encoder_run(&e.name).join("metrics.jsonl"))?;
+        let metrics = read_lines(&l.finetune_run(&e.name).join("metrics.jsonl"))?;
         put(
             sigma_chart(e.caption(), &metrics),
             format!("sigmas_{}", e.name),
