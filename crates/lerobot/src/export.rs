@@ -350,7 +350,7 @@ impl DatasetWriter {
                 };
                 stats.add_pixels(px, len);
             } else {
-                stats.add_numbers(&f64s(&a.values));
+                stats.add_numbers(&a.values.to_f64());
             }
             match c.dtype.as_str() {
                 "video" => {
@@ -615,16 +615,6 @@ fn write_video(
     let from = v.frames as f64 / fps;
     v.frames += timestamps.len();
     Ok((v.file.0, v.file.1, from, v.frames as f64 / fps))
-}
-
-fn f64s(v: &Values) -> Vec<f64> {
-    match v {
-        Values::U8(x) => x.iter().map(|&a| a as f64).collect(),
-        Values::F32(x) => x.iter().map(|&a| a as f64).collect(),
-        Values::I32(x) => x.iter().map(|&a| a as f64).collect(),
-        Values::I64(x) => x.iter().map(|&a| a as f64).collect(),
-        Values::F64(x) => x.clone(),
-    }
 }
 
 /// The Arrow type of a column: a number per frame, fixed-size lists (nested for more

@@ -63,30 +63,30 @@ impl Table {
 
     /// An integer column, one value per row.
     pub fn i64s(&self, name: &str) -> Result<Vec<i64>> {
-        let mut out = Vec::with_capacity(self.rows);
-        for col in self.column(name)? {
-            for r in 0..col.len() {
-                let mut v = Values::I64(Vec::new());
-                leaves(&**col, r, &mut v).with_context(|| self.at(name, r))?;
-                match v {
-                    Values::I64(x) if x.len() == 1 => out.push(x[0]),
-                    _ => bail!("{}: not one integer", self.at(name, r)),
-                }
-            }
+        match self.scalars(name, DType::I64)? {
+            Values::I64(v) => Ok(v),
+            _ => unreachable!("filled as int64"),
         }
-        Ok(out)
     }
 
     /// A floating-point column, one value per row.
     pub fn f64s(&self, name: &str) -> Result<Vec<f64>> {
-        let mut out = Vec::with_capacity(self.rows);
+        match self.scalars(name, DType::F64)? {
+            Values::F64(v) => Ok(v),
+            _ => unreachable!("filled as float64"),
+        }
+    }
+
+    /// Every row's single value, as `dtype`.
+    fn scalars(&self, name: &str, dtype: DType) -> Result<Values> {
+        let mut out = Values::empty(dtype);
+        let mut row = 0;
         for col in self.column(name)? {
             for r in 0..col.len() {
-                let mut v = Values::F64(Vec::new());
-                leaves(&**col, r, &mut v).with_context(|| self.at(name, r))?;
-                match v {
-                    Values::F64(x) if x.len() == 1 => out.push(x[0]),
-                    _ => bail!("{}: not one number", self.at(name, r)),
+                leaves(&**col, r, &mut out).with_context(|| self.at(name, row))?;
+                row += 1;
+                if out.len() != row {
+                    bail!("{}: not one {} value", self.at(name, row - 1), dtype.name());
                 }
             }
         }

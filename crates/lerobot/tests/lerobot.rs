@@ -17,6 +17,17 @@ fn none() -> ImportOptions {
     ImportOptions::default()
 }
 
+/// Export options with every default.
+fn options(images: ImageStorage) -> ExportOptions {
+    ExportOptions {
+        images,
+        fps: None,
+        task: None,
+        robot_type: None,
+        keys: None,
+    }
+}
+
 fn quiet() -> impl FnMut(usize, usize) {
     |_, _| {}
 }
@@ -30,16 +41,6 @@ fn expected(name: &str) -> Value {
 fn expected_frames(name: &str, feature: &str) -> Vec<u8> {
     let path = fixtures().join(format!("{name}.{feature}.png"));
     image::open(&path).unwrap().to_rgb8().into_raw()
-}
-
-fn as_f64(v: &Values) -> Vec<f64> {
-    match v {
-        Values::U8(x) => x.iter().map(|&a| a as f64).collect(),
-        Values::F32(x) => x.iter().map(|&a| a as f64).collect(),
-        Values::I32(x) => x.iter().map(|&a| a as f64).collect(),
-        Values::I64(x) => x.iter().map(|&a| a as f64).collect(),
-        Values::F64(x) => x.clone(),
-    }
 }
 
 /// The store's arrays equal what `LeRobotDataset` returned for every frame: numbers exactly,
@@ -71,7 +72,11 @@ fn assert_matches_lerobot(store: &Path, name: &str, pixel_tolerance: u8) {
     let keys: serde_json::Map<String, Value> =
         serde_json::from_value(s.attrs()["lerobot"]["keys"].clone()).unwrap();
     let tasks = s.attrs()["tasks"].as_array().unwrap();
-    let task_index = as_f64(&s.read("task_index", 0..s.num_frames()).unwrap().values);
+    let task_index = s
+        .read("task_index", 0..s.num_frames())
+        .unwrap()
+        .values
+        .to_f64();
     for (i, f) in frames.iter().enumerate() {
         assert_eq!(f["task"], tasks[task_index[i] as usize], "frame {i}");
     }
@@ -101,7 +106,7 @@ fn assert_matches_lerobot(store: &Path, name: &str, pixel_tolerance: u8) {
             );
             continue;
         }
-        let got = as_f64(&stored.values);
+        let got = stored.values.to_f64();
         let per = got.len() / frames.len();
         for (i, f) in frames.iter().enumerate() {
             let want: Vec<f64> = f[feature]
@@ -176,11 +181,8 @@ fn export_round_trips_through_the_format() {
     let first = dir.path().join("first.zarr");
     import(&fixtures().join("image"), &first, &none(), &mut quiet()).unwrap();
     let opts = ExportOptions {
-        images: ImageStorage::Png,
-        fps: None,
-        task: None,
         robot_type: Some("pusht-like".into()),
-        keys: None,
+        ..options(ImageStorage::Png)
     };
     let exported = dir.path().join("exported");
     let s = export(&first, &exported, &opts, &mut quiet()).unwrap();
@@ -214,13 +216,7 @@ fn video_export_encodes_av1_that_decodes_close_to_the_frames() {
     let dir = tempfile::tempdir().unwrap();
     let first = dir.path().join("first.zarr");
     import(&fixtures().join("video"), &first, &none(), &mut quiet()).unwrap();
-    let opts = ExportOptions {
-        images: ImageStorage::Video,
-        fps: None,
-        task: None,
-        robot_type: None,
-        keys: None,
-    };
+    let opts = options(ImageStorage::Video);
     let exported = dir.path().join("exported");
     export(&first, &exported, &opts, &mut quiet()).unwrap();
     for cam in ["top", "wrist"] {
@@ -284,13 +280,7 @@ fn a_native_store_exports_with_its_frame_rate_and_task() {
         }
     }
     let out = dir.path().join("exported");
-    let mut opts = ExportOptions {
-        images: ImageStorage::Png,
-        fps: None,
-        task: None,
-        robot_type: None,
-        keys: None,
-    };
+    let mut opts = options(ImageStorage::Png);
     let e = export(&plain, &out, &opts, &mut quiet())
         .unwrap_err()
         .to_string();
@@ -340,7 +330,11 @@ fn a_native_store_exports_with_its_frame_rate_and_task() {
     import(&out, &back, &none(), &mut quiet()).unwrap();
     let b = EpisodeStore::open(&back).unwrap();
     assert_eq!(b.attrs()["tasks"], serde_json::json!(["pusht"]));
-    let ts = as_f64(&b.read("timestamp", b.episode_range(1)).unwrap().values);
+    let ts = b
+        .read("timestamp", b.episode_range(1))
+        .unwrap()
+        .values
+        .to_f64();
     assert_eq!(ts[..3], [0.0, 0.05000000074505806, 0.10000000149011612]);
 }
 

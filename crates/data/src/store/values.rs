@@ -137,6 +137,17 @@ impl Values {
         }
     }
 
+    /// The values converted to `f64` (`i64` beyond 2^53 loses precision).
+    pub fn to_f64(&self) -> Vec<f64> {
+        match self {
+            Values::U8(v) => v.iter().map(|&x| f64::from(x)).collect(),
+            Values::F32(v) => v.iter().map(|&x| f64::from(x)).collect(),
+            Values::I32(v) => v.iter().map(|&x| f64::from(x)).collect(),
+            Values::I64(v) => v.iter().map(|&x| x as f64).collect(),
+            Values::F64(v) => v.clone(),
+        }
+    }
+
     /// Converts to `f32`, reusing the buffer when it already is `f32`.
     pub fn into_f32(self) -> Vec<f32> {
         match self {
