@@ -105,7 +105,12 @@ fn store_keys(features: &[(String, Feature)], renamed: &[(String, String)]) -> R
             bail!("--camera {name}=...: the dataset has no camera feature '{name}'");
         }
     }
-    let mut seen: HashMap<String, &str> = HashMap::new();
+    // The keys LeRobot's own columns are stored under.
+    let mut seen: HashMap<String, &str> =
+        [("timestamp", "timestamp"), ("task_index", "task_index")]
+            .into_iter()
+            .map(|(k, f)| (k.to_string(), f))
+            .collect();
     let mut out = Vec::new();
     for (name, f) in features {
         if !f.is_visual() && store_dtype(&f.dtype).is_none() {
@@ -421,4 +426,29 @@ fn video_frames(
         out.extend(reader.frame_at(start + file.timestamp[r], TOLERANCE_S)?);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn numbers(shape: usize) -> Feature {
+        serde_json::from_value(json!({ "dtype": "float32", "shape": [shape] })).unwrap()
+    }
+
+    #[test]
+    fn two_features_never_share_a_key() {
+        let f = |name: &str| (name.to_string(), numbers(2));
+        let e = store_keys(&[f("observation.velocity"), f("velocity")], &[]).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "features 'observation.velocity' and 'velocity' would both be stored as 'velocity'"
+        );
+        let e = store_keys(&[f("observation.timestamp")], &[]).unwrap_err();
+        assert!(e.to_string().contains("'timestamp' and 'observation.timestamp'"), "{e}");
+        assert_eq!(
+            store_keys(&[f("observation.state"), f("action")], &[]).unwrap(),
+            ["agent_pos", "action"]
+        );
+    }
 }
