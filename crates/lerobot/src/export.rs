@@ -3,8 +3,8 @@
 //! Cameras (`image_<camera>` arrays) become AV1 videos, as LeRobot records them, or PNG images
 //! inside the Parquet files (lossless, `ImageStorage::Png`); every other array becomes a
 //! numeric feature. Data files are cut at LeRobot's 100 MB and video files at 200 MB, between
-//! episodes. The dataset is built at `<out>.partial` and renamed when complete; a killed export
-//! leaves only `<out>.partial`, which the next export replaces.
+//! episodes. The dataset is built at `<out>.partial` and renamed when complete; a failed export
+//! removes it, and one killed leaves only `<out>.partial`, which the next export replaces.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -109,26 +109,23 @@ pub fn export(
     }
     std::fs::create_dir_all(&partial)
         .with_context(|| format!("{}: cannot create", partial.display()))?;
-    let mut writer = DatasetWriter::new(&partial, &columns, fps)?;
-    let total = store.num_episodes();
-    for e in 0..total {
-        let frames = store.episode_range(e);
-        let mut arrays = BTreeMap::new();
-        for c in &columns {
-            arrays.insert(c.key.clone(), store.read(&c.key, frames.clone())?);
-        }
-        let timestamps = match store.key(TIMESTAMP) {
-            Some(_) => store.read(TIMESTAMP, frames.clone())?.values.to_f32(),
-            None => (0..frames.len()).map(|t| (t as f64 / fps) as f32).collect(),
-        };
-        let task_index = task_of_frame(&store, frames.clone())?;
-        writer
-            .episode(e, &arrays, &timestamps, &task_index, &tasks)
-            .with_context(|| format!("episode {e}"))?;
-        progress(e + 1, total);
+    let written = write_dataset(
+        &store,
+        &partial,
+        &columns,
+        fps,
+        &tasks,
+        &task_of_frame,
+        progress,
+    )
+    .and_then(|writer| writer.finish(&tasks, opts, store_path));
+    if let Err(e) = written {
+        // Nothing half-written stays behind.
+        let _ = std::fs::remove_dir_all(&partial);
+        return Err(e);
     }
     let frames = store.num_frames();
-    writer.finish(&tasks, opts, store_path)?;
+    let total = store.num_episodes();
     std::fs::rename(&partial, out)
         .with_context(|| format!("moving {} to {}", partial.display(), out.display()))?;
     Ok(ExportSummary {
@@ -136,6 +133,47 @@ pub fn export(
         frames,
         features: columns.into_iter().map(|c| (c.key, c.feature)).collect(),
     })
+}
+
+/// Every episode of `store` into the dataset at `partial`; returns the writer to finish.
+fn write_dataset(
+    store: &EpisodeStore,
+    partial: &Path,
+    columns: &[Column],
+    fps: f64,
+    tasks: &[String],
+    task_of_frame: &TaskOfFrame,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<DatasetWriter> {
+    let mut writer = DatasetWriter::new(partial, columns, fps)?;
+    let total = store.num_episodes();
+    for e in 0..total {
+        let frames = store.episode_range(e);
+        let mut arrays = BTreeMap::new();
+        for c in columns {
+            let a = store.read(&c.key, frames.clone())?;
+            if let Some(i) = a.values.to_f64().iter().position(|v| !v.is_finite()) {
+                let per = a.frame_shape().iter().product::<usize>().max(1);
+                bail!(
+                    "{}: '{}' is not finite at frame {} of episode {e}",
+                    store.path().display(),
+                    c.key,
+                    i / per
+                );
+            }
+            arrays.insert(c.key.clone(), a);
+        }
+        let timestamps = match store.key(TIMESTAMP) {
+            Some(_) => store.read(TIMESTAMP, frames.clone())?.values.to_f32(),
+            None => (0..frames.len()).map(|t| (t as f64 / fps) as f32).collect(),
+        };
+        let task_index = task_of_frame(store, frames.clone())?;
+        writer
+            .episode(e, &arrays, &timestamps, &task_index, tasks)
+            .with_context(|| format!("episode {e}"))?;
+        progress(e + 1, total);
+    }
+    Ok(writer)
 }
 
 /// The exported arrays: every key but the ones the default columns come from.

@@ -445,7 +445,11 @@ mod tests {
             "features 'observation.velocity' and 'velocity' would both be stored as 'velocity'"
         );
         let e = store_keys(&[f("observation.timestamp")], &[]).unwrap_err();
-        assert!(e.to_string().contains("'timestamp' and 'observation.timestamp'"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("'timestamp' and 'observation.timestamp'"),
+            "{e}"
+        );
         assert_eq!(
             store_keys(&[f("observation.state"), f("action")], &[]).unwrap(),
             ["agent_pos", "action"]

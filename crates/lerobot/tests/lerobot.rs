@@ -291,6 +291,26 @@ fn a_native_store_exports_with_its_frame_rate_and_task() {
     assert!(!out.exists() && !dir.path().join("exported.partial").exists());
     opts.fps = Some(20.0);
     export(&plain, &out, &opts, &mut quiet()).unwrap();
+    // A NaN is refused with the key and the frame named, and nothing is left behind.
+    let nan = dir.path().join("nan.zarr");
+    {
+        let s = EpisodeStore::open(&plain).unwrap();
+        let mut w = manirep_data::store::StoreWriter::create(&nan, s.attrs().clone()).unwrap();
+        let mut ep = s.read_episode(0).unwrap();
+        if let Some(Values::F32(v)) = ep.arrays.get_mut("reward").map(|a| &mut a.values) {
+            v[3] = f32::NAN;
+        }
+        w.append_episode(&ep).unwrap();
+    }
+    let bad = dir.path().join("nan-out");
+    let e = export(&nan, &bad, &opts, &mut quiet())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.ends_with("'reward' is not finite at frame 3 of episode 0"),
+        "{e}"
+    );
+    assert!(!bad.exists() && !dir.path().join("nan-out.partial").exists());
     let info: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("meta/info.json")).unwrap())
             .unwrap();
