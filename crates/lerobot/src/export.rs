@@ -152,7 +152,13 @@ fn write_dataset(
         let mut arrays = BTreeMap::new();
         for c in columns {
             let a = store.read(&c.key, frames.clone())?;
-            if let Some(i) = a.values.to_f64().iter().position(|v| !v.is_finite()) {
+            // Only floats can be non-finite; images and integers are not converted to look.
+            let bad = match &a.values {
+                Values::F32(v) => v.iter().position(|x| !x.is_finite()),
+                Values::F64(v) => v.iter().position(|x| !x.is_finite()),
+                _ => None,
+            };
+            if let Some(i) = bad {
                 let per = a.frame_shape().iter().product::<usize>().max(1);
                 bail!(
                     "{}: '{}' is not finite at frame {} of episode {e}",
