@@ -30,7 +30,11 @@ Usage:
 
 `--fixture` writes a freshly initialised model as a manirep checkpoint with inputs and the noise
 prediction PyTorch computes for them (`io.safetensors`); crates/policy/tests/torch_checkpoint.rs loads
-it and must reproduce the prediction.
+it and must reproduce the prediction. `--lockstep` writes a freshly initialised model and six
+training steps on given batches (`steps.safetensors`); crates/policy/tests/torch_lockstep.rs
+must follow them:
+    .venv-tools/bin/python tools/train_torch.py --lockstep crates/policy/tests/fixtures/torch_lockstep \
+        --template crates/policy/tests/fixtures/torch_checkpoint/step_00000000.json
 """
 
 import argparse
@@ -100,8 +104,14 @@ LINEAR = re.compile(r"(\.linear|\.film|step_fc[12])\.weight$")
 def manirep_tensors(model, prefix):
     """The model's parameters under manirep's names: GroupNorm's weight/bias are gamma/beta,
     and Linear weights are stored (in, out), transposed from PyTorch's (out, in)."""
+    return manirep_names(model.state_dict().items(), prefix)
+
+
+def manirep_names(named, prefix):
+    """(PyTorch name, tensor) pairs of parameters, or of their gradients, under manirep's names
+    and layouts."""
     out = {}
-    for name, t in model.state_dict().items():
+    for name, t in named:
         key = name
         for pat, rep in RENAMES:
             key = re.sub(pat, rep, key)
@@ -231,6 +241,54 @@ def scheduler(noise):
     )
 
 
+def optimiser(cfg, dims, total):
+    """A fresh model, its EMA copy, AdamW and the cosine schedule with warm-up over `total`
+    steps (LambdaLR: step s runs at the factor of s)."""
+    oc = cfg["train"]["optim"]
+    model = Policy(cfg, dims)
+    ema = Policy(cfg, dims)
+    ema.load_state_dict(model.state_dict())
+    ema.requires_grad_(False)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=oc["lr"], betas=tuple(oc["betas"]), eps=oc["eps"],
+        weight_decay=oc["weight_decay"],
+    )
+    warmup = oc["warmup_steps"]
+
+    def lr_factor(step):
+        if step < warmup:
+            return step / max(1, warmup)
+        progress = (step - warmup) / max(1, total - warmup)
+        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+    return model, ema, opt, torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+
+
+def optimisation_step(model, ema, opt, lr_sched, sched, oc, step, batch, grads=None):
+    """One step of Diffusion Policy's training loop on `batch` = (per-camera images, low-dim
+    state, normalised actions, noise, diffusion steps): epsilon-prediction MSE, gradient
+    clipping, AdamW, the schedule, then the EMA. Returns (loss, grad norm before clipping, lr);
+    `grads`, a dict, receives the gradients before clipping."""
+    cams, low, act, noise, t = batch
+    cond = model.condition(cams, low, act.shape[0])
+    noisy = sched.add_noise(act, noise, t)
+    loss = F.mse_loss(model.unet(noisy, t, cond), noise)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if grads is not None:
+        grads.update((n, q.grad.detach().clone()) for n, q in model.named_parameters())
+    clip = oc.get("grad_clip") or float("inf")
+    grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), clip))
+    lr_now = opt.param_groups[0]["lr"]
+    opt.step()
+    lr_sched.step()
+    decay = ema_decay(step, oc["ema_power"], oc["ema_inv_gamma"], oc["ema_max_decay"])
+    with torch.no_grad():
+        for e, p in zip(ema.parameters(), model.parameters()):
+            e.mul_(decay).add_(p, alpha=1.0 - decay)
+    return loss, grad_norm, lr_now
+
+
 def train(args, template):
     cfg = template["config"]
     if cfg["aux"]["tasks"]:
@@ -239,24 +297,9 @@ def train(args, template):
     oc = tc["optim"]
     torch.manual_seed(args.seed)
     data = Data(args.store or cfg["data"]["store"], cfg, template)
-    model = Policy(cfg, template["dims"])
-    ema = Policy(cfg, template["dims"])
-    ema.load_state_dict(model.state_dict())
-    ema.requires_grad_(False)
+    total = args.steps
+    model, ema, opt, lr_sched = optimiser(cfg, template["dims"], total)
     sched = scheduler(cfg["policy"]["noise"])
-    opt = torch.optim.AdamW(
-        model.parameters(), lr=oc["lr"], betas=tuple(oc["betas"]), eps=oc["eps"],
-        weight_decay=oc["weight_decay"],
-    )
-    total, warmup = args.steps, oc["warmup_steps"]
-
-    def lr_factor(step):
-        if step < warmup:
-            return step / max(1, warmup)
-        progress = (step - warmup) / max(1, total - warmup)
-        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * progress)))
-
-    lr_sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
     gen = torch.Generator().manual_seed(args.seed)
     n_params = sum(p.numel() for p in model.parameters())
     ckpt_dir = os.path.join(args.out, "checkpoints")
@@ -271,22 +314,10 @@ def train(args, template):
         idx = perm[pos : pos + bs].tolist()
         pos += bs
         cams, low, act = data.batch(idx, gen)
-        cond = model.condition(cams, low, bs)
         noise = torch.randn(act.shape, generator=gen)
         t = torch.randint(0, sched.config.num_train_timesteps, (bs,), generator=gen)
-        noisy = sched.add_noise(act, noise, t)
-        loss = F.mse_loss(model.unet(noisy, t, cond), noise)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        clip = oc.get("grad_clip") or float("inf")
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), clip))
-        lr_now = opt.param_groups[0]["lr"]
-        opt.step()
-        lr_sched.step()
-        decay = ema_decay(step, oc["ema_power"], oc["ema_inv_gamma"], oc["ema_max_decay"])
-        with torch.no_grad():
-            for e, p in zip(ema.parameters(), model.parameters()):
-                e.mul_(decay).add_(p, alpha=1.0 - decay)
+        loss, grad_norm, lr_now = optimisation_step(
+            model, ema, opt, lr_sched, sched, oc, step, (cams, low, act, noise, t))
         window.append(loss.item())
         done = step + 1
         if done % tc["log_every"] == 0 or done == total:
@@ -326,6 +357,58 @@ def fixture(args, template):
     print(f"{args.fixture}: {n_params} parameters, eps[0, 0] = {eps[0, 0].tolist()}")
 
 
+# The lockstep fixture's optimiser: every term of the update large enough to show (weight decay,
+# clipping on some steps and not on others, warm-up and the cosine, the EMA's first decays).
+LOCKSTEP_STEPS = 6
+LOCKSTEP_OPTIM = dict(lr=1e-3, weight_decay=0.05, warmup_steps=2, grad_clip=4.0)
+
+
+def lockstep(args, template):
+    """A fresh model and LOCKSTEP_STEPS training steps on given batches: the initial weights
+    as a manirep checkpoint, and per step its inputs (images, low-dim state, normalised
+    actions, noise, diffusion steps) with the loss, gradient norm and learning rate PyTorch
+    computed, the first step's gradients, and the raw and EMA weights after the last step
+    (`steps.safetensors`)."""
+    side = json.loads(json.dumps(template))
+    cfg, dims = side["config"], side["dims"]
+    cfg["train"]["steps"] = LOCKSTEP_STEPS
+    cfg["train"]["optim"].update(LOCKSTEP_OPTIM)
+    oc, p = cfg["train"]["optim"], cfg["policy"]
+    torch.manual_seed(args.seed)
+    model, ema, opt, lr_sched = optimiser(cfg, dims, LOCKSTEP_STEPS)
+    n_params = sum(q.numel() for q in model.parameters())
+    write_checkpoint(args.lockstep, side, 0, manirep_tensors(model, "model"), n_params)
+    sched = scheduler(p["noise"])
+    b, to, (ch, cw) = cfg["train"]["batch_size"], p["n_obs_steps"], p["crop"]
+    g = torch.Generator().manual_seed(args.seed + 1)
+    out, clipped = {}, 0
+    for step in range(LOCKSTEP_STEPS):
+        cams = [torch.rand(b * to, 3, ch, cw, generator=g) for _ in range(dims["cameras"])]
+        low = torch.rand(b * to, dims["low_dim"], generator=g) * 2 - 1
+        act = torch.rand(b, p["horizon"], dims["action"], generator=g) * 2 - 1
+        noise = torch.randn(act.shape, generator=g)
+        t = torch.randint(0, p["noise"]["num_train_timesteps"], (b,), generator=g)
+        grads = {}
+        loss, grad_norm, lr_now = optimisation_step(
+            model, ema, opt, lr_sched, sched, oc, step, (cams, low, act, noise, t), grads)
+        clipped += grad_norm > oc["grad_clip"]
+        k = f"step_{step}"
+        if step == 0:
+            out |= manirep_names(grads.items(), f"{k}/grad")
+        out.update({f"{k}/images_{c}": x for c, x in enumerate(cams)})
+        out.update({f"{k}/low_dim": low, f"{k}/actions": act, f"{k}/noise": noise,
+                    f"{k}/timesteps": t.float(),
+                    f"{k}/loss": loss.detach().reshape(1),
+                    f"{k}/grad_norm": torch.tensor([grad_norm]),
+                    f"{k}/lr": torch.tensor([lr_now])})
+    if not 0 < clipped < LOCKSTEP_STEPS:
+        sys.exit(f"lockstep: {clipped} of {LOCKSTEP_STEPS} steps clipped; move LOCKSTEP_OPTIM's grad_clip so that some are and some are not")
+    out |= manirep_tensors(model, "after/model") | manirep_tensors(ema, "after/ema")
+    save_file({k: v.to(torch.float32).contiguous() for k, v in out.items()},
+              os.path.join(args.lockstep, "steps.safetensors"), metadata={"torch": torch.__version__})
+    print(f"{args.lockstep}: {n_params} parameters, {LOCKSTEP_STEPS} steps ({clipped} clipped)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--template", required=True, help="sidecar of a manirep checkpoint of the run's configuration")
@@ -336,12 +419,15 @@ def main():
     ap.add_argument("--checkpoint-every", type=int, help="default: the template's train.checkpoint_every")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--fixture", help="write the conversion test fixture here instead of training")
+    ap.add_argument("--lockstep", help="write the training-step test fixture here instead of training")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     with open(args.template) as f:
         template = json.load(f)
     if args.fixture:
         return fixture(args, template)
+    if args.lockstep:
+        return lockstep(args, template)
     if not args.out:
         ap.error("--out is required for training")
     tc = template["config"]["train"]

@@ -85,12 +85,15 @@ pub fn cosine_lr(cfg: &OptimConfig, step: usize, total: usize) -> f64 {
     cfg.lr * (0.5 * (1.0 + (std::f64::consts::PI * progress).cos())).max(0.0)
 }
 
-/// EMA decay after `step` optimisation steps.
+/// EMA decay of the update after step `step` (counting from 0). Diffusion Policy's
+/// `EMAModel.get_decay` is called with the number of updates before this one and lags it by one
+/// more, so the first two updates copy the weights and the third decays by 1 - 2^-power.
 pub fn ema_decay(cfg: &OptimConfig, step: usize) -> f64 {
-    if step == 0 {
+    if step <= 1 {
         return 0.0;
     }
-    let v = 1.0 - (1.0 + step as f64 / cfg.ema_inv_gamma).powf(-cfg.ema_power);
+    let lagged = (step - 1) as f64;
+    let v = 1.0 - (1.0 + lagged / cfg.ema_inv_gamma).powf(-cfg.ema_power);
     v.clamp(0.0, cfg.ema_max_decay)
 }
 
@@ -337,7 +340,8 @@ mod tests {
     fn ema_decay_follows_the_reference() {
         let cfg = OptimConfig::default();
         assert_eq!(ema_decay(&cfg, 0), 0.0);
-        assert!((ema_decay(&cfg, 1) - (1.0 - 2f64.powf(-0.75))).abs() < 1e-12);
+        assert_eq!(ema_decay(&cfg, 1), 0.0);
+        assert!((ema_decay(&cfg, 2) - (1.0 - 2f64.powf(-0.75))).abs() < 1e-12);
         assert_eq!(ema_decay(&cfg, 100_000_000), 0.9999);
     }
 }

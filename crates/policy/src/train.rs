@@ -435,6 +435,26 @@ impl ClassVisitor for Train<'_> {
 }
 
 /// Whether `path` names a parameter that training leaves as it is.
+/// Apply step `step`'s gradients (`step` counts from 0): AdamW with the clipping and the cosine
+/// learning rate of that step on the raw weights, then the EMA toward them. Returns the model,
+/// the EMA, the learning rate and the gradient norm before clipping.
+pub fn apply_gradients<M: manirep_nn::burn::module::Module>(
+    model: M,
+    ema: M,
+    grads: Vec<params::Named>,
+    adam: &mut AdamState,
+    cfg: &RunConfig,
+    step: usize,
+) -> (M, M, f64, f64) {
+    let tc = &cfg.train;
+    let lr = cosine_lr(&tc.optim, step, tc.steps);
+    let (model, grad_norm) = adamw_step(model, grads, adam, &tc.optim, lr);
+    let ema = ema_update_except(ema, &model, &tc.optim, step, |path| {
+        fixed_parameter(cfg, path)
+    });
+    (model, ema, lr, grad_norm)
+}
+
 fn fixed_parameter(cfg: &RunConfig, path: &str) -> bool {
     cfg.policy.encoder.frozen && path.starts_with("obs_encoder.")
 }
@@ -779,12 +799,7 @@ pub fn optimisation_step<M: PolicyNet>(
     } else {
         params::collect_grads(&model, &parts.total.backward())
     };
-    let tc = &cfg.train;
-    let lr = cosine_lr(&tc.optim, step, tc.steps);
-    let (model, grad_norm) = adamw_step(model, grads, adam, &tc.optim, lr);
-    let ema = ema_update_except(ema, &model, &tc.optim, step, |path| {
-        fixed_parameter(cfg, path)
-    });
+    let (model, ema, lr, grad_norm) = apply_gradients(model, ema, grads, adam, cfg, step);
     Ok((
         model,
         ema,
