@@ -3,12 +3,8 @@
 
 use std::process::{Command, Output};
 
-fn manirep(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_manirep"))
-        .args(args)
-        .output()
-        .expect("binary runs")
-}
+mod common;
+use common::manirep;
 
 fn one_line_error(out: &Output) -> String {
     assert!(!out.status.success(), "expected failure, got success");

@@ -8,12 +8,8 @@
 
 use std::process::{Command, Output};
 
-fn manirep(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_manirep"))
-        .args(args)
-        .output()
-        .expect("binary runs")
-}
+mod common;
+use common::manirep;
 
 fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()

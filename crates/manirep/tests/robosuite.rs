@@ -5,21 +5,9 @@
 
 use manirep_bridge::{RemoteEnv, remote_config};
 use manirep_data::store::{EpisodeStore, Values};
-use std::process::Command;
 
-fn manirep(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_manirep"))
-        .args(args)
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(out.status.success(), "manirep {args:?} failed:\n{text}");
-    text
-}
+mod common;
+use common::manirep_ok as manirep;
 
 #[test]
 fn can_demos_record_states_that_replay_to_the_same_images_and_masks() {

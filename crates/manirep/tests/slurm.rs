@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+mod common;
+
 const STUDY: &str = r#"
 name = "slurm-four"
 description = "4 cells through Slurm (tens of training steps: the numbers mean nothing)"
@@ -85,13 +87,7 @@ impl Cluster {
             .args(args)
             .output()
             .unwrap();
-        let text = String::from_utf8_lossy(&out.stdout).to_string();
-        assert!(
-            out.status.success(),
-            "manirep {args:?}:\n{text}{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        text
+        common::succeeded(args, out)
     }
 
     /// Jobs of this user still in the queue.

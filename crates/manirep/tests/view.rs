@@ -4,19 +4,8 @@
 
 use std::process::Command;
 
-fn manirep(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_manirep"))
-        .args(args)
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "manirep {args:?}:\n{text}{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    text
-}
+mod common;
+use common::manirep_ok as manirep;
 
 #[test]
 fn a_stored_episode_round_trips_through_rerun() {
