@@ -28,7 +28,7 @@ use serde_json::{Map, Value, json};
 
 use crate::info::*;
 use crate::names::feature_of_store_key;
-use crate::stats::Stats;
+use crate::stats::{self, Leaf, Stats};
 use crate::video::{self, VideoWriter};
 
 /// How camera frames are stored.
@@ -287,6 +287,7 @@ struct DatasetWriter {
     next_data_file: (i64, i64),
     videos: BTreeMap<String, OpenVideo>,
     episodes: Vec<EpisodeRow>,
+    /// The whole dataset's statistics, per feature.
     stats: BTreeMap<String, Stats>,
     frames: usize,
 }
@@ -305,6 +306,8 @@ struct EpisodeRow {
     from: usize,
     /// Per video key: (chunk, file, from_timestamp, to_timestamp).
     videos: Vec<(i64, i64, f64, f64)>,
+    /// This episode's statistics, per feature (its `stats/<feature>/<name>` columns).
+    stats: BTreeMap<String, Value>,
 }
 
 /// One integer of an episode's row.
@@ -322,7 +325,6 @@ fn next_file((chunk, file): (i64, i64)) -> (i64, i64) {
 impl DatasetWriter {
     fn new(root: &Path, columns: &[Column], fps: f64) -> Result<DatasetWriter> {
         let mut fields = Vec::new();
-        let mut stats = BTreeMap::new();
         let mut videos = BTreeMap::new();
         for c in columns {
             if c.dtype == "video" {
@@ -337,12 +339,6 @@ impl DatasetWriter {
             } else {
                 fields.push(Field::new(&c.feature, arrow_type(c), false));
             }
-            let s = if c.is_visual() {
-                Stats::pixels()
-            } else {
-                Stats::numbers(c.shape.iter().product(), c.dtype == "bool")
-            };
-            stats.insert(c.feature.clone(), s);
         }
         for (name, dtype) in DEFAULT_FEATURES {
             let t = if dtype == "float32" {
@@ -351,7 +347,6 @@ impl DatasetWriter {
                 DataType::Int64
             };
             fields.push(Field::new(name, t, false));
-            stats.insert(name.to_string(), Stats::numbers(1, false));
         }
         let hf = json!({ "info": { "features": hf_features(columns) } });
         let schema = Schema::new(fields).with_metadata(
@@ -368,7 +363,7 @@ impl DatasetWriter {
             next_data_file: (0, 0),
             videos,
             episodes: Vec::new(),
-            stats,
+            stats: empty_stats(columns),
             frames: 0,
         })
     }
@@ -385,9 +380,10 @@ impl DatasetWriter {
         let data = self.data_file()?;
         let mut video_spans = Vec::new();
         let mut batch_columns: Vec<ArrayRef> = Vec::new();
+        let mut episode_stats = empty_stats(&self.columns);
         for c in &self.columns {
             let a = &arrays[&c.key];
-            let stats = self.stats.get_mut(&c.feature).expect("one per column");
+            let stats = episode_stats.get_mut(&c.feature).expect("one per column");
             if c.is_visual() {
                 let Values::U8(px) = &a.values else {
                     unreachable!("cameras are uint8")
@@ -416,10 +412,18 @@ impl DatasetWriter {
             task_index.iter().map(|&t| t as f64).collect(),
         ];
         for ((name, _), values) in DEFAULT_FEATURES.iter().zip(&defaults) {
-            self.stats
+            episode_stats
                 .get_mut(*name)
                 .expect("defaults")
                 .add_numbers(values);
+        }
+        let mut stats = BTreeMap::new();
+        for (feature, mut s) in episode_stats {
+            self.stats
+                .get_mut(&feature)
+                .expect("same features")
+                .absorb(&s);
+            stats.insert(feature, s.summarise());
         }
         batch_columns.push(Arc::new(Float32Array::from(timestamps.to_vec())));
         batch_columns.push(Arc::new(Int64Array::from_iter_values(0..len as i64)));
@@ -445,6 +449,7 @@ impl DatasetWriter {
             data,
             from,
             videos: video_spans,
+            stats,
         });
         self.frames += len;
         Ok(())
@@ -600,12 +605,75 @@ impl DatasetWriter {
                 cols.push(Arc::new(Float64Array::from_iter_values(v)));
             }
         }
+        for feature in stats_order(&self.columns) {
+            for stat in stats::names() {
+                let values: Vec<&Value> = rows.iter().map(|r| &r.stats[&feature][stat]).collect();
+                let col = nested_lists(values);
+                let name = format!("stats/{feature}/{stat}");
+                fields.push(Field::new(name, col.data_type().clone(), false));
+                cols.push(col);
+            }
+        }
         for name in ["meta/episodes/chunk_index", "meta/episodes/file_index"] {
             fields.push(Field::new(name, DataType::Int64, false));
             cols.push(int(&|_| 0));
         }
         let path = self.root.join(fill(EPISODES_PATH, None, 0, 0));
         write_parquet(&path, Arc::new(Schema::new(fields)), cols)
+    }
+}
+
+/// Empty statistics of every exported feature and of LeRobot's default columns.
+fn empty_stats(columns: &[Column]) -> BTreeMap<String, Stats> {
+    let mut stats = BTreeMap::new();
+    for c in columns {
+        let s = if c.is_visual() {
+            Stats::pixels()
+        } else {
+            Stats::numbers(c.shape.iter().product(), Leaf::of(&c.dtype))
+        };
+        stats.insert(c.feature.clone(), s);
+    }
+    for (name, dtype) in DEFAULT_FEATURES {
+        stats.insert(name.to_string(), Stats::numbers(1, Leaf::of(dtype)));
+    }
+    stats
+}
+
+/// The features with statistics in LeRobot's order: the exported ones, then the defaults.
+fn stats_order(columns: &[Column]) -> Vec<String> {
+    let exported = columns.iter().map(|c| c.feature.clone());
+    exported
+        .chain(DEFAULT_FEATURES.iter().map(|(name, _)| name.to_string()))
+        .collect()
+}
+
+/// An Arrow column of `values`, one row each: JSON lists nested as deep as the first row's,
+/// of numbers (Float64; Int64 for integers, as the counts are) or booleans.
+fn nested_lists(values: Vec<&Value>) -> ArrayRef {
+    if let Some(Value::Array(_)) = values.first() {
+        let lists: Vec<&Vec<Value>> = values
+            .iter()
+            .map(|v| v.as_array().expect("rows of one shape"))
+            .collect();
+        let offsets = OffsetBuffer::from_lengths(lists.iter().map(|l| l.len()));
+        let child = nested_lists(lists.iter().flat_map(|l| l.iter()).collect());
+        let item = Arc::new(Field::new("element", child.data_type().clone(), true));
+        return Arc::new(ListArray::new(item, offsets, child, None));
+    }
+    match values.first() {
+        Some(Value::Bool(_)) => Arc::new(BooleanArray::from(
+            values
+                .iter()
+                .map(|v| v.as_bool().expect("booleans"))
+                .collect::<Vec<bool>>(),
+        )),
+        Some(Value::Number(n)) if !n.is_f64() => Arc::new(Int64Array::from_iter_values(
+            values.iter().map(|v| v.as_i64().expect("integers")),
+        )),
+        _ => Arc::new(Float64Array::from_iter_values(
+            values.iter().map(|v| v.as_f64().expect("numbers")),
+        )),
     }
 }
 

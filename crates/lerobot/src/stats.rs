@@ -15,13 +15,29 @@ const QUANTILES: [(f64, &str); 5] = [
     (0.99, "q99"),
 ];
 
+/// A numeric feature's element type, which its min and max keep (as numpy's do).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Leaf {
+    Float,
+    Integer,
+    Boolean,
+}
+
+impl Leaf {
+    /// The element type of a LeRobot dtype ("float32", "int64", "bool", ...).
+    pub fn of(dtype: &str) -> Leaf {
+        match dtype {
+            "bool" => Leaf::Boolean,
+            d if d.starts_with("int") || d.starts_with("uint") => Leaf::Integer,
+            _ => Leaf::Float,
+        }
+    }
+}
+
 /// Statistics of one feature, accumulated frame by frame.
 pub enum Stats {
     /// Every value of each dimension (exact quantiles need them all).
-    Numbers {
-        columns: Vec<Vec<f64>>,
-        boolean: bool,
-    },
+    Numbers { columns: Vec<Vec<f64>>, leaf: Leaf },
     /// A 256-bin histogram per channel.
     Pixels {
         histogram: Box<[[u64; 256]; 3]>,
@@ -30,10 +46,10 @@ pub enum Stats {
 }
 
 impl Stats {
-    pub fn numbers(dims: usize, boolean: bool) -> Stats {
+    pub fn numbers(dims: usize, leaf: Leaf) -> Stats {
         Stats::Numbers {
             columns: vec![Vec::new(); dims],
-            boolean,
+            leaf,
         }
     }
 
@@ -74,20 +90,44 @@ impl Stats {
         *n += frames as u64;
     }
 
+    /// Adds what `other`, statistics of the same feature, accumulated.
+    pub fn absorb(&mut self, other: &Stats) {
+        match (self, other) {
+            (Stats::Numbers { columns, .. }, Stats::Numbers { columns: more, .. }) => {
+                for (c, m) in columns.iter_mut().zip(more) {
+                    c.extend_from_slice(m);
+                }
+            }
+            (
+                Stats::Pixels { histogram, frames },
+                Stats::Pixels {
+                    histogram: more,
+                    frames: more_frames,
+                },
+            ) => {
+                for (h, m) in histogram.iter_mut().zip(more.iter()) {
+                    for (a, b) in h.iter_mut().zip(m) {
+                        *a += b;
+                    }
+                }
+                *frames += more_frames;
+            }
+            _ => panic!("statistics of different kinds combined"),
+        }
+    }
+
     /// The statistics as stats.json holds them (sorts the accumulated values).
     pub fn summarise(&mut self) -> Value {
         match self {
-            Stats::Numbers { columns, boolean } => {
+            Stats::Numbers { columns, leaf } => {
                 let count = columns.first().map_or(0, Vec::len);
                 let per: Vec<[f64; 9]> = columns.iter_mut().map(|c| summary(c)).collect();
                 let field = |i: usize| -> Value {
                     per.iter()
-                        .map(|s| {
-                            if *boolean && i < 2 {
-                                json!(s[i] != 0.0)
-                            } else {
-                                json!(s[i])
-                            }
+                        .map(|s| match (*leaf, i < 2) {
+                            (Leaf::Boolean, true) => json!(s[i] != 0.0),
+                            (Leaf::Integer, true) => json!(s[i] as i64),
+                            _ => json!(s[i]),
                         })
                         .collect()
                 };
@@ -103,6 +143,13 @@ impl Stats {
             }
         }
     }
+}
+
+/// The statistics' names in LeRobot's order (stats.json and the episodes' `stats/*` columns).
+pub fn names() -> impl Iterator<Item = &'static str> {
+    ["min", "max", "mean", "std", "count"]
+        .into_iter()
+        .chain(QUANTILES.iter().map(|(_, name)| *name))
 }
 
 /// {min, max, mean, std, count, q..} from the nine summary fields.
@@ -195,7 +242,7 @@ mod tests {
 
     #[test]
     fn numbers_match_numpy() {
-        let mut s = Stats::numbers(2, false);
+        let mut s = Stats::numbers(2, Leaf::Float);
         s.add_numbers(&[1.0, 10.0, 2.0, 20.0, 3.0, 30.0, 4.0, 40.0]);
         let j = s.summarise();
         assert_eq!(j["min"], json!([1.0, 10.0]));
@@ -204,6 +251,17 @@ mod tests {
         assert!((j["std"][0].as_f64().unwrap() - 1.118033988749895).abs() < 1e-12);
         assert!((j["q10"][0].as_f64().unwrap() - 1.3).abs() < 1e-12);
         assert_eq!(j["count"], json!([4]));
+        // numpy's min and max keep an integer or boolean dtype; the mean does not.
+        let mut ints = Stats::numbers(1, Leaf::Integer);
+        ints.add_numbers(&[3.0, 4.0]);
+        let j = ints.summarise();
+        assert_eq!(
+            (j["min"].clone(), j["mean"].clone()),
+            (json!([3]), json!([3.5]))
+        );
+        let mut flags = Stats::numbers(1, Leaf::Boolean);
+        flags.add_numbers(&[0.0, 1.0]);
+        assert_eq!(flags.summarise()["max"], json!([true]));
     }
 
     #[test]
@@ -215,5 +273,29 @@ mod tests {
         assert_eq!(j["mean"][0], json!([[0.5]]));
         assert_eq!(j["q50"][0], json!([[0.5]]));
         assert_eq!(j["count"], json!([1]));
+    }
+
+    #[test]
+    fn absorbed_statistics_equal_those_accumulated_together() {
+        let (a, b) = ([1.0, 10.0, 2.0, 20.0], [3.0, 30.0, 4.0, 40.0]);
+        let mut together = Stats::numbers(2, Leaf::Float);
+        together.add_numbers(&a);
+        together.add_numbers(&b);
+        let (mut total, mut second) = (
+            Stats::numbers(2, Leaf::Float),
+            Stats::numbers(2, Leaf::Float),
+        );
+        total.add_numbers(&a);
+        second.add_numbers(&b);
+        total.absorb(&second);
+        assert_eq!(total.summarise(), together.summarise());
+        let mut pixels = Stats::pixels();
+        let mut more = Stats::pixels();
+        pixels.add_pixels(&[0, 255, 51], 1);
+        more.add_pixels(&[255, 255, 51], 1);
+        pixels.absorb(&more);
+        let mut both = Stats::pixels();
+        both.add_pixels(&[0, 255, 51, 255, 255, 51], 2);
+        assert_eq!(pixels.summarise(), both.summarise());
     }
 }

@@ -3,10 +3,16 @@
 //! also loaded by `lerobot` itself with `tools/lerobot_fixture.py check-export`, docs/DATA.md).
 //! Needs FFmpeg's `ffmpeg` and `ffprobe` (tools/setup-tests.sh installs them).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use arrow_array::{
+    Array, ArrayRef, BooleanArray, Float64Array, Int64Array, ListArray, RecordBatch,
+};
+use arrow_schema::DataType;
 use manirep_data::store::{EpisodeStore, Values};
 use manirep_lerobot::{ExportOptions, ImageStorage, ImportOptions, export, import};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::Value;
 
 fn fixtures() -> PathBuf {
@@ -209,6 +215,122 @@ fn export_round_trips_through_the_format() {
     import(&exported, &second, &none(), &mut quiet()).unwrap();
     assert_eq!(arrays(&first), arrays(&second));
     assert_matches_lerobot(&second, "image", 0);
+}
+
+/// The columns of a Parquet file, by name.
+fn parquet_columns(path: &Path) -> BTreeMap<String, ArrayRef> {
+    let file = std::fs::File::open(path).unwrap();
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
+    let schema = batches[0].schema();
+    let batch = arrow_select::concat::concat_batches(&schema, &batches).unwrap();
+    schema
+        .fields()
+        .iter()
+        .zip(batch.columns())
+        .map(|(f, c)| (f.name().clone(), c.clone()))
+        .collect()
+}
+
+/// Every number of row `row` of a column of (nested) lists, in order; booleans as 0 and 1.
+fn row_numbers(col: &dyn Array, row: usize) -> Vec<f64> {
+    fn all(a: &dyn Array, out: &mut Vec<f64>) {
+        if let Some(l) = a.as_any().downcast_ref::<ListArray>() {
+            (0..l.len()).for_each(|i| all(l.value(i).as_ref(), out));
+        } else if let Some(f) = a.as_any().downcast_ref::<Float64Array>() {
+            out.extend(f.values().iter());
+        } else if let Some(n) = a.as_any().downcast_ref::<Int64Array>() {
+            out.extend(n.values().iter().map(|&v| v as f64));
+        } else if let Some(b) = a.as_any().downcast_ref::<BooleanArray>() {
+            out.extend(b.iter().map(|v| v.unwrap() as u8 as f64));
+        } else {
+            panic!("unexpected leaf type {:?}", a.data_type());
+        }
+    }
+    let list = col
+        .as_any()
+        .downcast_ref::<ListArray>()
+        .expect("a list column");
+    let mut out = Vec::new();
+    all(list.value(row).as_ref(), &mut out);
+    out
+}
+
+/// An export writes each episode's statistics as the `stats/<feature>/<name>` columns LeRobot
+/// writes (its tools recompute a dataset's statistics from them when episodes are removed or
+/// datasets merged): the same columns with the same types as in the dataset lerobot wrote,
+/// min, max, mean, std and count equal to lerobot's (but for the cameras' std, below), the
+/// quantiles exact (numpy's linear ones, where lerobot estimates them from a histogram) and so
+/// ordered inside [min, max].
+#[test]
+fn export_writes_each_episodes_statistics_as_lerobot_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store.zarr");
+    import(&fixtures().join("image"), &store, &none(), &mut quiet()).unwrap();
+    let exported = dir.path().join("exported");
+    export(&store, &exported, &options(ImageStorage::Png), &mut quiet()).unwrap();
+    let episodes = "meta/episodes/chunk-000/file-000.parquet";
+    let theirs = parquet_columns(&fixtures().join("image").join(episodes));
+    let ours = parquet_columns(&exported.join(episodes));
+    let mut compared = 0;
+    for (name, want) in theirs.iter().filter(|(n, _)| n.starts_with("stats/")) {
+        let got = ours
+            .get(name)
+            .unwrap_or_else(|| panic!("the export has no column {name}"));
+        assert_eq!(got.data_type(), want.data_type(), "{name}");
+        let stat = name.rsplit('/').next().unwrap();
+        for row in 0..want.len() {
+            let (g, w) = (
+                row_numbers(got.as_ref(), row),
+                row_numbers(want.as_ref(), row),
+            );
+            assert_eq!(g.len(), w.len(), "{name} row {row}");
+            if stat.starts_with('q') {
+                continue;
+            }
+            // lerobot 0.4.4 writes each episode's camera std as 0 (the images' spread is lost
+            // in its per-frame reduction; lerobot issue #3682); the export writes the pixels'.
+            let camera = matches!(want.data_type(), DataType::List(f) if f.data_type().is_nested());
+            if camera && stat == "std" {
+                assert!(w.iter().all(|&v| v == 0.0), "{name}: lerobot's is {w:?}");
+                assert!(g.iter().all(|&v| v > 0.0), "{name}: {g:?}");
+                compared += 1;
+                continue;
+            }
+            for (a, b) in g.iter().zip(&w) {
+                assert!(
+                    (a - b).abs() <= 1e-6 * b.abs().max(1.0),
+                    "{name} episode {row}: {g:?}, lerobot {w:?}"
+                );
+            }
+            compared += 1;
+        }
+    }
+    assert!(compared > 50, "only {compared} statistics compared");
+    for (name, min) in ours.iter().filter(|(n, _)| n.ends_with("/min")) {
+        let feature = name.trim_end_matches("/min");
+        let max = &ours[&format!("{feature}/max")];
+        for row in 0..min.len() {
+            let (lo, hi) = (
+                row_numbers(min.as_ref(), row),
+                row_numbers(max.as_ref(), row),
+            );
+            let mut below = lo.clone();
+            for q in ["q01", "q10", "q50", "q90", "q99"] {
+                let v = row_numbers(ours[&format!("{feature}/{q}")].as_ref(), row);
+                for d in 0..v.len() {
+                    assert!(
+                        below[d] <= v[d] && v[d] <= hi[d],
+                        "{feature}/{q} episode {row}: {v:?} outside [{lo:?}, {hi:?}] or out of order"
+                    );
+                }
+                below = v;
+            }
+        }
+    }
 }
 
 #[test]
@@ -480,7 +602,6 @@ fn a_killed_import_resumes_from_its_partial_store() {
 /// Writes the first `rows` rows of Parquet file `from` to `to`.
 fn truncate_rows(from: &Path, to: &Path, rows: usize) {
     use parquet::arrow::ArrowWriter;
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
     let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(from).unwrap())
         .unwrap()
         .build()
