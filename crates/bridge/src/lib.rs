@@ -100,8 +100,14 @@ pub const FETCH_CAMERAS: [&str; 5] = [
 ];
 
 /// Franka Kitchen's subtasks (gymnasium-robotics 1.4.2), as `kitchen:<subtask>` names them.
-pub const KITCHEN_SUBTASKS: [&str; 5] =
-    ["sliding-door", "hinge-door", "light", "microwave", "knob"];
+pub const KITCHEN_SUBTASKS: [&str; 6] = [
+    "sliding-door",
+    "hinge-door",
+    "left-door",
+    "light",
+    "microwave",
+    "knob",
+];
 
 /// Franka Kitchen's views: free cameras from the front (`default`, gymnasium-robotics' own
 /// view), the left and the right, and the model's two cameras.
@@ -376,6 +382,7 @@ mod tests {
             "kitchen:microwave",
             "kitchen:sliding-door:224",
             "kitchen:hinge-door:left+right",
+            "kitchen:left-door",
             "kitchen:knob:default:ood-light",
             "kitchen:light:left_cap:ood-object:128",
         ] {
@@ -391,7 +398,8 @@ mod tests {
         }
         let message = remote_config("kitchen:kettle").err().unwrap();
         assert!(
-            message.contains("subtasks: sliding-door, hinge-door, light, microwave, knob"),
+            message
+                .contains("subtasks: sliding-door, hinge-door, left-door, light, microwave, knob"),
             "{message}"
         );
     }

@@ -260,7 +260,8 @@ fn the_scripted_fetch_experts_push_and_place() {
 
 /// Kitchen: the seed places the kitchen (the same seed the same pictures), a state restores its
 /// pictures and the rest of the episode (the observation noise's generator is in the state),
-/// the moved part is in the body ids of every view, and the expert turns the light on.
+/// the moved part is in the body ids of every view, and the expert turns the light on and
+/// opens the left door (R3M's subtask, in a placement of its own).
 #[test]
 fn kitchen_seeds_restores_segments_and_its_expert_switches_the_light() {
     let mut env = start("kitchen:light", json!({}));
@@ -303,6 +304,19 @@ fn kitchen_seeds_restores_segments_and_its_expert_switches_the_light() {
         );
     }
     assert!(expert_solves("kitchen:light", 0), "light, seed 0");
+
+    // The left door, in the kitchen's own placement for it: in view of both default cameras,
+    // and opened by the expert.
+    let mut env = start("kitchen:left-door", json!({}));
+    let door = body(&env, "hingeleftdoor");
+    let r = env.render(&[], true, false).unwrap();
+    for cam in ["left", "right"] {
+        assert!(
+            seg(&r, cam).contains(&door),
+            "{cam}: the left door is not in view"
+        );
+    }
+    assert!(expert_solves("kitchen:left-door", 0), "left door, seed 0");
 }
 
 /// Adroit: seeded scenarios, restored states, the moved objects in the ids of both views, the

@@ -24,14 +24,14 @@ from .task_names import choose_views
 
 # subtask: (the gymnasium-robotics task the environment is made for, the joints that decide
 # success and their goals, the handle site, the grasp point's offset from the site). Goals are
-# gymnasium-robotics'. The paper's left door (R3M's kitchen opens the cabinet's left door to
-# -1.25 rad) is out of the arm's reach in gymnasium-robotics' kitchen (the hand stops 9 cm short
-# of its handle, the elbow at its limit): `hinge-door` is gymnasium-robotics' hinge-cabinet task,
-# the right door, in its place.
+# gymnasium-robotics', but for the left door's: R3M's kitchen (the papers') opens the hinge
+# cabinet's left door to -1.25 rad, a task gymnasium-robotics does not have.
 SUBTASKS = {
     "sliding-door": ("slide cabinet", {"slide_cabinet": 0.37}, "slide_site", (0.0, 0.0, -0.07)),
     "hinge-door": ("hinge cabinet", {"left_hinge_cabinet": 0.0, "right_hinge_cabinet": 1.45}, "hinge_site2",
                    (0.0, 0.0, -0.07)),
+    "left-door": ("hinge cabinet", {"left_hinge_cabinet": -1.25, "right_hinge_cabinet": 0.0}, "hinge_site1",
+                  (0.0, 0.0, -0.07)),
     "light": ("light switch", {"light_switch": -0.69, "light_joint": -0.05}, "light_site", (0.0, 0.0, 0.0)),
     "microwave": ("microwave", {"microwave": -0.75}, "microhandle_site", (0.0, 0.0, 0.0)),
     "knob": ("bottom burner", {"knob_Joint_2": -0.88, "bottom_left_burner": -0.01}, "knob2_site", (0.0, -0.025, 0.0)),
@@ -50,6 +50,12 @@ DEFAULT_CAMERAS = ["left", "right"]
 MAX_STEPS = 280
 # How far the kitchen moves per scenario (metres, x and y).
 SHIFT = 0.02
+# Where the kitchen stands for a subtask, relative to gymnasium-robotics' placement (metres, x
+# and y): another robot placement, as R3M's kitchen has one per task. The left door's handle
+# is out of the arm's reach in gymnasium-robotics' placement (the hand stops 10 cm short of it,
+# the elbow at its limit) and its arc ends a metre to the robot's left; 40 cm toward +x brings
+# the whole arc within reach.
+PLACEMENT = {"left-door": (0.4, 0.0)}
 # Where a nuisance object may stand: the counter in front of the robot.
 COUNTER = ((-0.55, 0.25), (0.15, 0.4), 1.6)
 
@@ -138,6 +144,8 @@ class KitchenEnv(SuiteCommands):
                     "epsilon": 0.001,
                 },
                 "scenario": f"the kitchen shifted by up to {SHIFT} m in x and y, drawn from the seed",
+                "placement": "gymnasium-robotics' kitchen moved by (x, y) = {} m".format(
+                    PLACEMENT.get(self.subtask, (0.0, 0.0))),
                 "rendering": Views.SETTINGS + "; default, left, right are free cameras",
                 # Episodes carry the expert's final frame of their scenario (goal-conditioned
                 # policies and the frozen-encoder protocol).
@@ -151,7 +159,7 @@ class KitchenEnv(SuiteCommands):
 
     def place_kitchen(self):
         rng = np.random.default_rng([self.seed, 0x4B])
-        shift = rng.uniform(-SHIFT, SHIFT, size=2)
+        shift = rng.uniform(-SHIFT, SHIFT, size=2) + PLACEMENT.get(self.subtask, (0.0, 0.0))
         self.model.body_pos[self.desk] = self.desk_home + [shift[0], shift[1], 0.0]
 
     def reset(self, seed):
