@@ -16,7 +16,10 @@ top to bottom, one PNG of N x H rows), which manirep's importer test compares ag
 `check-export` loads a directory written by `manirep data export lerobot` with
 `LeRobotDataset` and compares every frame with the dataset it came from: another LeRobot
 dataset (`--against`, a round trip through manirep) or manirep's store (`--store`, read with
-zarr). It prints one JSON line per comparison and exits non-zero on a mismatch.
+zarr). Then it deletes the first episode with lerobot's own dataset tool
+(`dataset_tools.delete_episodes`, which aggregates the statistics again from the episodes'
+`stats/*` columns; without them it writes an empty stats.json) and loads the result: its
+frames must be the rest, and its statistics cover every feature and count those frames. It prints one JSON line per check and exits non-zero on a mismatch.
 
 Environment: `python3 -m venv .venv-lerobot && .venv-lerobot/bin/pip install lerobot==0.4.4 zarr`.
 """
@@ -200,7 +203,35 @@ def cmd_check_export(args):
         theirs = store_frames(args.store, export)
     result = compare(str(export), theirs, mine, args.image_tolerance)
     print(json.dumps(result))
-    sys.exit(0 if result["ok"] else 1)
+    deleted = check_delete_episode(export)
+    print(json.dumps(deleted))
+    sys.exit(0 if result["ok"] and deleted["ok"] is not False else 1)
+
+
+def check_delete_episode(export):
+    """lerobot's `delete_episodes` on the export: the frames left and the statistics it
+    aggregates from the other episodes' `stats/*` columns."""
+    import tempfile
+
+    from lerobot.datasets.dataset_tools import delete_episodes
+
+    src = load(export)
+    nested = [k for k, f in src.meta.features.items() if f["dtype"] not in ("image", "video") and len(f["shape"]) > 1]
+    if nested:
+        # lerobot 0.4.4's delete_episodes fails on such features in its own datasets too.
+        return {"key": f"{export} without episode 0", "ok": None,
+                "skipped": f"lerobot's delete_episodes cannot copy features of 2 or more dimensions: {nested}"}
+    first = int(src.meta.episodes[0]["length"])
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "deleted"
+        delete_episodes(src, episode_indices=[0], output_dir=out, repo_id="local/deleted")
+        left = load(out)
+        counts = {k: int(np.asarray(v["count"]).ravel()[0]) for k, v in left.meta.stats.items()}
+    want = len(src) - first
+    # Without the episodes' statistics lerobot writes the new dataset's stats.json empty.
+    ok = len(left) == want and set(counts) == set(src.meta.stats) and all(c == want for c in counts.values())
+    return {"key": f"{export} without episode 0", "ok": ok, "frames": len(left), "expected_frames": want,
+            "stats_counts": counts}
 
 
 def cmd_bench(args):
