@@ -295,28 +295,22 @@ fn kitchen_seeds_restores_segments_and_its_expert_switches_the_light() {
         "the episode diverged after a restore"
     );
 
-    let switch = body(&env, "lightswitchroot");
-    let r = env.render(&[], true, false).unwrap();
-    for cam in ["left", "right"] {
-        assert!(
-            seg(&r, cam).contains(&switch),
-            "{cam}: the switch is not in view"
-        );
-    }
+    in_both_views(&mut env, "lightswitchroot");
     assert!(expert_solves("kitchen:light", 0), "light, seed 0");
 
     // The left door, in the kitchen's own placement for it: in view of both default cameras,
     // and opened by the expert.
-    let mut env = start("kitchen:left-door", json!({}));
-    let door = body(&env, "hingeleftdoor");
+    in_both_views(&mut start("kitchen:left-door", json!({})), "hingeleftdoor");
+    assert!(expert_solves("kitchen:left-door", 0), "left door, seed 0");
+}
+
+/// The kitchen body `name` is in the segmentation of both default cameras.
+fn in_both_views(env: &mut RemoteEnv, name: &str) {
+    let id = body(env, name);
     let r = env.render(&[], true, false).unwrap();
     for cam in ["left", "right"] {
-        assert!(
-            seg(&r, cam).contains(&door),
-            "{cam}: the left door is not in view"
-        );
+        assert!(seg(&r, cam).contains(&id), "{cam}: {name} is not in view");
     }
-    assert!(expert_solves("kitchen:left-door", 0), "left door, seed 0");
 }
 
 /// Adroit: seeded scenarios, restored states, the moved objects in the ids of both views, the
