@@ -130,7 +130,8 @@ def write_checkpoint(out_dir, template, step, tensors, num_params):
     stem = f"step_{step:08d}"
     side = dict(template)
     side.update(step=step, tensors=f"{stem}.safetensors", num_params=num_params, adam_t=0)
-    side["manirep_version"] = template["manirep_version"] + "+pytorch"
+    version = template["manirep_version"]
+    side["manirep_version"] = version if version.endswith("+pytorch") else version + "+pytorch"
 
     def atomic(name, write):
         tmp = os.path.join(out_dir, name + ".tmp")
