@@ -217,17 +217,22 @@ fn export_round_trips_through_the_format() {
     assert_matches_lerobot(&second, "image", 0);
 }
 
-/// The columns of a Parquet file, by name.
-fn parquet_columns(path: &Path) -> BTreeMap<String, ArrayRef> {
+/// Every row of a Parquet file as one batch.
+fn read_parquet(path: &Path) -> RecordBatch {
     let file = std::fs::File::open(path).unwrap();
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .unwrap()
         .build()
         .unwrap();
     let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
-    let schema = batches[0].schema();
-    let batch = arrow_select::concat::concat_batches(&schema, &batches).unwrap();
-    schema
+    arrow_select::concat::concat_batches(&batches[0].schema(), &batches).unwrap()
+}
+
+/// The columns of a Parquet file, by name.
+fn parquet_columns(path: &Path) -> BTreeMap<String, ArrayRef> {
+    let batch = read_parquet(path);
+    batch
+        .schema()
         .fields()
         .iter()
         .zip(batch.columns())
@@ -602,14 +607,9 @@ fn a_killed_import_resumes_from_its_partial_store() {
 /// Writes the first `rows` rows of Parquet file `from` to `to`.
 fn truncate_rows(from: &Path, to: &Path, rows: usize) {
     use parquet::arrow::ArrowWriter;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(from).unwrap())
-        .unwrap()
-        .build()
-        .unwrap();
-    let batches: Vec<_> = reader.map(Result::unwrap).collect();
-    let schema = batches[0].schema();
-    let all = arrow_select::concat::concat_batches(&schema, &batches).unwrap();
-    let mut w = ArrowWriter::try_new(std::fs::File::create(to).unwrap(), schema, None).unwrap();
+    let all = read_parquet(from);
+    let mut w =
+        ArrowWriter::try_new(std::fs::File::create(to).unwrap(), all.schema(), None).unwrap();
     w.write(&all.slice(0, rows)).unwrap();
     w.close().unwrap();
 }
