@@ -18,12 +18,14 @@
 //!
 //! The files: `info` (meta/info.json, path templates), `names` (LeRobot feature names against
 //! store keys), `table` (Parquet columns as frames of numbers or images), `video` (decoding
-//! and encoding through ffmpeg), `import`, `export`, `stats` (meta/stats.json).
+//! and encoding through ffmpeg), `import`, `export`, `stats` (meta/stats.json), and `policy`
+//! (a LeRobot Diffusion Policy as a manirep checkpoint, [`import_policy()`]).
 
 mod export;
 mod import;
 mod info;
 mod names;
+mod policy;
 mod stats;
 mod table;
 mod video;
@@ -32,4 +34,5 @@ pub use export::{ExportOptions, ExportSummary, ImageStorage, export};
 pub use import::{ImportOptions, ImportSummary, import};
 pub use info::{CODEBASE_VERSION, Feature, Info};
 pub use names::{camera_of_feature, store_key_of_feature};
+pub use policy::{PolicyImportSummary, import_policy};
 pub use video::ffmpeg_program;

@@ -190,6 +190,22 @@ pub fn import_lerobot(
     Ok(())
 }
 
+/// `manirep policy import lerobot`.
+pub fn import_lerobot_policy(dir: &Path, out: &Path, cameras: Vec<(String, String)>) -> Result<()> {
+    let opts = manirep_lerobot::ImportOptions { cameras };
+    let s = manirep_lerobot::import_policy(dir, out, &opts)?;
+    println!(
+        "{}: LeRobot Diffusion Policy from {}, {} parameters, cameras {:?}, low-dim {:?}, sampler {}",
+        s.sidecar.display(),
+        dir.display(),
+        s.params,
+        s.cameras,
+        s.low_dim,
+        s.sampler
+    );
+    Ok(())
+}
+
 /// `manirep data export lerobot`.
 pub fn export_lerobot(
     store: &Path,
@@ -310,9 +326,26 @@ pub fn policy_info(ckpt: &Path) -> Result<()> {
     println!("step         {} of {}", side.step, side.config.train.steps);
     println!("parameters   {}", side.num_params);
     println!(
-        "cameras      {:?} -> encoder {:?}/{:?} -> {}",
-        side.config.data.cameras, p.encoder.trunk, p.encoder.pool, p.encoder.out_dim
+        "cameras      {:?} -> encoder {:?}/{:?} -> {}{}",
+        side.config.data.cameras,
+        p.encoder.trunk,
+        p.encoder.pool,
+        p.encoder.out_dim,
+        if p.encoder.keypoint_relu {
+            " -> ReLU"
+        } else {
+            ""
+        }
     );
+    let all = p.encoder.standardise.len() == 1;
+    for (c, s) in p.encoder.standardise.iter().enumerate() {
+        let which = if all {
+            "every camera".into()
+        } else {
+            format!("camera {c}")
+        };
+        println!("standardise  {which}: mean {:?} std {:?}", s.mean, s.std);
+    }
     println!(
         "low-dim      {:?} ({} values)",
         side.config.data.low_dim, side.dims.low_dim

@@ -653,6 +653,32 @@ enum PolicyCmd {
         #[arg(long)]
         store: Option<PathBuf>,
     },
+    /// Convert a policy trained by another tool into a manirep checkpoint.
+    Import {
+        #[command(subcommand)]
+        what: PolicyImportCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum PolicyImportCmd {
+    /// A Diffusion Policy saved by LeRobot >= 0.4 (`save_pretrained`: config.json,
+    /// model.safetensors, the processor pipelines and their statistics), written as a
+    /// checkpoint under OUT/checkpoints that `eval`, `policy info` and `study` read
+    /// (docs/LEROBOT.md).
+    Lerobot {
+        /// The policy's directory (a downloaded Hub snapshot, or a training run's
+        /// `checkpoints/<step>/pretrained_model`).
+        dir: PathBuf,
+        /// New run directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Name camera feature FEATURE's camera NAME (`image_NAME`), e.g.
+        /// `observation.image=top` for the camera of `--task pusht:96`; repeatable.
+        /// Default: the feature name's last part.
+        #[arg(long, value_name = "FEATURE=NAME", value_parser = feature_camera)]
+        camera: Vec<(String, String)>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -779,7 +805,7 @@ enum ImportCmd {
     },
 }
 
-/// `FEATURE=NAME` of `data import lerobot --camera`.
+/// `FEATURE=NAME` of `data import lerobot --camera` and `policy import lerobot --camera`.
 fn feature_camera(s: &str) -> Result<(String, String), String> {
     match s.split_once('=') {
         Some((f, c))
@@ -842,6 +868,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Policy {
             what: PolicyCmd::Info { checkpoint },
         } => commands::policy_info(&checkpoint),
+        Command::Policy {
+            what:
+                PolicyCmd::Import {
+                    what: PolicyImportCmd::Lerobot { dir, out, camera },
+                },
+        } => commands::import_lerobot_policy(&dir, &out, camera),
         Command::Policy {
             what: PolicyCmd::Validate { checkpoint, store },
         } => {

@@ -651,3 +651,47 @@ fn pickplace_demos_annotate_and_train_with_every_auxiliary_task() {
     ]));
     assert!(text.contains("2 episodes"), "{text}");
 }
+
+#[path = "../../lerobot/tests/pattern/mod.rs"]
+mod pattern;
+
+/// A Diffusion Policy saved by LeRobot (its weights a pattern, crates/lerobot/tests/policy.rs
+/// checks their arithmetic) becomes a run directory that `policy info` reads and `eval` rolls
+/// out on PushT at LeRobot's 96 x 96, its camera renamed to the task's.
+#[test]
+fn a_lerobot_policy_imports_and_evaluates_on_pusht() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = pattern::saved_policy("policy-pusht", tmp.path());
+    let (dir, run) = (
+        dir.display().to_string(),
+        tmp.path().join("run").display().to_string(),
+    );
+    let import = ["policy", "import", "lerobot", &dir, "--out", &run];
+    let text = common::manirep_ok(&[&import[..], &["--camera", "observation.image=top"]].concat());
+    assert!(
+        text.contains("[\"image_top\"]") && text.contains("Ddim"),
+        "{text}"
+    );
+    let info = common::manirep_ok(&["policy", "info", &run]);
+    assert!(info.contains("image_top"), "{info}");
+    let evald = tmp.path().join("eval").display().to_string();
+    let args = ["eval", "--checkpoint", &run, "--task", "pusht:96"];
+    common::manirep_ok(
+        &[
+            &args[..],
+            &["--episodes", "1", "--threads", "1", "--out", &evald],
+        ]
+        .concat(),
+    );
+    let rows = std::fs::read_to_string(tmp.path().join("eval/results.jsonl")).unwrap();
+    assert_eq!(rows.lines().count(), 1, "{rows}");
+    // A second import into the same directory, and a directory that is not a policy, are
+    // refused with one line naming the place.
+    let err = one_line_error(&manirep(&import));
+    assert!(err.contains("not empty"), "{err}");
+    let other = tmp.path().join("other").display().to_string();
+    let err = one_line_error(&manirep(&[
+        "policy", "import", "lerobot", &run, "--out", &other,
+    ]));
+    assert!(err.contains("config.json"), "{err}");
+}

@@ -17,7 +17,9 @@ impl ObsEncoder {
     /// One encoder per camera, each built from `config`.
     pub fn new(config: &EncoderConfig, cameras: usize, low_dim: usize, device: &Device) -> Self {
         Self {
-            cameras: (0..cameras).map(|_| config.init(device)).collect(),
+            cameras: (0..cameras)
+                .map(|c| config.init_camera(c, device))
+                .collect(),
             low_dim,
             per_camera: config.out_dim,
         }

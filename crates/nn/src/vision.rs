@@ -10,7 +10,7 @@ use crate::profile::linear;
 use burn::module::Module;
 use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::softmax;
+use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -56,6 +56,34 @@ pub struct EncoderConfig {
     /// policy head, or a probe, learns on the features of a given encoder.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub frozen: bool,
+    /// A ReLU after the spatial-softmax head's linear layer (LeRobot's Diffusion Policy
+    /// encoder has one; Diffusion Policy's and robomimic's do not).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub keypoint_relu: bool,
+    /// Per-channel standardisation of the [0, 1] pixels before the trunk: empty (none), one
+    /// for every camera, or one per camera in the data's camera order. LeRobot normalises
+    /// its policies' images this way, with the dataset's statistics (its `MEAN_STD` mode).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub standardise: Vec<Standardise>,
+}
+
+/// `(x - mean) / std` per colour channel.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Standardise {
+    /// Mean of each channel (R, G, B).
+    pub mean: [f32; 3],
+    /// Standard deviation of each channel, > 0.
+    pub std: [f32; 3],
+}
+
+impl Standardise {
+    fn apply(&self, images: Tensor<4>) -> Tensor<4> {
+        let device = images.device();
+        let mean = Tensor::<1>::from_floats(self.mean, &device).reshape([1, 3, 1, 1]);
+        let std = Tensor::<1>::from_floats(self.std, &device).reshape([1, 3, 1, 1]);
+        (images - mean) / std
+    }
 }
 
 fn default_keypoints() -> usize {
@@ -71,6 +99,8 @@ impl EncoderConfig {
             out_dim: 64,
             keypoints: 32,
             frozen: false,
+            keypoint_relu: false,
+            standardise: Vec::new(),
         }
     }
 
@@ -82,6 +112,8 @@ impl EncoderConfig {
             out_dim: 256,
             keypoints: 32,
             frozen: false,
+            keypoint_relu: false,
+            standardise: Vec::new(),
         }
     }
 
@@ -93,6 +125,8 @@ impl EncoderConfig {
             out_dim: 64,
             keypoints: 32,
             frozen: false,
+            keypoint_relu: false,
+            standardise: Vec::new(),
         }
     }
 
@@ -113,8 +147,45 @@ impl EncoderConfig {
         }
     }
 
-    /// Build an encoder.
+    /// The standardisation of camera `camera`'s images, if any.
+    pub fn standardisation(&self, camera: usize) -> Option<Standardise> {
+        match self.standardise.as_slice() {
+            [] => None,
+            [one] => Some(*one),
+            all => all.get(camera).copied(),
+        }
+    }
+
+    /// Check the head's options and the standardisation against the number of cameras.
+    pub fn validate(&self, cameras: usize) -> Result<(), String> {
+        if self.keypoint_relu && self.pool != PoolKind::SpatialSoftmax {
+            return Err("policy.encoder.keypoint_relu needs pool = \"spatial-softmax\"".into());
+        }
+        let n = self.standardise.len();
+        if n > 1 && n != cameras {
+            return Err(format!(
+                "policy.encoder.standardise: {n} entries for {cameras} cameras (give one, or one per camera)"
+            ));
+        }
+        for (i, s) in self.standardise.iter().enumerate() {
+            if s.std.iter().chain(&s.mean).any(|v| !v.is_finite())
+                || s.std.iter().any(|&v| v <= 0.0)
+            {
+                return Err(format!(
+                    "policy.encoder.standardise[{i}]: std must be positive and finite, mean finite"
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Build the encoder of camera 0.
     pub fn init(&self, device: &Device) -> VisionEncoder {
+        self.init_camera(0, device)
+    }
+
+    /// Build the encoder of camera `camera` (its standardisation).
+    pub fn init_camera(&self, camera: usize, device: &Device) -> VisionEncoder {
         let trunk = match self.trunk {
             TrunkKind::Resnet18 => Trunk::Resnet18(Resnet18::new(device)),
             TrunkKind::SmallCnn => Trunk::Small(SmallCnn::new(2, device)),
@@ -125,12 +196,17 @@ impl EncoderConfig {
             PoolKind::SpatialSoftmax => Head::SpatialSoftmax(SpatialSoftmax {
                 keypoint_conv: Conv2d::new([c, self.keypoints], 1, 1, 0, true, device),
                 linear: LinearConfig::new(2 * self.keypoints, self.out_dim).init(device),
+                relu: self.keypoint_relu,
             }),
             PoolKind::AvgPool => Head::AvgPool(AvgPoolHead {
                 linear: LinearConfig::new(c, self.out_dim).init(device),
             }),
         };
-        VisionEncoder { trunk, head }
+        VisionEncoder {
+            trunk,
+            head,
+            standardise: self.standardisation(camera),
+        }
     }
 }
 
@@ -284,6 +360,7 @@ pub enum Trunk {
 pub struct SpatialSoftmax {
     keypoint_conv: Conv2d,
     linear: Linear,
+    relu: bool,
 }
 
 impl SpatialSoftmax {
@@ -315,7 +392,8 @@ impl SpatialSoftmax {
     }
 
     fn forward(&self, features: Tensor<4>) -> Tensor<2> {
-        linear(&self.linear, self.keypoints(features))
+        let out = linear(&self.linear, self.keypoints(features));
+        if self.relu { relu(out) } else { out }
     }
 }
 
@@ -348,11 +426,14 @@ pub enum Head {
 pub struct VisionEncoder {
     trunk: Trunk,
     head: Head,
+    #[module(skip)]
+    standardise: Option<Standardise>,
 }
 
 impl VisionEncoder {
     /// The trunk's feature map (B, C, h, w), for decoders and probes.
     pub fn feature_map(&self, images: Tensor<4>) -> Tensor<4> {
+        let images = self.standardised(images);
         match &self.trunk {
             Trunk::Resnet18(t) => t.forward(images),
             Trunk::Small(t) => t.forward(images),
@@ -370,9 +451,17 @@ impl VisionEncoder {
 
     /// [`Self::feature_map`] with the first `frozen` units outside the gradient.
     pub fn feature_map_frozen(&self, images: Tensor<4>, frozen: usize) -> Tensor<4> {
+        let images = self.standardised(images);
         match &self.trunk {
             Trunk::Resnet18(t) => t.forward_frozen(images, frozen),
             Trunk::Small(t) => t.forward_frozen(images, frozen),
+        }
+    }
+
+    fn standardised(&self, images: Tensor<4>) -> Tensor<4> {
+        match &self.standardise {
+            Some(s) => s.apply(images),
+            None => images,
         }
     }
 

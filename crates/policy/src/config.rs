@@ -556,6 +556,7 @@ impl RunConfig {
         if self.data.cameras.is_empty() {
             return Err("data.cameras must name at least one image array".into());
         }
+        p.encoder.validate(self.data.cameras.len())?;
         let s = p.inference.steps();
         if s == 0 || s > p.noise.num_train_timesteps {
             return Err(format!(

@@ -119,7 +119,7 @@ impl<M: PolicyNet> LoadedPolicy<M> {
 
     /// The histories' images (one (B * To, 3, h, w) tensor per camera, centre-cropped) and
     /// normalised low-dim state (B * To, S).
-    fn inputs(&self, histories: &[Vec<Observation>]) -> Result<(Vec<Tensor<4>>, Tensor<2>)> {
+    pub fn inputs(&self, histories: &[Vec<Observation>]) -> Result<(Vec<Tensor<4>>, Tensor<2>)> {
         let p = &self.config.policy;
         let (b, to) = (histories.len(), p.n_obs_steps);
         let mut cams: Vec<Vec<f32>> = vec![Vec::new(); self.dims.cameras];

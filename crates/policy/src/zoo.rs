@@ -806,7 +806,9 @@ pub fn extract(
             side_path.display()
         );
     }
-    let config = side.config.policy.encoder.clone();
+    let mut config = side.config.policy.encoder.clone();
+    // The card's network standardises as this camera's encoder did.
+    config.standardise = config.standardisation(index).into_iter().collect();
     let out_dim = config.out_dim;
     write_entry(
         zoo,
