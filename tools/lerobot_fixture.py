@@ -1,12 +1,14 @@
 """LeRobot v3 datasets written by the `lerobot` package itself, and what `lerobot` reads back.
 
     .venv-lerobot/bin/python tools/lerobot_fixture.py write crates/lerobot/tests/fixtures
+    .venv-lerobot03/bin/python tools/lerobot_fixture.py write crates/lerobot/tests/fixtures
     .venv-lerobot/bin/python tools/lerobot_fixture.py check-export EXPORT_DIR --against DIR
     .venv-lerobot/bin/python tools/lerobot_fixture.py check-export EXPORT_DIR --store STORE
 
 `write` records two small datasets with `LeRobotDataset.create` / `add_frame` /
 `save_episode` / `finalize`: `video/` (two cameras as AV1 video, the library's default) and
-`image/` (one camera as PNG images inside the Parquet files). Beside each it writes what
+`image/` (one camera as PNG images inside the Parquet files), in the format of the installed
+lerobot: v3.0 with lerobot 0.4, v2.1 with lerobot 0.3 (then named `video-v21/`, `image-v21/`). Beside each it writes what
 `LeRobotDataset` returns for every frame: `<name>.expected.json` (the numeric features, the
 episode and frame indices, the task) and `<name>.<camera key>.png` (the decoded frames stacked
 top to bottom, one PNG of N x H rows), which manirep's importer test compares against.
@@ -21,10 +23,13 @@ zarr). Then it deletes the first episode with lerobot's own dataset tool
 `stats/*` columns; without them it writes an empty stats.json) and loads the result: its
 frames must be the rest, and its statistics cover every feature and count those frames. It prints one JSON line per check and exits non-zero on a mismatch.
 
-Environment: `python3 -m venv .venv-lerobot && .venv-lerobot/bin/pip install lerobot==0.4.4 zarr`.
+Environment: `python3 -m venv .venv-lerobot && .venv-lerobot/bin/pip install lerobot==0.4.4 zarr`;
+for v2.1, `python3 -m venv .venv-lerobot03 && .venv-lerobot03/bin/pip install lerobot==0.3.3 numpy==2.2.6`
+(lerobot 0.3.3 fails on numpy 2.4).
 """
 
 import argparse
+import inspect
 import json
 import shutil
 import sys
@@ -93,9 +98,16 @@ def write_dataset(root, use_videos, cameras):
             }
             for i, c in enumerate(cameras):
                 frame[c] = frame_image(e, t, i)
-            ds.add_frame(frame)
+            if "task" in inspect.signature(ds.add_frame).parameters:  # lerobot 0.3
+                ds.add_frame(frame, task=frame.pop("task"))
+            else:
+                ds.add_frame(frame)
         ds.save_episode()
-    ds.finalize()
+    if hasattr(ds, "finalize"):  # v3 writes its files at the end; v2.1 per episode
+        ds.finalize()
+    # lerobot 0.3 leaves the recording's frames in images/; its Parquet files hold the bytes
+    # and the Hub's copies have no such directory.
+    shutil.rmtree(root / "images", ignore_errors=True)
     return root
 
 
@@ -145,10 +157,13 @@ def write_expected(root, out_dir):
 
 
 def cmd_write(args):
+    from lerobot.datasets.lerobot_dataset import CODEBASE_VERSION
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    video = write_dataset(out / "video", True, ["observation.images.top", "observation.images.wrist"])
-    image = write_dataset(out / "image", False, ["observation.image"])
+    suffix = "-v21" if CODEBASE_VERSION == "v2.1" else ""
+    video = write_dataset(out / f"video{suffix}", True, ["observation.images.top", "observation.images.wrist"])
+    image = write_dataset(out / f"image{suffix}", False, ["observation.image"])
     for root in (video, image):
         write_expected(root, out)
 

@@ -8,7 +8,9 @@ use manirep_data::keys::CameraArray;
 use manirep_data::store::{ArrayData, DType, Episode, StoreWriter, Values};
 use serde_json::{Map, Value, json};
 
-use crate::info::{EPISODES_PATH, Feature, Info, TASKS_PATH, fill};
+use crate::info::{
+    EPISODES_JSONL_PATH, EPISODES_PATH, Feature, Info, TASKS_JSONL_PATH, TASKS_PATH, fill,
+};
 use crate::names::store_key_of_feature;
 use crate::table::{Table, store_dtype};
 use crate::video::VideoReader;
@@ -59,8 +61,14 @@ pub fn import(
     let info = Info::load(dir)?;
     let features = info.own_features();
     let keys = store_keys(&features, &opts.cameras)?;
-    let episodes = read_episodes(dir, &info, &features)?;
-    let tasks = read_tasks(dir)?;
+    let (episodes, tasks) = if info.per_episode_files() {
+        (
+            read_episodes_v2(dir, &info, &features)?,
+            read_tasks_v2(dir)?,
+        )
+    } else {
+        (read_episodes(dir, &info, &features)?, read_tasks(dir)?)
+    };
     let partial = PathBuf::from(format!("{}.partial", out.display()));
     let mut writer = open_writer(dir, &partial, &info, &features, &keys, &tasks)?;
     let mut data: Option<DataFile> = None;
@@ -238,12 +246,21 @@ fn read_episodes(
             });
         }
     }
+    check_episodes(out, info, &root)
+}
+
+/// Episodes in index order, each listed once, as many as info.json says.
+fn check_episodes(
+    mut out: Vec<EpisodeMeta>,
+    info: &Info,
+    origin: &Path,
+) -> Result<Vec<EpisodeMeta>> {
     out.sort_by_key(|e| e.index);
     for pair in out.windows(2) {
         if pair[0].index == pair[1].index {
             bail!(
                 "{}: episode {} is listed twice",
-                root.display(),
+                origin.display(),
                 pair[0].index
             );
         }
@@ -251,12 +268,97 @@ fn read_episodes(
     if out.len() != info.total_episodes {
         bail!(
             "{}: {} episodes, info.json's total_episodes is {}",
-            root.display(),
+            origin.display(),
             out.len(),
             info.total_episodes
         );
     }
     Ok(out)
+}
+
+/// Format v2.x's `meta/episodes.jsonl`: episode e's frames follow those of the episodes
+/// before it; its data and videos are file e of chunk e / chunks_size, each video from 0 s.
+fn read_episodes_v2(
+    dir: &Path,
+    info: &Info,
+    features: &[(String, Feature)],
+) -> Result<Vec<EpisodeMeta>> {
+    let path = dir.join(EPISODES_JSONL_PATH);
+    let mut listed = Vec::new();
+    for (n, line) in json_lines(&path)?.into_iter().enumerate() {
+        let field = |k: &str| {
+            line.get(k)
+                .and_then(Value::as_i64)
+                .with_context(|| format!("{}: line {}: no integer '{k}'", path.display(), n + 1))
+        };
+        let (index, length) = (field("episode_index")?, field("length")?);
+        if index < 0 || length < 0 {
+            bail!(
+                "{}: line {}: negative episode_index or length",
+                path.display(),
+                n + 1
+            );
+        }
+        listed.push((index, length));
+    }
+    listed.sort();
+    let chunk = |e: i64| e / info.chunks_size.max(1) as i64;
+    let mut from = 0;
+    let mut out = Vec::with_capacity(listed.len());
+    for (index, length) in listed {
+        out.push(EpisodeMeta {
+            index,
+            from,
+            to: from + length,
+            data: (chunk(index), index),
+            videos: features
+                .iter()
+                .filter(|(_, f)| f.dtype == "video")
+                .map(|(k, _)| (k.clone(), (chunk(index), index, 0.0)))
+                .collect(),
+        });
+        from += length;
+    }
+    check_episodes(out, info, &path)
+}
+
+/// The objects of a JSON-lines file, blank lines skipped.
+fn json_lines(path: &Path) -> Result<Vec<Map<String, Value>>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, l)| {
+            serde_json::from_str::<Map<String, Value>>(l)
+                .with_context(|| format!("{}: line {}: not a JSON object", path.display(), n + 1))
+        })
+        .collect()
+}
+
+/// Format v2.x's `meta/tasks.jsonl`: the task strings in task_index order.
+fn read_tasks_v2(dir: &Path) -> Result<Vec<String>> {
+    let path = dir.join(TASKS_JSONL_PATH);
+    let mut tasks = Vec::new();
+    for (n, line) in json_lines(&path)?.into_iter().enumerate() {
+        let index = line.get("task_index").and_then(Value::as_u64);
+        let task = line.get("task").and_then(Value::as_str);
+        let (Some(index), Some(task)) = (index, task) else {
+            bail!(
+                "{}: line {}: needs 'task_index' and 'task'",
+                path.display(),
+                n + 1
+            );
+        };
+        tasks.push((index as usize, task.to_string()));
+    }
+    tasks.sort();
+    for (i, (index, _)) in tasks.iter().enumerate() {
+        if *index != i {
+            bail!("{}: no task {i}", path.display());
+        }
+    }
+    Ok(tasks.into_iter().map(|(_, t)| t).collect())
 }
 
 /// The Parquet files under `root/<chunk>/`, in path order.

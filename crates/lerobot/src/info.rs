@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
-/// The format version this crate reads and writes.
+/// The format version this crate writes (it reads v2.0, v2.1 and v3).
 pub const CODEBASE_VERSION: &str = "v3.0";
 /// LeRobot's defaults for a new dataset (`lerobot.datasets.utils`).
 pub const DEFAULT_DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
@@ -15,6 +15,9 @@ pub const DEFAULT_VIDEO_PATH: &str =
 pub const EPISODES_PATH: &str =
     "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
 pub const TASKS_PATH: &str = "meta/tasks.parquet";
+/// Format v2.x: one line per episode (`episode_index`, `tasks`, `length`) and per task.
+pub const EPISODES_JSONL_PATH: &str = "meta/episodes.jsonl";
+pub const TASKS_JSONL_PATH: &str = "meta/tasks.jsonl";
 pub const INFO_PATH: &str = "meta/info.json";
 pub const STATS_PATH: &str = "meta/stats.json";
 pub const CHUNKS_SIZE: usize = 1000;
@@ -77,7 +80,7 @@ fn default_chunks_size() -> usize {
 }
 
 impl Info {
-    /// Reads and checks `DIR/meta/info.json`: a v3 dataset whose features parse.
+    /// Reads and checks `DIR/meta/info.json`: a v2.0, v2.1 or v3 dataset whose features parse.
     pub fn load(dir: &Path) -> Result<Info> {
         let path = dir.join(INFO_PATH);
         let text = std::fs::read_to_string(&path)
@@ -88,10 +91,10 @@ impl Info {
             .get("codebase_version")
             .and_then(Value::as_str)
             .unwrap_or("none");
-        if !version.starts_with("v3.") {
+        if !(version.starts_with("v3.") || version == "v2.0" || version == "v2.1") {
             bail!(
-                "{}: codebase_version {version}; manirep reads LeRobot v3 datasets (convert a v2.1 \
-                 one with `python -m lerobot.datasets.v30.convert_dataset_v21_to_v30`)",
+                "{}: codebase_version {version}; manirep reads LeRobot v2.0, v2.1 and v3 datasets \
+                 (convert an older one with lerobot's conversion scripts first)",
                 path.display()
             );
         }
@@ -105,6 +108,12 @@ impl Info {
             bail!("{}: fps {} is not positive", path.display(), info.fps);
         }
         Ok(info)
+    }
+
+    /// Format v2.x: a file per episode (data and each video), episodes and tasks listed in
+    /// JSON lines, each episode's video starting at timestamp 0.
+    pub fn per_episode_files(&self) -> bool {
+        self.codebase_version.starts_with("v2.")
     }
 
     /// The feature `key`, parsed.
@@ -138,7 +147,8 @@ impl Info {
 }
 
 /// A LeRobot path template (Python `str.format` with `{chunk_index:03d}`, `{file_index:03d}`,
-/// `{video_key}`) filled in.
+/// `{video_key}`; v2.x's `{episode_chunk:03d}` and `{episode_index:06d}` are the chunk and
+/// the file) filled in.
 pub fn fill(template: &str, video_key: Option<&str>, chunk: i64, file: i64) -> String {
     let mut out = String::new();
     let mut rest = template;
@@ -155,8 +165,8 @@ pub fn fill(template: &str, video_key: Option<&str>, chunk: i64, file: i64) -> S
             .parse()
             .unwrap_or(0);
         match name {
-            "chunk_index" => out.push_str(&format!("{chunk:0width$}")),
-            "file_index" => out.push_str(&format!("{file:0width$}")),
+            "chunk_index" | "episode_chunk" => out.push_str(&format!("{chunk:0width$}")),
+            "file_index" | "episode_index" => out.push_str(&format!("{file:0width$}")),
             "video_key" => out.push_str(video_key.unwrap_or("")),
             _ => out.push_str(&rest[open..=open + close]),
         }
@@ -181,5 +191,14 @@ mod tests {
             "videos/observation.images.top/chunk-003/file-001.mp4"
         );
         assert_eq!(fill("a/{chunk_index}/b", None, 7, 0), "a/7/b");
+        assert_eq!(
+            fill(
+                "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+                Some("observation.image"),
+                1,
+                1042
+            ),
+            "videos/chunk-001/observation.image/episode_001042.mp4"
+        );
     }
 }

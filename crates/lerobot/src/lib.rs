@@ -1,4 +1,5 @@
-//! LeRobot datasets (format v3.0) in and out of manirep's episode store.
+//! LeRobot datasets in and out of manirep's episode store: format v3.0 read and written,
+//! v2.1 / v2.0 read (a file per episode, episodes and tasks in JSON lines).
 //!
 //! A LeRobot v3 dataset is a directory:
 //!

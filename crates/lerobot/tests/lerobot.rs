@@ -1,6 +1,7 @@
-//! LeRobot v3 datasets in and out, against datasets the `lerobot` package wrote and what it
-//! read back from them (`tools/lerobot_fixture.py write`, lerobot 0.4.4; the export side is
-//! also loaded by `lerobot` itself with `tools/lerobot_fixture.py check-export`, docs/DATA.md).
+//! LeRobot datasets in and out, against datasets the `lerobot` package wrote and what it read
+//! back from them (`tools/lerobot_fixture.py write`: format v3 by lerobot 0.4.4, v2.1 by lerobot
+//! 0.3.3, the `-v21` fixtures; the export side is also loaded by `lerobot` itself with
+//! `tools/lerobot_fixture.py check-export`, docs/LEROBOT.md).
 //! Needs FFmpeg's `ffmpeg` and `ffprobe` (tools/setup-tests.sh installs them).
 
 use std::collections::BTreeMap;
@@ -129,7 +130,13 @@ fn assert_matches_lerobot(store: &Path, name: &str, pixel_tolerance: u8) {
 #[test]
 fn import_gives_what_lerobot_reads() {
     let dir = tempfile::tempdir().unwrap();
-    for (name, cameras) in [("video", 2), ("image", 1)] {
+    let all = [
+        ("video", 2),
+        ("image", 1),
+        ("video-v21", 2),
+        ("image-v21", 1),
+    ];
+    for (name, cameras) in all {
         let out = dir.path().join(format!("{name}.zarr"));
         let s = import(&fixtures().join(name), &out, &none(), &mut quiet()).unwrap();
         assert_eq!((s.episodes, s.frames, s.cameras.len()), (3, 19, cameras));
@@ -532,10 +539,10 @@ fn bad_datasets_are_refused_with_the_file_named() {
 
     let info_path = ds.join("meta/info.json");
     let info = std::fs::read_to_string(&info_path).unwrap();
-    std::fs::write(&info_path, info.replace("\"v3.0\"", "\"v2.1\"")).unwrap();
+    std::fs::write(&info_path, info.replace("\"v3.0\"", "\"v1.6\"")).unwrap();
     let e = import_error(&ds, &out);
     assert!(
-        e.contains("codebase_version v2.1; manirep reads LeRobot v3"),
+        e.contains("codebase_version v1.6; manirep reads LeRobot v2.0, v2.1 and v3"),
         "{e}"
     );
     std::fs::write(&info_path, &info).unwrap();
