@@ -36,18 +36,12 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_post_processors
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+# Value i of tensor k: offset + scale * v, v in [-1, 1] from integer arithmetic, so that Rust
+# reproduces it bit for bit (crates/lerobot/tests/pattern).
+from convert_encoder import pattern  # noqa: E402
+
 BATCH, SIDE = 2, 96
-
-
-def pattern(shape, k, scale, offset=0.0):
-    """Value i of tensor k (in sorted-name order): offset + scale * v, v in [-1, 1] from
-    integer arithmetic, so that Rust reproduces it bit for bit."""
-    n = 1
-    for d in shape:
-        n *= d
-    i = torch.arange(n, dtype=torch.int64)
-    v = ((i * 7919 + k * 104729) % 23 - 11).to(torch.float64) / 11.0
-    return (offset + scale * v).to(torch.float32).view(shape)
 
 
 def fill(policy):
