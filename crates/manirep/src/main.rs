@@ -707,7 +707,7 @@ enum DataCmd {
 
 #[derive(Subcommand)]
 enum ExportCmd {
-    /// A LeRobot v3 dataset that `lerobot`'s `LeRobotDataset` loads (docs/DATA.md): cameras
+    /// A LeRobot v3 dataset that `lerobot`'s `LeRobotDataset` loads (docs/LEROBOT.md): cameras
     /// as AV1 videos (FFmpeg with SVT-AV1), or PNG images in the Parquet files (`--images`),
     /// every other array as a feature, `meta/stats.json` for LeRobot's normalisation.
     Lerobot {
@@ -770,9 +770,9 @@ enum ImportCmd {
         #[arg(long)]
         quiet: bool,
     },
-    /// A LeRobot v3 dataset directory (meta/info.json, Parquet data, MP4 videos decoded by
-    /// FFmpeg): every feature, episode by episode, in frame order (docs/DATA.md). A killed
-    /// import resumes.
+    /// A LeRobot dataset directory, format v3.0 or v2.x (meta/info.json, Parquet data, MP4
+    /// videos decoded by FFmpeg): every feature, episode by episode, in frame order
+    /// (docs/LEROBOT.md). A killed import resumes.
     Lerobot {
         /// The dataset's root directory.
         dir: PathBuf,
