@@ -156,7 +156,12 @@ enum Direction {
 /// under `out/checkpoints/`. `out` must not hold anything yet; nothing is written unless the
 /// whole policy converts.
 pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<PolicyImportSummary> {
-    if out.exists() && std::fs::read_dir(out)?.next().is_some() {
+    if out.exists()
+        && std::fs::read_dir(out)
+            .with_context(|| format!("{}: not a directory", out.display()))?
+            .next()
+            .is_some()
+    {
         bail!(
             "{}: exists and is not empty; give a new directory",
             out.display()
@@ -260,69 +265,64 @@ pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Pol
 }
 
 fn check_supported(cfg: &LeConfig, path: &Path) -> Result<()> {
-    let refuse = |key: &str, value: String, why: &str| -> Result<()> {
-        bail!(
-            "LeRobot policy {}: {key} = {value} is not supported ({why})",
-            path.display()
-        )
-    };
-    if cfg.kind != "diffusion" {
-        refuse(
+    let q = |v: &str| format!("{v:?}");
+    let refusals = [
+        (
+            cfg.kind != "diffusion",
             "type",
-            format!("{:?}", cfg.kind),
+            q(&cfg.kind),
             "only Diffusion Policy imports",
-        )?;
-    }
-    if cfg.vision_backbone != "resnet18" {
-        refuse(
+        ),
+        (
+            cfg.vision_backbone != "resnet18",
             "vision_backbone",
-            format!("{:?}", cfg.vision_backbone),
+            q(&cfg.vision_backbone),
             "manirep's policy encoder is ResNet-18",
-        )?;
-    }
-    if !cfg.use_group_norm {
-        refuse(
+        ),
+        (
+            !cfg.use_group_norm,
             "use_group_norm",
             "false".into(),
             "manirep's ResNet-18 has GroupNorm",
-        )?;
-    }
-    if cfg.resize_shape.is_some() {
-        refuse(
+        ),
+        (
+            cfg.resize_shape.is_some(),
             "resize_shape",
             format!("{:?}", cfg.resize_shape),
             "render the task at the policy's input size instead",
-        )?;
-    }
-    if !cfg.use_film_scale_modulation {
-        refuse(
+        ),
+        (
+            !cfg.use_film_scale_modulation,
             "use_film_scale_modulation",
             "false".into(),
             "manirep's FiLM modulates scale and bias",
-        )?;
-    }
-    if cfg.prediction_type != "epsilon" {
-        refuse(
+        ),
+        (
+            cfg.prediction_type != "epsilon",
             "prediction_type",
-            format!("{:?}", cfg.prediction_type),
+            q(&cfg.prediction_type),
             "manirep predicts the noise",
-        )?;
-    }
-    if !matches!(cfg.noise_scheduler_type.as_str(), "DDPM" | "DDIM") {
-        refuse(
+        ),
+        (
+            !matches!(cfg.noise_scheduler_type.as_str(), "DDPM" | "DDIM"),
             "noise_scheduler_type",
-            format!("{:?}", cfg.noise_scheduler_type),
+            q(&cfg.noise_scheduler_type),
             "DDPM or DDIM",
-        )?;
-    }
-    if !matches!(cfg.beta_schedule.as_str(), "squaredcos_cap_v2" | "linear") {
-        refuse(
+        ),
+        (
+            !matches!(cfg.beta_schedule.as_str(), "squaredcos_cap_v2" | "linear"),
             "beta_schedule",
-            format!("{:?}", cfg.beta_schedule),
+            q(&cfg.beta_schedule),
             "squaredcos_cap_v2 or linear",
-        )?;
+        ),
+    ];
+    match refusals.into_iter().find(|r| r.0) {
+        Some((_, key, value, why)) => bail!(
+            "LeRobot policy {}: {key} = {value} is not supported ({why})",
+            path.display()
+        ),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// The policy's features by type, cameras in LeRobot's order (the config's).
