@@ -1,5 +1,5 @@
 //! LeRobot's Diffusion Policy (`lerobot.policies.diffusion`, saved by lerobot >= 0.4) as a
-//! manirep checkpoint that `manirep eval`, `policy info` and `study` read like their own.
+//! manirep checkpoint that `manirep eval` and `policy info` read like their own.
 //!
 //! A saved LeRobot policy is a directory: `config.json` (the `DiffusionConfig`),
 //! `model.safetensors` (the weights), `policy_preprocessor.json` and

@@ -664,7 +664,7 @@ enum PolicyCmd {
 enum PolicyImportCmd {
     /// A Diffusion Policy saved by LeRobot >= 0.4 (`save_pretrained`: config.json,
     /// model.safetensors, the processor pipelines and their statistics), written as a
-    /// checkpoint under OUT/checkpoints that `eval`, `policy info` and `study` read
+    /// checkpoint under OUT/checkpoints that `eval` and `policy info` read
     /// (docs/LEROBOT.md).
     Lerobot {
         /// The policy's directory (a downloaded Hub snapshot, or a training run's
