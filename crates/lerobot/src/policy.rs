@@ -703,58 +703,43 @@ fn manirep_tensors(
     };
     let mut out = TensorMap::new();
     for (name, (shape, values)) in weights {
-        let Some(rest) = name.strip_prefix("diffusion.") else {
-            bail!(
+        let unexpected = || {
+            anyhow::anyhow!(
                 "LeRobot policy {}: unexpected tensor '{name}'",
                 origin.display()
-            );
+            )
         };
+        let rest = name.strip_prefix("diffusion.").ok_or_else(unexpected)?;
         if rest.ends_with("pool.pos_grid") {
             continue; // the spatial softmax's coordinate buffer, rebuilt by manirep
         }
-        if let Some(enc) = rest.strip_prefix("rgb_encoder.") {
-            let (targets, path) =
-                match (cfg.use_separate_rgb_encoder_per_camera, enc.split_once('.')) {
-                    (true, Some((cam, path))) => {
-                        let c: usize = cam.parse().with_context(|| {
-                            format!("LeRobot policy {}: tensor '{name}'", origin.display())
-                        })?;
-                        (vec![c], path)
-                    }
-                    _ => ((0..cameras).collect(), enc),
-                };
-            let (here, transpose) = encoder_name(path).with_context(|| {
-                format!(
-                    "LeRobot policy {}: unexpected tensor '{name}'",
-                    origin.display()
-                )
-            })?;
-            let t = if transpose {
-                transposed(shape, values)
-            } else {
-                (shape.clone(), values.clone())
+        // The manirep paths the tensor goes to (one per camera for a shared encoder).
+        let (paths, layout) = if let Some(enc) = rest.strip_prefix("rgb_encoder.") {
+            let (cams, path) = match (cfg.use_separate_rgb_encoder_per_camera, enc.split_once('.'))
+            {
+                (true, Some((cam, path))) => {
+                    (vec![cam.parse::<usize>().map_err(|_| unexpected())?], path)
+                }
+                _ => ((0..cameras).collect(), enc),
             };
-            for c in targets {
-                out.insert(format!("ema/obs_encoder.cameras.{c}.{here}"), t.clone());
-            }
-        } else if let Some(unet) = rest.strip_prefix("unet.") {
-            let (here, kind) = unet_name(unet).with_context(|| {
-                format!(
-                    "LeRobot policy {}: unexpected tensor '{name}'",
-                    origin.display()
-                )
-            })?;
-            let t = match kind {
-                Layout::Same => (shape.clone(), values.clone()),
-                Layout::Linear => transposed(shape, values),
-                Layout::Film => order.film(shape, values, origin, name)?,
-            };
-            out.insert(format!("ema/unet.{here}"), t);
+            let (here, layout) = encoder_name(path).ok_or_else(unexpected)?;
+            let paths = cams
+                .iter()
+                .map(|c| format!("ema/obs_encoder.cameras.{c}.{here}"))
+                .collect();
+            (paths, layout)
         } else {
-            bail!(
-                "LeRobot policy {}: unexpected tensor '{name}'",
-                origin.display()
-            );
+            let unet = rest.strip_prefix("unet.").ok_or_else(unexpected)?;
+            let (here, layout) = unet_name(unet).ok_or_else(unexpected)?;
+            (vec![format!("ema/unet.{here}")], layout)
+        };
+        let t = match layout {
+            Layout::Same => (shape.clone(), values.clone()),
+            Layout::Linear => transposed(shape, values),
+            Layout::Film => order.film(shape, values, origin, name)?,
+        };
+        for path in paths {
+            out.insert(path, t.clone());
         }
     }
     Ok(out)
@@ -778,16 +763,16 @@ fn norm_param(p: &str) -> Option<&'static str> {
     }
 }
 
-/// An encoder tensor's manirep path below `obs_encoder.cameras.<c>.` and whether it is a
-/// Linear weight. LeRobot's backbone is torchvision's ResNet-18 children without the pool and
-/// classifier: 0 conv1, 1 bn1 (a GroupNorm), 4-7 layer1-4.
-fn encoder_name(path: &str) -> Option<(String, bool)> {
+/// An encoder tensor's manirep path below `obs_encoder.cameras.<c>.` and its layout.
+/// LeRobot's backbone is torchvision's ResNet-18 children without the pool and classifier:
+/// 0 conv1, 1 bn1 (a GroupNorm), 4-7 layer1-4.
+fn encoder_name(path: &str) -> Option<(String, Layout)> {
     let parts: Vec<&str> = path.split('.').collect();
     let t = "trunk.Resnet18";
     let h = "head.SpatialSoftmax";
     Some(match parts.as_slice() {
-        ["backbone", "0", "weight"] => (format!("{t}.stem.weight"), false),
-        ["backbone", "1", p] => (format!("{t}.stem_norm.{}", norm_param(p)?), false),
+        ["backbone", "0", "weight"] => (format!("{t}.stem.weight"), Layout::Same),
+        ["backbone", "1", p] => (format!("{t}.stem_norm.{}", norm_param(p)?), Layout::Same),
         ["backbone", layer, block, rest @ ..] => {
             let layer: usize = layer.parse().ok()?;
             let block: usize = block.parse().ok()?;
@@ -796,19 +781,25 @@ fn encoder_name(path: &str) -> Option<(String, bool)> {
             }
             let b = format!("{t}.blocks.{}", 2 * (layer - 4) + block);
             match rest {
-                [conv @ ("conv1" | "conv2"), "weight"] => (format!("{b}.{conv}.weight"), false),
-                ["bn1", p] => (format!("{b}.norm1.{}", norm_param(p)?), false),
-                ["bn2", p] => (format!("{b}.norm2.{}", norm_param(p)?), false),
-                ["downsample", "0", "weight"] => (format!("{b}.downsample.conv.weight"), false),
-                ["downsample", "1", p] => {
-                    (format!("{b}.downsample.norm.{}", norm_param(p)?), false)
+                [conv @ ("conv1" | "conv2"), "weight"] => {
+                    (format!("{b}.{conv}.weight"), Layout::Same)
                 }
+                ["bn1", p] => (format!("{b}.norm1.{}", norm_param(p)?), Layout::Same),
+                ["bn2", p] => (format!("{b}.norm2.{}", norm_param(p)?), Layout::Same),
+                ["downsample", "0", "weight"] => {
+                    (format!("{b}.downsample.conv.weight"), Layout::Same)
+                }
+                ["downsample", "1", p] => (
+                    format!("{b}.downsample.norm.{}", norm_param(p)?),
+                    Layout::Same,
+                ),
                 _ => return None,
             }
         }
-        ["pool", "nets", p @ ("weight" | "bias")] => (format!("{h}.keypoint_conv.{p}"), false),
-        ["out", "weight"] => (format!("{h}.linear.weight"), true),
-        ["out", "bias"] => (format!("{h}.linear.bias"), false),
+        ["pool", "nets", p @ ("weight" | "bias")] => {
+            (format!("{h}.keypoint_conv.{p}"), Layout::Same)
+        }
+        ["out", p @ ("weight" | "bias")] => (format!("{h}.linear.{p}"), linear_layout(p)),
         _ => return None,
     })
 }

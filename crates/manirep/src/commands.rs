@@ -191,9 +191,12 @@ pub fn import_lerobot(
 }
 
 /// `manirep policy import lerobot`.
-pub fn import_lerobot_policy(dir: &Path, out: &Path, cameras: Vec<(String, String)>) -> Result<()> {
-    let opts = manirep_lerobot::ImportOptions { cameras };
-    let s = manirep_lerobot::import_policy(dir, out, &opts)?;
+pub fn import_lerobot_policy(
+    dir: &Path,
+    out: &Path,
+    opts: &manirep_lerobot::ImportOptions,
+) -> Result<()> {
+    let s = manirep_lerobot::import_policy(dir, out, opts)?;
     println!(
         "{}: LeRobot Diffusion Policy from {}, {} parameters, cameras {:?}, low-dim {:?}, sampler {}",
         s.sidecar.display(),

@@ -673,11 +673,8 @@ enum PolicyImportCmd {
         /// New run directory.
         #[arg(long)]
         out: PathBuf,
-        /// Name camera feature FEATURE's camera NAME (`image_NAME`), e.g.
-        /// `observation.image=top` for the camera of `--task pusht:96`; repeatable.
-        /// Default: the feature name's last part.
-        #[arg(long, value_name = "FEATURE=NAME", value_parser = feature_camera)]
-        camera: Vec<(String, String)>,
+        #[command(flatten)]
+        names: CameraNames,
     },
 }
 
@@ -779,11 +776,8 @@ enum ImportCmd {
         /// New store directory.
         #[arg(long)]
         out: PathBuf,
-        /// Store camera feature FEATURE as camera NAME (`image_NAME`), e.g.
-        /// `observation.image=top` for a policy that `--task pusht` evaluates; repeatable.
-        /// Default: the feature name's last part.
-        #[arg(long, value_name = "FEATURE=NAME", value_parser = feature_camera)]
-        camera: Vec<(String, String)>,
+        #[command(flatten)]
+        names: CameraNames,
         /// No progress lines.
         #[arg(long)]
         quiet: bool,
@@ -805,7 +799,25 @@ enum ImportCmd {
     },
 }
 
-/// `FEATURE=NAME` of `data import lerobot --camera` and `policy import lerobot --camera`.
+/// How a LeRobot import names its cameras.
+#[derive(clap::Args)]
+struct CameraNames {
+    /// Name camera feature FEATURE's camera NAME (stored as `image_NAME`), e.g.
+    /// `observation.image=top` for the camera of `--task pusht`; repeatable. Default: the
+    /// feature name's last part.
+    #[arg(long, value_name = "FEATURE=NAME", value_parser = feature_camera)]
+    camera: Vec<(String, String)>,
+}
+
+impl From<CameraNames> for manirep_lerobot::ImportOptions {
+    fn from(names: CameraNames) -> Self {
+        Self {
+            cameras: names.camera,
+        }
+    }
+}
+
+/// `FEATURE=NAME` of `--camera`.
 fn feature_camera(s: &str) -> Result<(String, String), String> {
     match s.split_once('=') {
         Some((f, c))
@@ -871,9 +883,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Policy {
             what:
                 PolicyCmd::Import {
-                    what: PolicyImportCmd::Lerobot { dir, out, camera },
+                    what: PolicyImportCmd::Lerobot { dir, out, names },
                 },
-        } => commands::import_lerobot_policy(&dir, &out, camera),
+        } => commands::import_lerobot_policy(&dir, &out, &names.into()),
         Command::Policy {
             what: PolicyCmd::Validate { checkpoint, store },
         } => {
@@ -947,12 +959,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         ImportCmd::Lerobot {
                             dir,
                             out,
-                            camera,
+                            names,
                             quiet,
                         },
                 },
         } => {
-            let opts = manirep_lerobot::ImportOptions { cameras: camera };
+            let opts = names.into();
             commands::import_lerobot(&dir, &out, &opts, !quiet)
         }
         Command::Data {
