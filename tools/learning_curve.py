@@ -114,6 +114,11 @@ def save(fig, axes, out):
         fig.savefig(f"{out}.{ext}", dpi=110)
 
 
+def sides_of(res):
+    """The sides of parity results, in the order they first appear (manirep first)."""
+    return list(dict.fromkeys(r["side"] for r in res))
+
+
 def parity(a):
     import matplotlib
     matplotlib.use("Agg")
@@ -123,8 +128,9 @@ def parity(a):
     res = d["results"]
     budgets = sorted({r["budget"] for r in res})
     fig, axes = plt.subplots(1, 5, figsize=(20, 4))
-    colours = {"manirep": "tab:blue", "pytorch": "tab:orange"}
-    for side in ("manirep", "pytorch"):
+    sides = sides_of(res)
+    colours = dict(zip(sides, ("tab:blue", "tab:orange", "tab:green", "tab:red")))
+    for k, side in enumerate(sides):
         for r in (r for r in res if r["side"] == side and r["budget"] == max(budgets)):
             xs, ys = zip(*r["train_curve"])
             axes[0].plot(xs, ys, color=colours[side], alpha=0.6,
@@ -132,7 +138,7 @@ def parity(a):
         for i, key in enumerate(("val_loss", "val_action_mse", "mean_max_reward", "success"), start=1):
             for j, b in enumerate(budgets):
                 ys = [r[key] for r in res if r["side"] == side and r["budget"] == b]
-                off = -0.1 if side == "manirep" else 0.1
+                off = 0.2 * (k - (len(sides) - 1) / 2) / max(1, len(sides) - 1)
                 axes[i].scatter([j + off] * len(ys), ys, color=colours[side],
                                 label=side if j == 0 else None)
     axes[0].set(xlabel="training step", ylabel="training loss (mean per logged window)",
@@ -151,7 +157,7 @@ def table(a):
         print("| budget | side | seeds | training loss (last 10 %) | validation loss | action error | mean max reward | success |")
         print("|---|---|---|---|---|---|---|---|")
         for b in sorted({r["budget"] for r in res}):
-            for side in ("manirep", "pytorch"):
+            for side in sides_of(res):
                 rs = sorted((r for r in res if r["budget"] == b and r["side"] == side), key=lambda r: r["seed"])
                 col = lambda k, f: ", ".join(format(r[k], f) for r in rs)  # noqa: E731
                 mean = lambda k: statistics.mean(r[k] for r in rs)  # noqa: E731

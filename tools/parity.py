@@ -7,6 +7,12 @@ action error; `manirep eval`: the same scenarios), into one JSON file and a plot
 For seed s the PyTorch run takes manirep's seed-s run as its template, so both sides train on
 the same episodes with the same normalisers. Runs already finished in --work are reused.
 
+--sides picks the PyTorch runs beside manirep's: `pytorch` draws its own initial weights,
+windows, crops, noise and diffusion steps; `pytorch-replay` trains on manirep's draws
+(`manirep policy draws`) from its own initial weights; `pytorch-lockstep` on manirep's draws
+from manirep's initial weights (`manirep train --checkpoint-initial`), so that it differs from
+manirep's run in its arithmetic alone.
+
 Without --steps every budget is a run of its own (its cosine schedule ends at the budget); with
 --steps N one run of N steps per seed and side is scored at each budget's checkpoint (every
 budget must divide N, and the checkpoints are written every gcd of the budgets).
@@ -49,23 +55,49 @@ def schedule(a, budget):
     return a.steps, math.gcd(*a.budgets), f"of{a.steps}"
 
 
+def manirep_train(a, out, steps, seed, every, *extra):
+    sets = sum((["--set", s] for s in a.set), [])
+    run([a.manirep, "train", "--config", a.config, "--store", a.store, "--out", out, "--quiet",
+         "--set", f"train.steps={steps}", "--set", f"train.seed={seed}",
+         "--set", f"train.checkpoint_every={every}", *sets, *extra]
+        + (["--resume"] if os.path.exists(out) else []), env=one_thread())
+
+
+def initial_weights(a, seed):
+    """The sidecar of manirep's initial weights for `seed` (one step's run: the weights depend
+    on the seed and the network alone)."""
+    out = os.path.join(a.work, f"init-s{seed}")
+    side = os.path.join(out, "checkpoints/step_00000000.json")
+    if not os.path.exists(side):
+        manirep_train(a, out, 1, seed, 1, "--checkpoint-initial")
+    return side
+
+
 def train_pair(a, seed, budget):
-    """Both sides' runs of one (seed, budget); returns their run directories."""
+    """Every side's run of one (seed, budget); returns their run directories by side."""
     steps, every, name = schedule(a, budget)
     mine = os.path.join(a.work, f"manirep-s{seed}-{name}")
-    torch_dir = os.path.join(a.work, f"pytorch-s{seed}-{name}")
     final = f"checkpoints/step_{steps:08d}.json"
     if not os.path.exists(os.path.join(mine, final)):
-        sets = sum((["--set", s] for s in a.set), [])
-        run([a.manirep, "train", "--config", a.config, "--store", a.store, "--out", mine, "--quiet",
-             "--set", f"train.steps={steps}", "--set", f"train.seed={seed}",
-             "--set", f"train.checkpoint_every={every}", *sets] + (["--resume"] if os.path.exists(mine) else []),
-            env=one_thread())
-    if not os.path.exists(os.path.join(torch_dir, final)):
+        manirep_train(a, mine, steps, seed, every)
+    dirs = {"manirep": mine}
+    for side in a.sides:
+        torch_dir = os.path.join(a.work, f"{side}-s{seed}-{name}")
+        dirs[side] = torch_dir
+        if os.path.exists(os.path.join(torch_dir, final)):
+            continue
+        extra = []
+        if side != "pytorch":
+            draws = os.path.join(a.work, f"draws-s{seed}-{name}.safetensors")
+            if not os.path.exists(draws):
+                run([a.manirep, "policy", "draws", os.path.join(mine, final), "--out", draws])
+            extra += ["--replay", draws]
+        if side == "pytorch-lockstep":
+            extra += ["--init", initial_weights(a, seed)]
         run([sys.executable, os.path.join(HERE, "train_torch.py"), "--template", os.path.join(mine, final),
              "--store", a.store, "--steps", str(steps), "--seed", str(seed), "--out", torch_dir,
-             "--checkpoint-every", str(every), "--threads", "1"])
-    return {"manirep": mine, "pytorch": torch_dir}
+             "--checkpoint-every", str(every), "--threads", "1", *extra])
+    return dirs
 
 
 def score(a, run_dir, budget):
@@ -102,6 +134,8 @@ def main():
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--budgets", type=int, nargs="+", default=[500, 2000])
     ap.add_argument("--steps", type=int, help="one run of this length per seed, scored at every budget")
+    ap.add_argument("--sides", nargs="+", default=["pytorch"],
+                    choices=["pytorch", "pytorch-replay", "pytorch-lockstep"])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--eval-threads", type=int, default=1)
     ap.add_argument("--work", required=True)
@@ -121,7 +155,7 @@ def main():
                 json.dump({"config": a.config, "set": a.set, "store": a.store, "task": a.task,
                            "steps": a.steps, "episodes": a.episodes, "results": results}, open(a.out, "w"), indent=1)
     for budget in a.budgets:
-        for side in ("manirep", "pytorch"):
+        for side in ("manirep", *a.sides):
             rs = [r for r in results if r["budget"] == budget and r["side"] == side]
             fmt = lambda k: " ".join(f"{r[k]:.4f}" for r in rs)  # noqa: E731
             print(f"{budget:6d} {side:8s} train {fmt('train_loss_last10pct')} | val {fmt('val_loss')} "

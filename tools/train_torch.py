@@ -123,6 +123,26 @@ def manirep_names(named, prefix):
     return out
 
 
+def load_manirep(model, path, prefix):
+    """Set the model's parameters from the `prefix` tensors (model or ema) of a manirep
+    checkpoint's safetensors file: the inverse of manirep_tensors."""
+    from safetensors.torch import load_file
+
+    saved = load_file(path)
+    state = model.state_dict()
+    for name, t in state.items():
+        key = next(iter(manirep_names([(name, t)], prefix)))
+        if key not in saved:
+            sys.exit(f"checkpoint {path}: no tensor '{key}' for {name}")
+        v = saved[key]
+        if LINEAR.search(key):
+            v = v.reshape(t.shape[::-1]).t()
+        if v.numel() != t.numel():
+            sys.exit(f"checkpoint {path}: '{key}' has {v.numel()} values, {name} needs {t.numel()}")
+        state[name] = v.reshape(t.shape).contiguous()
+    model.load_state_dict(state)
+
+
 def write_checkpoint(out_dir, template, step, tensors, num_params):
     """manirep's checkpoint layout: step_<8 digits>.{safetensors,json} and latest.json, each
     written to a temporary file and renamed."""
@@ -196,22 +216,39 @@ class Data:
         return [int(self.starts[e]) + min(max(i + t, 0), n - 1) for t in range(self.horizon)]
 
     def batch(self, idx, gen):
-        """Images per camera (B * To, 3, h, w) in [0, 1], low-dim (B * To, S), actions (B, T, A)."""
-        b = len(idx)
+        """The windows `idx` with crops drawn from `gen`: images per camera (B * To, 3, h, w)
+        in [0, 1], low-dim (B * To, S), actions (B, T, A)."""
+
+        def crop(c, j, t, h, w, ch, cw, shared):
+            if shared is not None and self.crop_per_window:
+                return shared
+            top = int(torch.randint(0, h - ch + 1, (1,), generator=gen))
+            left = int(torch.randint(0, w - cw + 1, (1,), generator=gen))
+            return top, left
+
+        return self.cut([self.frames(*self.windows[k]) for k in idx], crop)
+
+    def replayed(self, draws, step):
+        """Step `step`'s windows and crops of a `manirep policy draws` file."""
+        frames = [self.frames(int(e), int(i)) for e, i in zip(draws["episode"][step], draws["first"][step])]
+        tops = [draws[f"crop_top_{c}"][step] for c in range(len(self.images))]
+        lefts = [draws[f"crop_left_{c}"][step] for c in range(len(self.images))]
+        return self.cut(frames, lambda c, j, t, *_: (int(tops[c][j * self.to + t]), int(lefts[c][j * self.to + t])))
+
+    def cut(self, frames, crop):
+        """Images per camera (B * To, 3, h, w) in [0, 1], low-dim (B * To, S) and actions
+        (B, T, A) of the windows' `frames`; `crop(camera, window, t, h, w, ch, cw, previous)`
+        gives each frame's (top, left)."""
+        b = len(frames)
         cams = []
-        frames = [self.frames(*self.windows[k]) for k in idx]
-        for imgs in self.images:
+        for c, imgs in enumerate(self.images):
             h, w = imgs.shape[1:3]
             ch, cw = self.crop if self.crop else (h, w)
             out = np.empty((b * self.to, ch, cw, 3), np.uint8)
             for j, fr in enumerate(frames):
                 shared = None
                 for t in range(self.to):
-                    if shared is None or not self.crop_per_window:
-                        top = int(torch.randint(0, h - ch + 1, (1,), generator=gen))
-                        left = int(torch.randint(0, w - cw + 1, (1,), generator=gen))
-                        shared = (top, left)
-                    top, left = shared
+                    shared = top, left = crop(c, j, t, h, w, ch, cw, shared)
                     out[j * self.to + t] = imgs[fr[t], top : top + ch, left : left + cw]
             cams.append(torch.from_numpy(out).permute(0, 3, 1, 2).float() / 255.0)
         low = np.stack([self.low[fr[t]] for fr in frames for t in range(self.to)])
@@ -300,6 +337,11 @@ def train(args, template):
     data = Data(args.store or cfg["data"]["store"], cfg, template)
     total = args.steps
     model, ema, opt, lr_sched = optimiser(cfg, template["dims"], total)
+    if args.init:
+        init = json.load(open(args.init))
+        weights = os.path.join(os.path.dirname(args.init), init["tensors"])
+        load_manirep(model, weights, "model")
+        ema.load_state_dict(model.state_dict())
     sched = scheduler(cfg["policy"]["noise"])
     gen = torch.Generator().manual_seed(args.seed)
     n_params = sum(p.numel() for p in model.parameters())
@@ -307,16 +349,22 @@ def train(args, template):
     os.makedirs(args.out, exist_ok=True)
     metrics = open(os.path.join(args.out, "metrics.jsonl"), "w")
     bs = tc["batch_size"]
+    draws = read_draws(args.replay, total, bs, data, cfg, template["dims"]) if args.replay else None
     perm, pos = torch.randperm(len(data.windows), generator=gen), 0
     window, t_window = [], time.perf_counter()
     for step in range(total):
-        if pos + bs > len(perm):  # a new epoch; the partial batch is dropped
-            perm, pos = torch.randperm(len(data.windows), generator=gen), 0
-        idx = perm[pos : pos + bs].tolist()
-        pos += bs
-        cams, low, act = data.batch(idx, gen)
-        noise = torch.randn(act.shape, generator=gen)
-        t = torch.randint(0, sched.config.num_train_timesteps, (bs,), generator=gen)
+        if draws is not None:
+            cams, low, act = data.replayed(draws, step)
+            noise = torch.from_numpy(draws["noise"][step])
+            t = torch.from_numpy(draws["timesteps"][step]).long()
+        else:
+            if pos + bs > len(perm):  # a new epoch; the partial batch is dropped
+                perm, pos = torch.randperm(len(data.windows), generator=gen), 0
+            idx = perm[pos : pos + bs].tolist()
+            pos += bs
+            cams, low, act = data.batch(idx, gen)
+            noise = torch.randn(act.shape, generator=gen)
+            t = torch.randint(0, sched.config.num_train_timesteps, (bs,), generator=gen)
         loss, grad_norm, lr_now = optimisation_step(
             model, ema, opt, lr_sched, sched, oc, step, (cams, low, act, noise, t))
         window.append(loss.item())
@@ -332,6 +380,26 @@ def train(args, template):
             tensors = manirep_tensors(ema, "ema") | manirep_tensors(model, "model")
             write_checkpoint(ckpt_dir, template, done, tensors, n_params)
     print(f"{args.out}: {total} steps, final loss {window[-1] if window else loss.item():.5f}")
+
+
+def read_draws(path, steps, bs, data, cfg, dims):
+    """A `manirep policy draws` file, checked against this run: enough steps, the batch size,
+    the cameras, the action shape, windows of training episodes."""
+    from safetensors.numpy import load_file
+
+    d = load_file(path)
+    p = cfg["policy"]
+    want = {"episode": (bs,), "first": (bs,), "timesteps": (bs,),
+            "noise": (bs, p["horizon"], dims["action"])}
+    want |= {f"crop_{k}_{c}": (bs * p["n_obs_steps"],) for k in ("top", "left") for c in range(len(data.images))}
+    for k, shape in want.items():
+        if k not in d:
+            sys.exit(f"draws {path}: no tensor '{k}'")
+        if d[k].shape[1:] != shape or d[k].shape[0] < steps:
+            sys.exit(f"draws {path}: '{k}' is {d[k].shape}, this run needs ({steps}+, {', '.join(map(str, shape))})")
+    if not set(np.unique(d["episode"][:steps]).astype(int)) <= set(data.train_eps):
+        sys.exit(f"draws {path}: windows of episodes outside the template's training episodes")
+    return d
 
 
 def fixture(args, template):
@@ -419,6 +487,8 @@ def main():
     ap.add_argument("--out", help="run directory")
     ap.add_argument("--checkpoint-every", type=int, help="default: the template's train.checkpoint_every")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--init", help="start from the raw weights of this manirep checkpoint sidecar (`manirep train --checkpoint-initial` writes step 0)")
+    ap.add_argument("--replay", help="train on the windows, crops, noise and diffusion steps of this `manirep policy draws` file instead of drawing them")
     ap.add_argument("--fixture", help="write the conversion test fixture here instead of training")
     ap.add_argument("--lockstep", help="write the training-step test fixture here instead of training")
     args = ap.parse_args()

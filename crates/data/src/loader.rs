@@ -119,6 +119,10 @@ pub struct Batch {
     pub step: usize,
     /// Windows in the batch.
     pub size: usize,
+    /// The sampler's index of each window.
+    pub indices: Vec<usize>,
+    /// Per camera, the (top, left) crop offset of each of the B * To frames.
+    pub crop_offsets: Vec<Vec<(usize, usize)>>,
     /// Per camera, (B * To, 3, h, w).
     pub images: Vec<ImageBatch>,
     /// (B * To, low_dim_dim).
@@ -250,6 +254,8 @@ pub fn batch_of(
     Batch {
         step,
         size: idx.len(),
+        indices: idx.to_vec(),
+        crop_offsets: offsets,
         images,
         low_dim,
         actions,

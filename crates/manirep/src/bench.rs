@@ -200,6 +200,8 @@ pub(crate) fn random_batch(
     Batch {
         step: 0,
         size: b,
+        indices: (0..b).collect(),
+        crop_offsets: vec![vec![(0, 0); b * to]; dims.cameras],
         images,
         low_dim: randn(rng, b * to * dims.low_dim),
         actions: randn(rng, b * horizon * dims.action)

@@ -237,6 +237,7 @@ pub fn train(
     out: &Path,
     set: &[String],
     resume: bool,
+    checkpoint_initial: bool,
     progress: bool,
 ) -> Result<TrainSummary> {
     let mut cfg = RunConfig::load(config, set).map_err(anyhow::Error::msg)?;
@@ -248,7 +249,7 @@ pub fn train(
         resume,
         progress,
         stop_after: None,
-        checkpoint_initial: false,
+        checkpoint_initial,
     };
     let s = manirep_policy::train::train(&cfg, &opts)?;
     println!(

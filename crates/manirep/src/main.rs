@@ -75,6 +75,10 @@ enum Command {
         /// Continue from the run directory's latest checkpoint.
         #[arg(long)]
         resume: bool,
+        /// Also checkpoint the initial weights (step 0) of a new run, to evaluate the
+        /// untrained policy or start another trainer from the same weights.
+        #[arg(long)]
+        checkpoint_initial: bool,
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
@@ -653,6 +657,21 @@ enum PolicyCmd {
         #[arg(long)]
         store: Option<PathBuf>,
     },
+    /// Write the random draws of a run's training steps (windows, crops, noise, diffusion
+    /// steps; safetensors) as its trainer makes them, for `tools/train_torch.py --replay`.
+    Draws {
+        /// Checkpoint sidecar, tensor file, or run directory of the run.
+        checkpoint: PathBuf,
+        /// Output file (.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+        /// Steps to write (default: the run's train.steps).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Episode store (default: the one it was trained on).
+        #[arg(long)]
+        store: Option<PathBuf>,
+    },
     /// Convert a policy trained by another tool into a manirep checkpoint.
     Import {
         #[command(subcommand)]
@@ -855,8 +874,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             set,
             resume,
+            checkpoint_initial,
             quiet,
-        } => commands::train(&config, store, &out, &set, resume, !quiet).map(|_| ()),
+        } => commands::train(
+            &config,
+            store,
+            &out,
+            &set,
+            resume,
+            checkpoint_initial,
+            !quiet,
+        )
+        .map(|_| ()),
         Command::Eval {
             checkpoint,
             task,
@@ -886,6 +915,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     what: PolicyImportCmd::Lerobot { dir, out, names },
                 },
         } => commands::import_lerobot_policy(&dir, &out, &names.into()),
+        Command::Policy {
+            what:
+                PolicyCmd::Draws {
+                    checkpoint,
+                    out,
+                    steps,
+                    store,
+                },
+        } => manirep_policy::draws::record_checkpoint_draws(
+            &checkpoint,
+            store.as_deref(),
+            steps,
+            &out,
+        ),
         Command::Policy {
             what: PolicyCmd::Validate { checkpoint, store },
         } => {
@@ -1133,7 +1176,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "pusht-baseline".into()
                 }
             });
-            commands::train(&config, Some(store), &out, &set, resume, !quiet)?;
+            commands::train(&config, Some(store), &out, &set, resume, false, !quiet)?;
             let card = manirep_policy::zoo::extract(
                 &out,
                 camera.as_deref(),

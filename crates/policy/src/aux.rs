@@ -481,6 +481,8 @@ mod mask_tests {
         let batch = Batch {
             step: 0,
             size: 1,
+            indices: vec![0],
+            crop_offsets: vec![vec![(0, 0)]],
             images: vec![ImageBatch {
                 n: 1,
                 height: h,

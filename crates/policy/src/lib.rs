@@ -11,6 +11,7 @@ pub mod bc_mlp;
 pub mod checkpoint;
 pub mod class;
 pub mod config;
+pub mod draws;
 pub mod embedding;
 pub mod finetune;
 pub mod frozen;

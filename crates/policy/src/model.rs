@@ -262,11 +262,24 @@ pub fn action_loss(
         TensorData::new(batch.actions.clone(), [b, horizon, dims.action]),
         device,
     );
-    let noise = randn(rng, b * horizon * dims.action);
-    let t: Vec<usize> = (0..b)
+    let (noise, t) = diffusion_draws(rng, b, horizon * dims.action, schedule);
+    noise_prediction_loss(model, schedule, cond, actions, noise, &t)
+}
+
+/// The random part of a training step's epsilon-prediction loss, in the order it is drawn:
+/// standard normal noise for `b` windows of `per_window` action values each, then one
+/// diffusion step per window, uniform over the schedule's training steps.
+pub fn diffusion_draws(
+    rng: &mut ChaCha8Rng,
+    b: usize,
+    per_window: usize,
+    schedule: &NoiseSchedule,
+) -> (Vec<f32>, Vec<usize>) {
+    let noise = randn(rng, b * per_window);
+    let t = (0..b)
         .map(|_| rng.random_range(0..schedule.config.num_train_timesteps))
         .collect();
-    noise_prediction_loss(model, schedule, cond, actions, noise, &t)
+    (noise, t)
 }
 
 /// The epsilon-prediction MSE of clean normalised `actions` (B, horizon, action) noised with

@@ -252,7 +252,8 @@ pub fn load_data(cfg: &DataConfig, aux: &[AuxTask], seed: u64) -> Result<LoadedD
     })
 }
 
-fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
+/// The rows of a run's `metrics.jsonl` (none when it does not exist).
+pub fn read_metrics(path: &Path) -> Result<Vec<MetricsRow>> {
     if !path.exists() {
         return Ok(Vec::new());
     }
@@ -513,6 +514,48 @@ fn init_encoders<M: manirep_nn::burn::module::Module>(
     }
 }
 
+/// The training windows of `data` and how their batches are cut (Diffusion Policy's padding,
+/// the configured crop), checked against the store's cameras.
+pub fn training_windows(
+    cfg: &RunConfig,
+    data: &LoadedData,
+) -> Result<(SequenceSampler, BatchSpec)> {
+    let (p, tc) = (&cfg.policy, &cfg.train);
+    let sampler = SequenceSampler::new(
+        &data.dataset.episode_ends,
+        &data.train_episodes,
+        p.horizon,
+        p.n_obs_steps - 1,
+        p.n_action_steps - 1,
+    );
+    if sampler.is_empty() {
+        bail!(
+            "store {}: no training window fits horizon {}",
+            cfg.data.store.display(),
+            p.horizon
+        );
+    }
+    let spec = BatchSpec {
+        batch_size: tc.batch_size,
+        n_obs_steps: p.n_obs_steps,
+        crop: p.crop.map(|[h, w]| (h, w)),
+        random_crop: true,
+        crop_per_window: p.crop_per_window,
+    };
+    for (cam, frames) in cfg.data.cameras.iter().zip(&data.dataset.cameras) {
+        if let Some((h, w)) = spec.crop
+            && (h > frames.height || w > frames.width)
+        {
+            bail!(
+                "policy.crop {h}x{w} is larger than camera '{cam}' ({}x{})",
+                frames.height,
+                frames.width
+            );
+        }
+    }
+    Ok((sampler, spec))
+}
+
 fn train_net<M: PolicyNet>(cfg: &RunConfig, opts: &TrainOptions) -> Result<TrainSummary> {
     let tc = &cfg.train;
     manirep_nn::conv::set_conv_precision(tc.precision)
@@ -576,38 +619,7 @@ fn train_net<M: PolicyNet>(cfg: &RunConfig, opts: &TrainOptions) -> Result<Train
     }
 
     let p = &cfg.policy;
-    let sampler = SequenceSampler::new(
-        &data.dataset.episode_ends,
-        &data.train_episodes,
-        p.horizon,
-        p.n_obs_steps - 1,
-        p.n_action_steps - 1,
-    );
-    if sampler.is_empty() {
-        bail!(
-            "store {}: no training window fits horizon {}",
-            cfg.data.store.display(),
-            p.horizon
-        );
-    }
-    let spec = BatchSpec {
-        batch_size: tc.batch_size,
-        n_obs_steps: p.n_obs_steps,
-        crop: p.crop.map(|[h, w]| (h, w)),
-        random_crop: true,
-        crop_per_window: p.crop_per_window,
-    };
-    for (cam, frames) in cfg.data.cameras.iter().zip(&data.dataset.cameras) {
-        if let Some((h, w)) = spec.crop
-            && (h > frames.height || w > frames.width)
-        {
-            bail!(
-                "policy.crop {h}x{w} is larger than camera '{cam}' ({}x{})",
-                frames.height,
-                frames.width
-            );
-        }
-    }
+    let (sampler, spec) = training_windows(cfg, &data)?;
     let picture_batch = picture_batch(cfg, &data, &spec);
     let validation = ValidationSet::new(cfg, &data.dataset, &data.val_episodes);
     let inner = train_dev.clone().inner();
