@@ -19,9 +19,12 @@
 //!
 //! The files: `info` (meta/info.json, path templates), `names` (LeRobot feature names against
 //! store keys), `table` (Parquet columns as frames of numbers or images), `video` (decoding
-//! and encoding through ffmpeg), `import`, `export`, `stats` (meta/stats.json), and `policy`
-//! (a LeRobot Diffusion Policy as a manirep checkpoint, [`import_policy()`]).
+//! and encoding through ffmpeg), `import`, `export`, `stats` (meta/stats.json), `policy`
+//! (a LeRobot Diffusion Policy as a manirep checkpoint, [`import_policy()`]) and
+//! `diffusion_policy` (a checkpoint of Diffusion Policy's own training code, converted by
+//! tools/convert_diffusion_policy.py, the same way, [`import_diffusion_policy()`]).
 
+mod diffusion_policy;
 mod export;
 mod import;
 mod info;
@@ -31,6 +34,7 @@ mod stats;
 mod table;
 mod video;
 
+pub use diffusion_policy::import_diffusion_policy;
 pub use export::{ExportOptions, ExportSummary, ImageStorage, export};
 pub use import::{ImportOptions, ImportSummary, import};
 pub use info::{CODEBASE_VERSION, Feature, Info};

@@ -56,40 +56,40 @@ pub struct PolicyImportSummary {
 /// The `DiffusionConfig` fields the import reads (the rest are training settings manirep
 /// keeps its own defaults for).
 #[derive(Deserialize)]
-struct LeConfig {
+pub(crate) struct LeConfig {
     #[serde(rename = "type")]
-    kind: String,
-    n_obs_steps: usize,
-    horizon: usize,
-    n_action_steps: usize,
-    input_features: serde_json::Map<String, Value>,
-    output_features: serde_json::Map<String, Value>,
-    vision_backbone: String,
+    pub(crate) kind: String,
+    pub(crate) n_obs_steps: usize,
+    pub(crate) horizon: usize,
+    pub(crate) n_action_steps: usize,
+    pub(crate) input_features: serde_json::Map<String, Value>,
+    pub(crate) output_features: serde_json::Map<String, Value>,
+    pub(crate) vision_backbone: String,
     #[serde(default)]
-    resize_shape: Option<Vec<usize>>,
-    crop_shape: Option<[usize; 2]>,
-    use_group_norm: bool,
-    spatial_softmax_num_keypoints: usize,
-    use_separate_rgb_encoder_per_camera: bool,
-    down_dims: Vec<usize>,
-    kernel_size: usize,
-    n_groups: usize,
-    diffusion_step_embed_dim: usize,
-    use_film_scale_modulation: bool,
-    noise_scheduler_type: String,
-    num_train_timesteps: usize,
-    beta_schedule: String,
-    beta_start: f64,
-    beta_end: f64,
-    prediction_type: String,
-    clip_sample: bool,
-    clip_sample_range: f64,
-    num_inference_steps: Option<usize>,
-    optimizer_lr: f64,
-    optimizer_betas: [f64; 2],
-    optimizer_eps: f64,
-    optimizer_weight_decay: f64,
-    scheduler_warmup_steps: usize,
+    pub(crate) resize_shape: Option<Vec<usize>>,
+    pub(crate) crop_shape: Option<[usize; 2]>,
+    pub(crate) use_group_norm: bool,
+    pub(crate) spatial_softmax_num_keypoints: usize,
+    pub(crate) use_separate_rgb_encoder_per_camera: bool,
+    pub(crate) down_dims: Vec<usize>,
+    pub(crate) kernel_size: usize,
+    pub(crate) n_groups: usize,
+    pub(crate) diffusion_step_embed_dim: usize,
+    pub(crate) use_film_scale_modulation: bool,
+    pub(crate) noise_scheduler_type: String,
+    pub(crate) num_train_timesteps: usize,
+    pub(crate) beta_schedule: String,
+    pub(crate) beta_start: f64,
+    pub(crate) beta_end: f64,
+    pub(crate) prediction_type: String,
+    pub(crate) clip_sample: bool,
+    pub(crate) clip_sample_range: f64,
+    pub(crate) num_inference_steps: Option<usize>,
+    pub(crate) optimizer_lr: f64,
+    pub(crate) optimizer_betas: [f64; 2],
+    pub(crate) optimizer_eps: f64,
+    pub(crate) optimizer_weight_decay: f64,
+    pub(crate) scheduler_warmup_steps: usize,
 }
 
 /// The policy's inputs and output by role, each a LeRobot feature name and its width.
@@ -102,7 +102,7 @@ struct Features {
 
 /// A feature's normalisation as `x * scale + offset` per dimension, with the values that map
 /// to -1 and 1.
-struct Affine {
+pub(crate) struct Affine {
     scale: Vec<f32>,
     offset: Vec<f32>,
     low: Vec<f32>,
@@ -110,7 +110,7 @@ struct Affine {
 }
 
 impl Affine {
-    fn from_scale(scale: Vec<f32>, offset: Vec<f32>) -> Self {
+    pub(crate) fn from_scale(scale: Vec<f32>, offset: Vec<f32>) -> Self {
         let pre = |y: f32| -> Vec<f32> {
             scale
                 .iter()
@@ -127,7 +127,7 @@ impl Affine {
         }
     }
 
-    fn min_max(self) -> MinMax {
+    pub(crate) fn min_max(self) -> MinMax {
         MinMax {
             min: self.low,
             max: self.high,
@@ -136,7 +136,24 @@ impl Affine {
         }
     }
 
-    fn concat(mut self, other: Affine) -> Affine {
+    /// The map of three channels' [0, 1] pixels as a standardisation (`None` where a channel's
+    /// scale is zero).
+    pub(crate) fn standardisation(&self) -> Option<Standardise> {
+        if self.scale.len() != 3 || self.scale.contains(&0.0) {
+            return None;
+        }
+        let mut s = Standardise {
+            mean: [0.0; 3],
+            std: [1.0; 3],
+        };
+        for c in 0..3 {
+            s.std[c] = 1.0 / self.scale[c];
+            s.mean[c] = -self.offset[c] * s.std[c];
+        }
+        Some(s)
+    }
+
+    pub(crate) fn concat(mut self, other: Affine) -> Affine {
         self.scale.extend(other.scale);
         self.offset.extend(other.offset);
         self.low.extend(other.low);
@@ -156,17 +173,7 @@ enum Direction {
 /// under `out/checkpoints/`. `out` must not hold anything yet; nothing is written unless the
 /// whole policy converts.
 pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<PolicyImportSummary> {
-    if out.exists()
-        && std::fs::read_dir(out)
-            .with_context(|| format!("{}: not a directory", out.display()))?
-            .next()
-            .is_some()
-    {
-        bail!(
-            "{}: exists and is not empty; give a new directory",
-            out.display()
-        );
-    }
+    check_new_dir(out)?;
     let config_path = dir.join("config.json");
     let cfg: LeConfig = serde_json::from_str(
         &std::fs::read_to_string(&config_path)
@@ -206,7 +213,17 @@ pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Pol
         .iter()
         .map(|f| norm.image(f))
         .collect::<Result<Vec<_>>>()?;
-    let run = run_config(&cfg, &camera_keys, &low_dim, &standardise, &config_path)?;
+    let run = run_config(
+        &cfg,
+        &Names {
+            run: "lerobot-diffusion",
+            cameras: &camera_keys,
+            low_dim: &low_dim,
+        },
+        true,
+        &standardise,
+        &config_path,
+    )?;
 
     let dims = Dims {
         cameras: features.cameras.len(),
@@ -227,23 +244,67 @@ pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Pol
     let weights_path = dir.join("model.safetensors");
     let weights = checkpoint::read_safetensors(&weights_path)?;
     let tensors = manirep_tensors(&weights, &cfg, &features, &weights_path)?;
+    let sampler = format!("{:?}", run.policy.inference);
+    let (sidecar, params) = write_checkpoint(
+        out,
+        run,
+        dims,
+        normalizers,
+        &tensors,
+        "lerobot",
+        &weights_path,
+    )?;
+    Ok(PolicyImportSummary {
+        sidecar,
+        params,
+        cameras: camera_keys,
+        low_dim,
+        sampler,
+    })
+}
+
+/// Refuse an `out` that holds anything.
+pub(crate) fn check_new_dir(out: &Path) -> Result<()> {
+    if out.exists()
+        && std::fs::read_dir(out)
+            .with_context(|| format!("{}: not a directory", out.display()))?
+            .next()
+            .is_some()
+    {
+        bail!(
+            "{}: exists and is not empty; give a new directory",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Check that `tensors` (`ema/` names) make up the network `run` describes, and write them as
+/// the step-0 checkpoint of `out`; returns its sidecar and the parameter count.
+pub(crate) fn write_checkpoint(
+    out: &Path,
+    run: RunConfig,
+    dims: Dims,
+    normalizers: Normalizers,
+    tensors: &TensorMap,
+    origin: &str,
+    weights_path: &Path,
+) -> Result<(PathBuf, usize)> {
     let device = Device::flex();
     let model = DiffusionModel::new(&run.policy, dims, &device);
     let params = manirep_nn::params::count(&model);
-    checkpoint::load_module(model, &tensors, "ema", &device, &weights_path)?;
+    checkpoint::load_module(model, tensors, "ema", &device, weights_path)?;
     if tensors.values().map(|(_, v)| v.len()).sum::<usize>() != params {
         bail!(
-            "LeRobot policy {}: its tensors do not make up the network config.json describes",
+            "policy {}: its tensors do not make up the network its configuration describes",
             weights_path.display()
         );
     }
-
     let ckpt_dir = out.join("checkpoints");
     std::fs::create_dir_all(&ckpt_dir).with_context(|| format!("{}", ckpt_dir.display()))?;
-    let sampler = format!("{:?}", run.policy.inference);
     let mut side = Sidecar {
         format: checkpoint::FORMAT,
-        manirep_version: format!("{}+lerobot", env!("CARGO_PKG_VERSION")),
+        manirep_version: format!("{}+{origin}", env!("CARGO_PKG_VERSION")),
         step: 0,
         config: run,
         dims,
@@ -254,17 +315,10 @@ pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Pol
         train_episodes: Vec::new(),
         val_episodes: Vec::new(),
     };
-    let sidecar = checkpoint::save(&ckpt_dir, &mut side, &tensors)?;
-    Ok(PolicyImportSummary {
-        sidecar,
-        params,
-        cameras: camera_keys,
-        low_dim,
-        sampler,
-    })
+    Ok((checkpoint::save(&ckpt_dir, &mut side, tensors)?, params))
 }
 
-fn check_supported(cfg: &LeConfig, path: &Path) -> Result<()> {
+pub(crate) fn check_supported(cfg: &LeConfig, path: &Path) -> Result<()> {
     let q = |v: &str| format!("{v:?}");
     let refusals = [
         (
@@ -318,7 +372,7 @@ fn check_supported(cfg: &LeConfig, path: &Path) -> Result<()> {
     ];
     match refusals.into_iter().find(|r| r.0) {
         Some((_, key, value, why)) => bail!(
-            "LeRobot policy {}: {key} = {value} is not supported ({why})",
+            "policy {}: {key} = {value} is not supported ({why})",
             path.display()
         ),
         None => Ok(()),
@@ -398,12 +452,20 @@ fn features(cfg: &LeConfig, path: &Path) -> Result<Features> {
     })
 }
 
-/// The run configuration of the imported policy: LeRobot's network, horizons, crop, noise
-/// schedule, sampler and optimiser; manirep's defaults for the rest.
-fn run_config(
+/// What an imported run and its inputs are called.
+pub(crate) struct Names<'a> {
+    pub(crate) run: &'a str,
+    pub(crate) cameras: &'a [String],
+    pub(crate) low_dim: &'a [String],
+}
+
+/// The run configuration of an imported policy: its network (with a ReLU after the encoder
+/// head's linear layer when `keypoint_relu`), horizons, crop, noise schedule, sampler and
+/// optimiser; manirep's defaults for the rest.
+pub(crate) fn run_config(
     cfg: &LeConfig,
-    cameras: &[String],
-    low_dim: &[String],
+    names: &Names,
+    keypoint_relu: bool,
     standardise: &[Option<Standardise>],
     path: &Path,
 ) -> Result<RunConfig> {
@@ -425,7 +487,7 @@ fn run_config(
     let kp = cfg.spatial_softmax_num_keypoints;
     let schedule = &cfg.beta_schedule;
     let text = format!(
-        r#"name = "lerobot-diffusion"
+        r#"name = "{name}"
 
 [data]
 cameras = [{cameras}]
@@ -436,7 +498,7 @@ action = "action"
 horizon = {horizon}
 n_obs_steps = {n_obs}
 n_action_steps = {n_act}
-{crop}encoder = {{ trunk = "resnet18", pool = "spatial-softmax", out_dim = {out}, keypoints = {kp}, keypoint_relu = true }}
+{crop}encoder = {{ trunk = "resnet18", pool = "spatial-softmax", out_dim = {out}, keypoints = {kp}, keypoint_relu = {keypoint_relu} }}
 unet = {{ down_dims = [{down}], kernel_size = {k}, n_groups = {g}, step_embed_dim = {d} }}
 noise = {{ num_train_timesteps = {t}, beta_start = {b0:?}, beta_end = {b1:?}, beta_schedule = "{schedule}", clip_sample = {clip}, clip_range = {range:?} }}
 inference = {{ sampler = "{sampler}", steps = {steps} }}
@@ -445,8 +507,9 @@ inference = {{ sampler = "{sampler}", steps = {steps} }}
 steps = 200000
 optim = {{ lr = {lr:?}, betas = [{be0:?}, {be1:?}], eps = {eps:?}, weight_decay = {wd:?}, warmup_steps = {warm} }}
 "#,
-        cameras = list(cameras),
-        low_dim = list(low_dim),
+        name = names.run,
+        cameras = list(names.cameras),
+        low_dim = list(names.low_dim),
         horizon = cfg.horizon,
         n_obs = cfg.n_obs_steps,
         n_act = cfg.n_action_steps,
@@ -473,10 +536,10 @@ optim = {{ lr = {lr:?}, betas = [{be0:?}, {be1:?}], eps = {eps:?}, weight_decay 
         warm = cfg.scheduler_warmup_steps,
     );
     let mut run = RunConfig::from_toml(&text, &path.display().to_string(), &[])
-        .map_err(|e| anyhow::anyhow!("LeRobot policy {}: {e}", path.display()))?;
+        .map_err(|e| anyhow::anyhow!("policy {}: {e}", path.display()))?;
     set_standardise(&mut run.policy, standardise);
     run.validate()
-        .map_err(|e| anyhow::anyhow!("LeRobot policy {}: {e}", path.display()))?;
+        .map_err(|e| anyhow::anyhow!("policy {}: {e}", path.display()))?;
     Ok(run)
 }
 
@@ -624,21 +687,13 @@ impl Normalisation {
             return Ok(None);
         }
         let a = self.affine(&self.inputs, feature, 3, Direction::Input)?;
-        if a.scale.contains(&0.0) {
-            bail!(
+        match a.standardisation() {
+            Some(s) => Ok(Some(s)),
+            None => bail!(
                 "LeRobot policy {}: camera '{feature}' has a channel of zero range",
                 self.origin.display()
-            );
+            ),
         }
-        let mut s = Standardise {
-            mean: [0.0; 3],
-            std: [1.0; 3],
-        };
-        for c in 0..3 {
-            s.std[c] = 1.0 / a.scale[c];
-            s.mean[c] = -a.offset[c] * s.std[c];
-        }
-        Ok(Some(s))
     }
 }
 
@@ -694,13 +749,13 @@ fn manirep_tensors(
     origin: &Path,
 ) -> Result<TensorMap> {
     let cameras = features.cameras.len();
-    let order = CondOrder {
-        step: cfg.diffusion_step_embed_dim,
-        state: features.state.1,
-        images: cameras * 2 * cfg.spatial_softmax_num_keypoints,
-        env: features.env.as_ref().map_or(0, |e| e.1),
-        frames: cfg.n_obs_steps,
-    };
+    let order = CondOrder::lerobot(
+        cfg.diffusion_step_embed_dim,
+        cfg.n_obs_steps,
+        features.state.1,
+        cameras * 2 * cfg.spatial_softmax_num_keypoints,
+        features.env.as_ref().map_or(0, |e| e.1),
+    );
     let mut out = TensorMap::new();
     for (name, (shape, values)) in weights {
         let unexpected = || {
@@ -733,11 +788,7 @@ fn manirep_tensors(
             let (here, layout) = unet_name(unet).ok_or_else(unexpected)?;
             (vec![format!("ema/unet.{here}")], layout)
         };
-        let t = match layout {
-            Layout::Same => (shape.clone(), values.clone()),
-            Layout::Linear => transposed(shape, values),
-            Layout::Film => order.film(shape, values, origin, name)?,
-        };
+        let t = order.convert(layout, shape, values, origin, name)?;
         for path in paths {
             out.insert(path, t.clone());
         }
@@ -745,8 +796,8 @@ fn manirep_tensors(
     Ok(out)
 }
 
-/// How a LeRobot tensor becomes manirep's.
-enum Layout {
+/// How an imported tensor becomes manirep's.
+pub(crate) enum Layout {
     Same,
     /// A Linear weight: PyTorch's (out, in) to manirep's (in, out).
     Linear,
@@ -766,7 +817,7 @@ fn norm_param(p: &str) -> Option<&'static str> {
 /// An encoder tensor's manirep path below `obs_encoder.cameras.<c>.` and its layout.
 /// LeRobot's backbone is torchvision's ResNet-18 children without the pool and classifier:
 /// 0 conv1, 1 bn1 (a GroupNorm), 4-7 layer1-4.
-fn encoder_name(path: &str) -> Option<(String, Layout)> {
+pub(crate) fn encoder_name(path: &str) -> Option<(String, Layout)> {
     let parts: Vec<&str> = path.split('.').collect();
     let t = "trunk.Resnet18";
     let h = "head.SpatialSoftmax";
@@ -805,7 +856,7 @@ fn encoder_name(path: &str) -> Option<(String, Layout)> {
 }
 
 /// A U-Net tensor's manirep path below `unet.` and its layout.
-fn unet_name(path: &str) -> Option<(String, Layout)> {
+pub(crate) fn unet_name(path: &str) -> Option<(String, Layout)> {
     let parts: Vec<&str> = path.split('.').collect();
     Some(match parts.as_slice() {
         ["diffusion_step_encoder", "1", p] => (format!("step_fc1.{p}"), linear_layout(p)),
@@ -890,36 +941,49 @@ fn transposed(shape: &[usize], values: &[f32]) -> (Vec<usize>, Vec<f32>) {
     (vec![i, o], t)
 }
 
-/// Where each value of manirep's U-Net condition sits in LeRobot's: both start with the
-/// diffusion-step embedding, then per observation step LeRobot has (state, cameras,
-/// environment state) and manirep (cameras, state, environment state).
-struct CondOrder {
-    step: usize,
-    state: usize,
-    images: usize,
-    env: usize,
-    frames: usize,
+/// Where each value of manirep's U-Net condition sits in the imported policy's: both start
+/// with the diffusion-step embedding, then per observation step the source concatenates its
+/// inputs in its own order and manirep cameras first, low-dim state after.
+pub(crate) struct CondOrder {
+    pub(crate) step: usize,
+    pub(crate) frames: usize,
+    /// The source's inputs of one observation step in its order: (offset in manirep's
+    /// step, width).
+    pub(crate) segments: Vec<(usize, usize)>,
 }
 
 impl CondOrder {
-    fn width(&self) -> usize {
-        self.step + self.frames * (self.state + self.images + self.env)
+    /// LeRobot's order: (state, cameras, environment state).
+    fn lerobot(step: usize, frames: usize, state: usize, images: usize, env: usize) -> Self {
+        Self {
+            step,
+            frames,
+            segments: vec![(images, state), (0, images), (images + state, env)],
+        }
     }
 
-    fn lerobot_index(&self, r: usize) -> usize {
+    fn per_frame(&self) -> usize {
+        self.segments.iter().map(|s| s.1).sum()
+    }
+
+    fn width(&self) -> usize {
+        self.step + self.frames * self.per_frame()
+    }
+
+    fn source_index(&self, r: usize) -> usize {
         if r < self.step {
             return r;
         }
-        let per = self.state + self.images + self.env;
+        let per = self.per_frame();
         let (frame, q) = ((r - self.step) / per, (r - self.step) % per);
-        let q = if q < self.images {
-            self.state + q
-        } else if q < self.images + self.state {
-            q - self.images
-        } else {
-            q
-        };
-        self.step + frame * per + q
+        let mut src = 0;
+        for &(target, width) in &self.segments {
+            if (target..target + width).contains(&q) {
+                return self.step + frame * per + src + q - target;
+            }
+            src += width;
+        }
+        unreachable!("the segments cover manirep's step")
     }
 
     fn film(
@@ -931,7 +995,7 @@ impl CondOrder {
     ) -> Result<(Vec<usize>, Vec<f32>)> {
         if shape.len() != 2 || shape[1] != self.width() {
             bail!(
-                "LeRobot policy {}: '{name}' has shape {shape:?}; the config's condition is {} wide",
+                "policy {}: '{name}' has shape {shape:?}; the config's condition is {} wide",
                 origin.display(),
                 self.width()
             );
@@ -939,12 +1003,28 @@ impl CondOrder {
         let (o, i) = (shape[0], shape[1]);
         let mut t = vec![0.0; values.len()];
         for r in 0..i {
-            let src = self.lerobot_index(r);
+            let src = self.source_index(r);
             for c in 0..o {
                 t[r * o + c] = values[c * i + src];
             }
         }
         Ok((vec![i, o], t))
+    }
+
+    /// A source tensor in manirep's layout.
+    pub(crate) fn convert(
+        &self,
+        layout: Layout,
+        shape: &[usize],
+        values: &[f32],
+        origin: &Path,
+        name: &str,
+    ) -> Result<(Vec<usize>, Vec<f32>)> {
+        Ok(match layout {
+            Layout::Same => (shape.to_vec(), values.to_vec()),
+            Layout::Linear => transposed(shape, values),
+            Layout::Film => self.film(shape, values, origin, name)?,
+        })
     }
 }
 
@@ -954,14 +1034,8 @@ mod tests {
 
     #[test]
     fn the_condition_permutation_is_a_bijection_that_moves_state_behind_the_cameras() {
-        let o = CondOrder {
-            step: 2,
-            state: 2,
-            images: 3,
-            env: 1,
-            frames: 2,
-        };
-        let all: Vec<usize> = (0..o.width()).map(|r| o.lerobot_index(r)).collect();
+        let o = CondOrder::lerobot(2, 2, 2, 3, 1);
+        let all: Vec<usize> = (0..o.width()).map(|r| o.source_index(r)).collect();
         let mut sorted = all.clone();
         sorted.sort();
         assert_eq!(sorted, (0..o.width()).collect::<Vec<_>>());

@@ -209,6 +209,25 @@ pub fn import_lerobot_policy(
     Ok(())
 }
 
+/// `manirep policy import diffusion-policy`.
+pub fn import_diffusion_policy(
+    dir: &Path,
+    out: &Path,
+    opts: &manirep_lerobot::ImportOptions,
+) -> Result<()> {
+    let s = manirep_lerobot::import_diffusion_policy(dir, out, opts)?;
+    println!(
+        "{}: Diffusion Policy from {}, {} parameters, cameras {:?}, low-dim {:?}, sampler {}",
+        s.sidecar.display(),
+        dir.display(),
+        s.params,
+        s.cameras,
+        s.low_dim,
+        s.sampler
+    );
+    Ok(())
+}
+
 /// `manirep data export lerobot`.
 pub fn export_lerobot(
     store: &Path,

@@ -695,6 +695,19 @@ enum PolicyImportCmd {
         #[command(flatten)]
         names: CameraNames,
     },
+    /// A checkpoint of Diffusion Policy's own training code (real-stanford/diffusion_policy,
+    /// the CNN image policy) after tools/convert_diffusion_policy.py made it a directory of
+    /// config.json and model.safetensors; written as a checkpoint under OUT/checkpoints that
+    /// `eval` and `policy info` read (docs/LEARNING.md).
+    DiffusionPolicy {
+        /// The converted checkpoint's directory.
+        dir: PathBuf,
+        /// New run directory.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        names: CameraNames,
+    },
 }
 
 #[derive(Subcommand)]
@@ -818,7 +831,7 @@ enum ImportCmd {
     },
 }
 
-/// How a LeRobot import names its cameras.
+/// How a policy or dataset import names its cameras.
 #[derive(clap::Args)]
 struct CameraNames {
     /// Name camera feature FEATURE's camera NAME (stored as `image_NAME`), e.g.
@@ -915,6 +928,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     what: PolicyImportCmd::Lerobot { dir, out, names },
                 },
         } => commands::import_lerobot_policy(&dir, &out, &names.into()),
+        Command::Policy {
+            what:
+                PolicyCmd::Import {
+                    what: PolicyImportCmd::DiffusionPolicy { dir, out, names },
+                },
+        } => commands::import_diffusion_policy(&dir, &out, &names.into()),
         Command::Policy {
             what:
                 PolicyCmd::Draws {

@@ -695,3 +695,42 @@ fn a_lerobot_policy_imports_and_evaluates_on_pusht() {
     ]));
     assert!(err.contains("config.json"), "{err}");
 }
+
+#[test]
+fn a_diffusion_policy_checkpoint_imports_and_evaluates_on_pusht() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = pattern::saved_policy("dp-pusht", tmp.path());
+    let (dir, run) = (
+        dir.display().to_string(),
+        tmp.path().join("run").display().to_string(),
+    );
+    let import = ["policy", "import", "diffusion-policy", &dir, "--out", &run];
+    let text = common::manirep_ok(&[&import[..], &["--camera", "image=top"]].concat());
+    assert!(
+        text.contains("[\"image_top\"]")
+            && text.contains("[\"agent_pos\"]")
+            && text.contains("Ddpm"),
+        "{text}"
+    );
+    let evald = tmp.path().join("eval").display().to_string();
+    let args = [
+        "eval",
+        "--checkpoint",
+        &run,
+        "--task",
+        "pusht:96",
+        "--sampler",
+        "ddim-8",
+    ];
+    common::manirep_ok(
+        &[
+            &args[..],
+            &["--episodes", "1", "--threads", "1", "--out", &evald],
+        ]
+        .concat(),
+    );
+    let rows = std::fs::read_to_string(tmp.path().join("eval/results.jsonl")).unwrap();
+    assert_eq!(rows.lines().count(), 1, "{rows}");
+    let err = one_line_error(&manirep(&import));
+    assert!(err.contains("not empty"), "{err}");
+}

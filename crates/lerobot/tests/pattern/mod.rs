@@ -1,7 +1,7 @@
-//! The weights of the LeRobot policy fixtures (tools/lerobot_policy_fixture.py): the script
-//! saved the tensors' names and shapes (`model.keys.json`) instead of 45 MB of ResNet-18, and
-//! its `fill` is reproduced here bit for bit, so that a test can write the `model.safetensors`
-//! lerobot saved.
+//! The weights of the policy fixtures (tools/lerobot_policy_fixture.py,
+//! tools/diffusion_policy_fixture.py): the scripts saved the tensors' names and shapes
+//! (`model.keys.json`) instead of 45 MB of ResNet-18, and their `fill` is reproduced here bit
+//! for bit, so that a test can write the `model.safetensors` they saved.
 #![allow(dead_code)] // each test file uses its own subset
 
 use std::collections::BTreeMap;
@@ -52,7 +52,14 @@ pub fn saved_policy(name: &str, into: &Path) -> PathBuf {
     let keys: BTreeMap<String, Vec<usize>> =
         serde_json::from_str(&std::fs::read_to_string(src.join("model.keys.json")).unwrap())
             .unwrap();
-    let bytes = manirep_policy::checkpoint::to_safetensors(&fill(&keys)).unwrap();
+    let mut tensors = fill(&keys);
+    // The tensors the pattern does not fill (normalisers, buffers), where a fixture has them.
+    let buffers = dir.join("model.buffers.safetensors");
+    if buffers.exists() {
+        tensors.extend(manirep_policy::checkpoint::read_safetensors(&buffers).unwrap());
+        std::fs::remove_file(&buffers).unwrap();
+    }
+    let bytes = manirep_policy::checkpoint::to_safetensors(&tensors).unwrap();
     std::fs::write(dir.join("model.safetensors"), bytes).unwrap();
     dir
 }
