@@ -237,6 +237,25 @@ def pattern(shape, k, scale, offset=0.0):
     return (offset + scale * v).to(torch.float32).view(shape)
 
 
+def fill_pattern(state, names):
+    """The policy fixtures' weights (tools/lerobot_policy_fixture.py,
+    tools/diffusion_policy_fixture.py): tensor k of `names` of the state dict filled with
+    `pattern`, kernels and Linear weights scaled by their fan-in, 1-D weights (norm gains)
+    about 0.5, biases small."""
+    with torch.no_grad():
+        for k, name in enumerate(names):
+            t = state[name]
+            if t.dim() >= 2:
+                fan_in = 1
+                for d in t.shape[1:]:
+                    fan_in *= d
+                t.copy_(pattern(t.shape, k, (3.0 / fan_in) ** 0.5))
+            elif name.endswith(".weight"):
+                t.copy_(pattern(t.shape, k, 0.2, 0.5))
+            else:
+                t.copy_(pattern(t.shape, k, 0.1))
+
+
 def fill(model):
     """Deterministic parameters with unit-scale activations: He-scaled kernels, BatchNorm
     statistics of about the right size, the last norm of each block damped so that the

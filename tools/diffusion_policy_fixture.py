@@ -48,7 +48,7 @@ from diffusion_policy.policy.diffusion_unet_hybrid_image_policy import Diffusion
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import convert_diffusion_policy as convert  # noqa: E402
-from convert_encoder import pattern  # noqa: E402
+from convert_encoder import fill_pattern  # noqa: E402
 
 BATCH, SIDE, TO = 2, 96, 2
 BUFFERS = (".nets.1.temperature", ".nets.1.pos_x", ".nets.1.pos_y")
@@ -134,22 +134,6 @@ def filled_names(state):
     return sorted(n for n in kept if not n.startswith("normalizer.") and not n.endswith(BUFFERS))
 
 
-def fill(policy, names):
-    state = policy.state_dict()
-    with torch.no_grad():
-        for k, name in enumerate(names):
-            t = state[name]
-            if t.dim() >= 2:
-                fan_in = 1
-                for d in t.shape[1:]:
-                    fan_in *= d
-                t.copy_(pattern(t.shape, k, (3.0 / fan_in) ** 0.5))
-            elif name.endswith(".weight"):
-                t.copy_(pattern(t.shape, k, 0.2, 0.5))
-            else:
-                t.copy_(pattern(t.shape, k, 0.1))
-
-
 def write(out, shape_meta):
     cfg = config(shape_meta)
     resolved = OmegaConf.create(cfg)
@@ -164,7 +148,7 @@ def write(out, shape_meta):
         payload = {"cfg": resolved, "state_dicts": {"model": raw, "ema_model": None}, "pickles": {}}
         # The EMA copy gets the pattern, the raw model stays at its initialisation: the import
         # must read the EMA weights.
-        fill(policy, filled_names(policy.state_dict()))
+        fill_pattern(policy.state_dict(), filled_names(policy.state_dict()))
         payload["state_dicts"]["ema_model"] = {k: v.clone() for k, v in policy.state_dict().items()}
         torch.save(payload, ckpt.open("wb"), pickle_module=dill)
         shutil.rmtree(out, ignore_errors=True)

@@ -12,7 +12,7 @@ Writes two policies, each with `DiffusionPolicy.save_pretrained` and the process
 * `policy-separate/`: two cameras with an encoder each, plus an environment-state feature,
   one of whose dimensions is constant in the statistics.
 
-The weights are a deterministic pattern (`pattern` below; the test fills the same one), since
+The weights are a deterministic pattern (`fill_pattern` of convert_encoder.py; the test fills the same one), since
 a ResNet-18 is 45 MB: `model.safetensors` is replaced by `model.keys.json` (each tensor's name
 and shape). Beside them, `io.safetensors`: raw observations (images in [0, 1], state and
 environment state in their units), diffusion steps and noisy action chunks, and what lerobot
@@ -39,28 +39,15 @@ from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_po
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 # Value i of tensor k: offset + scale * v, v in [-1, 1] from integer arithmetic, so that Rust
 # reproduces it bit for bit (crates/lerobot/tests/pattern).
-from convert_encoder import pattern  # noqa: E402
+from convert_encoder import fill_pattern  # noqa: E402
 
 BATCH, SIDE = 2, 96
 
 
 def fill(policy):
-    """Kernels and Linear weights scaled by their fan-in, norm gains about 0.5, small biases;
-    the spatial softmax's coordinate buffer kept."""
+    """The pattern weights; the spatial softmax's coordinate buffer kept."""
     names = sorted(k for k in policy.state_dict() if not k.endswith("pos_grid"))
-    state = policy.state_dict()
-    with torch.no_grad():
-        for k, name in enumerate(names):
-            t = state[name]
-            if t.dim() >= 2:
-                fan_in = 1
-                for d in t.shape[1:]:
-                    fan_in *= d
-                t.copy_(pattern(t.shape, k, (3.0 / fan_in) ** 0.5))
-            elif name.endswith(".weight"):
-                t.copy_(pattern(t.shape, k, 0.2, 0.5))
-            else:
-                t.copy_(pattern(t.shape, k, 0.1))
+    fill_pattern(policy.state_dict(), names)
     return names
 
 

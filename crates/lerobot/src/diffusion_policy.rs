@@ -144,8 +144,7 @@ pub fn import_diffusion_policy(
         feature,
     );
     let tensors = manirep_tensors(&weights, &cameras, &order, &weights_path)?;
-    let sampler = format!("{:?}", run.policy.inference);
-    let (sidecar, params) = write_checkpoint(
+    write_checkpoint(
         out,
         run,
         dims,
@@ -153,14 +152,7 @@ pub fn import_diffusion_policy(
         &tensors,
         "diffusion-policy",
         &weights_path,
-    )?;
-    Ok(PolicyImportSummary {
-        sidecar,
-        params,
-        cameras: camera_keys,
-        low_dim,
-        sampler,
-    })
+    )
 }
 
 /// The configuration, with errors that name the file and the key.

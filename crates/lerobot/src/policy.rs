@@ -244,8 +244,7 @@ pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Pol
     let weights_path = dir.join("model.safetensors");
     let weights = checkpoint::read_safetensors(&weights_path)?;
     let tensors = manirep_tensors(&weights, &cfg, &features, &weights_path)?;
-    let sampler = format!("{:?}", run.policy.inference);
-    let (sidecar, params) = write_checkpoint(
+    write_checkpoint(
         out,
         run,
         dims,
@@ -253,14 +252,7 @@ pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Pol
         &tensors,
         "lerobot",
         &weights_path,
-    )?;
-    Ok(PolicyImportSummary {
-        sidecar,
-        params,
-        cameras: camera_keys,
-        low_dim,
-        sampler,
-    })
+    )
 }
 
 /// Refuse an `out` that holds anything.
@@ -280,7 +272,7 @@ pub(crate) fn check_new_dir(out: &Path) -> Result<()> {
 }
 
 /// Check that `tensors` (`ema/` names) make up the network `run` describes, and write them as
-/// the step-0 checkpoint of `out`; returns its sidecar and the parameter count.
+/// the step-0 checkpoint of `out`, its version marked as imported from `origin`.
 pub(crate) fn write_checkpoint(
     out: &Path,
     run: RunConfig,
@@ -289,7 +281,7 @@ pub(crate) fn write_checkpoint(
     tensors: &TensorMap,
     origin: &str,
     weights_path: &Path,
-) -> Result<(PathBuf, usize)> {
+) -> Result<PolicyImportSummary> {
     let device = Device::flex();
     let model = DiffusionModel::new(&run.policy, dims, &device);
     let params = manirep_nn::params::count(&model);
@@ -302,6 +294,13 @@ pub(crate) fn write_checkpoint(
     }
     let ckpt_dir = out.join("checkpoints");
     std::fs::create_dir_all(&ckpt_dir).with_context(|| format!("{}", ckpt_dir.display()))?;
+    let summary = PolicyImportSummary {
+        sidecar: PathBuf::new(),
+        params,
+        cameras: run.data.cameras.clone(),
+        low_dim: run.data.low_dim.clone(),
+        sampler: format!("{:?}", run.policy.inference),
+    };
     let mut side = Sidecar {
         format: checkpoint::FORMAT,
         manirep_version: format!("{}+{origin}", env!("CARGO_PKG_VERSION")),
@@ -315,7 +314,10 @@ pub(crate) fn write_checkpoint(
         train_episodes: Vec::new(),
         val_episodes: Vec::new(),
     };
-    Ok((checkpoint::save(&ckpt_dir, &mut side, tensors)?, params))
+    Ok(PolicyImportSummary {
+        sidecar: checkpoint::save(&ckpt_dir, &mut side, tensors)?,
+        ..summary
+    })
 }
 
 pub(crate) fn check_supported(cfg: &LeConfig, path: &Path) -> Result<()> {

@@ -5,28 +5,18 @@
 //! `manirep eval` uses, the same global condition and noise prediction, and its actions
 //! unnormalise like its normaliser.
 
+mod imported;
 mod pattern;
 
-use manirep_data::{Image, Observation};
+use imported::{check_outputs, get, image};
+
+use manirep_data::Observation;
 use manirep_lerobot::{ImportOptions, import_diffusion_policy};
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::Device;
 use manirep_policy::DiffusionPolicy;
 use manirep_policy::checkpoint::{TensorMap, read_safetensors};
 use serde_json::Value;
 use std::path::Path;
-
-fn get<'a>(io: &'a TensorMap, k: &str) -> &'a (Vec<usize>, Vec<f32>) {
-    io.get(k)
-        .unwrap_or_else(|| panic!("io.safetensors: no {k}"))
-}
-
-fn worst(got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len());
-    got.iter()
-        .zip(want)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max)
-}
 
 /// `shape_meta.obs` in its order: (key, is a camera, width of its features).
 fn inputs(dir: &Path, feature: usize) -> Vec<(String, bool, usize)> {
@@ -61,19 +51,7 @@ fn histories(io: &TensorMap, inputs: &[(String, bool, usize)]) -> Vec<Vec<Observ
                     for (key, camera, _) in inputs {
                         let (sh, v) = get(io, &format!("obs.{key}"));
                         if *camera {
-                            let (h, w) = (sh[3], sh[4]);
-                            let frame = &v[(i * to + t) * 3 * h * w..][..3 * h * w];
-                            let mut data = vec![0u8; 3 * h * w];
-                            for c in 0..3 {
-                                for p in 0..h * w {
-                                    data[p * 3 + c] = (frame[c * h * w + p] * 255.0).round() as u8;
-                                }
-                            }
-                            images.push(Image {
-                                height: h,
-                                width: w,
-                                data,
-                            });
+                            images.push(image(sh, v, i * to + t));
                         } else {
                             let n = sh[2];
                             low_dim.extend_from_slice(&v[(i * to + t) * n..][..n]);
@@ -127,47 +105,8 @@ fn check(name: &str) {
     let inputs = inputs(&dir, policy.config.policy.encoder.out_dim);
 
     let hist = histories(&io, &inputs);
-    let b = hist.len();
-    let (images, low) = policy.inputs(&hist).unwrap();
-    let cond = policy.model.condition(images, low, b);
-    let got = manirep_nn::params::to_vec(&cond.clone().reshape([cond.dims()[0] * cond.dims()[1]]));
     let want = in_manirep_order(&get(&io, "global_cond").1, &inputs);
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    let cond_err = worst(&got, &want);
-    assert!(
-        scale > 0.5,
-        "{name}: the fixture's condition is degenerate (max {scale})"
-    );
-    assert!(
-        cond_err < 1e-4,
-        "{name}: the global condition differs by {cond_err} (max {scale})"
-    );
-
-    let (ns, nv) = get(&io, "noisy");
-    let sample =
-        Tensor::<3>::from_data(TensorData::new(nv.clone(), [ns[0], ns[1], ns[2]]), &device);
-    let t = Tensor::<1>::from_floats(get(&io, "timesteps").1.as_slice(), &device);
-    let eps = policy.model.unet.forward(sample, t, cond);
-    let got = manirep_nn::params::to_vec(&eps.reshape([ns[0] * ns[1] * ns[2]]));
-    let (_, want) = get(&io, "eps");
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    let eps_err = worst(&got, want);
-    assert!(
-        scale > 0.3,
-        "{name}: the fixture's prediction is degenerate (max {scale})"
-    );
-    assert!(
-        eps_err < 1e-4,
-        "{name}: the noise prediction differs by {eps_err} (max {scale})"
-    );
-
-    let mut actions = get(&io, "action_norm").1.clone();
-    policy.normalizers.action.unnormalize(&mut actions);
-    let act_err = worst(&actions, &get(&io, "action_raw").1);
-    assert!(
-        act_err < 1e-3,
-        "{name}: unnormalised actions differ by {act_err}"
-    );
+    check_outputs(name, &policy, &device, &io, &hist, &want);
 }
 
 #[test]

@@ -3,28 +3,17 @@
 //! the path `manirep eval` uses (centre crop, normalisation, encoders), the same global
 //! condition and noise prediction, and its actions unnormalise like lerobot's postprocessor.
 
+mod imported;
 mod pattern;
 
-use manirep_data::{Image, Observation};
+use imported::{check_outputs, get, image};
+
+use manirep_data::Observation;
 use manirep_lerobot::{ImportOptions, import_policy};
-use manirep_nn::{Device, Tensor, TensorData};
+use manirep_nn::Device;
 use manirep_policy::DiffusionPolicy;
 use manirep_policy::checkpoint::{TensorMap, read_safetensors};
 use std::path::Path;
-
-fn get<'a>(io: &'a TensorMap, k: &str) -> &'a (Vec<usize>, Vec<f32>) {
-    io.get(k)
-        .unwrap_or_else(|| panic!("io.safetensors: no {k}"))
-}
-
-/// Largest absolute difference, after checking the lengths agree.
-fn worst(got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len());
-    got.iter()
-        .zip(want)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max)
-}
 
 /// Observation histories (B, To) from the fixture's raw arrays: images in [0, 1] as bytes
 /// (they were k / 255), low-dim state then environment state.
@@ -39,19 +28,7 @@ fn histories(io: &TensorMap, cameras: &[String], with_env: bool) -> Vec<Vec<Obse
                         .iter()
                         .map(|cam| {
                             let (sh, v) = get(io, cam);
-                            let (h, w) = (sh[3], sh[4]);
-                            let frame = &v[(i * to + t) * 3 * h * w..][..3 * h * w];
-                            let mut data = vec![0u8; 3 * h * w];
-                            for c in 0..3 {
-                                for p in 0..h * w {
-                                    data[p * 3 + c] = (frame[c * h * w + p] * 255.0).round() as u8;
-                                }
-                            }
-                            Image {
-                                height: h,
-                                width: w,
-                                data,
-                            }
+                            image(sh, v, i * to + t)
                         })
                         .collect();
                     let mut low_dim = state[(i * to + t) * s..][..s].to_vec();
@@ -107,49 +84,11 @@ fn check(name: &str, with_env: bool) {
 
     let hist = histories(&io, cameras, with_env);
     let (b, to) = (hist.len(), hist[0].len());
-    let (images, low) = policy.inputs(&hist).unwrap();
-    let cond = policy.model.condition(images, low, b);
-    let got = manirep_nn::params::to_vec(&cond.clone().reshape([cond.dims()[0] * cond.dims()[1]]));
-    let (_, want) = get(&io, "global_cond");
     let state = get(&io, "state").0[2];
     let image_feats = cameras.len() * policy.config.policy.encoder.out_dim;
-    let want = lerobot_condition_in_manirep_order(want, b, to, state, image_feats);
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    let cond_err = worst(&got, &want);
-    assert!(
-        scale > 0.5,
-        "{name}: the fixture's condition is degenerate (max {scale})"
-    );
-    assert!(
-        cond_err < 1e-4,
-        "{name}: the global condition differs by {cond_err} (max {scale})"
-    );
-
-    let (ns, nv) = get(&io, "noisy");
-    let sample =
-        Tensor::<3>::from_data(TensorData::new(nv.clone(), [ns[0], ns[1], ns[2]]), &device);
-    let t = Tensor::<1>::from_floats(get(&io, "timesteps").1.as_slice(), &device);
-    let eps = policy.model.unet.forward(sample, t, cond);
-    let got = manirep_nn::params::to_vec(&eps.reshape([ns[0] * ns[1] * ns[2]]));
-    let (_, want) = get(&io, "eps");
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    let eps_err = worst(&got, want);
-    assert!(
-        scale > 0.3,
-        "{name}: the fixture's prediction is degenerate (max {scale})"
-    );
-    assert!(
-        eps_err < 1e-4,
-        "{name}: the noise prediction differs by {eps_err} (max {scale})"
-    );
-
-    let mut actions = get(&io, "action_norm").1.clone();
-    policy.normalizers.action.unnormalize(&mut actions);
-    let act_err = worst(&actions, &get(&io, "action_raw").1);
-    assert!(
-        act_err < 1e-3,
-        "{name}: unnormalised actions differ by {act_err}"
-    );
+    let want =
+        lerobot_condition_in_manirep_order(&get(&io, "global_cond").1, b, to, state, image_feats);
+    check_outputs(name, &policy, &device, &io, &hist, &want);
 }
 
 #[test]

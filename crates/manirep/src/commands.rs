@@ -197,15 +197,7 @@ pub fn import_lerobot_policy(
     opts: &manirep_lerobot::ImportOptions,
 ) -> Result<()> {
     let s = manirep_lerobot::import_policy(dir, out, opts)?;
-    println!(
-        "{}: LeRobot Diffusion Policy from {}, {} parameters, cameras {:?}, low-dim {:?}, sampler {}",
-        s.sidecar.display(),
-        dir.display(),
-        s.params,
-        s.cameras,
-        s.low_dim,
-        s.sampler
-    );
+    print_policy_import(&s, "LeRobot Diffusion Policy", dir);
     Ok(())
 }
 
@@ -216,8 +208,13 @@ pub fn import_diffusion_policy(
     opts: &manirep_lerobot::ImportOptions,
 ) -> Result<()> {
     let s = manirep_lerobot::import_diffusion_policy(dir, out, opts)?;
+    print_policy_import(&s, "Diffusion Policy", dir);
+    Ok(())
+}
+
+fn print_policy_import(s: &manirep_lerobot::PolicyImportSummary, what: &str, dir: &Path) {
     println!(
-        "{}: Diffusion Policy from {}, {} parameters, cameras {:?}, low-dim {:?}, sampler {}",
+        "{}: {what} from {}, {} parameters, cameras {:?}, low-dim {:?}, sampler {}",
         s.sidecar.display(),
         dir.display(),
         s.params,
@@ -225,7 +222,6 @@ pub fn import_diffusion_policy(
         s.low_dim,
         s.sampler
     );
-    Ok(())
 }
 
 /// `manirep data export lerobot`.
