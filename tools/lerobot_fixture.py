@@ -13,7 +13,11 @@ lerobot: v3.0 with lerobot 0.4, v2.1 with lerobot 0.3 (then named `video-v21/`, 
 episode and frame indices, the task) and `<name>.<camera key>.png` (the decoded frames stacked
 top to bottom, one PNG of N x H rows), which manirep's importer test compares against.
 
-`bench` times manirep and lerobot side by side on one store (see `cmd_bench`).
+`bench` times manirep and lerobot side by side on one store (see `cmd_bench`). `unembed`
+copies a dataset with its images moved out of the Parquet files into `images/` (the struct's
+`path` set, its `bytes` null), which makes `image-paths/` from `image/`:
+
+    .venv-tools/bin/python tools/lerobot_fixture.py unembed crates/lerobot/tests/fixtures/image crates/lerobot/tests/fixtures/image-paths
 
 `check-export` loads a directory written by `manirep data export lerobot` with
 `LeRobotDataset` and compares every frame with the dataset it came from: another LeRobot
@@ -305,6 +309,35 @@ def cmd_bench(args):
     print(json.dumps(out))
 
 
+def cmd_unembed(args):
+    """A copy of a dataset whose image features keep their files outside the Parquet files:
+    each image's bytes written to `images/<feature>/episode_<e>/frame_<i>.png` under the
+    copy's root, and the Parquet struct left with that relative `path` and null `bytes`, as
+    the Hugging Face `datasets` library stores images it did not embed."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    src, out = Path(args.dataset), Path(args.out)
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(src, out)
+    info = json.loads((src / "meta/info.json").read_text())
+    images = [k for k, f in info["features"].items() if f["dtype"] == "image"]
+    for path in sorted(out.glob("data/**/*.parquet")):
+        table = pq.read_table(path)
+        ep, fr = table.column("episode_index").to_pylist(), table.column("frame_index").to_pylist()
+        for key in images:
+            col = table.column(key).combine_chunks()
+            rel = [f"images/{key}/episode_{e:06d}/frame_{i:06d}.png" for e, i in zip(ep, fr)]
+            for r, blob in zip(rel, col.field("bytes").to_pylist()):
+                (out / r).parent.mkdir(parents=True, exist_ok=True)
+                (out / r).write_bytes(blob)
+            unembedded = pa.StructArray.from_arrays(
+                [pa.nulls(len(rel), pa.binary()), pa.array(rel, pa.string())], fields=list(col.type))
+            table = table.set_column(table.schema.get_field_index(key), table.schema.field(key), unembedded)
+        pq.write_table(table, path)
+    print(f"{out}: {len(images)} image feature(s) moved to images/")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -321,8 +354,11 @@ def main():
     b.add_argument("--manirep", default="target/debug/manirep")
     b.add_argument("--fps", type=int, default=10)
     b.add_argument("--keys", default="image_top,image_wrist,agent_pos,state")
+    u = sub.add_parser("unembed")
+    u.add_argument("dataset")
+    u.add_argument("out")
     args = p.parse_args()
-    {"write": cmd_write, "check-export": cmd_check_export, "bench": cmd_bench}[args.cmd](args)
+    {"write": cmd_write, "check-export": cmd_check_export, "bench": cmd_bench, "unembed": cmd_unembed}[args.cmd](args)
 
 
 if __name__ == "__main__":

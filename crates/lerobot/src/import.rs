@@ -462,7 +462,7 @@ fn read_episode(
         let mut shape = vec![len];
         shape.extend(&f.shape);
         let values = match f.dtype.as_str() {
-            "image" => Values::U8(decode_images(t, name, &rows, f)?),
+            "image" => Values::U8(decode_images(t, name, &rows, f, dir)?),
             "video" => Values::U8(video_frames(dir, info, name, f, ep, &rows, file, videos)?),
             dtype => {
                 let dt = store_dtype(dtype).expect("checked by store_keys");
@@ -480,11 +480,17 @@ fn read_episode(
     Ok(out)
 }
 
-fn decode_images(t: &Table, name: &str, rows: &[usize], f: &Feature) -> Result<Vec<u8>> {
+fn decode_images(
+    t: &Table,
+    name: &str,
+    rows: &[usize],
+    f: &Feature,
+    dir: &Path,
+) -> Result<Vec<u8>> {
     let (h, w) = (f.shape[0], f.shape[1]);
     let mut out = Vec::with_capacity(rows.len() * h * w * 3);
-    for (bytes, &row) in t.image_bytes(name, rows)?.into_iter().zip(rows) {
-        let img = image::load_from_memory(bytes)
+    for (bytes, &row) in t.image_bytes(name, rows, dir)?.into_iter().zip(rows) {
+        let img = image::load_from_memory(&bytes)
             .with_context(|| {
                 format!(
                     "{}: column '{name}' row {row}: not a decodable image",

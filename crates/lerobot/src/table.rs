@@ -1,12 +1,13 @@
 //! Parquet files as columns of frames: numbers of one store dtype, or images.
 
+use std::borrow::Cow;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use arrow_array::cast::AsArray;
 use arrow_array::types::*;
-use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_array::{Array, ArrayRef, RecordBatch, StructArray};
 use arrow_schema::DataType;
 use manirep_data::store::{DType, Values};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -149,8 +150,14 @@ impl Table {
     }
 
     /// The encoded image (PNG, JPEG) of each of `rows` of an `image` column: a struct of
-    /// `bytes` and `path`, as the Hugging Face `datasets` library writes it.
-    pub fn image_bytes(&self, name: &str, rows: &[usize]) -> Result<Vec<&[u8]>> {
+    /// `bytes` and `path`, as the Hugging Face `datasets` library writes it. An image whose
+    /// bytes are null is read from its `path` (absolute, or relative to the dataset `root`).
+    pub fn image_bytes(
+        &self,
+        name: &str,
+        rows: &[usize],
+        root: &Path,
+    ) -> Result<Vec<Cow<'_, [u8]>>> {
         let cols = self.column(name)?;
         rows.iter()
             .map(|&row| {
@@ -162,16 +169,45 @@ impl Table {
                     .column_by_name("bytes")
                     .with_context(|| format!("{}: image without 'bytes'", self.at(name, row)))?;
                 if bytes.is_null(r) {
-                    bail!("{}: the image's bytes are null (an image path outside the Parquet file is not supported)", self.at(name, row));
+                    return self.image_file(s, r, name, row, root).map(Cow::Owned);
                 }
-                match bytes.data_type() {
-                    DataType::Binary => Ok(bytes.as_binary::<i32>().value(r)),
-                    DataType::LargeBinary => Ok(bytes.as_binary::<i64>().value(r)),
-                    DataType::BinaryView => Ok(bytes.as_binary_view().value(r)),
+                Ok(Cow::Borrowed(match bytes.data_type() {
+                    DataType::Binary => bytes.as_binary::<i32>().value(r),
+                    DataType::LargeBinary => bytes.as_binary::<i64>().value(r),
+                    DataType::BinaryView => bytes.as_binary_view().value(r),
                     other => bail!("{}: image bytes of type {other}", self.at(name, row)),
-                }
+                }))
             })
             .collect()
+    }
+
+    /// The file an image struct's `path` names, for an image whose bytes are null.
+    fn image_file(
+        &self,
+        s: &StructArray,
+        r: usize,
+        name: &str,
+        row: usize,
+        root: &Path,
+    ) -> Result<Vec<u8>> {
+        let path = s
+            .column_by_name("path")
+            .filter(|p| !p.is_null(r))
+            .and_then(|p| strings_of(p.as_ref(), r).ok()?.into_iter().next())
+            .with_context(|| {
+                format!(
+                    "{}: the image has neither bytes nor a path",
+                    self.at(name, row)
+                )
+            })?;
+        let file = root.join(&path);
+        std::fs::read(&file).with_context(|| {
+            format!(
+                "{}: the image's bytes are in {}, which cannot be read",
+                self.at(name, row),
+                file.display()
+            )
+        })
     }
 
     fn at(&self, name: &str, row: usize) -> String {

@@ -620,3 +620,34 @@ fn truncate_rows(from: &Path, to: &Path, rows: usize) {
     w.write(&all.slice(0, rows)).unwrap();
     w.close().unwrap();
 }
+
+#[test]
+fn images_kept_outside_the_parquet_files_import_like_embedded_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let embedded = dir.path().join("embedded.zarr");
+    import(&fixtures().join("image"), &embedded, &none(), &mut quiet()).unwrap();
+    let paths = dir.path().join("paths.zarr");
+    import(
+        &fixtures().join("image-paths"),
+        &paths,
+        &none(),
+        &mut quiet(),
+    )
+    .unwrap();
+    assert_eq!(arrays(&paths), arrays(&embedded));
+
+    // A missing image file is named, and nothing is left behind.
+    let copy = copy_fixture("image-paths", dir.path());
+    let gone = copy.join("images/observation.image/episode_000001/frame_000003.png");
+    std::fs::remove_file(&gone).unwrap();
+    let out = dir.path().join("broken.zarr");
+    let e = format!(
+        "{:#}",
+        import(&copy, &out, &none(), &mut quiet()).unwrap_err()
+    );
+    assert!(
+        e.contains("frame_000003.png") && e.contains("observation.image"),
+        "{e}"
+    );
+    assert!(!out.exists());
+}
