@@ -11,7 +11,8 @@ the same episodes with the same normalisers. Runs already finished in --work are
 windows, crops, noise and diffusion steps; `pytorch-replay` trains on manirep's draws
 (`manirep policy draws`) from its own initial weights; `pytorch-lockstep` on manirep's draws
 from manirep's initial weights (`manirep train --checkpoint-initial`), so that it differs from
-manirep's run in its arithmetic alone.
+manirep's run in its arithmetic alone; `pytorch-numpy` draws them from numpy's generator (a
+third random stream of the same distributions) from its own initial weights.
 
 Without --steps every budget is a run of its own (its cosine schedule ends at the budget); with
 --steps N one run of N steps per seed and side is scored at each budget's checkpoint (every
@@ -86,8 +87,8 @@ def train_pair(a, seed, budget):
         dirs[side] = torch_dir
         if os.path.exists(os.path.join(torch_dir, final)):
             continue
-        extra = []
-        if side != "pytorch":
+        extra = ["--numpy-draws"] if side == "pytorch-numpy" else []
+        if side in ("pytorch-replay", "pytorch-lockstep"):
             draws = os.path.join(a.work, f"draws-s{seed}-{name}.safetensors")
             if not os.path.exists(draws):
                 run([a.manirep, "policy", "draws", os.path.join(mine, final), "--out", draws])
@@ -135,7 +136,7 @@ def main():
     ap.add_argument("--budgets", type=int, nargs="+", default=[500, 2000])
     ap.add_argument("--steps", type=int, help="one run of this length per seed, scored at every budget")
     ap.add_argument("--sides", nargs="+", default=["pytorch"],
-                    choices=["pytorch", "pytorch-replay", "pytorch-lockstep"])
+                    choices=["pytorch", "pytorch-replay", "pytorch-lockstep", "pytorch-numpy"])
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--eval-threads", type=int, default=1)
     ap.add_argument("--work", required=True)

@@ -349,7 +349,11 @@ def train(args, template):
     os.makedirs(args.out, exist_ok=True)
     metrics = open(os.path.join(args.out, "metrics.jsonl"), "w")
     bs = tc["batch_size"]
-    draws = read_draws(args.replay, total, bs, data, cfg, template["dims"]) if args.replay else None
+    draws = None
+    if args.replay:
+        draws = read_draws(args.replay, total, bs, data, cfg, template["dims"])
+    elif args.numpy_draws:
+        draws = numpy_draws(total, bs, data, cfg, args.seed)
     perm, pos = torch.randperm(len(data.windows), generator=gen), 0
     window, t_window = [], time.perf_counter()
     for step in range(total):
@@ -380,6 +384,35 @@ def train(args, template):
             tensors = manirep_tensors(ema, "ema") | manirep_tensors(model, "model")
             write_checkpoint(ckpt_dir, template, done, tensors, n_params)
     print(f"{args.out}: {total} steps, final loss {window[-1] if window else loss.item():.5f}")
+
+
+def numpy_draws(steps, bs, data, cfg, seed):
+    """Draws in the layout of a `manirep policy draws` file from numpy's PCG64 (seeded with
+    1000 + seed): the distributions manirep and this script draw from (an epoch permutation
+    of the windows with the last partial batch dropped, uniform crop offsets, standard normal
+    noise, uniform diffusion steps) from a third generator, drawn in that order."""
+    rng = np.random.default_rng(1000 + seed)
+    p = cfg["policy"]
+    n, to = len(data.windows), data.to
+    per_epoch = n // bs
+    wins = np.array(data.windows, dtype=np.float32)
+    episode, first = np.empty((steps, bs), np.float32), np.empty((steps, bs), np.float32)
+    for s in range(steps):
+        if s % per_epoch == 0:
+            perm = rng.permutation(n)
+        idx = perm[(s % per_epoch) * bs : (s % per_epoch + 1) * bs]
+        episode[s], first[s] = wins[idx, 0], wins[idx, 1]
+    out = {"episode": episode, "first": first}
+    for c, imgs in enumerate(data.images):
+        h, w = imgs.shape[1:3]
+        ch, cw = data.crop if data.crop else (h, w)
+        draws = (bs, 1) if data.crop_per_window else (bs, to)
+        for key, size in (("top", h - ch + 1), ("left", w - cw + 1)):
+            v = rng.integers(0, size, (steps, *draws))
+            out[f"crop_{key}_{c}"] = np.broadcast_to(v, (steps, bs, to)).reshape(steps, bs * to).astype(np.float32)
+    out["noise"] = rng.standard_normal((steps, bs, p["horizon"], data.act.shape[1]), dtype=np.float32)
+    out["timesteps"] = rng.integers(0, p["noise"]["num_train_timesteps"], (steps, bs)).astype(np.float32)
+    return out
 
 
 def read_draws(path, steps, bs, data, cfg, dims):
@@ -488,7 +521,9 @@ def main():
     ap.add_argument("--checkpoint-every", type=int, help="default: the template's train.checkpoint_every")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--init", help="start from the raw weights of this manirep checkpoint sidecar (`manirep train --checkpoint-initial` writes step 0)")
-    ap.add_argument("--replay", help="train on the windows, crops, noise and diffusion steps of this `manirep policy draws` file instead of drawing them")
+    draw = ap.add_mutually_exclusive_group()
+    draw.add_argument("--replay", help="train on the windows, crops, noise and diffusion steps of this `manirep policy draws` file instead of drawing them")
+    draw.add_argument("--numpy-draws", action="store_true", help="draw them from numpy's generator instead of torch's (numpy_draws)")
     ap.add_argument("--fixture", help="write the conversion test fixture here instead of training")
     ap.add_argument("--lockstep", help="write the training-step test fixture here instead of training")
     args = ap.parse_args()
