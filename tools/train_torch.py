@@ -22,6 +22,13 @@ like one of their own. `metrics.jsonl` logs the training loss in manirep's colum
 includes the batch assembly, which runs in the training thread; `data_wait_ms` is 0).
 Baseline runs only (no auxiliary tasks); no resume.
 
+Its random draws (windows, crops, noise, diffusion steps) come from a torch.Generator seeded
+with --seed; `--replay DRAWS` takes them from a `manirep policy draws` file instead (the
+windows, crops, noise and steps manirep's trainer uses for the same configuration and seed),
+`--numpy-draws` from numpy's generator, and `--init SIDECAR` replaces PyTorch's initial weights
+with a manirep checkpoint's (`manirep train --checkpoint-initial`). With both --replay and
+--init, the run differs from manirep's in its arithmetic alone (docs/LEARNING.md).
+
 Usage:
     .venv-tools/bin/python tools/train_torch.py --template RUN/checkpoints/step_00000001.json \\
         --steps 5000 --seed 0 --out runs/torch-seed0 [--store STORE] [--threads 1]
