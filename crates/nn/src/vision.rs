@@ -57,7 +57,8 @@ pub struct EncoderConfig {
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub frozen: bool,
     /// A ReLU after the spatial-softmax head's linear layer (LeRobot's Diffusion Policy
-    /// encoder has one; Diffusion Policy's and robomimic's do not).
+    /// encoder has one, and robomimic's `ObservationEncoder`, Diffusion Policy's CNN policy's,
+    /// applies one to each camera's features).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub keypoint_relu: bool,
     /// Per-channel standardisation of the [0, 1] pixels before the trunk: empty (none), one
@@ -91,7 +92,8 @@ fn default_keypoints() -> usize {
 }
 
 impl EncoderConfig {
-    /// Diffusion Policy's encoder: ResNet-18-GN with spatial softmax -> 64.
+    /// Diffusion Policy's encoder: ResNet-18-GN with spatial softmax -> 64, then robomimic's
+    /// ReLU.
     pub fn reference() -> Self {
         Self {
             trunk: TrunkKind::Resnet18,
@@ -99,7 +101,7 @@ impl EncoderConfig {
             out_dim: 64,
             keypoints: 32,
             frozen: false,
-            keypoint_relu: false,
+            keypoint_relu: true,
             standardise: Vec::new(),
         }
     }
