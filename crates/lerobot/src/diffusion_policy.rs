@@ -262,6 +262,19 @@ fn network(c: &Config) -> Result<LeConfig> {
             "manirep's DDPM step is fixed_small",
         ));
     }
+    let ddim = |k: &str| c.get(&format!("policy.noise_scheduler.{k}")).ok();
+    if kind == "DDIM" && ddim("set_alpha_to_one").is_some_and(|v| v != &Value::Bool(true)) {
+        return Err(c.refuse(
+            "policy.noise_scheduler.set_alpha_to_one",
+            "manirep's DDIM sets the final alpha to one",
+        ));
+    }
+    if kind == "DDIM" && ddim("steps_offset").is_some_and(|v| v.as_u64() != Some(0)) {
+        return Err(c.refuse(
+            "policy.noise_scheduler.steps_offset",
+            "manirep's DDIM has no step offset",
+        ));
+    }
     let crop = match c.get("policy.crop_shape")? {
         Value::Null => None,
         _ => match c.usizes("policy.crop_shape")?.as_slice() {

@@ -162,6 +162,15 @@ fn bad_checkpoints_are_refused_naming_the_file_and_key() {
     assert!(e.contains("model.safetensors") && e.contains("unet"), "{e}");
     edit("down_dims", old);
 
+    let mut ddim = edit("noise_scheduler", Value::Null);
+    let ddpm = ddim.clone();
+    ddim["_target_"] = "diffusers.schedulers.scheduling_ddim.DDIMScheduler".into();
+    ddim["steps_offset"] = 1.into();
+    edit("noise_scheduler", ddim);
+    let e = err("e");
+    assert!(e.contains("steps_offset"), "{e}");
+    edit("noise_scheduler", ddpm);
+
     let old = edit("n_groups", Value::Null);
     let e = err("d");
     assert!(e.contains("policy.n_groups"), "{e}");
