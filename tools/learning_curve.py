@@ -129,7 +129,7 @@ def parity(a):
     budgets = sorted({r["budget"] for r in res})
     fig, axes = plt.subplots(1, 5, figsize=(20, 4))
     sides = sides_of(res)
-    colours = dict(zip(sides, ("tab:blue", "tab:orange", "tab:green", "tab:red")))
+    colours = dict(zip(sides, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")))
     for k, side in enumerate(sides):
         for r in (r for r in res if r["side"] == side and r["budget"] == max(budgets)):
             xs, ys = zip(*r["train_curve"])
