@@ -83,17 +83,8 @@ pub fn import_diffusion_policy(
     let weights = checkpoint::read_safetensors(&weights_path)?;
     let cameras = inputs.keys(Kind::Camera);
     let low = inputs.keys(Kind::LowDim);
-    let camera_keys: Vec<String> = cameras
-        .iter()
-        .map(
-            |&k| match opts.cameras.iter().find(|(feature, _)| feature == k) {
-                Some((_, name)) => {
-                    store_key_of_feature(&format!("observation.images.{name}"), true)
-                }
-                None => store_key_of_feature(k, true),
-            },
-        )
-        .collect();
+    opts.check_renames(&cameras)?;
+    let camera_keys: Vec<String> = cameras.iter().map(|k| opts.camera_key(k)).collect();
     let low_dim: Vec<String> = low.iter().map(|k| store_key_of_feature(k, false)).collect();
     let norm = |key: &str, n: usize| affine(&weights, key, n, &weights_path);
     let standardise = cameras
@@ -113,17 +104,9 @@ pub fn import_diffusion_policy(
     };
     let run = run_config(&le, &names, true, &standardise, &config_path)?;
 
-    let widths = |kind| {
-        inputs
-            .all
-            .iter()
-            .filter(|i| i.1 == kind)
-            .map(|i| i.2)
-            .sum::<usize>()
-    };
     let dims = Dims {
         cameras: cameras.len(),
-        low_dim: widths(Kind::LowDim),
+        low_dim: inputs.all.iter().map(|i| i.2).sum(),
         action: inputs.action,
     };
     let mut low_norm = Affine::from_scale(Vec::new(), Vec::new());

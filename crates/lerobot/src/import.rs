@@ -4,7 +4,6 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
-use manirep_data::keys::CameraArray;
 use manirep_data::store::{ArrayData, DType, Episode, StoreWriter, Values};
 use serde_json::{Map, Value, json};
 
@@ -24,6 +23,34 @@ pub struct ImportOptions {
     /// (camera feature, camera name): `observation.image` stored as `image_top` with
     /// ("observation.image", "top"), for a policy that a task with camera `top` evaluates.
     pub cameras: Vec<(String, String)>,
+}
+
+impl ImportOptions {
+    /// The store key of camera feature `feature`: `image_<name>` where `cameras` renames it,
+    /// else the one [`store_key_of_feature`] gives.
+    pub fn camera_key(&self, feature: &str) -> String {
+        match self.cameras.iter().find(|(f, _)| f == feature) {
+            Some((_, camera)) => {
+                store_key_of_feature(&format!("observation.images.{camera}"), true)
+            }
+            None => store_key_of_feature(feature, true),
+        }
+    }
+
+    /// Refuse a rename of anything but one of the `cameras` (feature names).
+    pub(crate) fn check_renames(&self, cameras: &[&str]) -> Result<()> {
+        match self
+            .cameras
+            .iter()
+            .find(|(f, _)| !cameras.contains(&f.as_str()))
+        {
+            Some((name, _)) => bail!(
+                "--camera {name}=...: no camera feature '{name}' (cameras: {})",
+                cameras.join(", ")
+            ),
+            None => Ok(()),
+        }
+    }
 }
 
 /// What an import wrote.
@@ -60,7 +87,7 @@ pub fn import(
     }
     let info = Info::load(dir)?;
     let features = info.own_features();
-    let keys = store_keys(&features, &opts.cameras)?;
+    let keys = store_keys(&features, opts)?;
     let (episodes, tasks) = if info.per_episode_files() {
         (
             read_episodes_v2(dir, &info, &features)?,
@@ -107,12 +134,13 @@ fn cameras(features: &[(String, Feature)], keys: &[String]) -> Vec<String> {
 }
 
 /// The store key of every feature; two features must not meet in one key.
-fn store_keys(features: &[(String, Feature)], renamed: &[(String, String)]) -> Result<Vec<String>> {
-    for (name, _) in renamed {
-        if !features.iter().any(|(n, f)| n == name && f.is_visual()) {
-            bail!("--camera {name}=...: the dataset has no camera feature '{name}'");
-        }
-    }
+fn store_keys(features: &[(String, Feature)], opts: &ImportOptions) -> Result<Vec<String>> {
+    let cameras: Vec<&str> = features
+        .iter()
+        .filter(|(_, f)| f.is_visual())
+        .map(|(n, _)| n.as_str())
+        .collect();
+    opts.check_renames(&cameras)?;
     // The keys LeRobot's own columns are stored under.
     let mut seen: HashMap<String, &str> =
         [("timestamp", "timestamp"), ("task_index", "task_index")]
@@ -133,9 +161,10 @@ fn store_keys(features: &[(String, Feature)], renamed: &[(String, String)]) -> R
                 f.shape
             );
         }
-        let key = match renamed.iter().find(|(n, _)| n == name) {
-            Some((_, camera)) => CameraArray::Image.key(camera),
-            None => store_key_of_feature(name, f.is_visual()),
+        let key = if f.is_visual() {
+            opts.camera_key(name)
+        } else {
+            store_key_of_feature(name, false)
         };
         if let Some(other) = seen.insert(key.clone(), name) {
             bail!("features '{other}' and '{name}' would both be stored as '{key}'");
@@ -547,19 +576,27 @@ mod tests {
     #[test]
     fn two_features_never_share_a_key() {
         let f = |name: &str| (name.to_string(), numbers(2));
-        let e = store_keys(&[f("observation.velocity"), f("velocity")], &[]).unwrap_err();
+        let e = store_keys(
+            &[f("observation.velocity"), f("velocity")],
+            &ImportOptions::default(),
+        )
+        .unwrap_err();
         assert_eq!(
             e.to_string(),
             "features 'observation.velocity' and 'velocity' would both be stored as 'velocity'"
         );
-        let e = store_keys(&[f("observation.timestamp")], &[]).unwrap_err();
+        let e = store_keys(&[f("observation.timestamp")], &ImportOptions::default()).unwrap_err();
         assert!(
             e.to_string()
                 .contains("'timestamp' and 'observation.timestamp'"),
             "{e}"
         );
         assert_eq!(
-            store_keys(&[f("observation.state"), f("action")], &[]).unwrap(),
+            store_keys(
+                &[f("observation.state"), f("action")],
+                &ImportOptions::default()
+            )
+            .unwrap(),
             ["agent_pos", "action"]
         );
     }

@@ -189,18 +189,9 @@ pub fn import_policy(dir: &Path, out: &Path, opts: &ImportOptions) -> Result<Pol
     let features = features(&cfg, &config_path)?;
     let norm = Normalisation::read(dir)?;
 
-    let camera_keys: Vec<String> = features
-        .cameras
-        .iter()
-        .map(
-            |f| match opts.cameras.iter().find(|(feature, _)| feature == f) {
-                Some((_, name)) => {
-                    store_key_of_feature(&format!("observation.images.{name}"), true)
-                }
-                None => store_key_of_feature(f, true),
-            },
-        )
-        .collect();
+    let cameras: Vec<&str> = features.cameras.iter().map(String::as_str).collect();
+    opts.check_renames(&cameras)?;
+    let camera_keys: Vec<String> = cameras.iter().map(|f| opts.camera_key(f)).collect();
     let mut low_dim = vec![store_key_of_feature(&features.state.0, false)];
     low_dim.extend(
         features

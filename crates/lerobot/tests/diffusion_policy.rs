@@ -171,6 +171,18 @@ fn bad_checkpoints_are_refused_naming_the_file_and_key() {
     assert!(e.contains("steps_offset"), "{e}");
     edit("noise_scheduler", ddpm);
 
+    let wrong = ImportOptions {
+        cameras: vec![("observation.image".into(), "top".into())],
+    };
+    let e = format!(
+        "{:#}",
+        import_diffusion_policy(&dir, &tmp.path().join("f"), &wrong).unwrap_err()
+    );
+    assert!(
+        e.contains("observation.image") && e.contains("cameras: image"),
+        "{e}"
+    );
+
     let old = edit("n_groups", Value::Null);
     let e = err("d");
     assert!(e.contains("policy.n_groups"), "{e}");
