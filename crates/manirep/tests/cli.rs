@@ -655,38 +655,55 @@ fn pickplace_demos_annotate_and_train_with_every_auxiliary_task() {
 #[path = "../../lerobot/tests/pattern/mod.rs"]
 mod pattern;
 
+/// Import the policy fixture `fixture` with `policy import KIND ... --camera CAMERA` into a new
+/// run under `tmp` and roll it out for one PushT episode at 96 x 96 (`eval_extra` added to
+/// `eval`). Returns the import's output, the run directory and the import's arguments.
+fn import_and_roll_out(
+    tmp: &std::path::Path,
+    fixture: &str,
+    kind: &str,
+    camera: &str,
+    eval_extra: &[&str],
+) -> (String, String, Vec<String>) {
+    let dir = pattern::saved_policy(fixture, tmp).display().to_string();
+    let run = tmp.join("run").display().to_string();
+    let import: Vec<String> = ["policy", "import", kind, &dir, "--out", &run]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let args: Vec<&str> = import.iter().map(String::as_str).collect();
+    let text = common::manirep_ok(&[&args[..], &["--camera", camera]].concat());
+    let evald = tmp.join("eval").display().to_string();
+    let eval = ["eval", "--checkpoint", &run, "--task", "pusht:96"];
+    let rest = ["--episodes", "1", "--threads", "1", "--out", &evald];
+    common::manirep_ok(&[&eval[..], eval_extra, &rest[..]].concat());
+    let rows = std::fs::read_to_string(tmp.join("eval/results.jsonl")).unwrap();
+    assert_eq!(rows.lines().count(), 1, "{rows}");
+    (text, run, import)
+}
+
 /// A Diffusion Policy saved by LeRobot (its weights a pattern, crates/lerobot/tests/policy.rs
 /// checks their arithmetic) becomes a run directory that `policy info` reads and `eval` rolls
 /// out on PushT at LeRobot's 96 x 96, its camera renamed to the task's.
 #[test]
 fn a_lerobot_policy_imports_and_evaluates_on_pusht() {
     let tmp = tempfile::tempdir().unwrap();
-    let dir = pattern::saved_policy("policy-pusht", tmp.path());
-    let (dir, run) = (
-        dir.display().to_string(),
-        tmp.path().join("run").display().to_string(),
+    let (text, run, import) = import_and_roll_out(
+        tmp.path(),
+        "policy-pusht",
+        "lerobot",
+        "observation.image=top",
+        &[],
     );
-    let import = ["policy", "import", "lerobot", &dir, "--out", &run];
-    let text = common::manirep_ok(&[&import[..], &["--camera", "observation.image=top"]].concat());
     assert!(
         text.contains("[\"image_top\"]") && text.contains("Ddim"),
         "{text}"
     );
     let info = common::manirep_ok(&["policy", "info", &run]);
     assert!(info.contains("image_top"), "{info}");
-    let evald = tmp.path().join("eval").display().to_string();
-    let args = ["eval", "--checkpoint", &run, "--task", "pusht:96"];
-    common::manirep_ok(
-        &[
-            &args[..],
-            &["--episodes", "1", "--threads", "1", "--out", &evald],
-        ]
-        .concat(),
-    );
-    let rows = std::fs::read_to_string(tmp.path().join("eval/results.jsonl")).unwrap();
-    assert_eq!(rows.lines().count(), 1, "{rows}");
     // A second import into the same directory, and a directory that is not a policy, are
     // refused with one line naming the place.
+    let import: Vec<&str> = import.iter().map(String::as_str).collect();
     let err = one_line_error(&manirep(&import));
     assert!(err.contains("not empty"), "{err}");
     let other = tmp.path().join("other").display().to_string();
@@ -699,38 +716,20 @@ fn a_lerobot_policy_imports_and_evaluates_on_pusht() {
 #[test]
 fn a_diffusion_policy_checkpoint_imports_and_evaluates_on_pusht() {
     let tmp = tempfile::tempdir().unwrap();
-    let dir = pattern::saved_policy("dp-pusht", tmp.path());
-    let (dir, run) = (
-        dir.display().to_string(),
-        tmp.path().join("run").display().to_string(),
+    let (text, _, import) = import_and_roll_out(
+        tmp.path(),
+        "dp-pusht",
+        "diffusion-policy",
+        "image=top",
+        &["--sampler", "ddim-8"],
     );
-    let import = ["policy", "import", "diffusion-policy", &dir, "--out", &run];
-    let text = common::manirep_ok(&[&import[..], &["--camera", "image=top"]].concat());
     assert!(
         text.contains("[\"image_top\"]")
             && text.contains("[\"agent_pos\"]")
             && text.contains("Ddpm"),
         "{text}"
     );
-    let evald = tmp.path().join("eval").display().to_string();
-    let args = [
-        "eval",
-        "--checkpoint",
-        &run,
-        "--task",
-        "pusht:96",
-        "--sampler",
-        "ddim-8",
-    ];
-    common::manirep_ok(
-        &[
-            &args[..],
-            &["--episodes", "1", "--threads", "1", "--out", &evald],
-        ]
-        .concat(),
-    );
-    let rows = std::fs::read_to_string(tmp.path().join("eval/results.jsonl")).unwrap();
-    assert_eq!(rows.lines().count(), 1, "{rows}");
+    let import: Vec<&str> = import.iter().map(String::as_str).collect();
     let err = one_line_error(&manirep(&import));
     assert!(err.contains("not empty"), "{err}");
 }
