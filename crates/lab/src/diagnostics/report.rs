@@ -4,12 +4,14 @@
 
 use super::jobs::{Layout, head_name};
 use super::run::log_path;
-use super::spec::{DiagnosticsSpec, Head, Source};
+use super::spec::{DiagnosticsSpec, DownstreamSpec, Head, Source};
+use crate::aggregate::CheckpointRow;
 use crate::correlation::{ColumnAssociation, associate_columns, fit_line, markdown};
 use anyhow::{Context, Result};
 use manirep_viz::{Chart, Point, Series, Style};
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value, json};
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -236,6 +238,151 @@ fn outcome_columns(spec: &DiagnosticsSpec, h: Head) -> Vec<String> {
     v
 }
 
+/// Every outcome column: each head's, then each downstream study's.
+fn all_outcomes(spec: &DiagnosticsSpec) -> Vec<String> {
+    spec.methods
+        .iter()
+        .flat_map(|m| outcome_columns(spec, m.head))
+        .chain(spec.downstream.iter().flat_map(DownstreamSpec::columns))
+        .collect()
+}
+
+/// One encoder's outcome in a downstream study: means over the evaluated checkpoints of its
+/// finished cells at that study's largest demonstration count.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DownstreamOutcome {
+    /// Mean success rate.
+    pub success: f64,
+    /// Mean of the mean max reward.
+    pub coverage: f64,
+    /// Evaluated checkpoints averaged.
+    pub checkpoints: usize,
+    /// Training seeds among them.
+    pub seeds: usize,
+    /// The demonstration count.
+    pub demos: usize,
+}
+
+/// Per method (named after an encoder) of a downstream study's `results.jsonl`; None while
+/// that study has none.
+pub fn downstream_outcomes(
+    d: &DownstreamSpec,
+) -> Result<Option<BTreeMap<String, DownstreamOutcome>>> {
+    let path = d.study.join("results.jsonl");
+    if !path.exists() {
+        return Ok(None);
+    }
+    let rows = read_lines(&path)?
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| {
+            serde_json::from_value(v).with_context(|| {
+                format!(
+                    "{} row {}: not a study's checkpoint row",
+                    path.display(),
+                    i + 1
+                )
+            })
+        })
+        .collect::<Result<Vec<CheckpointRow>>>()?;
+    fold_downstream(d, &rows)
+        .map(Some)
+        .with_context(|| format!("downstream '{}' ({})", d.name, path.display()))
+}
+
+/// The per-method means of [`downstream_outcomes`] over rows of `d`'s setting.
+pub fn fold_downstream(
+    d: &DownstreamSpec,
+    rows: &[CheckpointRow],
+) -> Result<BTreeMap<String, DownstreamOutcome>> {
+    let settings: BTreeSet<&str> = rows.iter().map(|r| r.setting.as_str()).collect();
+    let setting = match &d.setting {
+        Some(s) if settings.contains(s.as_str()) => s.as_str(),
+        Some(s) => anyhow::bail!(
+            "setting = '{s}' is not one of the study's ({})",
+            settings.into_iter().collect::<Vec<_>>().join(", ")
+        ),
+        None if settings.len() > 1 => anyhow::bail!(
+            "the study has settings {}: name one with setting = \"...\"",
+            settings.into_iter().collect::<Vec<_>>().join(", ")
+        ),
+        None => settings.first().copied().unwrap_or_default(),
+    };
+    let done: Vec<&CheckpointRow> = rows
+        .iter()
+        .filter(|r| r.cell_done && r.setting == setting)
+        .collect();
+    let Some(demos) = done.iter().map(|r| r.demos).max() else {
+        return Ok(BTreeMap::new());
+    };
+    let mut by: BTreeMap<String, Vec<&CheckpointRow>> = BTreeMap::new();
+    for r in done.into_iter().filter(|r| r.demos == demos) {
+        by.entry(r.method.clone()).or_default().push(r);
+    }
+    Ok(by
+        .into_iter()
+        .map(|(method, v)| {
+            let n = v.len() as f64;
+            let outcome = DownstreamOutcome {
+                success: v.iter().map(|r| r.success_rate).sum::<f64>() / n,
+                coverage: v.iter().map(|r| r.mean_max_reward).sum::<f64>() / n,
+                checkpoints: v.len(),
+                seeds: v.iter().map(|r| r.seed).collect::<BTreeSet<_>>().len(),
+                demos,
+            };
+            (method, outcome)
+        })
+        .collect())
+}
+
+/// Adds each downstream study's columns to the encoder rows; returns the report's section
+/// on them.
+fn join_downstream(spec: &DiagnosticsSpec, rows: &mut [Value]) -> Result<String> {
+    if spec.downstream.is_empty() {
+        return Ok(String::new());
+    }
+    let mut md = String::from(
+        "\n## Downstream policies\n\nPolicies another study trained on these encoders (its methods named after them), at that study's largest demonstration count: mean over its training seeds and their evaluated checkpoints. These columns are correlated with the probes below like the heads' outcomes.\n",
+    );
+    for d in &spec.downstream {
+        let [success, coverage] = d.columns();
+        let Some(outcomes) = downstream_outcomes(d)? else {
+            let _ = writeln!(
+                md,
+                "\n{}: `{}` has no results.jsonl yet: run that study, then `manirep report` this one.",
+                d.caption(),
+                d.study.display()
+            );
+            continue;
+        };
+        let _ = writeln!(
+            md,
+            "\n{} (`{}`):\n\n| encoder | demonstrations | seeds | checkpoints | success | mean max reward |\n| --- | --- | --- | --- | --- | --- |",
+            d.caption(),
+            d.study.display()
+        );
+        for (e, row) in spec.encoders.iter().zip(rows.iter_mut()) {
+            let Some(o) = outcomes.get(&e.name) else {
+                let _ = writeln!(md, "| {} | - | - | - | - | - |", e.caption());
+                continue;
+            };
+            row[&success] = o.success.into();
+            row[&coverage] = o.coverage.into();
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} | {:.3} | {:.3} |",
+                e.caption(),
+                o.demos,
+                o.seeds,
+                o.checkpoints,
+                o.success,
+                o.coverage
+            );
+        }
+    }
+    Ok(md)
+}
+
 /// One row per encoder: every probe score and every policy outcome.
 pub fn encoder_table(spec: &DiagnosticsSpec, l: &Layout, rolls: &[Rollout]) -> Result<Vec<Value>> {
     let mut rows = Vec::new();
@@ -303,17 +450,15 @@ fn constant(rows: &[Value], col: &str) -> bool {
 /// Every probe score against every policy outcome that varies across encoders.
 fn correlations(spec: &DiagnosticsSpec, rows: &[Value]) -> Vec<ColumnAssociation> {
     let mut out = Vec::new();
-    for m in &spec.methods {
-        for outcome in outcome_columns(spec, m.head) {
-            if constant(rows, &outcome) {
-                continue;
-            }
-            if let Ok(cols) = associate_columns(rows, &outcome) {
-                out.extend(
-                    cols.into_iter()
-                        .filter(|c| c.score.starts_with("probe_") || c.score.starts_with("recon")),
-                );
-            }
+    for outcome in all_outcomes(spec) {
+        if constant(rows, &outcome) {
+            continue;
+        }
+        if let Ok(cols) = associate_columns(rows, &outcome) {
+            out.extend(
+                cols.into_iter()
+                    .filter(|c| c.score.starts_with("probe_") || c.score.starts_with("recon")),
+            );
         }
     }
     out
@@ -498,7 +643,8 @@ fn figures(
             "BC vs IQL (Figs. 6-7): in-distribution coverage of the two heads per encoder".into(),
         )?;
     }
-    // Scatter plots against the first head's rollout outcome and its offline one.
+    // Scatter plots against the first head's rollout outcome and its offline one, and each
+    // downstream study's success.
     let main: Vec<String> = spec
         .methods
         .first()
@@ -506,7 +652,10 @@ fn figures(
             let n = m.head.name();
             vec![format!("{n}_coverage"), format!("{n}_val_loss")]
         })
-        .unwrap_or_default();
+        .unwrap_or_default()
+        .into_iter()
+        .chain(spec.downstream.iter().map(|d| d.columns()[0].clone()))
+        .collect();
     for c in assoc.iter().filter(|c| main.contains(&c.outcome)) {
         let xs: Vec<f64> = c
             .encoders
@@ -650,7 +799,8 @@ pub fn write(spec: &DiagnosticsSpec, out: &Path, failed: &[(String, String)]) ->
         return redraw_published(spec, &l);
     }
     let rolls = rollouts(spec, &l)?;
-    let rows = encoder_table(spec, &l, &rolls)?;
+    let mut rows = encoder_table(spec, &l, &rolls)?;
+    let downstream = join_downstream(spec, &mut rows)?;
     let assoc = correlations(spec, &rows);
     let lines = |v: Vec<String>| v.join("\n") + "\n";
     let write = |name: &str, text: &str| {
@@ -671,6 +821,7 @@ pub fn write(spec: &DiagnosticsSpec, out: &Path, failed: &[(String, String)]) ->
     // fine-tunings learned of their own tasks.
     if let Some(at) = md.find("\n## Probes") {
         let mut extra = paired_table(spec, &l)?;
+        extra.push_str(&downstream);
         extra.push_str(&finetune_table(spec, &l)?);
         md.insert_str(at, &extra);
     }
@@ -842,10 +993,8 @@ fn report_md(
     }
     md.push_str("\n## Correlations across encoders\n\n");
     md.push_str("Each probe score against each policy outcome (`encoders.jsonl`; `manirep frozen correlate` on it gives the same).\n\n");
-    let flat: Vec<String> = spec
-        .methods
-        .iter()
-        .flat_map(|m| outcome_columns(spec, m.head))
+    let flat: Vec<String> = all_outcomes(spec)
+        .into_iter()
         .filter(|c| constant(rows, c) && rows.iter().any(|r| r[c].is_number()))
         .collect();
     if !flat.is_empty() {
@@ -899,4 +1048,70 @@ fn report_md(
         log_path(Path::new("jobs"), "encoder/NAME").display()
     );
     md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(
+        setting: &str,
+        method: &str,
+        demos: usize,
+        seed: u64,
+        done: bool,
+        success: f64,
+    ) -> CheckpointRow {
+        CheckpointRow {
+            setting: setting.into(),
+            method: method.into(),
+            demos,
+            seed,
+            step: 1500,
+            cell_done: done,
+            episodes: 10,
+            successes: (success * 10.0) as usize,
+            success_rate: success,
+            mean_max_reward: success / 2.0,
+            failures: BTreeMap::new(),
+            scenario_seeds: Vec::new(),
+            scenario_success: Vec::new(),
+            scenario_reward: Vec::new(),
+        }
+    }
+
+    fn downstream(setting: Option<&str>) -> DownstreamSpec {
+        DownstreamSpec {
+            name: "bc_mlp".into(),
+            label: None,
+            study: "unused".into(),
+            setting: setting.map(Into::into),
+        }
+    }
+
+    #[test]
+    fn a_downstream_study_folds_into_per_encoder_means_of_its_finished_cells() {
+        let rows = [
+            row("top", "dp", 200, 0, true, 0.4),
+            row("top", "dp", 200, 1, true, 0.2),
+            row("top", "dp", 50, 0, true, 0.9), // a smaller demonstration count
+            row("top", "dp", 200, 2, false, 1.0), // a cell still running
+            row("wrist", "dp", 200, 0, true, 0.8), // another setting
+            row("top", "random", 200, 0, true, 0.0),
+        ];
+        let e = fold_downstream(&downstream(None), &rows)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("settings top, wrist"), "{e}");
+        let e = fold_downstream(&downstream(Some("side")), &rows)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("setting = 'side'"), "{e}");
+        let by = fold_downstream(&downstream(Some("top")), &rows).unwrap();
+        let dp = &by["dp"];
+        assert!((dp.success - 0.3).abs() < 1e-12 && (dp.coverage - 0.15).abs() < 1e-12);
+        assert_eq!((dp.checkpoints, dp.seeds, dp.demos), (2, 2, 200));
+        assert_eq!(by["random"].success, 0.0);
+        assert_eq!(by.len(), 2);
+    }
 }

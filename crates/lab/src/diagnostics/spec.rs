@@ -61,6 +61,44 @@ pub struct DiagnosticsSpec {
     /// Probes.
     #[serde(default)]
     pub probes: ProbeSpec,
+    /// Policies another study trained on this study's encoders, whose outcomes join the
+    /// encoder table beside the heads' (e.g. frozen-encoder bc-mlp policies, where the
+    /// seed's heads do not succeed).
+    #[serde(default, rename = "downstream")]
+    pub downstream: Vec<DownstreamSpec>,
+}
+
+/// A study (`manirep study`) whose methods are named after this study's encoders and train a
+/// policy on each of them: its success and mean max reward become the encoder table's
+/// `<name>_success` and `<name>_coverage`, correlated with the probes like the heads'.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DownstreamSpec {
+    /// Column prefix (letters, digits, `_`; not a head's name).
+    pub name: String,
+    /// Caption in the report (default: the name).
+    #[serde(default)]
+    pub label: Option<String>,
+    /// That study's directory (its `results.jsonl`; relative to the study file).
+    pub study: PathBuf,
+    /// Its setting to read (default: its only one).
+    #[serde(default)]
+    pub setting: Option<String>,
+}
+
+impl DownstreamSpec {
+    /// The label in tables.
+    pub fn caption(&self) -> &str {
+        self.label.as_deref().unwrap_or(&self.name)
+    }
+
+    /// Its two columns of the encoder table: success, then mean max reward.
+    pub fn columns(&self) -> [String; 2] {
+        [
+            format!("{}_success", self.name),
+            format!("{}_coverage", self.name),
+        ]
+    }
 }
 
 fn one() -> usize {
@@ -334,6 +372,9 @@ impl DiagnosticsSpec {
         if let Some(p) = &mut spec.store {
             fix(p);
         }
+        for d in &mut spec.downstream {
+            fix(&mut d.study);
+        }
         for e in &mut spec.encoders {
             if let Some(p) = &mut e.path {
                 fix(p);
@@ -411,6 +452,26 @@ impl DiagnosticsSpec {
                 bail!("probes.modality: '{m}' is not umap-hdbscan or optics");
             }
         }
+        for (i, d) in self.downstream.iter().enumerate() {
+            let column_safe = !d.name.is_empty()
+                && d.name
+                    .chars()
+                    .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_');
+            if !column_safe {
+                bail!(
+                    "downstream.name = '{}': use lower-case letters, digits and '_'",
+                    d.name
+                );
+            }
+            if ["bc", "iql"].contains(&d.name.as_str())
+                || self.downstream[..i].iter().any(|o| o.name == d.name)
+            {
+                bail!(
+                    "downstream.name = '{}' is taken (by a head or another downstream)",
+                    d.name
+                );
+            }
+        }
         Ok(())
     }
 
@@ -474,6 +535,34 @@ mod tests {
             "embeddings are written one encoder at a time"
         );
         DiagnosticsSpec::load(&studies().join("diagnostics-smoke.toml")).unwrap();
+    }
+
+    #[test]
+    fn a_downstream_study_is_read_beside_the_file_and_its_column_names_are_checked() {
+        let file = studies().join("diagnostics-pickplace-cpu.toml");
+        let spec = DiagnosticsSpec::load(&file).unwrap();
+        assert_eq!(spec.downstream.len(), 1);
+        let d = &spec.downstream[0];
+        assert_eq!(d.columns(), ["bc_mlp_success", "bc_mlp_coverage"]);
+        assert_eq!(
+            d.study,
+            studies().join("../runs/diagnostics-pickplace-downstream")
+        );
+        let text = std::fs::read_to_string(&file).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        for (name, why) in [("bc-mlp", "lower-case letters"), ("bc", "is taken")] {
+            let bad = dir.path().join("bad.toml");
+            std::fs::write(
+                &bad,
+                text.replace("name = \"bc_mlp\"", &format!("name = \"{name}\"")),
+            )
+            .unwrap();
+            let e = format!("{:#}", DiagnosticsSpec::load(&bad).unwrap_err());
+            assert!(
+                e.contains(&format!("downstream.name = '{name}'")) && e.contains(why),
+                "{e}"
+            );
+        }
     }
 
     #[test]
