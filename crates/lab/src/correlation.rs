@@ -295,7 +295,11 @@ pub fn markdown(cols: &[ColumnAssociation]) -> String {
             inf.iter()
                 .enumerate()
                 .max_by(|x, y| x.1.dfbetas[1].abs().total_cmp(&y.1.dfbetas[1].abs()))
-                .map(|(i, p)| format!("{} ({:+.2})", c.encoders[i], p.dfbetas[1]))
+                .map(|(i, p)| match p.dfbetas[1] {
+                    // Without it the others lie exactly on a line (e.g. it alone is non-zero).
+                    d if d.is_infinite() => format!("{} (the rest fit exactly)", c.encoders[i]),
+                    d => format!("{} ({d:+.2})", c.encoders[i]),
+                })
         });
         out.push_str(&format!(
             "| {} | {} | {} | {:+.3} ({:.3}) | {:+.3} ({:.3}) | {} |\n",
@@ -337,6 +341,16 @@ mod tests {
         assert_eq!(cols[1].encoders, vec!["a", "b", "d"], "c has no kp");
         assert!(markdown(&cols).contains("| edge | success | 4 |"));
         assert!(associate_columns(&rows, "nope").is_err());
+    }
+
+    #[test]
+    fn an_outcome_only_one_encoder_reaches_names_it_without_an_infinite_influence() {
+        let rows: Vec<serde_json::Value> = (0..6)
+            .map(|i| serde_json::json!({"encoder": format!("e{i}"), "kp": i as f64 * 0.3 + (i % 2) as f64, "success": if i == 5 { 0.2 } else { 0.0 }}))
+            .collect();
+        let md = markdown(&associate_columns(&rows, "success").unwrap());
+        assert!(md.contains("e5 (the rest fit exactly)"), "{md}");
+        assert!(!md.contains("inf)"), "{md}");
     }
 
     #[test]

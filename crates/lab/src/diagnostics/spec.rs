@@ -353,6 +353,24 @@ impl MethodSpec {
     }
 }
 
+/// `path` with each `dir/..` pair removed (`studies/../runs/x` is `runs/x`), so that reports
+/// name a downstream study as a user would.
+fn without_parent_steps(path: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in path.components() {
+        match c {
+            Component::ParentDir
+                if matches!(out.components().next_back(), Some(Component::Normal(_))) =>
+            {
+                out.pop();
+            }
+            c => out.push(c),
+        }
+    }
+    out
+}
+
 /// Whether `path` is a diagnostics study file (its `kind`).
 pub fn is_diagnostics(path: &Path) -> Result<bool> {
     let value: toml::Value = crate::spec::read_toml(path)?;
@@ -374,6 +392,7 @@ impl DiagnosticsSpec {
         }
         for d in &mut spec.downstream {
             fix(&mut d.study);
+            d.study = without_parent_steps(&d.study);
         }
         for e in &mut spec.encoders {
             if let Some(p) = &mut e.path {
@@ -544,9 +563,15 @@ mod tests {
         assert_eq!(spec.downstream.len(), 1);
         let d = &spec.downstream[0];
         assert_eq!(d.columns(), ["bc_mlp_success", "bc_mlp_coverage"]);
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
         assert_eq!(
             d.study,
-            studies().join("../runs/diagnostics-pickplace-downstream")
+            without_parent_steps(&repo.join("runs/diagnostics-pickplace-downstream"))
+        );
+        assert!(
+            !d.study
+                .components()
+                .any(|c| c == std::path::Component::ParentDir)
         );
         let text = std::fs::read_to_string(&file).unwrap();
         let dir = tempfile::tempdir().unwrap();
