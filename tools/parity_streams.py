@@ -7,7 +7,10 @@ tools/train_torch.py draws it, manirep's `manirep policy draws` file, numpy's as
 JSON file and a table on stdout.
 
 If the streams' columns differ, a stream measures a model differently (its windows, crops,
-noise or steps differ in distribution); if the rows differ, the models do.
+noise or steps differ in distribution); if the rows differ, the models do. Beside it, per
+seed, manirep's initial weights (`manirep train --checkpoint-initial`, the work directory's
+init-s<seed>) against PyTorch's for the same seed, tensor by tensor: the ratios of their
+largest magnitude (the uniform's bound) and of their standard deviation.
 
 Usage:
     .venv-tools/bin/python tools/parity_streams.py --work /tmp/rp/work --seeds 3 4 5 6 \\
@@ -33,20 +36,8 @@ SIDES = ["manirep", "pytorch-lockstep", "pytorch-replay", "pytorch-numpy", "pyto
 def torch_stream(data, sched, bs, seed, lo, hi):
     """Steps lo..hi of tools/train_torch.py's own draws for `seed` (its generator consumed
     in the trainer's order from step 0)."""
-    gen = torch.Generator().manual_seed(seed)
-    perm, pos = torch.randperm(len(data.windows), generator=gen), 0
-    out = []
-    for step in range(hi):
-        if pos + bs > len(perm):
-            perm, pos = torch.randperm(len(data.windows), generator=gen), 0
-        idx = perm[pos : pos + bs].tolist()
-        pos += bs
-        cams, low, act = data.batch(idx, gen)
-        noise = torch.randn(act.shape, generator=gen)
-        t = torch.randint(0, sched.config.num_train_timesteps, (bs,), generator=gen)
-        if step >= lo:
-            out.append((cams, low, act, noise, t))
-    return out
+    own = tt.own_draws(data, torch.Generator().manual_seed(seed), bs, sched.config.num_train_timesteps)
+    return [batch for step, batch in zip(range(hi), own) if step >= lo]
 
 
 def file_stream(data, draws, lo, hi):
@@ -67,6 +58,21 @@ def mean_loss(model, sched, stream):
             eps = model.unet(sched.add_noise(act, noise, t), t, cond)
             losses.append(float(F.mse_loss(eps, noise)))
     return float(np.mean(losses))
+
+
+def init_ratios(a, seed, cfg, dims):
+    """Per tensor of at least 200 values: manirep's initial largest |value| and standard
+    deviation over PyTorch's at the same seed."""
+    ck = os.path.join(a.work, f"init-s{seed}", "checkpoints", "step_00000000.safetensors")
+    mine = {k[len("model/"):]: v.astype(np.float64) for k, v in load_file(ck).items() if k.startswith("model/")}
+    torch.manual_seed(seed)
+    theirs = {k[len("x/"):]: v.numpy().astype(np.float64) for k, v in tt.manirep_tensors(tt.Policy(cfg, dims), "x").items()}
+    out = {}
+    for k, m in mine.items():
+        t = theirs[k]
+        if m.size >= 200 and t.std() > 0:
+            out[k] = {"max_abs": float(np.abs(m).max() / np.abs(t).max()), "std": float(m.std() / t.std()), "n": int(m.size)}
+    return out
 
 
 def one_seed(a, seed):
@@ -94,7 +100,11 @@ def one_seed(a, seed):
         model.eval()
         rows[side] = {name: mean_loss(model, sched, s) for name, s in streams.items()}
         print(seed, side, *(f"{v:.5f}" for v in rows[side].values()), flush=True)
-    return rows
+    init = init_ratios(a, seed, cfg, template["dims"])
+    for key in ("max_abs", "std"):
+        v = [r[key] for r in init.values()]
+        print(seed, f"initial weights, manirep / PyTorch {key} over {len(v)} tensors: {min(v):.4f}-{max(v):.4f}", flush=True)
+    return rows, init
 
 
 def main():
@@ -109,7 +119,9 @@ def main():
     torch.set_num_threads(1)
     result = {"work": a.work, "steps": a.steps, "window": a.window, "sides": SIDES,
               "streams": ["torch", "manirep", "numpy"],
-              "loss": {str(s): one_seed(a, s) for s in a.seeds}}
+              "loss": {}, "init_ratio": {}}
+    for s in a.seeds:
+        result["loss"][str(s)], result["init_ratio"][str(s)] = one_seed(a, s)
     with open(a.out, "w") as f:
         json.dump(result, f, indent=1)
     print(f"{a.out}: mean loss per seed, model (raw weights at step {a.steps}) and stream")

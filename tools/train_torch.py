@@ -361,7 +361,7 @@ def train(args, template):
         draws = read_draws(args.replay, total, bs, data, cfg, template["dims"])
     elif args.numpy_draws:
         draws = numpy_draws(total, bs, data, cfg, args.seed)
-    perm, pos = torch.randperm(len(data.windows), generator=gen), 0
+    own = own_draws(data, gen, bs, sched.config.num_train_timesteps)
     window, t_window = [], time.perf_counter()
     for step in range(total):
         if draws is not None:
@@ -369,13 +369,7 @@ def train(args, template):
             noise = torch.from_numpy(draws["noise"][step])
             t = torch.from_numpy(draws["timesteps"][step]).long()
         else:
-            if pos + bs > len(perm):  # a new epoch; the partial batch is dropped
-                perm, pos = torch.randperm(len(data.windows), generator=gen), 0
-            idx = perm[pos : pos + bs].tolist()
-            pos += bs
-            cams, low, act = data.batch(idx, gen)
-            noise = torch.randn(act.shape, generator=gen)
-            t = torch.randint(0, sched.config.num_train_timesteps, (bs,), generator=gen)
+            cams, low, act, noise, t = next(own)
         loss, grad_norm, lr_now = optimisation_step(
             model, ema, opt, lr_sched, sched, oc, step, (cams, low, act, noise, t))
         window.append(loss.item())
@@ -391,6 +385,22 @@ def train(args, template):
             tensors = manirep_tensors(ema, "ema") | manirep_tensors(model, "model")
             write_checkpoint(ckpt_dir, template, done, tensors, n_params)
     print(f"{args.out}: {total} steps, final loss {window[-1] if window else loss.item():.5f}")
+
+
+def own_draws(data, gen, bs, num_train_timesteps):
+    """This trainer's own batches, step after step from `gen`: an epoch permutation of the
+    windows (the last partial batch dropped), each window's crops, then the noise and the
+    diffusion steps; yields (per-camera images, low-dim, actions, noise, steps)."""
+    perm, pos = torch.randperm(len(data.windows), generator=gen), 0
+    while True:
+        if pos + bs > len(perm):
+            perm, pos = torch.randperm(len(data.windows), generator=gen), 0
+        idx = perm[pos : pos + bs].tolist()
+        pos += bs
+        cams, low, act = data.batch(idx, gen)
+        noise = torch.randn(act.shape, generator=gen)
+        t = torch.randint(0, num_train_timesteps, (bs,), generator=gen)
+        yield cams, low, act, noise, t
 
 
 def numpy_draws(steps, bs, data, cfg, seed):
