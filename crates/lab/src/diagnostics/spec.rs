@@ -560,7 +560,7 @@ mod tests {
     fn a_downstream_study_is_read_beside_the_file_and_its_column_names_are_checked() {
         let file = studies().join("diagnostics-pickplace-cpu.toml");
         let spec = DiagnosticsSpec::load(&file).unwrap();
-        assert_eq!(spec.downstream.len(), 1);
+        assert_eq!(spec.downstream.len(), 2);
         let d = &spec.downstream[0];
         assert_eq!(d.columns(), ["bc_mlp_success", "bc_mlp_coverage"]);
         let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
