@@ -1114,4 +1114,48 @@ mod tests {
         assert_eq!(by["random"].success, 0.0);
         assert_eq!(by.len(), 2);
     }
+
+    #[test]
+    fn a_downstream_study_joins_the_encoder_rows_once_it_has_results() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../studies/diagnostics-pickplace-cpu.toml");
+        let mut spec = DiagnosticsSpec::load(&file).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        spec.downstream.truncate(1);
+        spec.downstream[0].study = dir.path().to_path_buf();
+        let mut rows: Vec<Value> = spec
+            .encoders
+            .iter()
+            .map(|e| json!({"encoder": e.name}))
+            .collect();
+        let md = join_downstream(&spec, &mut rows).unwrap();
+        assert!(md.contains("has no results.jsonl yet"), "{md}");
+        assert!(rows.iter().all(|r| r.get("bc_mlp_success").is_none()));
+        let lines: Vec<String> = [
+            row("top", "dp", 200, 0, true, 0.4),
+            row("top", "mae", 200, 0, true, 0.1),
+        ]
+        .iter()
+        .map(|r| serde_json::to_string(r).unwrap())
+        .collect();
+        std::fs::write(dir.path().join("results.jsonl"), lines.join("\n")).unwrap();
+        let md = join_downstream(&spec, &mut rows).unwrap();
+        let dp = spec.encoders.iter().position(|e| e.name == "dp").unwrap();
+        assert_eq!(rows[dp]["bc_mlp_success"], 0.4);
+        assert_eq!(rows[dp]["bc_mlp_coverage"], 0.2);
+        let random = spec
+            .encoders
+            .iter()
+            .position(|e| e.name == "random")
+            .unwrap();
+        assert!(
+            rows[random].get("bc_mlp_success").is_none(),
+            "no method for it"
+        );
+        assert!(
+            md.contains("| Diffusion Policy | 200 | 1 | 1 | 0.400 | 0.200 |"),
+            "{md}"
+        );
+        assert!(md.contains("| random init | - |"), "{md}");
+    }
 }
