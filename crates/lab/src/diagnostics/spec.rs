@@ -246,6 +246,9 @@ pub enum Head {
 }
 
 impl Head {
+    /// Every head (their names prefix the encoder table's columns).
+    pub const ALL: [Head; 2] = [Head::Bc, Head::Iql];
+
     /// The subcommand and the name in tables.
     pub fn name(self) -> &'static str {
         match self {
@@ -482,7 +485,7 @@ impl DiagnosticsSpec {
                     d.name
                 );
             }
-            if ["bc", "iql"].contains(&d.name.as_str())
+            if Head::ALL.iter().any(|h| h.name() == d.name)
                 || self.downstream[..i].iter().any(|o| o.name == d.name)
             {
                 bail!(
